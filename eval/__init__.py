@@ -1,0 +1,1 @@
+"""occdiff.eval: the paper's experiments, metrics, figures and reports."""

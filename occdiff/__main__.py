@@ -1,0 +1,3 @@
+from occdiff.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,77 @@
+"""The ``occdiff`` command line: one entry point, one subcommand per job.
+
+Each subcommand lives in the package that owns it, in a module that exposes
+``add_arguments(parser)`` and ``run(args) -> int``. Those modules import only light things at
+module level (argparse, typing); heavy imports (torch, zenoh, fastapi) happen inside ``run`` so that
+``occdiff --help`` stays fast and works with only the base install.
+
+Errors from the project's tree are printed as one readable line and exit with status 2; anything
+else is a bug and shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from types import ModuleType
+
+from occdiff import __version__
+from occdiff.shared.errors import OccdiffError
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+# name -> (module, one-line help). Packages add their subcommands here.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "info": ("occdiff.commands_info", "show version, installed extras and the default cube geometry"),
+}
+
+
+def _load(module: str) -> ModuleType | None:
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        # an extra that is not installed (e.g. torch for `serve` on a robot): say so instead of crashing
+        if exc.name and not exc.name.startswith("occdiff"):
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="occdiff",
+        description="Diffusion-based 3D occupancy prediction: a batched prediction server and a robot-side map client.",
+    )
+    parser.add_argument("--version", action="version", version=f"occdiff {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        mod = _load(module)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if mod is None:
+            p.set_defaults(_missing=module)
+            continue
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if getattr(args, "_missing", None):
+        print(f"occdiff {args.command}: this command needs an extra that is not installed "
+              f"(try: pip install 'occdiff[all]')", file=sys.stderr)
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except OccdiffError as exc:
+        where = f" (field {exc.field})" if exc.field else ""
+        print(f"occdiff {args.command}: error: {exc.message}{where}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"occdiff {args.command}: interrupted", file=sys.stderr)
+        return 130

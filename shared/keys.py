@@ -1,0 +1,56 @@
+"""Zenoh key expressions of occdiff, built in one place (all under ``occdiff/v1/``).
+
+- ``occdiff/v1/servers/{server_id}``: a liveliness token per live server.
+- ``occdiff/v1/servers/{server_id}/requests/{robot_id}``: robots publish requests to the server they chose.
+- ``occdiff/v1/predictions/{robot_id}``: servers publish every result and error for that robot.
+"""
+
+from __future__ import annotations
+
+import re
+
+__all__ = [
+    "PREFIX",
+    "SERVERS_WILDCARD",
+    "predictions_key",
+    "requests_key",
+    "requests_wildcard",
+    "server_id_from_token",
+    "server_token_key",
+    "validate_id",
+]
+
+PREFIX = "occdiff/v1"
+SERVERS_WILDCARD = f"{PREFIX}/servers/*"
+_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+
+
+def validate_id(value: str, what: str = "id") -> str:
+    """An id usable as one key-expression chunk (no ``/``, ``*``, ``$``, ``?`` or ``#``)."""
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise ValueError(f"{what} must be 1-128 characters of [A-Za-z0-9_.-], got {value!r}")
+    return value
+
+
+def server_token_key(server_id: str) -> str:
+    return f"{PREFIX}/servers/{validate_id(server_id, 'server_id')}"
+
+
+def requests_key(server_id: str, robot_id: str) -> str:
+    return f"{PREFIX}/servers/{validate_id(server_id, 'server_id')}/requests/{validate_id(robot_id, 'robot_id')}"
+
+
+def requests_wildcard(server_id: str) -> str:
+    return f"{PREFIX}/servers/{validate_id(server_id, 'server_id')}/requests/*"
+
+
+def predictions_key(robot_id: str) -> str:
+    return f"{PREFIX}/predictions/{validate_id(robot_id, 'robot_id')}"
+
+
+def server_id_from_token(key: str) -> str | None:
+    """The server id of a liveliness token key, or None when ``key`` is not one."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and "/".join(parts[:3]) == f"{PREFIX}/servers":
+        return parts[3]
+    return None

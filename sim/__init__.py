@@ -1,0 +1,1 @@
+"""occdiff.sim: procedural worlds, map loaders, simulated LiDAR, trajectories and datasets."""
