@@ -213,7 +213,7 @@ def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES, expect: type[Any]
     if len(data) == 0:
         raise MalformedMessage("empty message")
     try:
-        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, max_buffer_size=max_bytes)
+        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many unrelated types for bad bytes
         raise MalformedMessage(f"not a msgpack message: {type(exc).__name__}: {exc}") from None
     if not isinstance(raw, dict):

@@ -1,0 +1,183 @@
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from occdiff.shared import errors as E
+from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry, pack_mask
+from occdiff.shared.protocol import (
+    MAX_MESSAGE_BYTES,
+    ErrorReply,
+    PredictRequest,
+    PredictResponse,
+    Timings,
+    decode,
+    encode,
+    error_reply_from_exception,
+)
+
+SMALL = CubeGeometry(shape=(3, 4, 4), voxel_size=0.1, z_below=0.1)
+
+
+def _request(**kw):
+    cube = np.zeros(SMALL.shape, np.uint8)
+    cube[0] = FREE
+    cube[1, 0, 0] = OCCUPIED
+    base = dict(request_id="r-1", robot_id="spot.1", geometry=SMALL, origin=(1, -2, 3))
+    base.update(kw)
+    return PredictRequest.from_cube(cube, **base)
+
+
+def _raw(msg):
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+def _pack(raw):
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+ids = st.from_regex(r"\A[A-Za-z0-9_.\-]{1,20}\Z")
+
+
+@st.composite
+def requests(draw):
+    shape = (draw(st.integers(1, 5)), draw(st.integers(1, 6)), draw(st.integers(1, 6)))
+    geom = CubeGeometry(shape=shape, voxel_size=draw(st.sampled_from([0.05, 0.1, 0.2])), z_below=0.0)
+    n = math.prod(shape)
+    vals = draw(st.lists(st.sampled_from([0, 1, 2]), min_size=n, max_size=n))
+    cube = np.array(vals, np.uint8).reshape(shape)
+    return PredictRequest.from_cube(
+        cube, request_id=draw(ids), robot_id=draw(ids), geometry=geom,
+        origin=tuple(draw(st.integers(-1000, 1000)) for _ in range(3)),
+        n_samples=draw(st.integers(1, 16)), steps=draw(st.none() | st.integers(1, 1000)),
+        sampler=draw(st.none() | st.sampled_from(["ddpm", "ddim", "dpmsolver"])),
+        seed=draw(st.none() | st.integers(0, 2**63 - 1)),
+        deadline_s=draw(st.none() | st.floats(0, 3600, allow_nan=False)),
+    )
+
+
+@given(requests())
+@settings(max_examples=80, deadline=None)
+def test_request_roundtrip(req):
+    back = decode(encode(req))
+    assert back == req
+    np.testing.assert_array_equal(back.cube(), req.cube())
+
+
+@given(st.integers(0, 16), st.integers(1, 5))
+@settings(max_examples=30, deadline=None)
+def test_response_roundtrip(n_samples, nz):
+    geom = CubeGeometry(shape=(nz, 4, 4), voxel_size=0.1, z_below=0.0)
+    rng = np.random.default_rng(n_samples)
+    masks = rng.random((n_samples, *geom.shape)) < 0.3
+    resp = PredictResponse.from_masks(
+        masks, request_id="a", robot_id="b", model_id="occdiff-cpu@1", geometry=geom, origin=(0, 0, 0),
+        timings=Timings(queued_s=0.01, compute_s=1.5, batch_size=8, steps=30), sampler="ddim")
+    back = decode(encode(resp))
+    assert back == resp
+    np.testing.assert_array_equal(back.occupied(), masks)
+
+
+def test_error_roundtrip_and_exception():
+    exc = E.Overloaded("queue full", retry_after_s=2.5)
+    reply = error_reply_from_exception(exc, request_id="r", robot_id="x")
+    back = decode(encode(reply))
+    assert back == reply
+    again = back.to_exception()
+    assert isinstance(again, E.Overloaded) and again.retry_after_s == 2.5
+    assert isinstance(ErrorReply(code="nonsense", message="m").to_exception(), E.OccdiffError)
+
+
+def _mutate(**changes):
+    raw = _raw(_request())
+    for key, value in changes.items():
+        if value is _DELETE:
+            del raw[key]
+        else:
+            raw[key] = value
+    return _pack(raw)
+
+
+_DELETE = object()
+_conflict = pack_mask(np.ones(SMALL.shape, bool))
+
+BAD = [
+    ("version", _mutate(v=2), E.VersionMismatch, "v", "version 2 is not supported"),
+    ("version type", _mutate(v="1"), E.FieldTypeError, "v", "must be an int"),
+    ("no version", _mutate(v=_DELETE), E.MissingField, "v", "missing field 'v'"),
+    ("missing robot", _mutate(robot_id=_DELETE), E.MissingField, "robot_id", "missing field 'robot_id'"),
+    ("extra field", _mutate(colour="red"), E.UnknownField, "colour", "unknown field 'colour'"),
+    ("robot id type", _mutate(robot_id=7), E.FieldTypeError, "robot_id", "must be a string"),
+    ("robot id chars", _mutate(robot_id="a/b"), E.FieldValueError, "robot_id", "must be 1-128 characters"),
+    ("bitplane short", _mutate(occupied=b"\x00"), E.ShapeMismatch, "occupied", "has 1 bytes"),
+    ("bitplane type", _mutate(free="abc"), E.FieldTypeError, "free", "must be binary"),
+    ("both bits", _mutate(occupied=_conflict, free=_conflict), E.ConflictingVoxels, "occupied",
+     "marked both occupied and free"),
+    ("nan deadline", _mutate(deadline_s=float("nan")), E.FieldValueError, "deadline_s", "must be finite"),
+    ("inf voxel", _mutate(geometry={"shape": [3, 4, 4], "voxel_size": float("inf"), "z_below": 0.1}),
+     E.FieldValueError, "geometry.voxel_size", "must be finite"),
+    ("samples 0", _mutate(n_samples=0), E.FieldValueError, "n_samples", "out of range [1, 16]"),
+    ("samples 17", _mutate(n_samples=17), E.FieldValueError, "n_samples", "out of range [1, 16]"),
+    ("samples bool", _mutate(n_samples=True), E.FieldTypeError, "n_samples", "must be an int"),
+    ("steps 0", _mutate(steps=0), E.FieldValueError, "steps", "out of range [1, 1000]"),
+    ("steps 5000", _mutate(steps=5000), E.FieldValueError, "steps", "out of range [1, 1000]"),
+    ("sampler", _mutate(sampler="euler"), E.FieldValueError, "sampler", "is not one of"),
+    ("negative seed", _mutate(seed=-1), E.FieldValueError, "seed", "out of range"),
+    ("origin floats", _mutate(origin=[0.5, 0, 0]), E.FieldTypeError, "origin", "three ints"),
+    ("shape", _mutate(geometry={"shape": [0, 4, 4], "voxel_size": 0.1, "z_below": 0.0}), E.FieldValueError,
+     "geometry.shape", "entries must be >= 1"),
+    ("geometry extra", _mutate(geometry={"shape": [3, 4, 4], "voxel_size": 0.1, "z_below": 0.1, "x": 1}),
+     E.UnknownField, "geometry.x", "unknown field geometry.'x'"),
+    ("not a map", _pack([1, 2, 3]), E.MalformedMessage, None, "must be a msgpack map"),
+    ("unknown type", _pack({"type": "hello", "v": 1}), E.MalformedMessage, None, "unknown message type"),
+    ("garbage", b"\xc1\xc1\xc1", E.MalformedMessage, None, "not a msgpack message"),
+    ("empty", b"", E.MalformedMessage, None, "empty message"),
+]
+
+
+@pytest.mark.parametrize(("name", "data", "exc", "field", "text"), BAD, ids=[b[0] for b in BAD])
+def test_bad_messages_get_precise_errors(name, data, exc, field, text):
+    with pytest.raises(exc) as info:
+        decode(data)
+    assert type(info.value) is exc
+    assert text in info.value.message
+    if field is not None:
+        assert info.value.field == field
+
+
+def test_size_limit():
+    big = _pack({"type": "predict_request", "v": 1, "pad": b"x" * 2000})
+    with pytest.raises(E.MessageTooLarge, match="exceeds the limit of 1000 bytes"):
+        decode(big, max_bytes=1000)
+    with pytest.raises(E.MessageTooLarge):
+        decode(b"\x00" * (MAX_MESSAGE_BYTES + 1))
+
+
+def test_expect_type():
+    with pytest.raises(E.MalformedMessage, match="expected a predict_response"):
+        decode(encode(_request()), expect=PredictResponse)
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=400, deadline=None)
+def test_random_bytes_only_raise_from_the_tree(data):
+    try:
+        decode(data)
+    except E.ProtocolError:
+        pass
+
+
+@given(st.dictionaries(st.sampled_from(["type", "v", "request_id", "robot_id", "geometry", "origin", "occupied",
+                                        "free", "n_samples", "steps", "seed", "deadline_s", "sampler", "x"]),
+                       st.none() | st.integers(-2**63, 2**63 - 1) | st.floats() | st.text(max_size=5) | st.binary(max_size=5)
+                       | st.lists(st.integers(-2**40, 2**40), max_size=4)))
+@settings(max_examples=300, deadline=None)
+def test_random_maps_only_raise_from_the_tree(raw):
+    raw.setdefault("type", "predict_request")
+    try:
+        decode(_pack(raw))
+    except E.ProtocolError:
+        pass
