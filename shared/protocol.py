@@ -92,11 +92,13 @@ class PredictRequest:
         occ, fre = to_bitplanes(cube)
         req = cls(request_id=request_id, robot_id=robot_id, geometry=geometry, origin=tuple(origin),  # type: ignore[arg-type]
                   occupied=occ, free=fre, **kw)
-        return _validate(req)
+        req.cube()  # validates lengths and conflicts now, not at decode time on the far side
+        return req
 
     def cube(self) -> npt.NDArray[np.uint8]:
         """The ternary observed cube ``[z, x, y]``."""
-        return from_bitplanes(self.occupied, self.free, self.geometry.shape)
+        cube: npt.NDArray[np.uint8] = from_bitplanes(self.occupied, self.free, self.geometry.shape)
+        return cube
 
 
 @dataclass(frozen=True)
@@ -233,8 +235,9 @@ def decode(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES, expect: type[Any]
     if expect is not None and cls is not expect:
         raise MalformedMessage(f"expected a {_TYPE_NAMES[expect]} message, got {kind}")
     body = {k: val for k, val in raw.items() if k not in ("type", "v")}
-    msg = _build(cls, body)
-    return _validate(msg)
+    msg: Message = _build(cls, body)
+    _validate(msg)
+    return msg
 
 
 class _Reader:
@@ -390,13 +393,12 @@ def _build(cls: type[Any], body: dict[Any, Any]) -> Message:
     )
 
 
-def _validate(msg: Any) -> Any:
+def _validate(msg: Message) -> None:
     """Checks that need the whole message: bit-plane lengths and conflicting voxels."""
     if isinstance(msg, PredictRequest):
         msg.cube()  # raises ShapeMismatch / ConflictingVoxels
     elif isinstance(msg, PredictResponse):
         msg.occupied()
-    return msg
 
 
 # keep dataclass ``field`` importable for typing tools without shadowing warnings
