@@ -1,0 +1,362 @@
+"""The SceneSense U-Net, its model card, and the model directory on disk.
+
+The denoiser is a diffusers :class:`~diffusers.UNet2DModel` over one cube with the ``nz`` height
+layers as image channels and ``(nx, ny)`` as the image (paper, section IV). Two model types:
+
+- ``unconditional``: the paper's U-Net, ``nz`` channels in and out; observations enter only through
+  occupancy inpainting in the sampler.
+- ``conditioned``: the same U-Net fed ``[x_t, observed_occupied, observed_free]`` (``3 * nz`` channels in,
+  masks as 0/1 floats, ``nz`` out); inpainting still applies, so observations persist exactly.
+
+Value encoding in diffusion space: occupied = +1.0, free = -1.0 (:data:`OCCUPIED_VALUE`,
+:data:`FREE_VALUE`); a voxel is predicted occupied where the final clean sample exceeds
+``card.threshold``.
+
+A model directory is diffusers' ``save_pretrained`` layout (``config.json`` +
+``diffusion_pytorch_model.safetensors``) plus the occdiff model card ``occdiff_model.json``
+(:class:`ModelCard`). Loading is offline only and never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from occdiff.shared.cube import DEFAULT_GEOMETRY, CubeGeometry
+from occdiff.shared.errors import FieldValueError, GeometryError, ModelError
+from occdiff.shared.protocol import SAMPLERS
+
+if TYPE_CHECKING:
+    import torch
+    from diffusers import UNet2DModel
+    from diffusers.schedulers.scheduling_utils import SchedulerMixin
+
+__all__ = [
+    "CARD_FILE",
+    "DEFAULT_SCHEDULER",
+    "FREE_VALUE",
+    "MODEL_TYPES",
+    "OCCUPIED_VALUE",
+    "PREDICTION_TYPES",
+    "PRESETS",
+    "VALUE_ENCODING",
+    "WEIGHTS_FILE",
+    "ModelCard",
+    "ModelType",
+    "PredictionType",
+    "build_unet",
+    "count_parameters",
+    "encode_occupancy",
+    "in_channels_for",
+    "load_model",
+    "make_card",
+    "make_scheduler",
+    "model_input",
+    "read_card",
+    "save_model",
+]
+
+CARD_FILE = "occdiff_model.json"
+WEIGHTS_FILE = "diffusion_pytorch_model.safetensors"
+CARD_VERSION = 1
+
+ModelType = Literal["unconditional", "conditioned"]
+PredictionType = Literal["epsilon", "v_prediction", "sample"]
+MODEL_TYPES: tuple[str, ...] = ("unconditional", "conditioned")
+PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "v_prediction", "sample")
+
+OCCUPIED_VALUE = 1.0
+FREE_VALUE = -1.0
+VALUE_ENCODING: dict[str, float] = {"occupied": OCCUPIED_VALUE, "free": FREE_VALUE}
+
+_DOWN = ("DownBlock2D", "DownBlock2D", "AttnDownBlock2D", "DownBlock2D")
+_UP = ("UpBlock2D", "AttnUpBlock2D", "UpBlock2D", "UpBlock2D")
+
+# UNet2DModel keyword arguments per preset (sample_size and channel counts come from the geometry).
+PRESETS: dict[str, dict[str, Any]] = {
+    # the paper's Table I network: 101,144,845 parameters at 13 height layers, 101,167,895 at 23
+    "paper": {"block_out_channels": (128, 256, 512, 512), "layers_per_block": 2,
+              "down_block_types": _DOWN, "up_block_types": _UP},
+    # predicts a cube in about a second on a 2-core CPU, batched (DESIGN.md, "Training on this CPU")
+    "cpu": {"block_out_channels": (32, 64, 128, 128), "layers_per_block": 1,
+            "down_block_types": _DOWN, "up_block_types": _UP},
+    # for fast tests only; GroupNorm needs channels divisible by the group count
+    "tiny": {"block_out_channels": (8, 16, 16, 16), "layers_per_block": 1, "norm_num_groups": 4,
+             "attention_head_dim": 8, "down_block_types": _DOWN, "up_block_types": _UP},
+}
+
+# The training noise schedule (paper: 1,000 noise steps). Stored in every card; samplers are built from it.
+DEFAULT_SCHEDULER: dict[str, Any] = {
+    "num_train_timesteps": 1000,
+    "beta_start": 0.0001,
+    "beta_end": 0.02,
+    "beta_schedule": "linear",
+    "clip_sample": True,
+    "clip_sample_range": 1.0,
+}
+
+_DOWNSAMPLING = 8  # three stride-2 downsamplers in the four-level U-Net
+
+
+def in_channels_for(model_type: str, nz: int) -> int:
+    """U-Net input channels: ``nz`` (unconditional) or ``3 * nz`` (conditioned: x_t + two masks)."""
+    if model_type == "unconditional":
+        return nz
+    if model_type == "conditioned":
+        return 3 * nz
+    raise ModelError(f"model_type must be one of {list(MODEL_TYPES)}, got {model_type!r}", field="model_type")
+
+
+def build_unet(preset: str, *, model_type: str = "unconditional", geometry: CubeGeometry = DEFAULT_GEOMETRY,
+               **overrides: Any) -> UNet2DModel:
+    """A freshly initialised U-Net for ``preset`` over cubes of ``geometry``.
+
+    ``overrides`` replace preset keywords (e.g. ``layers_per_block=2``). The image is ``(nx, ny)``, which
+    must be a multiple of 8 (three downsamplings); channels are the ``nz`` height layers.
+    """
+    from diffusers import UNet2DModel
+
+    if preset not in PRESETS:
+        raise ModelError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}", field="preset")
+    nz, nx, ny = geometry.shape
+    if nx % _DOWNSAMPLING or ny % _DOWNSAMPLING:
+        raise GeometryError(f"cube x, y sizes must be multiples of {_DOWNSAMPLING} for the U-Net, got "
+                            f"{(nx, ny)}", field="shape")
+    kwargs = dict(PRESETS[preset])
+    kwargs.update(overrides)
+    groups = kwargs.get("norm_num_groups", 32)
+    if any(c % groups for c in kwargs["block_out_channels"]):
+        raise ModelError(f"block_out_channels {kwargs['block_out_channels']} must be divisible by "
+                         f"norm_num_groups={groups}", field="block_out_channels")
+    return UNet2DModel(sample_size=(nx, ny), in_channels=in_channels_for(model_type, nz), out_channels=nz,
+                       **kwargs)
+
+
+def count_parameters(unet: torch.nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in unet.parameters() if p.requires_grad)
+
+
+def encode_occupancy(occupied: torch.Tensor) -> torch.Tensor:
+    """Ground-truth occupancy (bool, any shape) to diffusion values: occupied +1.0, free -1.0 (float32)."""
+    import torch
+
+    return torch.where(occupied, OCCUPIED_VALUE, FREE_VALUE).to(torch.float32)
+
+
+def model_input(x_t: torch.Tensor, occupied: torch.Tensor, free: torch.Tensor, model_type: str) -> torch.Tensor:
+    """The U-Net input for noisy cubes ``x_t`` ``(B, nz, nx, ny)``.
+
+    ``occupied``/``free`` are the observed masks, ``(B, nz, nx, ny)`` 0/1 floats of ``x_t``'s dtype (or
+    bool). Unconditional: ``x_t`` itself. Conditioned: ``[x_t, occupied, free]`` along channels.
+    """
+    import torch
+
+    if model_type == "unconditional":
+        return x_t
+    if model_type == "conditioned":
+        return torch.cat([x_t, occupied.to(x_t.dtype), free.to(x_t.dtype)], dim=1)
+    raise ModelError(f"model_type must be one of {list(MODEL_TYPES)}, got {model_type!r}", field="model_type")
+
+
+@dataclass
+class ModelCard:
+    """What a model is and how to use it; stored as ``occdiff_model.json`` beside the weights.
+
+    Attributes:
+        model_id: a name for responses and logs ([A-Za-z0-9_.-]).
+        preset: the :data:`PRESETS` entry the U-Net was built from (or ``"custom"``).
+        model_type: ``"unconditional"`` or ``"conditioned"``.
+        prediction_type: what the U-Net predicts: ``"epsilon"``, ``"v_prediction"`` or ``"sample"``.
+        geometry: :meth:`CubeGeometry.to_dict` of the cubes it was trained on.
+        value_encoding: diffusion values of occupied and free voxels.
+        threshold: a voxel is predicted occupied where the final clean sample exceeds it.
+        default_steps: inference steps when a request names none (paper: 30).
+        max_steps: the most inference steps a request may ask for.
+        samplers: the samplers this model may be run with.
+        scheduler: the DDPMScheduler config of the training noise schedule.
+        training: how it was trained (command, data, steps, wall_time_s, hardware, ...).
+        metrics: held-out evaluation results.
+    """
+
+    model_id: str
+    preset: str
+    model_type: str = "unconditional"
+    prediction_type: str = "epsilon"
+    geometry: dict[str, Any] = field(default_factory=DEFAULT_GEOMETRY.to_dict)
+    value_encoding: dict[str, float] = field(default_factory=lambda: dict(VALUE_ENCODING))
+    threshold: float = 0.0
+    default_steps: int = 30
+    max_steps: int = 1000
+    samplers: tuple[str, ...] = SAMPLERS
+    scheduler: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_SCHEDULER))
+    training: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    card_version: int = CARD_VERSION
+
+    def __post_init__(self) -> None:
+        self.samplers = tuple(self.samplers)
+        if self.model_type not in MODEL_TYPES:
+            raise ModelError(f"model card: model_type {self.model_type!r} is not one of {list(MODEL_TYPES)}",
+                             field="model_type")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ModelError(f"model card: prediction_type {self.prediction_type!r} is not one of "
+                             f"{list(PREDICTION_TYPES)}", field="prediction_type")
+        try:
+            CubeGeometry.from_dict(self.geometry)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise ModelError(f"model card: bad geometry {self.geometry!r}: {exc}", field="geometry") from None
+        if set(self.value_encoding) != {"occupied", "free"}:
+            raise ModelError(f"model card: value_encoding needs 'occupied' and 'free', got {self.value_encoding!r}",
+                             field="value_encoding")
+        if not (isinstance(self.threshold, int | float) and math.isfinite(self.threshold)):
+            raise ModelError(f"model card: threshold must be a finite number, got {self.threshold!r}",
+                             field="threshold")
+        n_train = self.scheduler.get("num_train_timesteps") if isinstance(self.scheduler, dict) else None
+        if not isinstance(n_train, int) or n_train < 1:
+            raise ModelError("model card: scheduler.num_train_timesteps must be a positive int", field="scheduler")
+        if not (isinstance(self.max_steps, int) and 1 <= self.max_steps <= n_train):
+            raise ModelError(f"model card: max_steps must be in [1, {n_train}], got {self.max_steps!r}",
+                             field="max_steps")
+        if not (isinstance(self.default_steps, int) and 1 <= self.default_steps <= self.max_steps):
+            raise ModelError(f"model card: default_steps must be in [1, max_steps={self.max_steps}], got "
+                             f"{self.default_steps!r}", field="default_steps")
+        unknown = [s for s in self.samplers if s not in SAMPLERS]
+        if unknown or not self.samplers:
+            raise ModelError(f"model card: samplers must be a non-empty subset of {list(SAMPLERS)}, got "
+                             f"{list(self.samplers)}", field="samplers")
+
+    @property
+    def cube_geometry(self) -> CubeGeometry:
+        return CubeGeometry.from_dict(self.geometry)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["samplers"] = list(self.samplers)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any) -> ModelCard:
+        """Validate and build a card from parsed JSON; raises :class:`ModelError` naming the bad field."""
+        if not isinstance(d, dict):
+            raise ModelError(f"model card must be a JSON object, got {type(d).__name__}")
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ModelError(f"model card: unknown field(s) {unknown}", field=unknown[0])
+        for name in ("model_id", "preset"):
+            if not isinstance(d.get(name), str) or not d[name]:
+                raise ModelError(f"model card: {name!r} must be a non-empty string", field=name)
+        version = d.get("card_version", CARD_VERSION)
+        if version != CARD_VERSION:
+            raise ModelError(f"model card version {version!r} is not supported (expected {CARD_VERSION})",
+                             field="card_version")
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ModelError(f"model card: {exc}") from None
+
+
+def make_card(model_id: str, preset: str, *, model_type: str = "unconditional", prediction_type: str = "epsilon",
+              geometry: CubeGeometry = DEFAULT_GEOMETRY, **fields: Any) -> ModelCard:
+    """A card with the defaults above (1,000-step linear DDPM schedule, 30 inference steps, threshold 0)."""
+    return ModelCard(model_id=model_id, preset=preset, model_type=model_type, prediction_type=prediction_type,
+                     geometry=geometry.to_dict(), **fields)
+
+
+def _check_match(unet: UNet2DModel, card: ModelCard, where: str) -> None:
+    """Raise :class:`ModelError` when the U-Net's shape does not fit the card's geometry and model type."""
+    nz, nx, ny = card.cube_geometry.shape
+    cfg = unet.config
+    want_in = in_channels_for(card.model_type, nz)
+    if cfg.in_channels != want_in or cfg.out_channels != nz:
+        raise ModelError(f"{where}: U-Net has {cfg.in_channels} input / {cfg.out_channels} output channels, the card "
+                         f"({card.model_type}, {nz} height layers) needs {want_in} / {nz}", field="geometry")
+    size = cfg.sample_size
+    size = (size, size) if isinstance(size, int) else tuple(size)
+    if size != (nx, ny):
+        raise ModelError(f"{where}: U-Net sample_size {size} does not match the card's cube (x, y) = {(nx, ny)}",
+                         field="geometry")
+
+
+def save_model(path: str | Path, unet: UNet2DModel, card: ModelCard) -> Path:
+    """Write ``unet`` (config.json + safetensors) and ``card`` to directory ``path``; returns the path."""
+    _check_match(unet, card, "save_model")
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    unet.save_pretrained(out, safe_serialization=True)
+    tmp = out / (CARD_FILE + ".tmp")
+    tmp.write_text(json.dumps(card.to_dict(), indent=2, sort_keys=True) + "\n")
+    tmp.replace(out / CARD_FILE)  # atomic: a reader never sees half a card
+    return out
+
+
+def read_card(path: str | Path) -> ModelCard:
+    """Read and validate the model card of model directory ``path``."""
+    p = Path(path)
+    if not p.is_dir():
+        raise ModelError(f"model directory {str(p)!r} does not exist or is not a directory", field="model")
+    card_path = p / CARD_FILE
+    if not card_path.is_file():
+        raise ModelError(f"model directory {str(p)!r} has no model card {CARD_FILE}", field="model")
+    try:
+        raw = json.loads(card_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"model card {str(card_path)!r} is not readable JSON: {exc}", field="model") from None
+    return ModelCard.from_dict(raw)
+
+
+def load_model(path: str | Path, *, device: str | torch.device = "cpu",
+               dtype: torch.dtype | None = None) -> tuple[UNet2DModel, ModelCard]:
+    """Load a model directory offline: ``(unet in eval mode on device, card)``.
+
+    Raises :class:`ModelError` on a missing directory, card, config or weights file, on weights that do not
+    fit the config, or on a U-Net whose shape does not fit the card.
+    """
+    card = read_card(path)
+    p = Path(path)
+    for name in ("config.json", WEIGHTS_FILE):
+        if not (p / name).is_file():
+            raise ModelError(f"model directory {str(p)!r} has no {name} (a diffusers save_pretrained layout with "
+                             f"safetensors weights is expected)", field="model")
+    from diffusers import UNet2DModel
+
+    try:
+        # low_cpu_mem_usage needs accelerate, which the server does not require
+        unet = UNet2DModel.from_pretrained(p, local_files_only=True, use_safetensors=True, low_cpu_mem_usage=False,
+                                           torch_dtype=dtype)
+    except (OSError, ValueError, RuntimeError, KeyError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"cannot load the U-Net from {str(p)!r}: {first}", field="model") from None
+    _check_match(unet, card, f"model directory {str(p)!r}")
+    unet.eval().requires_grad_(False)
+    unet.to(device=device)
+    return unet, card
+
+
+def make_scheduler(sampler: str, card: ModelCard) -> SchedulerMixin:
+    """A fresh scheduler for one batch (``set_timesteps`` mutates it, so never share one).
+
+    ``"ddpm"`` (DDPMScheduler), ``"ddim"`` (DDIMScheduler, eta 0) or ``"dpmsolver"``
+    (DPMSolverMultistepScheduler, DPM-Solver++), all on the card's training noise schedule and
+    prediction type.
+    """
+    from diffusers import DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler
+
+    if sampler not in SAMPLERS:
+        raise FieldValueError(f"sampler {sampler!r} is not one of {list(SAMPLERS)}", field="sampler")
+    if sampler not in card.samplers:
+        raise FieldValueError(f"model {card.model_id!r} does not allow sampler {sampler!r} (allowed: "
+                              f"{list(card.samplers)})", field="sampler")
+    cfg = {k: v for k, v in card.scheduler.items() if not k.startswith("_")}
+    cfg["prediction_type"] = card.prediction_type
+    if sampler == "ddpm":
+        return DDPMScheduler.from_config(cfg)
+    if sampler == "ddim":
+        return DDIMScheduler.from_config(cfg)
+    # DPM-Solver++ has no clip_sample; its own thresholding stays off for the same [-1, 1] targets
+    cfg = {k: v for k, v in cfg.items() if k not in ("clip_sample", "clip_sample_range", "variance_type")}
+    return DPMSolverMultistepScheduler.from_config(cfg, algorithm_type="dpmsolver++", solver_order=2)
