@@ -34,6 +34,7 @@ from occdiff.shared.errors import (
 
 __all__ = [
     "CONTENT_TYPE",
+    "MAX_BATCH_ITEMS",
     "MAX_MESSAGE_BYTES",
     "MAX_SAMPLES",
     "MAX_STEPS",
@@ -46,7 +47,9 @@ __all__ = [
     "Sampler",
     "Timings",
     "decode",
+    "decode_batch",
     "encode",
+    "encode_batch",
     "error_reply_from_exception",
 ]
 
@@ -57,6 +60,7 @@ MAX_SAMPLES: Final = 16
 MAX_STEPS: Final = 1000
 MAX_ID_LENGTH: Final = 128
 MAX_DEADLINE_S: Final = 3600.0
+MAX_BATCH_ITEMS: Final = 256
 SAMPLERS: Final = ("ddpm", "ddim", "dpmsolver")
 Sampler = Literal["ddpm", "ddim", "dpmsolver"]
 _ID_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")  # also safe inside a Zenoh key expression
@@ -399,6 +403,57 @@ def _validate(msg: Message) -> None:
         msg.cube()  # raises ShapeMismatch / ConflictingVoxels
     elif isinstance(msg, PredictResponse):
         msg.occupied()
+
+
+# --------------------------------------------------------------------------------------------- batches
+# An HTTP batch (``POST /v1/predict/batch``) wraps already-encoded messages as binaries, so that every item
+# is exactly the bytes a single request or reply would be and decodes (and fails) on its own.
+
+_BATCH_TYPES = {False: "predict_batch", True: "predict_batch_reply"}
+
+
+def encode_batch(items: list[bytes] | tuple[bytes, ...], *, reply: bool = False) -> bytes:
+    """Wrap encoded messages (requests, or with ``reply`` responses/errors) into one batch envelope."""
+    if not all(isinstance(i, bytes | bytearray) for i in items):
+        raise TypeError("batch items must be encoded messages (bytes)")
+    body = {"type": _BATCH_TYPES[reply], "v": PROTOCOL_VERSION, "items": [bytes(i) for i in items]}
+    out: bytes = msgpack.packb(body, use_bin_type=True)
+    return out
+
+
+def decode_batch(data: bytes, *, reply: bool = False, max_bytes: int = MAX_MESSAGE_BYTES,
+                 max_items: int = MAX_BATCH_ITEMS) -> list[bytes]:
+    """Unwrap a batch envelope into its encoded items (each still to be :func:`decode`-d on its own)."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise MalformedMessage(f"batch must be bytes, got {type(data).__name__}")
+    if len(data) > max_bytes:
+        raise MessageTooLarge(f"batch of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises many unrelated types for bad bytes
+        raise MalformedMessage(f"not a msgpack batch: {type(exc).__name__}: {exc}") from None
+    if not isinstance(raw, dict):
+        raise MalformedMessage(f"batch must be a msgpack map, got {type(raw).__name__}")
+    if raw.get("type") != _BATCH_TYPES[reply]:
+        raise MalformedMessage(f"batch type must be {_BATCH_TYPES[reply]!r}, got {raw.get('type')!r}")
+    extra = sorted(str(k) for k in raw if k not in ("type", "v", "items"))
+    if extra:
+        raise UnknownField(f"unknown field {extra[0]!r} in {_BATCH_TYPES[reply]}", field=extra[0])
+    v = raw.get("v")
+    if type(v) is not int:
+        raise (MissingField if v is None else FieldTypeError)("field 'v' (protocol version) must be an int",
+                                                              field="v")
+    if v != PROTOCOL_VERSION:
+        raise VersionMismatch(f"protocol version {v} is not supported; this side speaks {PROTOCOL_VERSION}",
+                              field="v")
+    items = raw.get("items")
+    if items is None:
+        raise MissingField("missing field 'items'", field="items")
+    if not isinstance(items, list) or not all(isinstance(i, bytes) for i in items):
+        raise FieldTypeError("field 'items' must be a list of binaries (encoded messages)", field="items")
+    if len(items) > max_items:
+        raise FieldValueError(f"batch has {len(items)} items, the limit is {max_items}", field="items")
+    return list(items)
 
 
 # keep dataclass ``field`` importable for typing tools without shadowing warnings
