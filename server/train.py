@@ -1,0 +1,501 @@
+"""``occdiff train``: train the occupancy diffusion U-Net on a dataset of cubes.
+
+The paper's recipe is the default (section IV): DDPM with 1,000 noise steps, noise (epsilon)
+prediction, AdamW, a cosine learning-rate schedule after a 500-step linear warm-up from 1e-6 to
+1e-4, batch 32. Everything is a flag, because on a CPU that recipe fills unknown space with noise
+(DESIGN.md, "Training on this CPU"); v- or sample-prediction, the ``conditioned`` model type and a
+loss that weighs the unobserved part are the levers.
+
+One step: draw a batch of training cubes, rotate/flip them in x-y, optionally hide part of each
+observation, encode ground truth as occupied +1 / free -1, noise it to a random timestep, and
+regress the U-Net output on the prediction target with a per-voxel weighted squared error.
+
+Keeps an EMA copy of the weights (what ships), writes a resumable checkpoint (model, EMA,
+optimizer, RNG states, history) every few minutes, and on every checkpoint a model dir with the
+EMA weights (fp16 safetensors + ``occdiff_model.json``) and ``loss_curve.png``. Optionally scores
+validation cubes with inpainting every N steps: the learning curve on the card.
+
+Runs on CUDA when present (bf16 autocast); on a CPU set ``--threads``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "lr_at", "run", "train"]
+
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+NUM_TRAIN_TIMESTEPS = 1000
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run needs; built once by :func:`config_from_args` (or by hand).
+
+    Learning rate: linear warm-up from ``lr_start`` to ``lr`` over ``warmup_steps``, then cosine
+    decay to ``lr_min`` at ``steps``. ``observed_weight`` is the loss weight of observed voxels
+    (unobserved ones weigh 1). ``hide_prob``: chance per cube of forgetting its observation
+    beyond a random plane. ``checkpoint`` defaults to ``runs/<out name>/checkpoint.pt``.
+    """
+
+    data: Path
+    out: Path
+    preset: str = "cpu"
+    model_type: str = "unconditional"
+    prediction_type: str = "epsilon"
+    layers_per_block: int | None = None
+    beta_schedule: str = "linear"
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float = 1e-4
+    lr_start: float = 1e-6
+    lr_min: float = 0.0
+    warmup_steps: int = 500
+    weight_decay: float = 1e-2
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    observed_weight: float = 1.0
+    hide_prob: float = 0.0
+    kinds: tuple[str, ...] | None = None
+    limit: int | None = None
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    checkpoint: Path | None = None
+    checkpoint_every_s: float = 300.0
+    resume: bool = False
+    init_from: Path | None = None
+    eval_every: int = 0
+    eval_cubes: int = 16
+    eval_steps: int = 10
+    max_minutes: float | None = None
+    model_id: str | None = None
+    command: str = ""
+
+    def __post_init__(self) -> None:
+        from occdiff.shared.errors import FieldValueError
+
+        def bad(field: str, why: str) -> FieldValueError:
+            return FieldValueError(f"{field}: {why}", field=field)
+
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise bad("prediction_type", f"must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+        for name in ("steps", "batch_size", "eval_cubes", "eval_steps"):
+            if getattr(self, name) < 1:
+                raise bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if self.warmup_steps < 0 or self.eval_every < 0:
+            raise bad("warmup_steps", "warmup_steps and eval_every must be >= 0")
+        for name in ("lr", "lr_start"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise bad(name, f"must be a positive number, got {v}")
+        if not (0.0 <= self.ema_decay < 1.0):
+            raise bad("ema_decay", f"must lie in [0, 1), got {self.ema_decay}")
+        if not (0.0 <= self.hide_prob <= 1.0):
+            raise bad("hide_prob", f"must lie in [0, 1], got {self.hide_prob}")
+        if not (self.observed_weight >= 0.0):
+            raise bad("observed_weight", f"must be >= 0, got {self.observed_weight}")
+        if self.resume and self.init_from is not None:
+            raise bad("init_from", "give either --resume (a checkpoint) or --init-from (a model dir), not both")
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.checkpoint or Path("runs") / self.out.name / "checkpoint.pt"
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Learning rate at optimizer step ``step`` (0-based): warm-up, then half a cosine."""
+    if step < cfg.warmup_steps:
+        return cfg.lr_start + (cfg.lr - cfg.lr_start) * step / cfg.warmup_steps
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    frac = min(1.0, (step - cfg.warmup_steps) / span)
+    return cfg.lr_min + (cfg.lr - cfg.lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+class _EMA:
+    """Exponential moving average of a module's parameters, fp32, with the usual warm-up
+    ``decay_t = min(decay, (1 + t) / (10 + t))`` so a short run's EMA is not its initialisation."""
+
+    def __init__(self, module: Any, decay: float) -> None:
+        self.decay = decay
+        self.shadow = [p.detach().float().clone() for p in module.parameters()]
+
+    def update(self, module: Any, step: int) -> None:
+        import torch
+
+        d = min(self.decay, (1.0 + step) / (10.0 + step))
+        with torch.no_grad():
+            for s, p in zip(self.shadow, module.parameters(), strict=True):
+                s.mul_(d).add_(p.detach().float(), alpha=1.0 - d)
+
+    def copy_to(self, module: Any) -> None:
+        import torch
+
+        with torch.no_grad():
+            for s, p in zip(self.shadow, module.parameters(), strict=True):
+                p.copy_(s.to(p.dtype))
+
+
+def _target(scheduler: Any, x0: Any, noise: Any, t: Any, prediction_type: str) -> Any:
+    if prediction_type == "epsilon":
+        return noise
+    if prediction_type == "v_prediction":
+        return scheduler.get_velocity(x0, noise, t)
+    return x0
+
+
+def _hardware(device: Any) -> str:
+    import platform
+
+    import torch
+
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (CUDA {torch.version.cuda}), torch {torch.__version__}"
+    import os
+
+    return (f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores visible, "
+            f"{torch.get_num_threads()} torch threads, torch {torch.__version__}")
+
+
+def _plot(path: Path, losses: list[float], evals: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(2 if evals else 1, 1, figsize=(7, 6 if evals else 3.5), squeeze=False)
+    ax = axes[0][0]
+    y = np.asarray(losses, dtype=np.float64)
+    if len(y):
+        ax.plot(np.arange(1, len(y) + 1), y, color="0.8", lw=0.5, label="per step")
+        k = max(1, min(100, len(y) // 20))
+        smooth = np.convolve(y, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(k, len(y) + 1), smooth, color="C0", label=f"mean of {k}")
+        ax.set_yscale("log")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("weighted MSE")
+    ax.set_title("training loss")
+    ax.legend(loc="upper right")
+    if evals:
+        ax = axes[1][0]
+        steps = [e["step"] for e in evals]
+        for key, color in (("rc", "C1"), ("fc", "C2")):
+            if all(key in e for e in evals):
+                ax.plot(steps, [e[key] for e in evals], "o-", color=color, label=f"{key.upper()} IoU (val)")
+        ax.set_xlabel("optimizer step")
+        ax.set_ylabel("whole-cube IoU")
+        ax.set_title("validation IoU of occupied voxels (inpainting, EMA weights)")
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: Any, state: dict[str, Any],
+              hardware: str) -> None:
+    """Write the model dir: EMA weights as fp16, the card, the loss curve."""
+    import copy
+
+    import torch
+
+    from occdiff.server.model import ModelCard, save_model
+
+    shipped = copy.deepcopy(unet).to("cpu")
+    ema.copy_to(shipped)
+    shipped = shipped.to(torch.float16)
+    losses = state["losses"]
+    stride = max(1, len(losses) // 200)
+    training = {
+        "command": cfg.command,
+        "data": str(cfg.data),
+        "data_manifest": state.get("manifest_summary", {}),
+        "steps": state["step"],
+        "batch_size": cfg.batch_size,
+        "samples_seen": state["step"] * cfg.batch_size,
+        "wall_time_s": round(state["wall_s"], 1),
+        "hardware": hardware,
+        "preset": cfg.preset,
+        "layers_per_block": cfg.layers_per_block,
+        "optimizer": {"name": "AdamW", "lr": cfg.lr, "lr_start": cfg.lr_start, "lr_min": cfg.lr_min,
+                      "warmup_steps": cfg.warmup_steps, "schedule": "linear warm-up then cosine",
+                      "schedule_steps": cfg.steps, "weight_decay": cfg.weight_decay, "grad_clip": cfg.grad_clip},
+        "ema_decay": cfg.ema_decay,
+        "loss": {"kind": "weighted MSE on the prediction target", "observed_weight": cfg.observed_weight},
+        "augmentation": {"rot90_xy": True, "flip": True, "hide_prob": cfg.hide_prob},
+        "seed": cfg.seed,
+        "segments": state["segments"],
+        "loss_curve": {"stride": stride, "mean_loss": [
+            round(float(sum(losses[i:i + stride]) / len(losses[i:i + stride])), 6)
+            for i in range(0, len(losses), stride)]},
+        "val_curve": state["evals"],
+        "loss_curve_png": "loss_curve.png",
+    }
+    metrics = dict(state.get("card_metrics", {}))
+    card = ModelCard(
+        model_id=cfg.model_id or cfg.out.name,
+        preset=cfg.preset,
+        model_type=cfg.model_type,
+        prediction_type=cfg.prediction_type,
+        geometry=geometry.to_dict(),
+        threshold=float(state.get("threshold", 0.0)),
+        scheduler=dict(scheduler.config),
+        training=training,
+        metrics=metrics,
+    )
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_model(cfg.out, shipped, card)
+    _plot(cfg.out / "loss_curve.png", losses, state["evals"])
+
+
+def _save_checkpoint(cfg: TrainConfig, unet: Any, ema: _EMA, opt: Any, state: dict[str, Any],
+                     rng: Any, gen: Any) -> None:
+    import torch
+
+    path = cfg.checkpoint_path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": unet.state_dict(), "ema": ema.shadow, "opt": opt.state_dict(), "state": state,
+                "numpy_rng": rng.bit_generator.state, "torch_rng": gen.get_state(),
+                "config": {k: str(v) for k, v in vars(cfg).items()}}, tmp)
+    tmp.replace(path)  # atomic: a kill mid-write never leaves a broken checkpoint
+
+
+def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
+    """Run (or continue) training as ``cfg`` says; returns the final state summary.
+
+    Raises :class:`~occdiff.shared.errors.DataError` for a bad dataset and
+    :class:`~occdiff.shared.errors.ModelError` for a bad ``init_from`` dir or checkpoint.
+    """
+    import numpy as np
+    import torch
+    from diffusers import DDPMScheduler
+    from tqdm import tqdm
+
+    from occdiff.server.model import build_unet, load_model, model_input
+    from occdiff.server.train_data import augment_batch, hide_observations, load_cubes, read_manifest
+    from occdiff.server.train_eval import ValidationSet, validate
+    from occdiff.shared.cube import CubeGeometry
+    from occdiff.shared.errors import ModelError
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
+                          else ("cpu" if cfg.device == "auto" else cfg.device))
+    manifest = read_manifest(cfg.data)
+    data = load_cubes(cfg.data, "train", kinds=cfg.kinds, limit=cfg.limit)
+    geometry = (CubeGeometry.from_dict(manifest["geometry"]) if "geometry" in manifest
+                else CubeGeometry(shape=data.shape))
+    if geometry.shape != data.shape:
+        raise ModelError(f"manifest geometry {geometry.shape} does not match the shards' cubes {data.shape}")
+    val = ValidationSet.load(cfg.data, cfg.eval_cubes) if cfg.eval_every else None
+
+    torch.manual_seed(cfg.seed)
+    overrides: dict[str, Any] = {}
+    if cfg.layers_per_block is not None:
+        overrides["layers_per_block"] = cfg.layers_per_block
+    unet = build_unet(cfg.preset, model_type=cfg.model_type, geometry=geometry, **overrides).to(device)
+    scheduler = DDPMScheduler(num_train_timesteps=NUM_TRAIN_TIMESTEPS, beta_schedule=cfg.beta_schedule,
+                              prediction_type=cfg.prediction_type, clip_sample=False)
+    opt = torch.optim.AdamW(unet.parameters(), lr=cfg.lr_start, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+    state: dict[str, Any] = {"step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
+                             "manifest_summary": {k: manifest[k] for k in ("generator", "version", "counts")
+                                                  if k in manifest}}
+    ema: _EMA
+    ckpt = cfg.checkpoint_path
+    if cfg.resume and ckpt.exists():
+        try:
+            blob = torch.load(ckpt, map_location=device, weights_only=False)
+            unet.load_state_dict(blob["model"])
+            opt.load_state_dict(blob["opt"])
+        except (OSError, RuntimeError, KeyError) as exc:
+            raise ModelError(f"{ckpt}: cannot resume from this checkpoint: {exc}") from None
+        ema = _EMA(unet, cfg.ema_decay)
+        ema.shadow = [s.to(device) for s in blob["ema"]]
+        state = blob["state"]
+        rng.bit_generator.state = blob["numpy_rng"]
+        gen.set_state(blob["torch_rng"])
+    elif cfg.init_from is not None:
+        src, src_card = load_model(cfg.init_from)
+        if (src_card.model_type, src_card.preset) != (cfg.model_type, cfg.preset):
+            raise ModelError(f"{cfg.init_from}: is a {src_card.preset}/{src_card.model_type} model, "
+                             f"this run trains {cfg.preset}/{cfg.model_type}", field="init_from")
+        try:
+            unet.load_state_dict({k: v.float() for k, v in src.state_dict().items()})
+        except RuntimeError as exc:
+            raise ModelError(f"{cfg.init_from}: weights do not fit this architecture: {exc}") from None
+        ema = _EMA(unet, cfg.ema_decay)
+        old = dict(src_card.training or {})
+        state["step"] = int(old.get("steps", 0))
+        state["wall_s"] = float(old.get("wall_time_s", 0.0))
+        state["segments"] = list(old.get("segments", []))
+        state["evals"] = list(old.get("val_curve", []))
+        stride = int(old.get("loss_curve", {}).get("stride", 1))
+        state["losses"] = [v for v in old.get("loss_curve", {}).get("mean_loss", []) for _ in range(stride)]
+        state["threshold"] = float(src_card.threshold)
+        rng = np.random.default_rng([cfg.seed, state["step"]])
+        gen.manual_seed(cfg.seed * 1_000_003 + state["step"])
+    else:
+        ema = _EMA(unet, cfg.ema_decay)
+    hardware = _hardware(device)
+    state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
+
+    autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
+                else torch.autocast("cpu", enabled=False))
+    alphas = scheduler.alphas_cumprod.to(device)
+    scheduler.alphas_cumprod = alphas
+    t_start = time.monotonic()
+    last_ckpt = t_start
+    deadline = t_start + cfg.max_minutes * 60 if cfg.max_minutes else None
+    start_step = state["step"]
+    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", unit="step", disable=not progress,
+               dynamic_ncols=True)
+    unet.train()
+
+    def wall() -> float:
+        return state["wall_s"] + (time.monotonic() - t_start)
+
+    def do_eval() -> None:
+        assert val is not None
+        import copy
+
+        probe = copy.deepcopy(unet)
+        ema.copy_to(probe)
+        res = validate(probe, scheduler, cfg.model_type, val, steps=cfg.eval_steps, seed=cfg.seed)
+        res["step"] = state["step"]
+        state["evals"].append(res)
+        state["threshold"] = res["threshold"]
+        bar.write(f"step {state['step']}: val IoU rc {res['rc']:.3f} fc {res['fc']:.3f} "
+                  f"(threshold {res['threshold']:+.2f}; sensor-only rc {res['sensor_rc']:.3f} "
+                  f"fc {res['sensor_fc']:.3f})")
+
+    try:
+        while state["step"] < cfg.steps:
+            if deadline is not None and time.monotonic() > deadline:
+                bar.write(f"stopping at step {state['step']}: --max-minutes {cfg.max_minutes} reached")
+                break
+            step = state["step"]
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            idx = rng.integers(0, len(data), size=cfg.batch_size)
+            truth, occ, free = augment_batch(data.batch(idx), rng)
+            if cfg.hide_prob > 0:
+                occ, free = hide_observations(occ, free, rng, cfg.hide_prob)
+            x0 = torch.from_numpy(truth).to(device, torch.float32) * 2.0 - 1.0
+            occ_t = torch.from_numpy(occ).to(device, torch.float32)
+            free_t = torch.from_numpy(free).to(device, torch.float32)
+            noise = torch.randn(x0.shape, generator=gen).to(device)
+            t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (cfg.batch_size,), generator=gen).to(device)
+            x_t = scheduler.add_noise(x0, noise, t)
+            with autocast:
+                out = unet(model_input(x_t, occ_t, free_t, cfg.model_type), t).sample
+            target = _target(scheduler, x0, noise, t, cfg.prediction_type)
+            weight = 1.0 + (cfg.observed_weight - 1.0) * (occ_t + free_t)
+            loss = (weight * (out.float() - target) ** 2).sum() / weight.sum().clamp_min(1.0)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(unet.parameters(), cfg.grad_clip)
+            opt.step()
+            ema.update(unet, step)
+            state["step"] = step + 1
+            lv = float(loss.detach())
+            if not math.isfinite(lv):
+                raise ModelError(f"loss became {lv} at step {step}; lower --lr")
+            state["losses"].append(lv)
+            bar.update(1)
+            bar.set_postfix(loss=f"{lv:.4f}", lr=f"{lr_at(step, cfg):.1e}")
+            if cfg.eval_every and state["step"] % cfg.eval_every == 0:
+                do_eval()
+            if time.monotonic() - last_ckpt > cfg.checkpoint_every_s:
+                state_now = dict(state, wall_s=wall())
+                _save_checkpoint(cfg, unet, ema, opt, state_now, rng, gen)
+                _save_dir(cfg, unet, ema, scheduler, geometry, state_now, hardware)
+                last_ckpt = time.monotonic()
+    finally:
+        bar.close()
+    if cfg.eval_every and (not state["evals"] or state["evals"][-1]["step"] != state["step"]):
+        do_eval()
+    state["wall_s"] = wall()
+    state["segments"][-1]["end_step"] = state["step"]
+    state["segments"][-1]["wall_time_s"] = round(time.monotonic() - t_start, 1)
+    _save_checkpoint(cfg, unet, ema, opt, state, rng, gen)
+    _save_dir(cfg, unet, ema, scheduler, geometry, state, hardware)
+    return {"step": state["step"], "wall_s": state["wall_s"], "last_loss": state["losses"][-1] if
+            state["losses"] else None, "evals": state["evals"], "out": str(cfg.out),
+            "steps_this_run": state["step"] - start_step}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = TrainConfig(data=Path("."), out=Path("."))
+    a = parser.add_argument
+    a("--data", type=Path, required=True, help="dataset dir (manifest.json, train/ val/ shards)")
+    a("--out", type=Path, required=True, help="model dir to write, e.g. models/occdiff-cpu")
+    a("--preset", default=d.preset, help="U-Net size: paper, cpu or tiny (default %(default)s)")
+    a("--model-type", default=d.model_type, help="unconditional or conditioned (default %(default)s)")
+    a("--prediction-type", default=d.prediction_type, choices=PREDICTION_TYPES)
+    a("--layers-per-block", type=int, default=None, help="override the preset's ResNet layers per block")
+    a("--beta-schedule", default=d.beta_schedule, help="DDPM beta schedule (default %(default)s)")
+    a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
+    a("--batch-size", type=int, default=d.batch_size)
+    a("--lr", type=float, default=d.lr, help="peak learning rate (default %(default)s)")
+    a("--lr-start", type=float, default=d.lr_start, help="learning rate at step 0 of the warm-up")
+    a("--lr-min", type=float, default=d.lr_min, help="learning rate at the end of the cosine")
+    a("--warmup-steps", type=int, default=d.warmup_steps)
+    a("--weight-decay", type=float, default=d.weight_decay)
+    a("--ema-decay", type=float, default=d.ema_decay)
+    a("--observed-weight", type=float, default=d.observed_weight,
+      help="loss weight of observed voxels; unobserved weigh 1 (default %(default)s)")
+    a("--hide-prob", type=float, default=d.hide_prob,
+      help="chance per cube of forgetting observations beyond a random plane (default %(default)s)")
+    a("--kinds", default=None, help="comma-separated cube kinds to train on: rc,fc,random (default all)")
+    a("--limit", type=int, default=None, help="use only the first N training cubes (overfit checks)")
+    a("--seed", type=int, default=d.seed)
+    a("--device", default=d.device, help="auto, cpu, cuda or cuda:N")
+    a("--threads", type=int, default=None, help="torch CPU threads (set 2 on a shared 2-core box)")
+    a("--checkpoint", type=Path, default=None, help="checkpoint file (default runs/<out name>/checkpoint.pt)")
+    a("--checkpoint-every", type=float, default=d.checkpoint_every_s, help="seconds between checkpoints")
+    a("--resume", action="store_true", help="continue from --checkpoint if it exists")
+    a("--init-from", type=Path, default=None, help="start from a model dir's weights and step count")
+    a("--eval-every", type=int, default=d.eval_every, help="score validation cubes every N steps (0: never)")
+    a("--eval-cubes", type=int, default=d.eval_cubes, help="validation cubes per kind (rc, fc)")
+    a("--eval-steps", type=int, default=d.eval_steps, help="DDIM inpainting steps for validation")
+    a("--max-minutes", type=float, default=None, help="stop (and save) after this much wall time")
+    a("--model-id", default=None, help="model id on the card (default: the out dir's name)")
+    a("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) if args.kinds else None
+    return TrainConfig(
+        data=args.data, out=args.out, preset=args.preset, model_type=args.model_type,
+        prediction_type=args.prediction_type, layers_per_block=args.layers_per_block,
+        beta_schedule=args.beta_schedule, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
+        weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
+        hide_prob=args.hide_prob, kinds=kinds, limit=args.limit, seed=args.seed, device=args.device,
+        threads=args.threads, checkpoint=args.checkpoint, checkpoint_every_s=args.checkpoint_every,
+        resume=args.resume, init_from=args.init_from, eval_every=args.eval_every, eval_cubes=args.eval_cubes,
+        eval_steps=args.eval_steps, max_minutes=args.max_minutes, model_id=args.model_id,
+        command="occdiff train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2
+        else "occdiff train",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    summary = train(cfg, progress=not args.no_progress)
+    print(f"trained to step {summary['step']} ({summary['steps_this_run']} this run, "
+          f"{summary['wall_s']:.0f} s in total); model dir {summary['out']}")
+    return 0
+

@@ -1,0 +1,139 @@
+"""Training: the learning-rate schedule, the data reader, and real two-step runs on the tiny preset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from occdiff.cli import main  # noqa: E402
+from occdiff.server.model import CARD_FILE, load_model  # noqa: E402
+from occdiff.server.train import TrainConfig, lr_at, train  # noqa: E402
+from occdiff.server.train_data import augment_batch, hide_observations, load_cubes  # noqa: E402
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
+from occdiff.shared.errors import DataError, FieldValueError, ModelError  # noqa: E402
+
+GEO = CubeGeometry(shape=(5, 16, 16), voxel_size=0.1, z_below=0.3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _cubes(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Floor + one wall per cube as truth; the observation keeps a random half of it."""
+    truth = np.full((n, *GEO.shape), FREE, dtype=np.uint8)
+    truth[:, 0] = OCCUPIED
+    for i in range(n):
+        truth[i, :, int(rng.integers(2, 14)), :] = OCCUPIED
+    observed = truth.copy()
+    observed[:, :, :, 8:] = UNKNOWN
+    return truth, observed
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    rng = np.random.default_rng(0)
+    for split, n in (("train", 6), ("val", 4)):
+        (root / split).mkdir()
+        truth, observed = _cubes(n, rng)
+        np.savez_compressed(root / split / "shard-00000.npz", truth=truth, observed=observed,
+                            origin=np.zeros((n, 3), np.int64), world=np.arange(n, dtype=np.int32),
+                            kind=(np.arange(n) % 2).astype(np.uint8))
+    (root / "manifest.json").write_text(json.dumps({"geometry": GEO.to_dict(), "version": 1}))
+    return root
+
+
+def test_lr_warms_up_then_follows_a_cosine() -> None:
+    cfg = TrainConfig(data=Path("."), out=Path("m"), steps=1500, warmup_steps=500, lr=1e-4, lr_start=1e-6)
+    assert lr_at(0, cfg) == pytest.approx(1e-6)
+    assert lr_at(250, cfg) == pytest.approx((1e-6 + 1e-4) / 2)
+    assert lr_at(500, cfg) == pytest.approx(1e-4)
+    assert lr_at(1000, cfg) == pytest.approx(0.5e-4)
+    assert lr_at(1500, cfg) == pytest.approx(0.0, abs=1e-12)
+    assert lr_at(5000, cfg) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(FieldValueError, match="prediction_type"):
+        TrainConfig(data=Path("."), out=Path("m"), prediction_type="x0")
+    with pytest.raises(FieldValueError, match="batch_size"):
+        TrainConfig(data=Path("."), out=Path("m"), batch_size=0)
+    with pytest.raises(FieldValueError, match="init_from"):
+        TrainConfig(data=Path("."), out=Path("m"), resume=True, init_from=Path("x"))
+
+
+def test_load_cubes_roundtrips_and_filters(dataset: Path) -> None:
+    s = load_cubes(dataset, "train")
+    assert len(s) == 6 and s.shape == GEO.shape
+    truth, occ, free = s.batch([0, 3])
+    with np.load(dataset / "train" / "shard-00000.npz") as z:
+        assert np.array_equal(truth, z["truth"][[0, 3]] == OCCUPIED)
+        assert np.array_equal(occ, z["observed"][[0, 3]] == OCCUPIED)
+        assert np.array_equal(free, z["observed"][[0, 3]] == FREE)
+        assert np.array_equal(s.observed_ternary([1]), z["observed"][[1]])
+    assert len(load_cubes(dataset, "train", kinds=("fc",))) == 3
+    assert len(load_cubes(dataset, "train", limit=4)) == 4
+    with pytest.raises(DataError, match="no shard"):
+        load_cubes(dataset, "test")
+    with pytest.raises(DataError, match="unknown cube kind"):
+        load_cubes(dataset, "train", kinds=("robot",))
+
+
+def test_augment_keeps_truth_and_observation_aligned() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.random((8, 3, 16, 16)) < 0.3
+    b = a.copy()
+    ra, rb = augment_batch((a, b), rng)
+    assert np.array_equal(ra, rb) and not np.array_equal(ra, a)
+    assert np.array_equal(ra.sum(axis=(1, 2, 3)), a.sum(axis=(1, 2, 3)))  # a permutation of voxels
+    occ, free = hide_observations(a, ~a, rng, 1.0)
+    assert (occ <= a).all() and (free <= ~a).all() and (occ | free).sum() < a.size
+
+
+@pytest.mark.slow
+def test_two_step_tiny_run_writes_a_loadable_model_and_resumes(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "tiny-model"
+    ckpt = tmp_path / "ckpt" / "checkpoint.pt"
+    cfg = TrainConfig(data=dataset, out=out, preset="tiny", model_type="conditioned", prediction_type="sample",
+                      steps=2, batch_size=2, warmup_steps=1, checkpoint=ckpt, eval_every=2, eval_cubes=2,
+                      eval_steps=2, observed_weight=0.1, hide_prob=0.5, command="test")
+    summary = train(cfg, progress=False)
+    assert summary["step"] == 2 and len(summary["evals"]) == 1
+    unet, card = load_model(out)
+    assert card.preset == "tiny" and card.model_type == "conditioned" and card.prediction_type == "sample"
+    assert card.training["steps"] == 2 and card.training["command"] == "test"
+    assert card.cube_geometry == GEO and -1.0 < card.threshold < 1.0
+    assert card.training["val_curve"][0]["step"] == 2
+    assert (out / "loss_curve.png").stat().st_size > 1000 and ckpt.exists()
+    assert next(unet.parameters()).dtype == torch.float32  # fp16 on disk, float32 when loaded
+    # resume from the checkpoint: one more step, same history
+    more = train(TrainConfig(**{**vars(cfg), "steps": 3, "resume": True, "eval_every": 0}), progress=False)
+    assert more["step"] == 3 and more["steps_this_run"] == 1
+    # continue from the model dir's weights (the committed-weights path)
+    again = train(TrainConfig(**{**vars(cfg), "steps": 4, "init_from": out, "out": tmp_path / "m2",
+                                 "eval_every": 0, "checkpoint": tmp_path / "c2.pt"}), progress=False)
+    assert again["step"] == 4
+    card2 = json.loads((tmp_path / "m2" / CARD_FILE).read_text())
+    assert len(card2["training"]["segments"]) == 3
+    with pytest.raises(ModelError, match="conditioned"):
+        train(TrainConfig(**{**vars(cfg), "model_type": "unconditional", "init_from": out, "steps": 5,
+                             "out": tmp_path / "m3", "eval_every": 0}), progress=False)
+
+
+@pytest.mark.slow
+def test_cli_trains_unconditional_epsilon(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli-model"
+    rc = main(["train", "--data", str(dataset), "--out", str(out), "--preset", "tiny", "--steps", "2",
+               "--batch-size", "2", "--checkpoint", str(tmp_path / "ck.pt"), "--no-progress", "--threads", "1"])
+    assert rc == 0
+    _, card = load_model(out)
+    assert card.model_type == "unconditional" and card.prediction_type == "epsilon"
+    assert card.training["optimizer"]["lr_start"] == 1e-6 and card.training["optimizer"]["warmup_steps"] == 500
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out), "--preset", "tiny"]) == 2
