@@ -26,6 +26,7 @@ or a Zenoh :class:`~occdiff.shared.protocol.ErrorReply` only at the edge::
     ├── TransportError             no server could be reached or it stopped answering
     │   └── NoServerAvailable
     ├── ModelError                 a model directory that is missing, incomplete or mismatched
+    ├── ConfigError                a configuration value out of range (sensor model, frontier settings, ...)
     └── DataError                  a world, map file, dataset shard or recording that cannot be read
 
 Each error carries a stable machine-readable ``code`` used on the wire.
@@ -34,6 +35,7 @@ Each error carries a stable machine-readable ``code`` used on the wire.
 from __future__ import annotations
 
 __all__ = [
+    "ConfigError",
     "ConflictingVoxels",
     "DataError",
     "DeadlineExceeded",
@@ -168,6 +170,11 @@ class NoServerAvailable(TransportError):
 
 class ModelError(OccdiffError):
     code = "bad_model"
+
+
+class ConfigError(OccdiffError, ValueError):
+    code = "bad_config"
+    http_status = 400
 
 
 class DataError(OccdiffError):
