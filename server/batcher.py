@@ -1,0 +1,468 @@
+"""The dynamic batcher: one bounded queue in front of one engine, run by one worker thread.
+
+Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.server.jobs.Job` and get a
+:class:`concurrent.futures.Future` of a :class:`BatchResult`. The worker forms a batch and runs
+``engine.run`` on it:
+
+- **grouping**: a batch holds jobs of one ``(sampler, steps)`` group, since one scheduler steps them all;
+- **size or wait**: it starts as soon as it holds ``max_batch_samples`` samples, or ``max_wait_s`` after
+  its oldest request was queued, whichever comes first;
+- **fairness**: requests queue per robot and a batch is filled round-robin, one request per robot per pass;
+  the group is chosen by the robot whose turn it is, and served robots move to the back of the rotation;
+- **deadlines**: a request whose deadline passes while it waits is answered
+  :class:`~occdiff.shared.errors.DeadlineExceeded` and never computed;
+- **shedding**: the queue holds at most ``max_queue_samples`` samples (one request always fits an empty
+  queue); past that, :meth:`submit` raises :class:`~occdiff.shared.errors.Overloaded` at once with a
+  ``retry_after_s`` estimate, unless the submitting robot holds less of the queue than the biggest holder,
+  whose newest request is then evicted (answered ``Overloaded``) to make room;
+- **drain**: :meth:`close` refuses new work (:class:`~occdiff.shared.errors.ShuttingDown`), finishes what
+  is queued and running, then stops the worker.
+
+No I/O, no metrics library: the caller passes a clock and an ``observer`` to learn about batches.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from occdiff.server.jobs import EngineProtocol, Job
+from occdiff.shared.errors import DeadlineExceeded, Overloaded, ServerInternal, ShuttingDown
+
+__all__ = ["BatchObserver", "BatchPolicy", "BatchReport", "BatchResult", "Batcher"]
+
+log = logging.getLogger(__name__)
+
+Group = tuple[str, int]  # (sampler, steps)
+
+
+@dataclass(frozen=True)
+class BatchPolicy:
+    """How the batcher trades latency for throughput.
+
+    Attributes:
+        max_batch_samples: samples per engine batch (a single bigger request still runs, alone).
+        max_wait_s: longest wait, seconds from the oldest queued request, for a batch to fill.
+        max_queue_samples: queued (not yet running) samples before new work is shed.
+    """
+
+    max_batch_samples: int = 8
+    max_wait_s: float = 0.010
+    max_queue_samples: int = 8
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
+            raise ValueError(f"max_batch_samples must be an int >= 1, got {self.max_batch_samples!r}")
+        if not (isinstance(self.max_wait_s, int | float) and 0 <= self.max_wait_s <= 60):
+            raise ValueError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}")
+        if not (isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1):
+            raise ValueError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}")
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """One request's answer. ``occupied`` is ``(n_samples, z, x, y)`` bool; times in seconds."""
+
+    occupied: npt.NDArray[np.bool_]
+    queued_s: float
+    compute_s: float
+    batch_samples: int
+    batch_requests: int
+    steps: int
+    sampler: str
+
+
+@dataclass(frozen=True)
+class BatchReport:
+    """What the observer hears after each engine batch (times in seconds)."""
+
+    requests: int
+    samples: int
+    compute_s: float
+    queued_s: tuple[float, ...]
+    sampler: str
+    steps: int
+    failed: bool
+
+
+class BatchObserver:
+    """Hooks for metrics; the default does nothing. Called from the worker thread, outside the lock."""
+
+    def on_batch(self, report: BatchReport) -> None:
+        pass
+
+    def on_queue(self, requests: int, samples: int) -> None:
+        pass
+
+    def on_dropped(self, reason: str, count: int) -> None:
+        """``reason``: ``"deadline_exceeded"``, ``"overloaded"`` (evicted) or ``"shutting_down"``."""
+
+
+@dataclass(eq=False)
+class _Ticket:
+    robot_id: str
+    job: Job
+    received_s: float  # clock time the transport received the request (deadlines, queued_s)
+    queued_at: float  # clock time it entered the queue (max_wait)
+    deadline_at: float | None
+    budget_s: float | None
+    future: Future[BatchResult] = field(default_factory=Future)
+    waited_s: float = 0.0  # set when it expires
+
+    @property
+    def group(self) -> Group:
+        return (self.job.sampler, self.job.steps)
+
+    @property
+    def samples(self) -> int:
+        return self.job.n_samples
+
+
+class Batcher:
+    """Bounded, fair, deadline-aware dynamic batching over one engine (see the module docstring)."""
+
+    def __init__(self, engine: EngineProtocol, policy: BatchPolicy | None = None, *,
+                 clock: Callable[[], float] = time.monotonic, observer: BatchObserver | None = None) -> None:
+        self.engine = engine
+        self.policy = policy or BatchPolicy()
+        self._clock = clock
+        self._observer = observer or BatchObserver()
+        self._cond = threading.Condition()
+        self._robots: OrderedDict[str, deque[_Ticket]] = OrderedDict()  # rotation order = dict order
+        self._samples = 0
+        self._requests = 0
+        self._closing = False
+        self._worker: threading.Thread | None = None
+        self._reaper: threading.Thread | None = None
+        self._stopped = False
+        self._batch_started: float | None = None
+        self._ema_batch_s: float | None = None
+
+    # ----------------------------------------------------------------------------------------- public
+
+    def start(self) -> Batcher:
+        """Start the worker thread (idempotent)."""
+        with self._cond:
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._loop, name="occdiff-batcher", daemon=True)
+                self._worker.start()
+                # answers expired requests while the worker is busy inside the engine
+                self._reaper = threading.Thread(target=self._reap, name="occdiff-deadlines", daemon=True)
+                self._reaper.start()
+        return self
+
+    def submit(self, robot_id: str, job: Job, *, received_s: float | None = None,
+               deadline_s: float | None = None) -> Future[BatchResult]:
+        """Queue one job; ``deadline_s`` is a budget in seconds from ``received_s`` (clock time, default now).
+
+        Raises :class:`Overloaded` (queue full), :class:`ShuttingDown` (draining) or
+        :class:`DeadlineExceeded` (a budget already spent) at once instead of queueing.
+        """
+        now = self._clock()
+        received = now if received_s is None else received_s
+        deadline_at = None if deadline_s is None else received + deadline_s
+        ticket = _Ticket(robot_id=robot_id, job=job, received_s=received, queued_at=now,
+                         deadline_at=deadline_at, budget_s=deadline_s)
+        evicted: list[_Ticket] = []
+        with self._cond:
+            if self._closing:
+                raise ShuttingDown("the server is shutting down and takes no new work; retry on another server")
+            if deadline_at is not None and deadline_at <= now:
+                raise DeadlineExceeded(f"the deadline of {deadline_s:g} s had passed before the request was queued",
+                                       field="deadline_s")
+            expired = self._expire_locked(now)
+            if self._samples > 0 and self._samples + ticket.samples > self.policy.max_queue_samples:
+                evicted = self._plan_eviction_locked(robot_id, ticket.samples)
+                if evicted is None:
+                    retry = self._retry_after_locked(now)
+                    raise Overloaded(f"the queue is full ({self._samples} of {self.policy.max_queue_samples} "
+                                     f"samples waiting); retry after {retry:.2f} s", retry_after_s=retry)
+                for victim in evicted:
+                    self._remove_locked(victim)
+            self._robots.setdefault(robot_id, deque()).append(ticket)
+            self._samples += ticket.samples
+            self._requests += 1
+            depth = (self._requests, self._samples)
+            self._cond.notify_all()
+        self._fail(expired, "deadline_exceeded")
+        if evicted:
+            retry = self.retry_after_s()
+            for victim in evicted:
+                _set_exception(victim.future, Overloaded(
+                    f"evicted from a full queue to make room for another robot's request; retry after {retry:.2f} s",
+                    retry_after_s=retry))
+            self._observer.on_dropped("overloaded", len(evicted))
+        self._observer.on_queue(*depth)
+        return ticket.future
+
+    def retry_after_s(self) -> float:
+        """A guess, seconds, of when the queue will next have room."""
+        with self._cond:
+            return self._retry_after_locked(self._clock())
+
+    @property
+    def queue_depth(self) -> tuple[int, int]:
+        """``(requests, samples)`` waiting (not counting the batch being computed)."""
+        with self._cond:
+            return (self._requests, self._samples)
+
+    @property
+    def closing(self) -> bool:
+        return self._closing
+
+    def begin_drain(self) -> None:
+        """Refuse new work from now on; queued and running work still completes."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+
+    def close(self, *, drain: bool = True, timeout_s: float | None = None) -> bool:
+        """Stop: refuse new work, finish the queue (``drain``) within ``timeout_s``, stop the worker.
+
+        What is still queued when the drain gives up (or everything queued, without ``drain``) is
+        answered :class:`ShuttingDown`. Returns True when the worker stopped.
+        """
+        with self._cond:
+            self._closing = True
+            dropped = [] if drain else self._take_all_locked()
+            self._cond.notify_all()
+        self._fail(dropped, "shutting_down")
+        worker = self._worker
+        if worker is None:
+            with self._cond:
+                dropped = self._take_all_locked()
+            self._fail(dropped, "shutting_down")
+            return True
+        worker.join(timeout_s)
+        if worker.is_alive():
+            with self._cond:
+                dropped = self._take_all_locked()
+            self._fail(dropped, "shutting_down")
+            worker.join(timeout_s)
+        return not worker.is_alive()
+
+    # ----------------------------------------------------------------------------------------- worker
+
+    def _loop(self) -> None:
+        try:
+            while True:
+                batch = self._next_batch()
+                if batch is None:
+                    return
+                self._run(batch)
+        finally:
+            with self._cond:
+                self._stopped = True
+                self._cond.notify_all()
+
+    def _reap(self) -> None:
+        while True:
+            with self._cond:
+                if self._stopped:
+                    return
+                self._cond.wait(self._next_deadline_in_locked())
+                expired = self._expire_locked(self._clock())
+            self._fail(expired, "deadline_exceeded")
+
+    def _next_batch(self) -> list[_Ticket] | None:
+        """Block until a batch is due; None once closing with an empty queue."""
+        expired: list[_Ticket] = []
+        try:
+            with self._cond:
+                while True:
+                    expired += self._expire_locked(self._clock())
+                    head = self._head_locked()
+                    if head is None:
+                        if self._closing:
+                            return None
+                        if expired:  # answer those now rather than after the next arrival
+                            return []
+                        self._cond.wait()
+                        continue
+                    group = head.group
+                    oldest = min(t.queued_at for q in self._robots.values() for t in q if t.group == group)
+                    wait = oldest + self.policy.max_wait_s - self._clock()
+                    full = self._group_samples_locked(group) >= self.policy.max_batch_samples
+                    if full or wait <= 0 or self._closing:
+                        batch = self._take_batch_locked(group)
+                        self._batch_started = self._clock()
+                        return batch
+                    # wake on a new arrival, or when the oldest has waited long enough
+                    self._cond.wait(min(wait, self._next_deadline_in_locked()))
+        finally:
+            self._fail(expired, "deadline_exceeded")
+
+    def _run(self, batch: list[_Ticket]) -> None:
+        batch = [t for t in batch if t.future.set_running_or_notify_cancel()]
+        with self._cond:
+            depth = (self._requests, self._samples)
+        self._observer.on_queue(*depth)
+        if not batch:
+            return
+        sampler, steps = batch[0].group
+        samples = sum(t.samples for t in batch)
+        start = self._clock()
+        queued = tuple(start - t.received_s for t in batch)
+        failed = False
+        try:
+            outputs = self.engine.run([t.job for t in batch])
+            if len(outputs) != len(batch):
+                raise RuntimeError(f"engine returned {len(outputs)} results for {len(batch)} jobs")
+            compute = self._clock() - start
+            for t, out, q in zip(batch, outputs, queued, strict=True):
+                arr = np.asarray(out, dtype=bool)
+                want = (t.samples, *t.job.occupied.shape)
+                if arr.shape != want:
+                    raise RuntimeError(f"engine returned shape {arr.shape} for a job of shape {want}")
+                t.future.set_result(BatchResult(occupied=arr, queued_s=max(0.0, q), compute_s=compute,
+                                                batch_samples=samples, batch_requests=len(batch),
+                                                steps=steps, sampler=sampler))
+        except Exception as exc:  # an engine bug must fail its batch, never the worker
+            failed = True
+            compute = self._clock() - start
+            log.exception("engine failed on a batch of %d jobs", len(batch))
+            err = ServerInternal(f"the engine failed on this batch: {type(exc).__name__}: {exc}")
+            for t in batch:
+                _set_exception(t.future, err)
+        with self._cond:
+            self._batch_started = None
+            if not failed:
+                self._ema_batch_s = compute if self._ema_batch_s is None else 0.7 * self._ema_batch_s + 0.3 * compute
+        self._observer.on_batch(BatchReport(requests=len(batch), samples=samples, compute_s=compute,
+                                            queued_s=queued, sampler=sampler, steps=steps, failed=failed))
+
+    # ----------------------------------------------------------------------------------------- queue (locked)
+
+    def _head_locked(self) -> _Ticket | None:
+        """The first live ticket of the robot whose turn it is."""
+        for robot in list(self._robots):
+            q = self._robots[robot]
+            while q and q[0].future.cancelled():
+                self._remove_locked(q[0])
+            if q:
+                return q[0]
+        return None
+
+    def _group_samples_locked(self, group: Group) -> int:
+        return sum(t.samples for q in self._robots.values() for t in q if t.group == group)
+
+    def _take_batch_locked(self, group: Group) -> list[_Ticket]:
+        """Fill a batch of ``group`` round-robin: one request per robot per pass, FIFO within a robot."""
+        cap = self.policy.max_batch_samples
+        batch: list[_Ticket] = []
+        served: list[str] = []
+        total = 0
+        progress = True
+        while progress and total < cap:
+            progress = False
+            for robot in list(self._robots):
+                ticket = next((t for t in self._robots[robot] if t.group == group), None)
+                if ticket is None or (batch and total + ticket.samples > cap):
+                    continue
+                self._remove_locked(ticket)
+                batch.append(ticket)
+                total += ticket.samples
+                progress = True
+                if robot not in served:
+                    served.append(robot)
+                if total >= cap:
+                    break
+        for robot in served:  # served robots go to the back of the rotation
+            if robot in self._robots:
+                self._robots.move_to_end(robot)
+        return batch
+
+    def _remove_locked(self, ticket: _Ticket) -> None:
+        q = self._robots.get(ticket.robot_id)
+        if q is None:
+            return
+        try:
+            q.remove(ticket)
+        except ValueError:
+            return
+        self._samples -= ticket.samples
+        self._requests -= 1
+        if not q:
+            del self._robots[ticket.robot_id]
+
+    def _take_all_locked(self) -> list[_Ticket]:
+        out = [t for q in self._robots.values() for t in q]
+        self._robots.clear()
+        self._samples = 0
+        self._requests = 0
+        return out
+
+    def _expire_locked(self, now: float) -> list[_Ticket]:
+        out = [t for q in self._robots.values() for t in q if t.deadline_at is not None and t.deadline_at <= now]
+        for t in out:
+            self._remove_locked(t)
+            t.waited_s = now - t.received_s
+        return out
+
+    def _next_deadline_in_locked(self) -> float:
+        now = self._clock()
+        deadlines = [t.deadline_at for q in self._robots.values() for t in q if t.deadline_at is not None]
+        return max(0.0, min(deadlines) - now) if deadlines else 3600.0
+
+    def _plan_eviction_locked(self, robot_id: str, samples: int) -> list[_Ticket] | None:
+        """Newest tickets of the biggest holders to evict so ``robot_id`` fits, or None when it must be shed."""
+        counts = {r: sum(t.samples for t in q) for r, q in self._robots.items()}
+        mine = counts.get(robot_id, 0) + samples
+        total = self._samples
+        cursor = {r: len(q) for r, q in self._robots.items()}
+        victims: list[_Ticket] = []
+        while total + samples > self.policy.max_queue_samples:
+            others = [r for r in counts if r != robot_id and cursor[r] > 0]
+            if not others:
+                return None
+            holder = max(others, key=lambda r: counts[r])
+            if counts[holder] <= mine:  # the submitter already holds its share: shed it, not others
+                return None
+            cursor[holder] -= 1
+            victim = self._robots[holder][cursor[holder]]
+            victims.append(victim)
+            counts[holder] -= victim.samples
+            total -= victim.samples
+        return victims
+
+    def _retry_after_locked(self, now: float) -> float:
+        batch_s = self._ema_batch_s if self._ema_batch_s is not None else 1.0
+        if self._batch_started is not None:  # room opens when the running batch ends and the queue moves up
+            return round(max(0.05, batch_s - (now - self._batch_started)), 3)
+        return round(max(0.05, batch_s * self._samples / self.policy.max_batch_samples), 3)
+
+    # ----------------------------------------------------------------------------------------- answers
+
+    def _fail(self, tickets: list[_Ticket], reason: str) -> None:
+        if not tickets:
+            return
+        for t in tickets:
+            if reason == "deadline_exceeded":
+                err: Exception = DeadlineExceeded(
+                    f"the deadline of {t.budget_s:g} s passed after {t.waited_s:.3f} s in the queue; "
+                    "the request was not computed", field="deadline_s")
+            else:
+                err = ShuttingDown("the server shut down before this request was computed; retry on another server")
+            _set_exception(t.future, err)
+        self._observer.on_dropped(reason, len(tickets))
+        with self._cond:
+            depth = (self._requests, self._samples)
+        self._observer.on_queue(*depth)
+
+
+def _set_exception(fut: Future[BatchResult], exc: Exception) -> None:
+    # a future the caller cancelled, or one already answered, stays as it is
+    if fut.cancelled() or fut.done():
+        return
+    try:
+        fut.set_exception(exc)
+    except Exception:  # InvalidStateError: lost a race with cancel()
+        pass

@@ -1,0 +1,77 @@
+"""A fake engine for unit tests of the batcher and the front-ends (the real one is tested elsewhere too)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from occdiff.server.jobs import Job
+from occdiff.shared.cube import CubeGeometry
+
+__all__ = ["FakeEngine", "SMALL_GEOMETRY", "make_job"]
+
+SMALL_GEOMETRY = CubeGeometry(shape=(3, 4, 4), voxel_size=0.1, z_below=0.1)
+
+
+class FakeEngine:
+    """Records every batch; sample ``i`` of a job is its observed occupied voxels plus voxel ``i`` (flat).
+
+    ``hold()`` makes the next batches wait until ``release()``; ``started`` is set when a batch begins.
+    """
+
+    def __init__(self, geometry: CubeGeometry = SMALL_GEOMETRY, *, compute_s: float = 0.0,
+                 fail_with: Exception | None = None) -> None:
+        self.model_id = "fake-model"
+        self.geometry = geometry
+        self.default_steps = 30
+        self.max_steps = 100
+        self.samplers = ("ddpm", "ddim", "dpmsolver")
+        self.max_batch_samples = 16
+        self.compute_s = compute_s
+        self.fail_with = fail_with
+        self.batches: list[list[Job]] = []
+        self.started = threading.Event()
+        self._gate = threading.Event()
+        self._gate.set()
+        self.warmed = False
+
+    def hold(self) -> None:
+        self._gate.clear()
+
+    def release(self) -> None:
+        self._gate.set()
+
+    def warmup(self) -> None:
+        self.warmed = True
+
+    def run(self, jobs: Sequence[Job]) -> list[np.ndarray]:
+        self.batches.append(list(jobs))
+        self.started.set()
+        if not self._gate.wait(5):
+            raise RuntimeError("fake engine held for 5 s")
+        if self.compute_s:
+            time.sleep(self.compute_s)
+        if self.fail_with is not None:
+            raise self.fail_with
+        out = []
+        for job in jobs:
+            samples = np.repeat(job.occupied[None], job.n_samples, axis=0).copy()
+            flat = samples.reshape(job.n_samples, -1)
+            for i in range(job.n_samples):
+                flat[i, i % flat.shape[1]] = True
+            out.append(samples)
+        return out
+
+
+def make_job(marker: int = 0, *, n_samples: int = 1, steps: int = 30, sampler: str = "ddpm",
+             geometry: CubeGeometry = SMALL_GEOMETRY) -> Job:
+    """A job whose observed occupied voxels spell ``marker`` in binary (so results identify their job)."""
+    occ = np.zeros(geometry.shape, dtype=bool)
+    flat = occ.reshape(-1)
+    for bit in range(min(flat.size, 40)):
+        flat[bit] = bool((marker >> bit) & 1)
+    return Job(occupied=occ, free=np.zeros(geometry.shape, dtype=bool), n_samples=n_samples, steps=steps,
+               sampler=sampler, seed=marker)

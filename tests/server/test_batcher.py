@@ -1,0 +1,330 @@
+"""The batcher's pure core with a fake engine: ordering, batching, grouping, deadlines, fairness, shedding, drain."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from server_fakes import FakeEngine, make_job
+
+from occdiff.server.batcher import Batcher, BatchObserver, BatchPolicy, BatchReport
+from occdiff.shared.errors import DeadlineExceeded, Overloaded, ServerInternal, ShuttingDown
+
+
+def markers(batch) -> list[int]:
+    """Decode the marker of each job in a recorded batch (see make_job)."""
+    out = []
+    for job in batch:
+        bits = job.occupied.reshape(-1)[:40]
+        out.append(int(sum(int(b) << i for i, b in enumerate(bits))))
+    return out
+
+
+@pytest.fixture
+def engine():
+    return FakeEngine()
+
+
+def make(engine, **policy) -> Batcher:
+    return Batcher(engine, BatchPolicy(**policy)).start()
+
+
+def wait_started(engine: FakeEngine) -> None:
+    assert engine.started.wait(5), "the engine never started a batch"
+
+
+def test_results_match_their_requests_in_fifo_order(engine):
+    b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        first = b.submit("r1", make_job(1))
+        wait_started(engine)
+        futs = [b.submit("r1", make_job(m, n_samples=2)) for m in range(2, 8)]
+        engine.release()
+        for m, f in zip(range(2, 8), futs, strict=True):
+            res = f.result(5)
+            assert res.occupied.shape == (2, 3, 4, 4)
+            expect = make_job(m).occupied
+            # every sample keeps the job's observed voxels: the result belongs to this request
+            assert np.array_equal(res.occupied[0] & ~expect, np.eye(1, 48, 0, dtype=bool).reshape(3, 4, 4) & ~expect)
+            assert (res.occupied & expect).sum() == 2 * expect.sum()
+        assert first.result(5).batch_samples == 1
+        seen = [m for batch in engine.batches for m in markers(batch)]
+        assert seen == list(range(1, 8))
+    finally:
+        b.close()
+
+
+def test_batches_fill_up_to_max_samples(engine):
+    b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("r1", make_job(0))
+        wait_started(engine)
+        futs = [b.submit("r1", make_job(m)) for m in range(1, 7)]
+        engine.release()
+        res = [f.result(5) for f in futs]
+        assert [len(x) for x in engine.batches] == [1, 4, 2]
+        assert [r.batch_samples for r in res] == [4, 4, 4, 4, 2, 2]
+        assert all(r.batch_requests == r.batch_samples for r in res)
+    finally:
+        b.close()
+
+
+def test_a_lone_request_waits_at_most_max_wait(engine):
+    b = make(engine, max_batch_samples=8, max_wait_s=0.15, max_queue_samples=64)
+    try:
+        t0 = time.monotonic()
+        b.submit("r1", make_job(1)).result(5)
+        took = time.monotonic() - t0
+        assert 0.13 <= took < 1.0, took
+    finally:
+        b.close()
+
+
+def test_a_full_batch_does_not_wait(engine):
+    b = make(engine, max_batch_samples=4, max_wait_s=5.0, max_queue_samples=64)
+    try:
+        t0 = time.monotonic()
+        futs = [b.submit(f"r{i}", make_job(i)) for i in range(4)]
+        for f in futs:
+            f.result(3)
+        assert time.monotonic() - t0 < 2.0
+        assert [len(x) for x in engine.batches] == [4]
+    finally:
+        b.close()
+
+
+def test_batches_group_by_sampler_and_steps(engine):
+    b = make(engine, max_batch_samples=8, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("r0", make_job(0))
+        wait_started(engine)
+        kinds = [("ddpm", 30), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddim", 30), ("ddpm", 10)]
+        futs = [b.submit(f"r{i}", make_job(i, sampler=s, steps=n)) for i, (s, n) in enumerate(kinds, 1)]
+        engine.release()
+        for f, (s, n) in zip(futs, kinds, strict=True):
+            r = f.result(5)
+            assert (r.sampler, r.steps) == (s, n)
+        groups = [{(j.sampler, j.steps) for j in batch} for batch in engine.batches[1:]]
+        assert all(len(g) == 1 for g in groups)
+        assert [len(x) for x in engine.batches[1:]] == [2, 2, 2]
+    finally:
+        b.close()
+
+
+def test_expired_requests_are_answered_and_never_computed(engine):
+    b = make(engine, max_batch_samples=8, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("r0", make_job(0))
+        wait_started(engine)
+        late = b.submit("r1", make_job(41), deadline_s=0.05)
+        ok = b.submit("r2", make_job(42), deadline_s=30.0)
+        with pytest.raises(DeadlineExceeded, match="deadline of 0.05 s passed"):
+            late.result(5)  # answered while the engine is still busy, not after it
+        engine.release()
+        assert ok.result(5).occupied.shape[0] == 1
+        assert 41 not in [m for batch in engine.batches for m in markers(batch)]
+    finally:
+        b.close()
+
+
+def test_a_spent_budget_is_refused_at_submit(engine):
+    b = make(engine)
+    try:
+        with pytest.raises(DeadlineExceeded):
+            b.submit("r1", make_job(1), received_s=time.monotonic() - 2.0, deadline_s=1.0)
+        assert engine.batches == []
+    finally:
+        b.close()
+
+
+def test_a_flooding_robot_does_not_starve_another(engine):
+    b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("flood", make_job(0))
+        wait_started(engine)
+        flood = [b.submit("flood", make_job(m)) for m in range(1, 11)]
+        other = b.submit("calm", make_job(99))
+        engine.release()
+        other.result(5)
+        for f in flood:
+            f.result(5)
+        # the calm robot's request rides in the first batch after the running one, not after ten floods
+        assert 99 in markers(engine.batches[1])
+    finally:
+        b.close()
+
+
+def test_round_robin_alternates_between_robots(engine):
+    b = make(engine, max_batch_samples=1, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("a", make_job(0))
+        wait_started(engine)
+        for m in range(1, 4):
+            b.submit("a", make_job(m))
+        futs = [b.submit("b", make_job(10 + m)) for m in range(1, 4)]
+        engine.release()
+        for f in futs:
+            f.result(5)
+        order = [markers(x)[0] for x in engine.batches[1:]]
+        assert order[:6] == [1, 11, 2, 12, 3, 13] or order[:6] == [11, 1, 12, 2, 13, 3]
+    finally:
+        b.close()
+
+
+def test_a_full_queue_sheds_at_once_with_retry_after(engine):
+    b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=3)
+    try:
+        engine.hold()
+        b.submit("r1", make_job(0))
+        wait_started(engine)
+        kept = [b.submit("r1", make_job(m)) for m in (1, 2, 3)]
+        t0 = time.monotonic()
+        with pytest.raises(Overloaded, match="queue is full") as info:
+            b.submit("r1", make_job(4))
+        assert time.monotonic() - t0 < 0.1
+        assert info.value.retry_after_s > 0
+        assert b.queue_depth == (3, 3)
+        engine.release()
+        for f in kept:
+            f.result(5)
+    finally:
+        b.close()
+
+
+def test_one_request_always_fits_an_empty_queue(engine):
+    b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=1)
+    try:
+        assert b.submit("r1", make_job(1, n_samples=4)).result(5).occupied.shape[0] == 4
+    finally:
+        b.close()
+
+
+def test_a_full_queue_evicts_the_biggest_holder_for_a_small_one(engine):
+    b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=3)
+    try:
+        engine.hold()
+        b.submit("flood", make_job(0))
+        wait_started(engine)
+        floods = [b.submit("flood", make_job(m)) for m in (1, 2, 3)]
+        calm = b.submit("calm", make_job(9))
+        with pytest.raises(Overloaded, match="evicted"):
+            floods[-1].result(1)
+        # now calm would hold 2, flood holds 2: calm is not more deserving, so it is shed, flood kept
+        with pytest.raises(Overloaded, match="queue is full"):
+            b.submit("calm", make_job(10))
+        assert not floods[1].done()
+        engine.release()
+        calm.result(5)
+        floods[0].result(5)
+    finally:
+        b.close()
+
+
+def test_drain_finishes_queued_work_and_refuses_new(engine):
+    b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=64)
+    engine.hold()
+    running = b.submit("r1", make_job(0))
+    wait_started(engine)
+    queued = [b.submit("r1", make_job(m)) for m in range(1, 5)]
+    closer = threading.Thread(target=b.close, kwargs={"timeout_s": 10})
+    closer.start()
+    deadline = time.monotonic() + 2
+    while not b.closing and time.monotonic() < deadline:
+        time.sleep(0.005)
+    with pytest.raises(ShuttingDown):
+        b.submit("r2", make_job(9))
+    engine.release()
+    closer.join(10)
+    assert not closer.is_alive()
+    assert running.result(1).occupied.shape[0] == 1
+    assert all(f.result(1).occupied.shape[0] == 1 for f in queued)
+
+
+def test_close_without_drain_answers_the_queue_shutting_down(engine):
+    b = make(engine, max_batch_samples=1, max_wait_s=0.0, max_queue_samples=64)
+    engine.hold()
+    running = b.submit("r1", make_job(0))
+    wait_started(engine)
+    queued = b.submit("r1", make_job(1))
+    threading.Timer(0.1, engine.release).start()
+    assert b.close(drain=False, timeout_s=5)
+    with pytest.raises(ShuttingDown):
+        queued.result(1)
+    assert running.result(1) is not None
+
+
+def test_a_drain_that_times_out_answers_what_is_left(engine):
+    b = make(engine, max_batch_samples=1, max_wait_s=0.0, max_queue_samples=64)
+    engine.hold()
+    b.submit("r1", make_job(0))
+    wait_started(engine)
+    queued = b.submit("r1", make_job(1))
+    stopped = b.close(timeout_s=0.1)
+    with pytest.raises(ShuttingDown):
+        queued.result(1)
+    assert not stopped  # the running batch is still held
+    engine.release()
+
+
+def test_an_engine_failure_fails_its_batch_not_the_worker():
+    engine = FakeEngine(fail_with=RuntimeError("boom"))
+    b = make(engine, max_wait_s=0.0)
+    try:
+        with pytest.raises(ServerInternal, match="boom"):
+            b.submit("r1", make_job(1)).result(5)
+        engine.fail_with = None
+        assert b.submit("r1", make_job(2)).result(5).occupied.shape[0] == 1
+    finally:
+        b.close()
+
+
+def test_a_cancelled_request_is_never_computed(engine):
+    b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("r1", make_job(0))
+        wait_started(engine)
+        gone = b.submit("r2", make_job(77))
+        assert gone.cancel()
+        kept = b.submit("r3", make_job(78))
+        engine.release()
+        kept.result(5)
+        assert 77 not in [m for batch in engine.batches for m in markers(batch)]
+    finally:
+        b.close()
+
+
+def test_the_observer_hears_batches_and_queue_depth(engine):
+    class Rec(BatchObserver):
+        def __init__(self):
+            self.reports: list[BatchReport] = []
+            self.depths: list[tuple[int, int]] = []
+
+        def on_batch(self, report):
+            self.reports.append(report)
+
+        def on_queue(self, requests, samples):
+            self.depths.append((requests, samples))
+
+    rec = Rec()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0), observer=rec).start()
+    try:
+        b.submit("r1", make_job(1, n_samples=3)).result(5)
+    finally:
+        b.close()
+    assert rec.reports[0].samples == 3 and rec.reports[0].requests == 1 and not rec.reports[0].failed
+    assert (1, 3) in rec.depths and rec.depths[-1] == (0, 0)
+
+
+@pytest.mark.parametrize("kw", [{"max_batch_samples": 0}, {"max_wait_s": -1}, {"max_queue_samples": 0}])
+def test_policy_validates(kw):
+    with pytest.raises(ValueError):
+        BatchPolicy(**kw)
