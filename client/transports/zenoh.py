@@ -445,7 +445,7 @@ class ZenohPredictor:
                     return ModelInfo.from_dict(d)
             except zenoh.ZError as exc:
                 raise TransportError(f"model query to {sid} failed: {exc}") from None
-        raise NoServerAvailable(f"no live server answered a model query on {model_key('{server_id}')} "
+        raise NoServerAvailable(f"no live server answered a model query on {keys.PREFIX}/servers/<id>/{MODEL_SUFFIX} "
                                 f"within {timeout_s:g} s")
 
     # ------------------------------------------------------------------------------------ close
