@@ -1,0 +1,143 @@
+# occdiff deployment: one Zenoh router, prediction server replicas, two simulated robots, optional Prometheus.
+#
+#   docker compose --profile gpu up -d --build          # servers on the NVIDIA GPU (default model: models/cpu)
+#   docker compose --profile cpu up -d --build          # servers on CPU only
+#   docker compose --profile gpu --profile monitoring up -d   # + Prometheus on 127.0.0.1:9090
+#   docker compose --profile gpu up -d --scale server=4       # more replicas
+#
+# Robots find servers through the router by their Zenoh liveliness tokens and spread requests over every
+# live replica; a replica that dies drops out within milliseconds and its requests go to the others.
+# Host-side settings are the OCCDIFF_DEPLOY_* variables below (shell or a .env file next to this file);
+# everything inside the containers is OCCDIFF_* environment. docs/deployment.md explains it all.
+name: occdiff
+
+x-server-environment: &server-environment
+  OCCDIFF_MODEL: ${OCCDIFF_DEPLOY_MODEL:-/opt/occdiff/models/cpu}
+  OCCDIFF_HTTP: 0.0.0.0:8000
+  OCCDIFF_ZENOH: tcp/router:7447
+  OCCDIFF_ZENOH_MODE: client
+  OCCDIFF_MAX_BATCH_SAMPLES: ${OCCDIFF_DEPLOY_MAX_BATCH_SAMPLES:-8}
+  OCCDIFF_MAX_WAIT_MS: "10"
+  OCCDIFF_DRAIN_TIMEOUT_S: "30"
+  OCCDIFF_LOG_LEVEL: ${OCCDIFF_DEPLOY_LOG_LEVEL:-info}
+  # empty: no token; set one before exposing HTTP beyond this host (docs/deployment.md)
+  OCCDIFF_API_TOKEN: ${OCCDIFF_DEPLOY_API_TOKEN:-}
+
+x-server: &server
+  command: ["serve"]
+  depends_on:
+    router:
+      condition: service_started
+  ports:
+    # one host port per replica; robots outside Docker use these for the HTTP fallback
+    - "${OCCDIFF_DEPLOY_HTTP_PORTS:-8000-8003}:8000"
+  networks:
+    default:
+      # the HTTP fallback and Prometheus reach every replica of either profile by this one name
+      aliases: [predictor]
+  restart: unless-stopped
+  # longer than OCCDIFF_DRAIN_TIMEOUT_S: queued work is answered before the container stops
+  stop_grace_period: 40s
+
+x-robot: &robot
+  image: occdiff-client:latest
+  build:
+    context: .
+    dockerfile: docker/client.Dockerfile
+  depends_on:
+    router:
+      condition: service_started
+  volumes:
+    - reports:/reports
+  restart: on-failure
+
+x-robot-environment: &robot-environment
+  OCCDIFF_ZENOH: tcp/router:7447
+  OCCDIFF_HTTP_URL: http://predictor:8000
+  OCCDIFF_API_TOKEN: ${OCCDIFF_DEPLOY_API_TOKEN:-}
+
+services:
+  router:
+    image: occdiff-client:latest
+    build:
+      context: .
+      dockerfile: docker/client.Dockerfile
+    command: ["router"]
+    environment:
+      OCCDIFF_ROUTER_LISTEN: tcp/0.0.0.0:7447
+    ports:
+      # robots on the network connect here (tcp/WORKSTATION:7447)
+      - "${OCCDIFF_DEPLOY_ZENOH_PORT:-7447}:7447"
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), timeout=3).close()"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+
+  server:
+    <<: *server
+    profiles: [gpu]
+    image: occdiff-server:cuda
+    build:
+      context: .
+      dockerfile: docker/server.Dockerfile
+      args:
+        VARIANT: cuda
+    environment:
+      <<: *server-environment
+      OCCDIFF_DEVICE: cuda
+    deploy:
+      replicas: ${OCCDIFF_DEPLOY_REPLICAS:-2}
+      resources:
+        reservations:
+          devices:
+            # each replica reserves one GPU; on a one-GPU workstation the replicas share it
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+
+  server-cpu:
+    <<: *server
+    profiles: [cpu]
+    image: occdiff-server:cpu
+    build:
+      context: .
+      dockerfile: docker/server.Dockerfile
+      args:
+        VARIANT: cpu
+    environment:
+      <<: *server-environment
+      OCCDIFF_DEVICE: cpu
+      OCCDIFF_THREADS: ${OCCDIFF_DEPLOY_CPU_THREADS:-2}
+    deploy:
+      replicas: ${OCCDIFF_DEPLOY_REPLICAS:-2}
+
+  robot-1:
+    <<: *robot
+    command: ["robot", "--world", "env2", "--out", "/reports/robot-1"]
+    environment:
+      <<: *robot-environment
+      OCCDIFF_ROBOT_ID: robot-1
+
+  robot-2:
+    <<: *robot
+    command: ["robot", "--world", "env2", "--out", "/reports/robot-2"]
+    environment:
+      <<: *robot-environment
+      OCCDIFF_ROBOT_ID: robot-2
+
+  prometheus:
+    profiles: [monitoring]
+    image: prom/prometheus:v3.5.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus"]
+    volumes:
+      - ./docker/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "127.0.0.1:${OCCDIFF_DEPLOY_PROMETHEUS_PORT:-9090}:9090"
+    restart: unless-stopped
+
+volumes:
+  reports: {}
+  prometheus-data: {}
