@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("occdiff.commands_info", "show version, installed extras and the default cube geometry"),
     "router": ("occdiff.commands_router", "run a standalone Zenoh router for servers and robots"),
     "train": ("occdiff.server.train", "train the occupancy diffusion U-Net on a dataset of cubes"),
+    "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
 }
 
 

@@ -1,0 +1,33 @@
+"""``occdiff eval TARGET ...``: the evaluation commands, one target per experiment.
+
+:data:`TARGETS` is the dispatch table: target name -> (module, one-line help). A target module
+exposes ``add_arguments(parser)`` and ``run(args) -> int``, like a top-level subcommand, and keeps
+heavy imports (torch, matplotlib) inside ``run``. Add a target by adding a line here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+__all__ = ["TARGETS", "add_arguments", "run"]
+
+TARGETS: dict[str, tuple[str, str]] = {
+    "heldout": ("occdiff.eval.heldout",
+                "held-out metrics (IoU, precision, recall, F1, Chamfer, kernel distance) of the baselines "
+                "and optionally a model, per cube kind"),
+    "tune-geo": ("occdiff.eval.tune", "tune the geometric-completion baseline on a validation split"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="eval_target", metavar="TARGET", required=True)
+    for name, (module, help_text) in TARGETS.items():
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_eval_run=mod.run)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(args._eval_run(args) or 0)

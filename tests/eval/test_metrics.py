@@ -1,0 +1,178 @@
+"""Metrics on small hand-made cubes with answers worked out by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from occdiff.eval.metrics import (
+    chamfer_distance,
+    counts_to_metrics,
+    height_slice_images,
+    occupancy_features,
+    occupancy_metrics,
+    per_cube_metrics,
+    polynomial_mmd,
+)
+from occdiff.shared.errors import GeometryError
+
+
+def _cube(*voxels, shape=(4, 5, 6)):
+    c = np.zeros(shape, dtype=bool)
+    for v in voxels:
+        c[v] = True
+    return c
+
+
+def test_iou_precision_recall_f1_known_counts():
+    # pred: a b c, true: a b d e -> tp 2, fp 1, fn 2
+    a, b, c, d, e = (0, 0, 0), (1, 2, 3), (3, 4, 5), (2, 2, 2), (0, 4, 0)
+    m = occupancy_metrics(_cube(a, b, c), _cube(a, b, d, e))
+    assert (m["tp"], m["fp"], m["fn"]) == (2, 1, 2)
+    assert m["iou"] == pytest.approx(2 / 5)
+    assert m["precision"] == pytest.approx(2 / 3)
+    assert m["recall"] == pytest.approx(1 / 2)
+    assert m["f1"] == pytest.approx(2 * (2 / 3) * (1 / 2) / (2 / 3 + 1 / 2))
+    json.dumps(m, allow_nan=False)
+
+
+def test_region_restricts_to_its_voxels():
+    a, b, c = (0, 0, 0), (1, 1, 1), (2, 2, 2)
+    pred, true = _cube(a, b), _cube(a, c)
+    region = _cube(b, c)  # a lies outside: its agreement must not count
+    m = occupancy_metrics(pred, true, region=region)
+    assert (m["tp"], m["fp"], m["fn"]) == (0, 1, 1)
+    assert m["iou"] == 0.0
+    assert occupancy_metrics(pred, true, region=_cube(a))["iou"] == 1.0
+
+
+def test_empty_sets_are_defined():
+    empty = _cube()
+    one = _cube((1, 1, 1))
+    assert occupancy_metrics(empty, empty) == {"iou": 1.0, "precision": 1.0, "recall": 1.0, "f1": 1.0,
+                                               "tp": 0, "fp": 0, "fn": 0}
+    nothing_predicted = occupancy_metrics(empty, one)
+    assert nothing_predicted["precision"] == 0.0 and nothing_predicted["recall"] == 0.0
+    assert nothing_predicted["iou"] == 0.0 and nothing_predicted["f1"] == 0.0
+    nothing_true = occupancy_metrics(one, empty)
+    assert nothing_true["precision"] == 0.0 and nothing_true["recall"] == 0.0
+    assert counts_to_metrics(0, 0, 0)["iou"] == 1.0
+
+
+def test_batch_is_pooled_and_per_cube_matches_single_cubes():
+    rng = np.random.default_rng(3)
+    pred = rng.random((5, 4, 5, 6)) < 0.3
+    true = rng.random((5, 4, 5, 6)) < 0.3
+    pred[4] = False
+    true[4] = False  # both empty: IoU 1 by convention
+    pooled = occupancy_metrics(pred, true)
+    assert pooled["tp"] == sum(occupancy_metrics(p, t)["tp"] for p, t in zip(pred, true, strict=True))
+    per = per_cube_metrics(pred, true)
+    for i in range(5):
+        single = occupancy_metrics(pred[i], true[i])
+        for k in ("iou", "precision", "recall", "f1"):
+            assert per[k][i] == pytest.approx(single[k])
+    assert per["iou"][4] == 1.0
+
+
+def test_chamfer_known_distances():
+    # one voxel each, 3 voxels apart along z: 0.3 m both ways
+    assert chamfer_distance(_cube((0, 0, 0)), _cube((3, 0, 0))) == pytest.approx(0.3)
+    # pred {p0, p1}, true {p0}: pred->true mean (0 + 0.2) / 2 = 0.1, true->pred 0 -> (0.1 + 0) / 2
+    assert chamfer_distance(_cube((0, 0, 0), (0, 0, 2)), _cube((0, 0, 0))) == pytest.approx(0.05)
+    # identical sets: 0; a diagonal step of (1, 1, 1) voxels: sqrt(3) * voxel
+    same = _cube((1, 2, 3), (2, 3, 4))
+    assert chamfer_distance(same, same) == 0.0
+    assert chamfer_distance(_cube((0, 0, 0)), _cube((1, 1, 1)), voxel_size=0.2) == pytest.approx(0.2 * math.sqrt(3))
+
+
+def test_chamfer_empty_cases_and_region():
+    empty, one = _cube(), _cube((1, 1, 1))
+    assert chamfer_distance(empty, empty) == 0.0
+    diagonal = 0.1 * math.sqrt(4 ** 2 + 5 ** 2 + 6 ** 2)
+    assert chamfer_distance(one, empty) == pytest.approx(diagonal)
+    assert chamfer_distance(empty, one) == pytest.approx(diagonal)
+    # the far voxel lies outside the region: only the matching pair counts
+    pred, true = _cube((0, 0, 0)), _cube((0, 0, 0), (3, 4, 5))
+    assert chamfer_distance(pred, true) > 0
+    assert chamfer_distance(pred, true, region=~_cube((3, 4, 5))) == 0.0
+
+
+def test_kernel_distance_identical_sets_near_zero_and_grows_apart():
+    rng = np.random.default_rng(0)
+    walls = np.zeros((40, 23, 64, 64), dtype=bool)
+    walls[:, :, 10, :] = True
+    walls |= rng.random(walls.shape) < 0.02
+    floors = np.zeros_like(walls)
+    floors[:, 3] = True
+    floors |= rng.random(walls.shape) < 0.02
+    fw, ff = occupancy_features(walls), occupancy_features(floors)
+    same = polynomial_mmd(fw, fw, n_subsets=20, subset_size=30)
+    apart = polynomial_mmd(fw, ff, n_subsets=20, subset_size=30)
+    assert abs(same) < 1e-3
+    assert apart > 100 * max(abs(same), 1e-6)
+    assert polynomial_mmd(fw, ff, n_subsets=5, seed=7) == polynomial_mmd(fw, ff, n_subsets=5, seed=7)
+    with pytest.raises(GeometryError):
+        polynomial_mmd(fw[:1], ff)
+    with pytest.raises(GeometryError):
+        polynomial_mmd(fw, ff[:, :5])
+
+
+def test_polynomial_mmd_matches_the_kid_formula_on_full_sets():
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(6, 3)), rng.normal(1.0, size=(6, 3))
+
+    def k(u, v):
+        return (u @ v / 3 + 1) ** 3
+
+    m = 6
+    kxx = sum(k(x[i], x[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    kyy = sum(k(y[i], y[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    kxy = sum(k(x[i], y[j]) for i in range(m) for j in range(m)) / (m * m)
+    # with subset_size = m every subset is the whole set, only reordered
+    assert polynomial_mmd(x, y, n_subsets=3) == pytest.approx(kxx + kyy - 2 * kxy)
+
+
+def test_occupancy_features_layout():
+    occ = np.zeros((2, 23, 64, 64), dtype=bool)
+    occ[1, :, :8, :8] = True  # cube 1: the first 8x8 tile full at every height
+    f = occupancy_features(occ)
+    assert f.shape == (2, 4 * 8 * 8 + 23)
+    assert np.all(f[0] == 0)
+    assert f[1, 0] == 1.0 and f[1, 1] == 0.0
+    assert f[1, -23:] == pytest.approx(np.full(23, 1 / 64))
+    with pytest.raises(GeometryError):
+        occupancy_features(np.zeros((2, 23, 60, 64), dtype=bool))
+
+
+def test_height_slice_images():
+    occ = np.zeros((2, 3, 4, 5), dtype=bool)
+    occ[1, 2, 0, 0] = True
+    img = height_slice_images(occ)
+    assert img.shape == (6, 4, 5) and img.dtype == np.uint8
+    assert img[5, 0, 0] == 255 and img.sum() == 255
+    assert height_slice_images(occ[1]).shape == (3, 4, 5)
+
+
+def test_bad_inputs_raise_precise_errors():
+    with pytest.raises(GeometryError, match="boolean"):
+        occupancy_metrics(np.zeros((2, 2, 2), np.uint8), np.zeros((2, 2, 2), bool))
+    with pytest.raises(GeometryError, match="differs"):
+        occupancy_metrics(np.zeros((2, 2, 2), bool), np.zeros((2, 2, 3), bool))
+    with pytest.raises(GeometryError, match="region"):
+        occupancy_metrics(np.zeros((2, 2, 2), bool), np.zeros((2, 2, 2), bool), region=np.ones((2, 2), bool))
+    with pytest.raises(GeometryError, match="one cube"):
+        chamfer_distance(np.zeros((1, 2, 2, 2), bool), np.zeros((1, 2, 2, 2), bool))
+
+
+def test_polynomial_mmd_shared_kernel_matrix_equals_per_subset_kernels(monkeypatch):
+    import occdiff.eval.metrics as metrics
+
+    rng = np.random.default_rng(2)
+    a, b = rng.random((30, 7)), rng.random((25, 7)) * 1.2
+    fast = polynomial_mmd(a, b, n_subsets=10, subset_size=20)
+    monkeypatch.setattr(metrics, "_MAX_GRAM", 0)
+    assert polynomial_mmd(a, b, n_subsets=10, subset_size=20) == pytest.approx(fast, rel=1e-9)
