@@ -131,3 +131,16 @@ def test_optional_prometheus_scrapes_every_replica(compose):
     assert job["metrics_path"] == "/metrics"
     sd = job["dns_sd_configs"][0]
     assert sd["names"] == ["predictor"] and sd["port"] == 8000
+
+
+@pytest.mark.parametrize(("text", "env", "want"), [
+    ("${A:-x}", {}, "x"), ("${A:-x}", {"A": ""}, "x"), ("${A-x}", {"A": ""}, ""), ("${A-x}", {}, "x"),
+    ("a${A}b", {"A": "1"}, "a1b"), ("$A/$$B", {"A": "1"}, "1/$B"), ("${A:-}", {}, ""),
+])
+def test_interpolation_follows_compose(text, env, want):
+    assert interpolate(text, env) == want
+
+
+def test_required_variables_are_reported():
+    with pytest.raises(ValueError, match="A is required: set it"):
+        interpolate("${A:?set it}", {})
