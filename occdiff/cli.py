@@ -25,6 +25,7 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 # name -> (module, one-line help). Packages add their subcommands here.
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("occdiff.commands_info", "show version, installed extras and the default cube geometry"),
+    "data": ("occdiff.sim.data_cli", "generate and inspect simulated training/evaluation datasets"),
     "router": ("occdiff.commands_router", "run a standalone Zenoh router for servers and robots"),
     "train": ("occdiff.server.train", "train the occupancy diffusion U-Net on a dataset of cubes"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),

@@ -1,0 +1,64 @@
+"""``occdiff data``: generate and inspect simulated datasets.
+
+    occdiff data generate --worlds N --out DIR [--seed S --cubes-per-world K --workers W ...]
+    occdiff data info DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="data_command", metavar="ACTION")
+    g = sub.add_parser("generate", help="simulate runs through procedural buildings and write cube shards")
+    g.add_argument("--worlds", type=int, required=True, help="number of procedural buildings (all splits)")
+    g.add_argument("--out", required=True, help="dataset directory to create")
+    g.add_argument("--seed", type=int, default=0, help="base seed; world w is make_world(seed*1e6 + w)")
+    g.add_argument("--cubes-per-world", type=int, default=60)
+    g.add_argument("--workers", type=int, default=1, help="worker processes (output does not depend on it)")
+    g.add_argument("--val-fraction", type=float, default=0.1)
+    g.add_argument("--test-fraction", type=float, default=0.1)
+    g.add_argument("--max-poses", type=int, default=100, help="poses driven per world (0.5 m apart)")
+    g.add_argument("--rc-fraction", type=float, default=0.4)
+    g.add_argument("--fc-fraction", type=float, default=0.4)
+    g.add_argument("--shard-size", type=int, default=256, help="cubes per shard file")
+    g.add_argument("--range-noise", type=float, default=0.02, help="LiDAR range noise std, metres")
+    g.add_argument("--no-progress", action="store_true")
+    i = sub.add_parser("info", help="print a dataset's manifest summary")
+    i.add_argument("dir")
+    i.add_argument("--json", action="store_true", help="print the whole manifest")
+
+
+def run(args: argparse.Namespace) -> int:
+    from occdiff.sim import dataset
+
+    if args.data_command == "generate":
+        params = dataset.DatasetParams(cubes_per_world=args.cubes_per_world, rc_fraction=args.rc_fraction,
+                                       fc_fraction=args.fc_fraction, max_poses=args.max_poses,
+                                       range_noise=args.range_noise)
+        m = dataset.generate(args.out, args.worlds, seed=args.seed, params=params, workers=args.workers,
+                             val_fraction=args.val_fraction, test_fraction=args.test_fraction,
+                             shard_size=args.shard_size, progress=not args.no_progress)
+        _summary(m, args.out)
+        return 0
+    if args.data_command == "info":
+        m = dataset.read_manifest(args.dir)
+        if args.json:
+            print(json.dumps(m, indent=1))
+        else:
+            _summary(m, args.dir)
+        return 0
+    print("occdiff data: choose an action: generate, info")
+    return 2
+
+
+def _summary(m: dict, where: str) -> None:  # type: ignore[type-arg]
+    print(f"{where}: {m['format']}, generator v{m['generator_version']}, seed {m['seed']}, {m['n_worlds']} worlds")
+    for s, d in m["splits"].items():
+        unk = ", ".join(f"{k} {v:.2f}" for k, v in d["unknown_fraction_mean"].items() if v is not None)
+        print(f"  {s:5s}: {len(d['world_ids'])} worlds, {d['n']} cubes {d['counts']}, unknown fraction {unk}")
+    print(f"  took {m['seconds']['total']:.0f} s ({m['seconds']['per_world_median']:.1f} s per world, median)")
