@@ -43,6 +43,7 @@ import numpy.typing as npt
 from occdiff.shared import keys
 from occdiff.shared.cube import CubeGeometry
 from occdiff.shared.errors import (
+    ConfigError,
     DeadlineExceeded,
     NoServerAvailable,
     OccdiffError,
@@ -96,7 +97,10 @@ class ClientConfig:
     http_max_in_flight: int = 8
 
     def __post_init__(self) -> None:
-        keys.validate_id(self.robot_id, "robot_id")
+        try:
+            keys.validate_id(self.robot_id, "robot_id")
+        except ValueError as exc:
+            raise ConfigError(str(exc), field="robot_id") from None
         for name in ("zenoh", "http"):
             v = getattr(self, name)
             if isinstance(v, str):
@@ -104,21 +108,21 @@ class ClientConfig:
             elif not isinstance(v, tuple):
                 object.__setattr__(self, name, tuple(v))
         if not self.zenoh and not self.http:
-            raise ValueError("ClientConfig needs at least one Zenoh endpoint or HTTP URL")
+            raise ConfigError("ClientConfig needs at least one Zenoh endpoint or HTTP URL")
         if not self.deadline_s > 0:
-            raise ValueError(f"deadline_s must be > 0 s, got {self.deadline_s!r}")
+            raise ConfigError(f"deadline_s must be > 0 s, got {self.deadline_s!r}")
         if self.attempt_timeout_s is not None and not self.attempt_timeout_s > 0:
-            raise ValueError(f"attempt_timeout_s must be > 0 s or None, got {self.attempt_timeout_s!r}")
+            raise ConfigError(f"attempt_timeout_s must be > 0 s or None, got {self.attempt_timeout_s!r}")
         if not isinstance(self.max_attempts, int) or self.max_attempts < 1:
-            raise ValueError(f"max_attempts must be an int >= 1, got {self.max_attempts!r}")
+            raise ConfigError(f"max_attempts must be an int >= 1, got {self.max_attempts!r}")
         if self.strategy not in ("least_outstanding", "round_robin"):
-            raise ValueError(f"strategy must be 'least_outstanding' or 'round_robin', got {self.strategy!r}")
+            raise ConfigError(f"strategy must be 'least_outstanding' or 'round_robin', got {self.strategy!r}")
         if not self.suspend_s >= 0:
-            raise ValueError(f"suspend_s must be >= 0 s, got {self.suspend_s!r}")
+            raise ConfigError(f"suspend_s must be >= 0 s, got {self.suspend_s!r}")
         if not 0 < self.backoff_s[0] <= self.backoff_s[1]:
-            raise ValueError(f"backoff_s must be (first, max) with 0 < first <= max, got {self.backoff_s!r}")
+            raise ConfigError(f"backoff_s must be (first, max) with 0 < first <= max, got {self.backoff_s!r}")
         if self.max_results < 0:
-            raise ValueError(f"max_results must be >= 0, got {self.max_results!r}")
+            raise ConfigError(f"max_results must be >= 0, got {self.max_results!r}")
 
 
 @dataclass

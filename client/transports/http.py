@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 
 from occdiff.shared.errors import (
+    ConfigError,
     DeadlineExceeded,
     MessageTooLarge,
     OccdiffError,
@@ -116,11 +117,11 @@ class HttpPredictor:
                  connect_timeout_s: float = 2.0, max_in_flight: int = 8,
                  transport: httpx.BaseTransport | None = None) -> None:
         if not isinstance(url, str) or not url.startswith(("http://", "https://")):
-            raise ValueError(f"url must start with http:// or https://, got {url!r}")
+            raise ConfigError(f"url must start with http:// or https://, got {url!r}")
         if not timeout_s > 0 or not connect_timeout_s > 0:
-            raise ValueError(f"timeouts must be > 0 s, got {timeout_s!r} and {connect_timeout_s!r}")
+            raise ConfigError(f"timeouts must be > 0 s, got {timeout_s!r} and {connect_timeout_s!r}")
         if not isinstance(max_in_flight, int) or max_in_flight < 1:
-            raise ValueError(f"max_in_flight must be an int >= 1, got {max_in_flight!r}")
+            raise ConfigError(f"max_in_flight must be an int >= 1, got {max_in_flight!r}")
         self.url = url.rstrip("/")
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)

@@ -36,6 +36,7 @@ import zenoh
 
 from occdiff.shared import keys
 from occdiff.shared.errors import (
+    ConfigError,
     DeadlineExceeded,
     FieldValueError,
     NoServerAvailable,
@@ -66,9 +67,9 @@ def zenoh_config(endpoints: Sequence[str], *, mode: str = "client") -> zenoh.Con
     else: multicast and gossip scouting off, no listening socket in client mode."""
     eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
     if not eps or not all(isinstance(e, str) and "/" in e for e in eps):
-        raise ValueError(f"endpoints must be Zenoh locators like 'tcp/127.0.0.1:7447', got {endpoints!r}")
+        raise ConfigError(f"endpoints must be Zenoh locators like 'tcp/127.0.0.1:7447', got {endpoints!r}")
     if mode not in ("client", "peer"):
-        raise ValueError(f"mode must be 'client' or 'peer', got {mode!r}")
+        raise ConfigError(f"mode must be 'client' or 'peer', got {mode!r}")
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("connect/endpoints", json.dumps(eps))
@@ -110,7 +111,7 @@ class ZenohPredictor:
     def __init__(self, endpoints: Sequence[str] | str, *, timeout_s: float = 30.0,
                  reconnect_s: tuple[float, float] = (0.1, 2.0), config: zenoh.Config | None = None) -> None:
         if not timeout_s > 0:
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+            raise ConfigError(f"timeout_s must be > 0, got {timeout_s!r}")
         self.endpoints = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self._config = config if config is not None else zenoh_config(self.endpoints)
         self.timeout_s = float(timeout_s)
