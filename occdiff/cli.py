@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("occdiff.sim.data_cli", "generate and inspect simulated training/evaluation datasets"),
     "router": ("occdiff.commands_router", "run a standalone Zenoh router for servers and robots"),
     "train": ("occdiff.server.train", "train the occupancy diffusion U-Net on a dataset of cubes"),
+    "serve": ("occdiff.server.serve", "run the prediction server (HTTP and Zenoh, batched diffusion)"),
+    "loadtest": ("occdiff.client.loadtest", "drive a prediction server with simulated robots and report latency"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
 }
 

@@ -11,7 +11,7 @@ import numpy as np
 from occdiff.server.jobs import Job
 from occdiff.shared.cube import CubeGeometry
 
-__all__ = ["FakeEngine", "SMALL_GEOMETRY", "make_job"]
+__all__ = ["FakeEngine", "SMALL_GEOMETRY", "make_job", "make_request", "make_stack"]
 
 SMALL_GEOMETRY = CubeGeometry(shape=(3, 4, 4), voxel_size=0.1, z_below=0.1)
 
@@ -75,3 +75,34 @@ def make_job(marker: int = 0, *, n_samples: int = 1, steps: int = 30, sampler: s
         flat[bit] = bool((marker >> bit) & 1)
     return Job(occupied=occ, free=np.zeros(geometry.shape, dtype=bool), n_samples=n_samples, steps=steps,
                sampler=sampler, seed=marker)
+
+
+def make_request(request_id: str = "req-1", robot_id: str = "robot-1", *, geometry: CubeGeometry = SMALL_GEOMETRY,
+                 seed_voxels: int = 3, **kw):
+    """A valid PredictRequest of ``geometry`` with a few observed occupied and free voxels."""
+    from occdiff.shared.cube import FREE, OCCUPIED
+    from occdiff.shared.protocol import PredictRequest
+
+    cube = np.zeros(geometry.shape, dtype=np.uint8)
+    flat = cube.reshape(-1)
+    flat[:seed_voxels] = OCCUPIED
+    flat[seed_voxels:2 * seed_voxels] = FREE
+    return PredictRequest.from_cube(cube, request_id=request_id, robot_id=robot_id, geometry=geometry,
+                                    origin=(1, 2, 3), **kw)
+
+
+def make_stack(engine: FakeEngine | None = None, *, max_batch_samples: int = 4, max_wait_s: float = 0.0,
+               max_queue_samples: int = 16, ready: bool = True):
+    """(engine, batcher, service) wired like ``occdiff serve`` wires them, with the batcher started."""
+    from occdiff.server.batcher import Batcher, BatchPolicy
+    from occdiff.server.metrics import ServerMetrics
+    from occdiff.server.service import PredictionService
+
+    engine = engine or FakeEngine()
+    metrics = ServerMetrics()
+    batcher = Batcher(engine, BatchPolicy(max_batch_samples=max_batch_samples, max_wait_s=max_wait_s,
+                                          max_queue_samples=max_queue_samples), observer=metrics).start()
+    service = PredictionService(engine, batcher, metrics=metrics, server_id="test-server")
+    if ready:
+        service.mark_ready()
+    return engine, batcher, service

@@ -1,0 +1,218 @@
+"""Server settings: one :class:`Settings`, built once at the entry point from flags and ``OCCDIFF_*`` variables.
+
+Precedence: a command-line flag, else its environment variable, else the default. Nothing here reads the
+environment at import time: :meth:`Settings.from_args` takes the environment as an argument.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import socket
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Literal
+
+from occdiff.shared.errors import ConfigError
+from occdiff.shared.protocol import MAX_BATCH_ITEMS, MAX_MESSAGE_BYTES
+
+__all__ = ["ENV_PREFIX", "Settings", "add_arguments", "default_server_id"]
+
+ENV_PREFIX = "OCCDIFF_"
+_OFF = ("", "off", "none", "no", "false", "0")
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
+
+
+def default_server_id() -> str:
+    """The host name, made safe for a Zenoh key chunk."""
+    name = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:64].strip("-.")
+    return name or "occdiff"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything ``occdiff serve`` is configured with (see ``docs/server.md`` for each one).
+
+    ``http`` is ``(host, port)`` or None (HTTP off); ``zenoh`` an endpoint like ``tcp/127.0.0.1:7447``
+    or None (Zenoh off). Times in seconds unless the name says otherwise.
+    """
+
+    model: Path
+    device: str = "auto"
+    http: tuple[str, int] | None = ("127.0.0.1", 8000)
+    zenoh: str | None = "tcp/127.0.0.1:7447"
+    zenoh_mode: Literal["router", "client"] = "router"
+    zenoh_config: Path | None = None
+    server_id: str = "occdiff"
+    max_batch_samples: int = 8
+    max_wait_ms: float = 10.0
+    max_queue_samples: int | None = None  # None: = max_batch_samples
+    max_body_bytes: int = MAX_MESSAGE_BYTES
+    max_batch_items: int = 64
+    drain_timeout_s: float = 30.0
+    threads: int | None = None
+    compile: bool = False
+    log_level: str = "info"
+    switch_interval_s: float = 0.0005
+    api_token: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.http is not None:
+            host, port = self.http
+            if not host or not (0 <= port <= 65535):
+                raise ConfigError(f"--http must be HOST:PORT with a port in [0, 65535], got {host}:{port}",
+                                  field="http")
+        if self.zenoh is not None and not _ENDPOINT_RE.match(self.zenoh):
+            raise ConfigError(f"--zenoh must be a Zenoh endpoint like tcp/127.0.0.1:7447, got {self.zenoh!r}",
+                              field="zenoh")
+        if self.http is None and self.zenoh is None:
+            raise ConfigError("both --http and --zenoh are off: the server would serve nobody", field="http")
+        if self.zenoh_mode not in ("router", "client"):
+            raise ConfigError(f"--zenoh-mode must be 'router' or 'client', got {self.zenoh_mode!r}",
+                              field="zenoh_mode")
+        if not re.match(r"^[A-Za-z0-9_.\-]{1,128}$", self.server_id):
+            raise ConfigError(f"--server-id must be 1-128 characters of [A-Za-z0-9_.-], got {self.server_id!r}",
+                              field="server_id")
+        _check_range("max_batch_samples", self.max_batch_samples, 1, 4096)
+        _check_range("max_wait_ms", self.max_wait_ms, 0, 60_000)
+        if self.max_queue_samples is not None:
+            _check_range("max_queue_samples", self.max_queue_samples, 1, 1 << 20)
+        _check_range("max_body_bytes", self.max_body_bytes, 1024, 1 << 30)
+        _check_range("max_batch_items", self.max_batch_items, 1, MAX_BATCH_ITEMS)
+        _check_range("drain_timeout_s", self.drain_timeout_s, 0, 3600)
+        if self.threads is not None:
+            _check_range("threads", self.threads, 1, 1024)
+        _check_range("switch_interval_s", self.switch_interval_s, 1e-6, 1.0)
+        if self.log_level.lower() not in ("debug", "info", "warning", "error", "critical"):
+            raise ConfigError(f"--log-level must be debug, info, warning, error or critical, got {self.log_level!r}",
+                              field="log_level")
+
+    @property
+    def queue_samples(self) -> int:
+        """The effective queue bound, samples."""
+        return self.max_queue_samples if self.max_queue_samples is not None else self.max_batch_samples
+
+    @property
+    def http_url(self) -> str | None:
+        if self.http is None:
+            return None
+        host, port = self.http
+        return f"http://{f'[{host}]' if ':' in host else host}:{port}"
+
+    def describe(self) -> dict[str, Any]:
+        """The settings for logs, with the token hidden."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["api_token"] = "set" if self.api_token else None
+        out["model"] = str(self.model)
+        out["zenoh_config"] = str(self.zenoh_config) if self.zenoh_config else None
+        return out
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, env: Mapping[str, str]) -> Settings:
+        """Flags (None when not given) over ``OCCDIFF_*`` variables in ``env`` over defaults."""
+
+        def pick(name: str) -> Any:
+            flag = getattr(args, name, None)
+            if flag is not None:
+                return flag
+            raw = env.get(ENV_PREFIX + name.upper())
+            return None if raw is None else _parse(name, raw)
+
+        model = pick("model")
+        if model is None:
+            raise ConfigError("no model: pass --model DIR or set OCCDIFF_MODEL", field="model")
+        kw: dict[str, Any] = {"model": Path(model)}
+        for f in fields(cls):
+            if f.name in ("model", "api_token"):
+                continue
+            val = pick(f.name)
+            if f.name in ("http", "zenoh") and isinstance(val, str):
+                val = _parse(f.name, val)
+                kw[f.name] = val
+                continue
+            if val is not None:
+                kw[f.name] = val
+        if kw.get("http") is _NONE:
+            kw["http"] = None
+        if kw.get("zenoh") is _NONE:
+            kw["zenoh"] = None
+        if kw.get("zenoh_config") is not None:
+            kw["zenoh_config"] = Path(kw["zenoh_config"])
+        kw.setdefault("server_id", default_server_id())
+        token = env.get(ENV_PREFIX + "API_TOKEN")
+        kw["api_token"] = token if token else None
+        return cls(**kw)
+
+
+_NONE = object()  # "explicitly off" for --http / --zenoh
+
+
+def _check_range(name: str, value: float, lo: float, hi: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not lo <= value <= hi:
+        raise ConfigError(f"--{name.replace('_', '-')} must lie in [{lo:g}, {hi:g}], got {value!r}", field=name)
+
+
+_INTS = ("max_batch_samples", "max_queue_samples", "max_body_bytes", "max_batch_items", "threads")
+_FLOATS = ("max_wait_ms", "drain_timeout_s", "switch_interval_s")
+
+
+def _parse(name: str, raw: str) -> Any:
+    """One setting from its text form (environment variables, and ``--http`` / ``--zenoh`` flags)."""
+    text = raw.strip()
+    env = ENV_PREFIX + name.upper()
+    if name == "http":
+        if text.lower() in _OFF:
+            return _NONE
+        host, sep, port = text.rpartition(":")
+        host = host.strip("[]")
+        if not sep or not host or not port.isdigit():
+            raise ConfigError(f"--http / {env} must be HOST:PORT (or 'off'), got {raw!r}", field="http")
+        return (host, int(port))
+    if name == "zenoh":
+        return _NONE if text.lower() in _OFF else text
+    if name in _INTS:
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"{env} must be an integer, got {raw!r}", field=name) from None
+    if name in _FLOATS:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"{env} must be a number, got {raw!r}", field=name) from None
+    if name == "compile":
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in _OFF:
+            return False
+        raise ConfigError(f"{env} must be true or false, got {raw!r}", field=name)
+    return text
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``occdiff serve`` flags; every default is None so that environment variables can fill in."""
+    a = parser.add_argument
+    a("--model", metavar="DIR", help="model directory (occdiff_model.json + diffusers weights) [OCCDIFF_MODEL]")
+    a("--device", help="auto, cpu, cuda or cuda:N (default auto) [OCCDIFF_DEVICE]")
+    a("--http", metavar="HOST:PORT", help="HTTP bind address, 'off' to disable (default 127.0.0.1:8000) [OCCDIFF_HTTP]")
+    a("--zenoh", metavar="ENDPOINT",
+      help="Zenoh endpoint, 'off' to disable (default tcp/127.0.0.1:7447) [OCCDIFF_ZENOH]")
+    a("--zenoh-mode", choices=("router", "client"),
+      help="router: listen on --zenoh (robots connect here); client: connect to a router at --zenoh "
+           "(default router) [OCCDIFF_ZENOH_MODE]")
+    a("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (TLS, access control) [OCCDIFF_ZENOH_CONFIG]")
+    a("--server-id", help="id in the Zenoh keys (default: host name) [OCCDIFF_SERVER_ID]")
+    a("--max-batch-samples", type=int, help="samples per engine batch (default 8) [OCCDIFF_MAX_BATCH_SAMPLES]")
+    a("--max-wait-ms", type=float, help="longest wait for a batch to fill, ms (default 10) [OCCDIFF_MAX_WAIT_MS]")
+    a("--max-queue-samples", type=int,
+      help="queued samples before shedding (default = max batch samples) [OCCDIFF_MAX_QUEUE_SAMPLES]")
+    a("--max-body-bytes", type=int, help=f"HTTP body / Zenoh payload limit (default {MAX_MESSAGE_BYTES}) "
+                                         "[OCCDIFF_MAX_BODY_BYTES]")
+    a("--max-batch-items", type=int, help="items per /v1/predict/batch (default 64) [OCCDIFF_MAX_BATCH_ITEMS]")
+    a("--drain-timeout-s", type=float, help="longest drain on SIGTERM, s (default 30) [OCCDIFF_DRAIN_TIMEOUT_S]")
+    a("--threads", type=int, help="torch intra-op threads (default: torch's) [OCCDIFF_THREADS]")
+    a("--compile", action="store_const", const=True, help="torch.compile the U-Net [OCCDIFF_COMPILE]")
+    a("--log-level", help="debug, info, warning, error (default info) [OCCDIFF_LOG_LEVEL]")
+    a("--switch-interval-s", type=float,
+      help="sys.setswitchinterval for the server process (default 0.0005) [OCCDIFF_SWITCH_INTERVAL_S]")

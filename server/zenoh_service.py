@@ -1,0 +1,231 @@
+"""The Zenoh front-end (keys in :mod:`occdiff.shared.keys`, behaviour in ``docs/server.md``).
+
+- declares the liveliness token ``occdiff/v1/servers/{server_id}`` once the model is warm;
+- subscribes to ``occdiff/v1/servers/{server_id}/requests/*``: the callback only stamps the receipt time and
+  hands the bytes to an intake thread (a slow callback would stall the whole session's receive path);
+- the intake thread runs :meth:`PredictionService.handle`; answers go to a reply thread that publishes them
+  on ``occdiff/v1/predictions/{robot_id}``, reliable with congestion control BLOCK (DROP lost replies
+  under load), so neither the session nor the engine thread waits on the other;
+- answers queries on ``occdiff/v1/servers/{server_id}/model`` with the ``GET /v1/model`` JSON.
+
+``mode="router"``: this session is the router robots connect to (listens on the endpoint);
+``mode="client"``: it connects to an existing router. Scouting is always off.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import Future, wait
+from pathlib import Path
+from typing import Any, Literal
+
+import zenoh
+
+from occdiff.server.service import PredictionService, Reply
+from occdiff.shared import keys
+from occdiff.shared.errors import ConfigError, FieldValueError, MessageTooLarge, OccdiffError
+from occdiff.shared.protocol import CONTENT_TYPE, PredictRequest, encode, error_reply_from_exception
+
+__all__ = ["MODEL_SUFFIX", "ZenohService", "server_config"]
+
+log = logging.getLogger(__name__)
+
+MODEL_SUFFIX = "model"  # occdiff/v1/servers/{server_id}/model: the model description queryable
+_MAX_PUBLISHERS = 1024  # one cached publisher per robot; the least recently used beyond this is undeclared
+_STOP = object()
+
+
+def server_config(endpoint: str, mode: Literal["router", "client"], config_file: Path | None = None) -> zenoh.Config:
+    """A Zenoh config for the server: ``router`` listens on ``endpoint``, ``client`` connects to it.
+
+    Multicast and gossip scouting are off. ``config_file`` (JSON5: TLS, access control) is loaded first;
+    mode, endpoints and scouting are then set from the arguments.
+    """
+    if mode not in ("router", "client"):
+        raise ConfigError(f"zenoh mode must be 'router' or 'client', got {mode!r}", field="zenoh_mode")
+    try:
+        cfg = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
+        raise ConfigError(f"cannot load the Zenoh config {config_file}: {exc}", field="zenoh_config") from None
+    cfg.insert_json5("mode", json.dumps(mode))
+    if mode == "router":
+        cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        cfg.insert_json5("connect/endpoints", "[]")
+    else:
+        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        cfg.insert_json5("listen/endpoints", "[]")
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+class ZenohService:
+    """Serves :class:`PredictionService` over one Zenoh session. Use as a context manager or call
+    :meth:`start` / :meth:`close`; :meth:`announce` declares the liveliness token (after warm-up)."""
+
+    def __init__(self, service: PredictionService, *, endpoint: str, mode: Literal["router", "client"] = "router",
+                 server_id: str | None = None, config_file: Path | None = None,
+                 max_payload_bytes: int | None = None) -> None:
+        self.service = service
+        self.endpoint = endpoint
+        self.mode = mode
+        self.server_id = keys.validate_id(server_id or service.server_id, "server_id")
+        self.config_file = config_file
+        self.max_payload_bytes = max_payload_bytes or service.max_message_bytes
+        self._prefix = keys.requests_wildcard(self.server_id)[:-1]  # ".../requests/"
+        self._session: zenoh.Session | None = None
+        self._subscriber: Any = None
+        self._queryable: Any = None
+        self._token: Any = None
+        self._publishers: OrderedDict[str, Any] = OrderedDict()
+        self._intake: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._replies: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self.published = 0
+        self.unroutable = 0
+        self._flush_timeout_s = 10.0
+
+    # ----------------------------------------------------------------------------------------- lifecycle
+
+    def start(self) -> ZenohService:
+        cfg = server_config(self.endpoint, self.mode, self.config_file)
+        try:
+            self._session = zenoh.open(cfg)
+        except Exception as exc:  # ZError: endpoint in use, unreachable router, bad TLS files
+            raise ConfigError(f"cannot open a Zenoh {self.mode} session on {self.endpoint}: {exc}",
+                              field="zenoh") from None
+        self._threads = [threading.Thread(target=self._intake_loop, name="occdiff-zenoh-intake", daemon=True),
+                         threading.Thread(target=self._reply_loop, name="occdiff-zenoh-replies", daemon=True)]
+        for t in self._threads:
+            t.start()
+        self._subscriber = self._session.declare_subscriber(keys.requests_wildcard(self.server_id), self._on_sample)
+        self._queryable = self._session.declare_queryable(f"{keys.server_token_key(self.server_id)}/{MODEL_SUFFIX}",
+                                                          self._on_model_query)
+        return self
+
+    def announce(self) -> None:
+        """Declare the liveliness token: robots see this server from now on."""
+        if self._session is not None and self._token is None:
+            self._token = self._session.liveliness().declare_token(keys.server_token_key(self.server_id))
+
+    def withdraw(self) -> None:
+        """Undeclare the liveliness token (robots stop choosing this server); requests still get answers."""
+        token, self._token = self._token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:  # the session may already be closing
+                log.debug("liveliness token undeclare failed", exc_info=True)
+
+    def close(self, *, flush_timeout_s: float = 10.0) -> None:
+        """Stop taking requests, wait (up to ``flush_timeout_s``) for the answers in flight, close the session."""
+        self.withdraw()
+        sub, self._subscriber = self._subscriber, None
+        if sub is not None:
+            try:
+                sub.undeclare()
+            except Exception:
+                log.debug("subscriber undeclare failed", exc_info=True)
+        if self._threads:
+            self._flush_timeout_s = flush_timeout_s
+            self._intake.put(_STOP)
+            self._threads[0].join(flush_timeout_s)
+            self._threads[1].join(flush_timeout_s)
+            self._threads = []
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    def __enter__(self) -> ZenohService:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------------------------------- receive
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # the callback runs on Zenoh's receive path: stamp and hand over, nothing else
+        self._intake.put((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_model_query(self, query: zenoh.Query) -> None:
+        try:
+            body = json.dumps(self.service.model_info()).encode()
+            query.reply(query.key_expr, body, encoding="application/json")
+        except Exception:
+            log.exception("could not answer a model query")
+
+    def _intake_loop(self) -> None:
+        pending: list[Future[Reply]] = []
+        while True:
+            item = self._intake.get()
+            if item is _STOP:
+                break
+            received, key, data = item
+            robot = key[len(self._prefix):] if key.startswith(self._prefix) else ""
+            try:
+                keys.validate_id(robot, "robot_id")
+            except ValueError:
+                self.unroutable += 1  # no robot to answer: the key cannot name a predictions topic
+                log.warning("dropped a request on %r: no valid robot id in its key", key)
+                continue
+            if len(data) > self.max_payload_bytes:
+                self._replies.put(self._error_reply(MessageTooLarge(
+                    f"payload of {len(data)} bytes exceeds the limit of {self.max_payload_bytes} bytes"), robot))
+                continue
+
+            def check(req: PredictRequest, robot: str = robot) -> None:
+                if req.robot_id != robot:
+                    raise FieldValueError(f"field 'robot_id' = {req.robot_id!r} does not match the key's robot "
+                                          f"{robot!r} (publish on {keys.requests_key(self.server_id, req.robot_id)})",
+                                          field="robot_id")
+
+            fut = self.service.handle(data, transport="zenoh", received_s=received, robot_id_hint=robot, check=check)
+            fut.add_done_callback(lambda f, robot=robot: None if f.cancelled() else self._replies.put((robot, f.result())))
+            pending.append(fut)
+            pending = [f for f in pending if not f.done()]
+        # drain: let everything accepted before the stop be answered, then stop the reply thread
+        _, late = wait(pending, timeout=self._flush_timeout_s)
+        if late:
+            log.warning("%d Zenoh request(s) still unanswered at close", len(late))
+        self._replies.put(_STOP)
+
+    def _error_reply(self, exc: OccdiffError, robot: str) -> tuple[str, Reply]:
+        self.service.metrics.observe_request("zenoh", exc, 0.0)
+        body = encode(error_reply_from_exception(exc, robot_id=robot))
+        return (robot, Reply(body=body, error=exc, robot_id=robot))
+
+    # ----------------------------------------------------------------------------------------- reply
+
+    def _reply_loop(self) -> None:
+        while True:
+            item = self._replies.get()
+            if item is _STOP:
+                return
+            robot, reply = item
+            try:
+                self._publisher(robot).put(reply.body, encoding=CONTENT_TYPE)
+                self.published += 1
+            except Exception:
+                log.exception("could not publish the answer to robot %s", robot)
+
+    def _publisher(self, robot: str) -> Any:
+        pub = self._publishers.get(robot)
+        if pub is not None:
+            self._publishers.move_to_end(robot)
+            return pub
+        assert self._session is not None
+        pub = self._session.declare_publisher(keys.predictions_key(robot),
+                                              congestion_control=zenoh.CongestionControl.BLOCK,
+                                              reliability=zenoh.Reliability.RELIABLE)
+        self._publishers[robot] = pub
+        if len(self._publishers) > _MAX_PUBLISHERS:
+            _, old = self._publishers.popitem(last=False)
+            old.undeclare()
+        return pub
