@@ -11,15 +11,18 @@ turns UNKNOWN voxels occupied, never overrides an observation, and works in the 
 1. **Floor** (and ceiling): the layer with the most "floor evidence" (observed occupied with observed
    free right above; for a ceiling, free right below) is the floor surface if it has at least
    ``floor_min_cells`` such cells. It is grown into unknown cells of that layer up to ``floor_grow``
-   voxels (2-D Euclidean) from the observed floor, ``floor_thickness`` layers deep.
+   4-connected steps from the observed floor, ``floor_thickness`` layers deep; unless
+   ``floor_through_walls``, the growth does not cross columns with observed occupied voxels above the
+   floor (beyond an outer wall there is often no floor) nor cells observed free at floor level.
 2. **Walls**: a column whose observed occupied voxels above the floor number at least
-   ``wall_min_voxels`` and reach at least ``wall_min_top`` voxels above it is a wall column (furniture
-   boxes are lower). Wall lines are optionally extended along x / y by up to ``wall_extend`` voxels
+   ``wall_min_voxels``, reach at least ``wall_min_top`` voxels above it (furniture boxes are lower)
+   and make at least ``wall_min_share`` of the column's observed voxels (noisy returns beside a wall
+   do not) is a wall column. Wall lines are optionally extended along x / y by up to ``wall_extend`` voxels
    into columns with no observed free voxel (a run of ``wall_min_run`` wall columns along the axis
    first, so a wall's thickness is not mistaken for a wall across), and thickened by
    ``wall_thicken`` voxels into such columns (the hidden back of a two-voxel wall).
-3. Every unknown voxel of a wall column between the floor and the ceiling (or the cube's bottom and
-   top where none was found) becomes occupied.
+3. Every unknown voxel of a wall column from the floor slab's bottom to the ceiling slab's top (or
+   the cube's bottom and top where none was found) becomes occupied.
 
 :func:`tune_geometric` picks the parameters on validation cubes (coordinate-wise or full grid search
 over :data:`DEFAULT_GRID`, maximising mean whole-cube IoU over the kinds present).
@@ -60,9 +63,11 @@ class GeoParams:
     floor_min_cells: int = 20
     floor_grow: int = 16
     floor_thickness: int = 1
+    floor_through_walls: bool = False
     ceiling: bool = True
     wall_min_voxels: int = 3
     wall_min_top: int = 12
+    wall_min_share: float = 0.5
     wall_extend: int = 0
     wall_min_run: int = 4
     wall_thicken: int = 0
@@ -70,11 +75,13 @@ class GeoParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "ceiling":
+            if f.type in (bool, "bool"):
                 if not isinstance(v, bool):
-                    raise GeometryError(f"GeoParams.ceiling must be a bool, got {v!r}", field="ceiling")
-                continue
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                    raise GeometryError(f"GeoParams.{f.name} must be a bool, got {v!r}", field=f.name)
+            elif f.type in (float, "float"):
+                if not isinstance(v, float | int) or isinstance(v, bool) or not 0.0 <= v <= 1.0:
+                    raise GeometryError(f"GeoParams.{f.name} must be a number in [0, 1], got {v!r}", field=f.name)
+            elif not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise GeometryError(f"GeoParams.{f.name} must be an int >= 0, got {v!r}", field=f.name)
         if self.floor_thickness < 1:
             raise GeometryError("GeoParams.floor_thickness must be >= 1", field="floor_thickness")
@@ -84,10 +91,12 @@ class GeoParams:
 
 # Grid for tune_geometric: a few values per parameter, spanning "off" to "aggressive".
 DEFAULT_GRID: dict[str, tuple[Any, ...]] = {
-    "floor_grow": (0, 8, 16, 32, 64),
+    "floor_grow": (0, 4, 8, 16, 32, 64),
     "floor_thickness": (1, 2),
+    "floor_through_walls": (False, True),
     "wall_min_top": (6, 12, 16),
-    "wall_min_voxels": (2, 3, 5),
+    "wall_min_voxels": (2, 3, 5, 10),
+    "wall_min_share": (0.0, 0.3, 0.5, 0.7),
     "wall_extend": (0, 8, 32),
     "wall_thicken": (0, 1),
     "ceiling": (False, True),
@@ -114,7 +123,7 @@ def _as_ternary(observed: npt.ArrayLike) -> tuple[TernaryArray, bool]:
 def sensor_only(observed: npt.ArrayLike) -> BoolArray:
     """The sensor-only map: occupied exactly where the robot observed occupied. Same shape as ``observed``."""
     arr, single = _as_ternary(observed)
-    out = arr == OCCUPIED
+    out: BoolArray = arr == OCCUPIED
     return out[0] if single else out
 
 
@@ -127,15 +136,16 @@ def _horizontal_surface(evidence: BoolArray, min_cells: int, offset: int) -> int
     return z + offset if counts[z] >= max(min_cells, 1) else None
 
 
-def _grow_plane(seed: BoolArray, distance: int) -> BoolArray:
-    """Cells within ``distance`` voxels (2-D Euclidean) of any seed cell; seeds included."""
-    if not seed.any():
+def _grow_plane(seed: BoolArray, distance: int, passable: BoolArray) -> BoolArray:
+    """Cells within ``distance`` 4-connected steps of a seed cell, moving through ``passable`` cells only."""
+    if not seed.any() or distance == 0:
         return seed.copy()
-    if distance >= sum(seed.shape):
-        return np.ones_like(seed)
-    from scipy.ndimage import distance_transform_edt
+    from scipy.ndimage import binary_dilation, generate_binary_structure
 
-    return np.asarray(distance_transform_edt(~seed) <= distance)
+    # iterations=0 means "until nothing changes": the whole reachable region
+    steps = distance if distance < sum(seed.shape) else 0
+    return np.asarray(binary_dilation(seed, structure=generate_binary_structure(2, 1), iterations=steps,
+                                      mask=passable | seed))
 
 
 def _extend_lines(wall: BoolArray, open_: BoolArray, length: int, min_run: int) -> BoolArray:
@@ -166,10 +176,25 @@ def _extend_lines(wall: BoolArray, open_: BoolArray, length: int, min_run: int) 
     return out
 
 
+def _wall_columns(occ: BoolArray, free: BoolArray, p: GeoParams) -> BoolArray:
+    """Wall columns ``(nx, ny)`` from the observed layers between floor and ceiling ``(h, nx, ny)``."""
+    count = occ.sum(axis=0)
+    seen = count + free.sum(axis=0)
+    # highest observed occupied layer, 1-based from the bottom of the slab (0: none)
+    top = np.where(occ.any(axis=0), occ.shape[0] - np.argmax(occ[::-1], axis=0), 0)
+    # a real wall column is mostly occupied where seen; beside a wall, noisy returns leave a few
+    # occupied voxels among many free ones
+    share_ok = count >= p.wall_min_share * np.maximum(seen, 1)
+    wall: BoolArray = (count >= max(p.wall_min_voxels, 1)) & (top >= p.wall_min_top) & share_ok
+    return wall
+
+
 def _complete_one(obs: TernaryArray, p: GeoParams) -> BoolArray:
-    occ, free, unk = obs == OCCUPIED, obs == FREE, obs == UNKNOWN
+    occ: BoolArray = obs == OCCUPIED
+    free: BoolArray = obs == FREE
+    unk: BoolArray = obs == UNKNOWN
     nz = obs.shape[0]
-    pred = occ.copy()
+    pred: BoolArray = occ.copy()
 
     z_floor = _horizontal_surface(occ[:-1] & free[1:], p.floor_min_cells, 0)
     z_ceil = None
@@ -178,33 +203,37 @@ def _complete_one(obs: TernaryArray, p: GeoParams) -> BoolArray:
         if z_ceil is not None and z_floor is not None and z_ceil < z_floor + _MIN_FLOOR_TO_CEILING:
             z_ceil = None
 
+    # walls first: observed walls bound the floor's growth
+    lo = z_floor + 1 if z_floor is not None else 0
+    hi = z_ceil if z_ceil is not None else nz
+    wall = np.zeros(obs.shape[1:], dtype=bool)
+    if hi > lo:
+        wall = _wall_columns(occ[lo:hi], free[lo:hi], p)
+        open_ = ~free[lo:hi].any(axis=0) & ~wall
+        if p.wall_extend:
+            wall = wall | _extend_lines(wall, open_, p.wall_extend, p.wall_min_run)
+        if p.wall_thicken:
+            from scipy.ndimage import binary_dilation
+
+            wall = wall | (binary_dilation(wall, iterations=p.wall_thicken) & open_)
+    barrier = occ[lo:hi].any(axis=0) if hi > lo and not p.floor_through_walls else np.zeros_like(wall)
+
+    bottom, top = 0, nz
     for z_surf, down in ((z_floor, True), (z_ceil, False)):
         if z_surf is None:
             continue
         seed = occ[z_surf] & (free[z_surf + 1] if down else free[z_surf - 1])
-        plane = _grow_plane(seed, p.floor_grow)
-        for k in range(p.floor_thickness):
-            z = z_surf - k if down else z_surf + k
-            if 0 <= z < nz:
-                pred[z] |= unk[z] & plane
+        plane = _grow_plane(seed, p.floor_grow, ~barrier & ~free[z_surf])
+        if down:
+            bottom = max(z_surf - p.floor_thickness + 1, 0)
+            layers = slice(bottom, z_surf + 1)
+        else:
+            top = min(z_surf + p.floor_thickness, nz)
+            layers = slice(z_surf, top)
+        pred[layers] |= unk[layers] & plane
 
-    lo = z_floor + 1 if z_floor is not None else 0
-    hi = z_ceil if z_ceil is not None else nz
-    if hi <= lo:
-        return pred
-    occ_w = occ[lo:hi]
-    count = occ_w.sum(axis=0)
-    # highest observed occupied layer above the floor, 1-based (0: none)
-    top = np.where(occ_w.any(axis=0), hi - lo - np.argmax(occ_w[::-1], axis=0), 0)
-    wall = (count >= max(p.wall_min_voxels, 1)) & (top >= p.wall_min_top)
-    open_ = ~free[lo:hi].any(axis=0) & ~wall
-    if p.wall_extend:
-        wall = wall | _extend_lines(wall, open_, p.wall_extend, p.wall_min_run)
-    if p.wall_thicken:
-        from scipy.ndimage import binary_dilation
-
-        wall = wall | (binary_dilation(wall, iterations=p.wall_thicken) & open_)
-    pred[lo:hi] |= unk[lo:hi] & wall[None]
+    # walls stand on the floor slab and reach the ceiling slab: fill the whole height between
+    pred[bottom:top] |= unk[bottom:top] & wall[None]
     return pred
 
 

@@ -48,7 +48,7 @@ def resize_clean(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]:
     from PIL import Image
 
     img = Image.fromarray(image.astype(np.float32))  # float32 2-D: PIL mode "F"
-    out = np.asarray(img.resize((INCEPTION_SIZE, INCEPTION_SIZE), resample=Image.BICUBIC)).clip(0, 255)
+    out = np.asarray(img.resize((INCEPTION_SIZE, INCEPTION_SIZE), resample=Image.Resampling.BICUBIC)).clip(0, 255)
     return np.broadcast_to(out.astype(np.float32), (3, INCEPTION_SIZE, INCEPTION_SIZE)).copy()
 
 
@@ -64,7 +64,7 @@ def load_inception(path: str | Path, *, device: str = "cpu") -> Callable[[Any], 
     if not p.is_file():
         raise ModelError(f"Inception weights file {p} does not exist", field="inception")
     try:
-        net = torch.jit.load(str(p), map_location=device).eval()
+        net = torch.jit.load(str(p), map_location=device).eval()  # type: ignore[no-untyped-call]
         layers = net.layers
     except (RuntimeError, AttributeError, ValueError) as exc:
         raise ModelError(f"{p} is not clean-fid's torchscript Inception-v3 ({exc.__class__.__name__}: "

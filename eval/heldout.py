@@ -287,7 +287,7 @@ def model_predictor(model_dir: str | Path, *, steps: int | None = None, sampler:
     counter = [0]
 
     def predict(observed: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
-        out = []
+        out: list[npt.NDArray[np.bool_]] = []
         for s in range(0, len(observed), max(engine.max_batch_samples, 1)):
             chunk = observed[s:s + engine.max_batch_samples]
             jobs = [Job(occupied=c == OCCUPIED, free=c == FREE, n_samples=1, steps=n_steps, sampler=sampler,

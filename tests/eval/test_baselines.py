@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from eval_cubes import FLOOR, SEEN_Y, corridor_observed, corridor_truth
@@ -34,13 +36,26 @@ def test_completion_keeps_every_observation(corridor):
 def test_floor_grows_into_unknown_cells_up_to_the_distance(corridor):
     _, observed = corridor
     z = FLOOR[1]
-    pred = geometric_completion(observed, PLAIN.__class__(**{**PLAIN.__dict__, "floor_grow": 5}))
+    pred = geometric_completion(observed, replace(PLAIN, floor_grow=5))
     # observed floor spans y < SEEN_Y: grown 5 voxels further, not 6
     assert pred[z, 30, SEEN_Y + 4] and not pred[z, 30, SEEN_Y + 5]
-    # beyond the walls (x = 10 is 2 voxels from the observed floor at x = 12) it grows too
-    assert pred[z, 7, 10] and not pred[z, 6, 10]
-    thick = geometric_completion(observed, GeoParams(floor_grow=5, floor_thickness=2, ceiling=False))
+    # the observed walls (x = 11, 52) stop it; beyond them there may be no building
+    assert not pred[z, 9, 10] and not pred[z, 55, 10]
+    # unless told to cross: x = 7 is 5 steps from the observed floor at x = 12, x = 6 is 6
+    through = geometric_completion(observed, replace(PLAIN, floor_grow=5, floor_through_walls=True))
+    assert through[z, 7, 10] and not through[z, 6, 10]
+    thick = geometric_completion(observed, replace(PLAIN, floor_grow=5, floor_thickness=2))
     assert thick[z - 1, 30, 10] and not pred[z - 1, 30, 10]
+    assert thick[z - 1, 11, 10]  # the wall stands on the slab: its column is filled down to the bottom
+
+
+def test_floor_does_not_grow_across_an_observed_hole(corridor):
+    _, observed = corridor
+    hole = observed.copy()
+    hole[FLOOR[1], 12:52, SEEN_Y - 1] = 1  # a stairwell edge seen free at floor level across the corridor
+    hole[FLOOR[1] + 1, 12:52, SEEN_Y - 1] = 0
+    pred = geometric_completion(hole, replace(PLAIN, floor_grow=5))
+    assert not pred[FLOOR[1], 30, SEEN_Y:].any()
 
 
 def test_wall_columns_are_filled_to_floor_and_top():
@@ -154,3 +169,24 @@ def test_bad_inputs_raise_precise_errors(corridor):
         tune_geometric({"observed": observed[None]})
     with pytest.raises(GeometryError, match="unknown GeoParams"):
         tune_geometric({"observed": observed[None], "truth": truth[None]}, grid={"nope": (1,)})
+
+
+def test_noisy_returns_beside_a_wall_are_not_a_wall(corridor):
+    _, observed = corridor
+    noisy = observed.copy()
+    top = FLOOR[1] + 1
+    noisy[[top + 2, top + 6, top + 9, top + 14], 30, 20] = OCCUPIED  # 4 stray hits in a column seen free
+    noisy[top + 17, 30, 20] = UNKNOWN
+    strict = geometric_completion(noisy, replace(PLAIN, wall_min_voxels=3, wall_min_top=6, wall_min_share=0.5))
+    loose = geometric_completion(noisy, replace(PLAIN, wall_min_voxels=3, wall_min_top=6, wall_min_share=0.0))
+    assert not strict[top + 17, 30, 20] and loose[top + 17, 30, 20]
+
+
+def test_geo_params_validation():
+    with pytest.raises(GeometryError, match="wall_min_share"):
+        GeoParams(wall_min_share=1.5)
+    with pytest.raises(GeometryError, match="floor_through_walls"):
+        GeoParams(floor_through_walls="yes")  # type: ignore[arg-type]
+    with pytest.raises(GeometryError, match="floor_thickness"):
+        GeoParams(floor_thickness=0)
+    assert GeoParams(wall_min_share=1).wall_min_share == 1
