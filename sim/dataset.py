@@ -412,7 +412,8 @@ def generate(out_dir: str | os.PathLike[str], n_worlds: int, *, seed: int = 0, p
                    for s in SPLITS},
         "seconds": {"total": time.perf_counter() - t0, "per_world_median": float(np.median(seconds)) if seconds else None},
     }
+    text = json.dumps(manifest, indent=1)
     tmp = out / "manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
+    tmp.write_text(text)
     os.replace(tmp, out / "manifest.json")
-    return manifest
+    return dict(json.loads(text))

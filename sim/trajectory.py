@@ -141,21 +141,21 @@ def trajectory(world: World, *, spacing: float = 0.5, robot_radius: float = 0.3,
         raise DataError(f"world {world.name!r}: fewer than two reachable waypoints")
     # the polyline, leg by leg, as cell-centre points
     poly: list[FloatArray] = [np.asarray(cells[0], dtype=np.float64)]
-    for a, b in zip(cells[:-1], cells[1:], strict=True):
+    a = cells[0]  # where the robot is: legs to unreachable waypoints (behind closed doors) are skipped
+    for b in cells[1:]:
         if a == b:
             continue
         n = max(int(math.hypot(b[0] - a[0], b[1] - a[1]) * 2), 2)
-        line = np.linspace(a, b, n + 1)
-        li = np.round(line).astype(np.int64)
+        li = np.round(np.linspace(a, b, n + 1)).astype(np.int64)
         if nav[li[:, 0], li[:, 1]].all():
             poly.append(np.asarray(b, dtype=np.float64))
+            a = b
             continue
-        path = _grid_path(nav, clear, a, b)
+        path = _grid_path(nav, clear, a, b) or _grid_path(nav, clear, a, b, pad=200)
         if path is None:
-            path = _grid_path(nav, clear, a, b, pad=200)
-        if path is None:
-            continue  # unreachable waypoint (e.g. behind a closed door): skip the leg
+            continue
         poly.extend(np.asarray(path[1:], dtype=np.float64))
+        a = b
     xy = (np.asarray(poly) + lo + 0.5) * vs
     # resample by arc length
     seg = np.hypot(*np.diff(xy, axis=0).T)
