@@ -303,7 +303,8 @@ the error tree), 401 bearer token, 413 body too large, 503 shed (`Retry-After`) 
 _BIN = {"type": "string", "format": "binary"}
 _GEOMETRY = {
     "type": "object", "additionalProperties": False, "required": ["shape", "voxel_size", "z_below"],
-    "properties": {"shape": {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 3,
+    "properties": {"shape": {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": 4096},
+                             "minItems": 3,
                              "maxItems": 3, "description": "(nz, nx, ny) voxels, array order [z, x, y]"},
                    "voxel_size": {"type": "number", "description": "metres"},
                    "z_below": {"type": "number", "description": "metres from the bottom face to the centre height"}},
@@ -317,14 +318,15 @@ _SCHEMAS: dict[str, Any] = {
         "properties": {
             "type": {"const": "predict_request"}, "v": {"const": PROTOCOL_VERSION},
             "request_id": _ID, "robot_id": _ID, "geometry": {"$ref": "#/components/schemas/CubeGeometry"},
-            "origin": {"type": "array", "items": {"type": "integer"}, "minItems": 3, "maxItems": 3,
+            "origin": {"type": "array", "items": {"type": "integer", "minimum": -(2 ** 31), "maximum": 2 ** 31 - 1},
+                       "minItems": 3, "maxItems": 3,
                        "description": "lattice index (ix, iy, iz) of the cube's min corner, map frame"},
             "occupied": {**_BIN, "description": "numpy.packbits of the observed-occupied mask, C order [z, x, y]"},
             "free": {**_BIN, "description": "numpy.packbits of the observed-free mask"},
             "n_samples": {"type": "integer", "minimum": 1, "maximum": 16},
             "steps": {"type": ["integer", "null"], "minimum": 1, "maximum": 1000},
             "sampler": {"enum": ["ddpm", "ddim", "dpmsolver", None]},
-            "seed": {"type": ["integer", "null"], "minimum": 0},
+            "seed": {"type": ["integer", "null"], "minimum": 0, "maximum": 2 ** 63 - 1},
             "deadline_s": {"type": ["number", "null"], "minimum": 0, "maximum": 3600,
                            "description": "budget in seconds from the server's receipt"},
         },

@@ -1,0 +1,200 @@
+"""The Zenoh front-end with real sessions on loopback (fake engine): keys, liveliness, replies, errors, modes."""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+
+import pytest
+import zenoh
+from server_fakes import make_request, make_stack
+
+from occdiff.server.testing import free_port
+from occdiff.server.zenoh_service import ZenohService, server_config
+from occdiff.shared import keys
+from occdiff.shared.protocol import ErrorReply, PredictResponse, decode, encode
+
+pytestmark = pytest.mark.integration
+
+
+def robot_config(endpoint: str) -> zenoh.Config:
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    cfg.insert_json5("listen/endpoints", "[]")
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+class Robot:
+    """A robot's session: publishes requests to one server, collects what arrives on its predictions key."""
+
+    def __init__(self, endpoint: str, robot_id: str, server_id: str = "test-server") -> None:
+        self.robot_id = robot_id
+        self.server_id = server_id
+        self.session = zenoh.open(robot_config(endpoint))
+        self.inbox: queue.Queue = queue.Queue()
+        self.sub = self.session.declare_subscriber(keys.predictions_key(robot_id),
+                                                   lambda s: self.inbox.put(s.payload.to_bytes()))
+        self.pub = self.session.declare_publisher(keys.requests_key(server_id, robot_id),
+                                                  congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  reliability=zenoh.Reliability.RELIABLE)
+
+    def send(self, data: bytes, key_robot: str | None = None) -> None:
+        if key_robot is None:
+            self.pub.put(data)
+        else:
+            self.session.put(keys.requests_key(self.server_id, key_robot), data)
+
+    def receive(self, timeout_s: float = 10.0):
+        return decode(self.inbox.get(timeout=timeout_s))
+
+    def live_servers(self) -> list[str]:
+        return sorted(keys.server_id_from_token(str(r.ok.key_expr))
+                      for r in self.session.liveliness().get(keys.SERVERS_WILDCARD, timeout=2) if r.ok)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def wait_for(pred, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.fixture
+def served():
+    """A router-mode ZenohService over a fake-engine stack, and its endpoint."""
+    engine, batcher, service = make_stack(max_batch_samples=4, max_queue_samples=4)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    svc = ZenohService(service, endpoint=endpoint, mode="router").start()
+    svc.announce()
+    robots: list[Robot] = []
+    try:
+        yield engine, service, svc, endpoint, robots
+    finally:
+        engine.release()
+        for r in robots:
+            r.close()
+        batcher.close(timeout_s=5)
+        svc.close()
+
+
+def test_request_reply_and_liveliness(served):
+    _, _, svc, endpoint, robots = served
+    robot = Robot(endpoint, "r1")
+    robots.append(robot)
+    assert wait_for(lambda: robot.live_servers() == ["test-server"])
+    time.sleep(0.2)  # let the subscriber's declaration reach the router
+    req = make_request("z1", "r1", n_samples=2)
+    robot.send(encode(req))
+    out = robot.receive()
+    assert isinstance(out, PredictResponse)
+    assert (out.request_id, out.robot_id, len(out.samples)) == ("z1", "r1", 2)
+    assert out.occupied()[:, req.cube() == 2].all()
+    svc.withdraw()
+    assert wait_for(lambda: robot.live_servers() == [])
+
+
+def test_many_requests_none_lost_none_mismatched(served):
+    _, _, _, endpoint, robots = served
+    a, b = Robot(endpoint, "ra"), Robot(endpoint, "rb")
+    robots += [a, b]
+    time.sleep(0.3)
+    n = 40
+    got: dict[str, set[str]] = {"ra": set(), "rb": set()}
+    # closed loop per robot (the queue holds 4 samples): never shed, every answer to the right robot
+    for i in range(n // 2):
+        for r in (a, b):
+            r.send(encode(make_request(f"{r.robot_id}-{i}", r.robot_id)))
+        for r in (a, b):
+            msg = r.receive()
+            assert isinstance(msg, PredictResponse), msg
+            assert msg.robot_id == r.robot_id
+            got[r.robot_id].add(msg.request_id)
+    assert got["ra"] == {f"ra-{i}" for i in range(n // 2)}
+    assert got["rb"] == {f"rb-{i}" for i in range(n // 2)}
+
+
+def test_bad_payloads_get_error_replies_on_the_robots_key(served):
+    _, service, svc, endpoint, robots = served
+    robot = Robot(endpoint, "r2")
+    robots.append(robot)
+    time.sleep(0.3)
+    robot.send(b"\xc1 not msgpack")
+    err = robot.receive()
+    assert isinstance(err, ErrorReply) and err.code == "malformed" and err.robot_id == "r2"
+    robot.send(encode(make_request("x1", "someone-else")))  # message robot != key robot
+    err = robot.receive()
+    assert isinstance(err, ErrorReply) and err.code == "bad_value" and err.field == "robot_id"
+    robot.send(encode(make_request("x2", "r2", steps=1000)))
+    err = robot.receive()
+    assert isinstance(err, ErrorReply) and err.field == "steps" and err.request_id == "x2"
+    assert 'outcome="bad_request",transport="zenoh"} 3.0' in service.metrics.render().decode()
+
+
+def test_overload_is_an_error_reply_with_retry_after(served):
+    engine, _, _, endpoint, robots = served
+    robot = Robot(endpoint, "r3")
+    robots.append(robot)
+    time.sleep(0.3)
+    engine.hold()
+    for i in range(8):  # 2 samples each: a batch of 4 samples runs, 4 more wait, the rest are shed
+        robot.send(encode(make_request(f"o{i}", "r3", n_samples=2)))
+    threading.Timer(0.5, engine.release).start()
+    msgs = [robot.receive() for _ in range(8)]
+    shed = [m for m in msgs if isinstance(m, ErrorReply)]
+    ok = [m for m in msgs if isinstance(m, PredictResponse)]
+    assert shed and ok and len(shed) + len(ok) == 8
+    assert all(m.code == "overloaded" and m.retry_after_s > 0 for m in shed)
+    assert {m.request_id for m in msgs} == {f"o{i}" for i in range(8)}
+
+
+def test_model_description_query(served):
+    _, _, _, endpoint, robots = served
+    robot = Robot(endpoint, "r4")
+    robots.append(robot)
+    time.sleep(0.2)
+    replies = list(robot.session.get(f"{keys.server_token_key('test-server')}/model", timeout=5))
+    info = json.loads(replies[0].ok.payload.to_bytes())
+    assert info["model_id"] == "fake-model" and info["geometry"]["shape"] == [3, 4, 4]
+
+
+def test_client_mode_joins_an_existing_router():
+    engine, batcher, service = make_stack()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router_cfg = server_config(endpoint, "router")
+    with zenoh.open(router_cfg):
+        svc = ZenohService(service, endpoint=endpoint, mode="client").start()
+        robot = Robot(endpoint, "r5")
+        try:
+            svc.announce()
+            assert wait_for(lambda: robot.live_servers() == ["test-server"])
+            time.sleep(0.2)
+            robot.send(encode(make_request("c1", "r5")))
+            out = robot.receive()
+            assert isinstance(out, PredictResponse) and out.request_id == "c1"
+        finally:
+            robot.close()
+            batcher.close(timeout_s=5)
+            svc.close()
+
+
+def test_a_busy_endpoint_is_a_config_error():
+    from occdiff.shared.errors import ConfigError
+
+    _, batcher, service = make_stack()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        with ZenohService(service, endpoint=endpoint, mode="router"):
+            with pytest.raises(ConfigError, match="cannot open a Zenoh router session"):
+                ZenohService(service, endpoint=endpoint, mode="router").start()
+    finally:
+        batcher.close(timeout_s=5)
