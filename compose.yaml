@@ -18,6 +18,9 @@ x-server-environment: &server-environment
   OCCDIFF_ZENOH_MODE: client
   OCCDIFF_MAX_BATCH_SAMPLES: ${OCCDIFF_DEPLOY_MAX_BATCH_SAMPLES:-8}
   OCCDIFF_MAX_WAIT_MS: "10"
+  # room for every robot's outstanding samples: when a replica dies, the survivors take its queue
+  # instead of shedding it (raise with the number of robots; beyond this the server sheds, by design)
+  OCCDIFF_MAX_QUEUE_SAMPLES: ${OCCDIFF_DEPLOY_MAX_QUEUE_SAMPLES:-32}
   OCCDIFF_DRAIN_TIMEOUT_S: "30"
   OCCDIFF_LOG_LEVEL: ${OCCDIFF_DEPLOY_LOG_LEVEL:-info}
   # empty: no token; set one before exposing HTTP beyond this host (docs/deployment.md)

@@ -144,3 +144,41 @@ def test_interpolation_follows_compose(text, env, want):
 def test_required_variables_are_reported():
     with pytest.raises(ValueError, match="A is required: set it"):
         interpolate("${A:?set it}", {})
+
+
+def _settings_env(env: dict) -> dict[str, str]:
+    return {k: str(v) for k, v in env.items() if v is not None}
+
+
+@pytest.mark.parametrize("service", ["server", "server-cpu"])
+def test_server_environment_is_what_occdiff_serve_reads(compose, service):
+    import argparse
+    from dataclasses import fields
+
+    from occdiff.server.settings import ENV_PREFIX, Settings, add_arguments
+
+    known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)}
+    env = _settings_env(interpolate(compose, {})["services"][service]["environment"])
+    assert set(env) <= known, f"{service}: occdiff serve ignores {sorted(set(env) - known)}"
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    settings = Settings.from_args(parser.parse_args([]), env)
+    assert settings.http == ("0.0.0.0", 8000) and settings.zenoh == "tcp/router:7447"
+    assert settings.zenoh_mode == "client" and settings.api_token is None  # compose's empty default: no token
+    assert str(settings.model).startswith("/opt/occdiff/models/")
+    with_token = _settings_env(interpolate(compose, {"OCCDIFF_DEPLOY_API_TOKEN": "t0k"})["services"][service]
+                               ["environment"])
+    assert Settings.from_args(parser.parse_args([]), with_token).api_token == "t0k"
+
+
+def test_server_image_environment_is_what_occdiff_serve_reads():
+    import re
+    from dataclasses import fields
+
+    from occdiff.server.settings import ENV_PREFIX, Settings
+
+    known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)}
+    text = (ROOT / "docker" / "server.Dockerfile").read_text()
+    used = set(re.findall(r"\b(OCCDIFF_[A-Z_]+)=", text))
+    assert {"OCCDIFF_MODEL", "OCCDIFF_HTTP", "OCCDIFF_ZENOH", "OCCDIFF_ZENOH_MODE"} <= used
+    assert used <= known, sorted(used - known)
