@@ -1,0 +1,115 @@
+"""Merging predicted cubes into the map: the paper's probabilistic map merging (PMM, Eq. 2) and the
+earlier one-shot merge (OSMM) it is compared against.
+
+PMM, Eq. 2 in log-odds. For a voxel never observed by the sensor, each predicted sample ``d_t`` adds
+
+    l_t = l_{t-1} + logit(P(m | d_t)) - logit(P(m)),
+
+with ``P(m | d_t)`` = ``p_occupied`` where the sample predicts occupied and ``p_free`` where it
+predicts free (:class:`~occdiff.client.mapping.sensor_model.PredictionModel`), clamped after every
+sample. Observed voxels are never changed by a prediction (Eq. 2's second branch is the sensor's own
+update, done by :meth:`OccupancyMap.insert_scan`); a voxel first predicted and later observed
+continues from its merged value. Samples of one prediction are applied in order, so several samples
+of one pose vote.
+
+OSMM ("fire and forget"): the predicted occupied cells of the newest prediction are set to occupied
+in a temporary layer; the next prediction replaces the layer. Here the layer covers never-observed
+voxels only (the inpainting model leaves observed ones as they are) and, given several samples,
+keeps the last one (each sample replaces the one before).
+
+The pure functions :func:`pmm_update` and :func:`osmm_layer` state the rules on dense arrays; the
+map applies the same rules in numba (:mod:`occdiff.client.mapping.blocks`) and the tests hold the two
+to bit-for-bit agreement.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from occdiff.client.mapping.log_odds import clamped_add
+from occdiff.client.mapping.sensor_model import PredictionModel
+from occdiff.client.mapping.storage import ChunkStore
+from occdiff.shared.errors import GeometryError
+
+__all__ = ["as_samples", "merge_osmm", "merge_pmm", "osmm_layer", "pmm_update"]
+
+B = npt.NDArray[np.bool_]
+F32 = npt.NDArray[np.float32]
+
+
+def as_samples(predicted_occupied: Any, shape: tuple[int, int, int]) -> B:
+    """``(S, nz, nx, ny)`` C-contiguous bool from one cube ``(nz, nx, ny)`` or ``S`` samples of it."""
+    arr = np.asarray(predicted_occupied)
+    if arr.dtype != np.bool_:
+        if not (np.issubdtype(arr.dtype, np.integer) and arr.size and arr.min() >= 0 and arr.max() <= 1):
+            raise GeometryError(f"predicted_occupied must be bool (or 0/1), got dtype {arr.dtype}",
+                                field="predicted_occupied")
+        arr = arr.astype(bool)
+    if arr.ndim == 3:
+        arr = arr[None]
+    if arr.ndim != 4 or arr.shape[1:] != tuple(shape) or arr.shape[0] < 1:
+        raise GeometryError(f"predicted_occupied must have shape (S, {', '.join(map(str, shape))}) or "
+                            f"{tuple(shape)}, got {np.shape(predicted_occupied)}", field="predicted_occupied")
+    return np.ascontiguousarray(arr)
+
+
+def pmm_update(log_odds: Any, observed: Any, predicted: Any, model: PredictionModel) -> tuple[F32, B]:
+    """Eq. 2 on dense arrays: returns ``(new log-odds, touched)``.
+
+    Args:
+        log_odds: ``(...)`` float32 merged log-odds (0 for a voxel nothing has touched).
+        observed: ``(...)`` bool, has the sensor ever observed the voxel.
+        predicted: ``(S, ...)`` or ``(...)`` bool samples, True = predicted occupied.
+        model: the prediction's inverse sensor model.
+    """
+    out = np.array(log_odds, dtype=np.float32)
+    obs = np.asarray(observed, dtype=bool)
+    pred = np.asarray(predicted, dtype=bool)
+    if pred.shape == out.shape:
+        pred = pred[None]
+    if pred.shape[1:] != out.shape or obs.shape != out.shape:
+        raise GeometryError(f"shapes disagree: log_odds {out.shape}, observed {obs.shape}, predicted {pred.shape}",
+                            field="predicted")
+    lo, hi = model.clamp_min_log, model.clamp_max_log
+    touched = ~obs
+    for sample in pred:
+        step = np.where(sample, model.occupied_increment, model.free_increment).astype(np.float32)
+        out = np.where(touched, clamped_add(out, step, lo, hi), out)
+    return out, touched
+
+
+def osmm_layer(observed: Any, predicted: Any) -> B:
+    """The one-shot layer on dense arrays: the last sample's occupied voxels that were never observed."""
+    pred = np.asarray(predicted, dtype=bool)
+    obs = np.asarray(observed, dtype=bool)
+    last = pred if pred.shape == obs.shape else pred[-1]
+    return last & ~obs
+
+
+def merge_pmm(store: ChunkStore, origin: npt.NDArray[np.int64], predicted: B, model: PredictionModel) -> int:
+    """Apply :func:`pmm_update` to the box of ``predicted`` ``(S, nz, nx, ny)`` at lattice ``origin``
+    ``(ix, iy, iz)`` of ``store``; returns the number of (never-observed) voxels updated."""
+    from occdiff.client.mapping import blocks
+
+    _, nz, nx, ny = predicted.shape
+    store.allocate_box(origin, (nx, ny, nz))
+    return int(blocks.merge_pmm_kernel(store.table, store.table_lo, store.merged, store.flags, origin, predicted,
+                                       model.occupied_increment, model.free_increment, model.clamp_min_log,
+                                       model.clamp_max_log))
+
+
+def merge_osmm(store: ChunkStore, origin: npt.NDArray[np.int64], predicted: B,
+               previous: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """Replace the one-shot layer (flat indices ``previous``) by :func:`osmm_layer` of ``predicted``
+    at ``origin``; returns the new layer's flat indices."""
+    from occdiff.client.mapping import blocks
+
+    last = np.ascontiguousarray(predicted[-1])
+    nz, nx, ny = last.shape
+    store.allocate_box(origin, (nx, ny, nz))
+    out = np.empty(last.size, dtype=np.int64)
+    n = blocks.merge_osmm_kernel(store.table, store.table_lo, store.flags, origin, last, previous, out)
+    return out[:n].copy()
