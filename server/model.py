@@ -19,6 +19,7 @@ A model directory is diffusers' ``save_pretrained`` layout (``config.json`` +
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -332,7 +333,7 @@ def load_model(path: str | Path, *, device: str | torch.device = "cpu",
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"cannot load the U-Net from {str(p)!r}: {first}", field="model") from None
     _check_match(unet, card, f"model directory {str(p)!r}")
-    unet.eval().requires_grad_(False)
+    unet.eval()
     unet.to(device=device)
     return unet, card
 
@@ -351,12 +352,12 @@ def make_scheduler(sampler: str, card: ModelCard) -> SchedulerMixin:
     if sampler not in card.samplers:
         raise FieldValueError(f"model {card.model_id!r} does not allow sampler {sampler!r} (allowed: "
                               f"{list(card.samplers)})", field="sampler")
-    cfg = {k: v for k, v in card.scheduler.items() if not k.startswith("_")}
+    cls: Any = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler, "dpmsolver": DPMSolverMultistepScheduler}[sampler]
+    # keep only what this scheduler takes: a card stores a DDPMScheduler config, and diffusers logs a
+    # warning for every foreign key on every batch otherwise
+    accepted = set(inspect.signature(cls.__init__).parameters) - {"self"}
+    cfg = {k: v for k, v in card.scheduler.items() if k in accepted}
     cfg["prediction_type"] = card.prediction_type
-    if sampler == "ddpm":
-        return DDPMScheduler.from_config(cfg)
-    if sampler == "ddim":
-        return DDIMScheduler.from_config(cfg)
-    # DPM-Solver++ has no clip_sample; its own thresholding stays off for the same [-1, 1] targets
-    cfg = {k: v for k, v in cfg.items() if k not in ("clip_sample", "clip_sample_range", "variance_type")}
-    return DPMSolverMultistepScheduler.from_config(cfg, algorithm_type="dpmsolver++", solver_order=2)
+    if sampler == "dpmsolver":
+        cfg.update(algorithm_type="dpmsolver++", solver_order=2)
+    return cls.from_config(cfg)

@@ -1,0 +1,200 @@
+"""Where the U-Net runs and with which kernels: device choice, CPU threads, CUDA settings, machine facts.
+
+:func:`prepare_unet` readies a U-Net for batched inference on one device:
+
+- every device: the timestep embedding is computed once per batch instead of once per row. The sampler
+  runs every cube of a batch at the same timestep, so the rows are equal anyway; computing one row
+  also keeps the small ``(B, C)`` matrix products out of BLAS, whose results depend on ``B`` (GEMV at
+  one row, blocked GEMM at more).
+- CPU, float32: convolutions always go through oneDNN and see one memory layout, and the attention
+  projections run one row at a time. PyTorch otherwise picks its native convolution for small
+  single-row inputs, layouts flip between NCHW and NHWC with the batch size, and BLAS blocks a
+  ``(B * tokens, C)`` product by its size; each changes the bits of a row's result with what else
+  shares its batch.
+  With this, a row's result is bitwise independent of its batch companions (tests check it).
+- CUDA: channels-last weights, optional ``torch.compile``; the sampler runs the U-Net under bf16
+  autocast (:attr:`DeviceSettings.autocast_dtype`).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from occdiff.shared.errors import OccdiffError
+
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["DeviceSettings", "configure_threads", "describe_machine", "prepare_unet", "select_device"]
+
+
+def select_device(device: str | torch.device = "auto") -> torch.device:
+    """``"auto"`` picks CUDA when available, else CPU; ``"cpu"``, ``"cuda"``, ``"cuda:N"`` are checked."""
+    import torch
+
+    if isinstance(device, str) and device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise OccdiffError(f"unknown device {device!r}: {exc}", field="device") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise OccdiffError(f"device {device!r} asked for, but CUDA is not available here", field="device")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise OccdiffError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s)", field="device")
+    elif dev.type != "cpu":
+        raise OccdiffError(f"device {device!r}: only cpu and cuda are supported", field="device")
+    return dev
+
+
+def configure_threads(threads: int | None) -> int:
+    """Set torch's intra-op CPU thread count (``None`` keeps the current one); returns the count in use."""
+    import torch
+
+    if threads is not None:
+        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+            raise OccdiffError(f"threads must be a positive int, got {threads!r}", field="threads")
+        torch.set_num_threads(threads)
+    return int(torch.get_num_threads())
+
+
+@dataclass(frozen=True)
+class DeviceSettings:
+    """How the sampler runs the U-Net on :attr:`device`.
+
+    Attributes:
+        device: where weights, masks and noise live.
+        autocast_dtype: dtype of autocast around the U-Net call (``None``: run in the weights' dtype).
+        channels_last: feed the U-Net NHWC tensors.
+    """
+
+    device: torch.device
+    autocast_dtype: torch.dtype | None = None
+    channels_last: bool = False
+
+    @classmethod
+    def for_device(cls, device: torch.device, *, autocast: bool | None = None,
+                   channels_last: bool | None = None) -> DeviceSettings:
+        """Defaults: bf16 autocast and channels-last on CUDA, plain float32 NCHW on CPU."""
+        import torch
+
+        cuda = device.type == "cuda"
+        use_autocast = cuda if autocast is None else autocast
+        return cls(device=device, autocast_dtype=torch.bfloat16 if use_autocast else None,
+                   channels_last=cuda if channels_last is None else channels_last)
+
+
+def _shared_timestep_embedding(unet: torch.nn.Module) -> None:
+    # UNet2DModel broadcasts the timestep to (B,) before embedding it; keep one row, which the
+    # resnets' `hidden + temb[:, :, None, None]` broadcasts back over the batch.
+    if getattr(unet, "_occdiff_shared_timestep", False):
+        return
+    # Only without autograd: a training step (grad on) gives every row its own timestep.
+    import torch
+
+    def one_row(_m: torch.nn.Module, _i: Any, out: torch.Tensor) -> torch.Tensor | None:
+        return None if torch.is_grad_enabled() else out[:1]
+
+    unet.time_proj.register_forward_hook(one_row)
+    unet._occdiff_shared_timestep = True  # type: ignore[assignment]
+
+
+def _batch_invariant_cpu_kernels(unet: torch.nn.Module, memory_format: torch.memory_format) -> None:
+    import torch
+
+    if getattr(unet, "_occdiff_invariant_cpu", False) or not torch.backends.mkldnn.is_available():
+        return
+
+    def contiguous_input(_m: torch.nn.Module, args: tuple[Any, ...]) -> tuple[Any, ...] | None:
+        if torch.is_grad_enabled():
+            return None
+        x = args[0]
+        x = x.contiguous(memory_format=memory_format) if x.dim() == 4 else x.contiguous()
+        return (x, *args[1:])
+
+    for m in unet.modules():
+        if isinstance(m, torch.nn.Conv2d) and m.padding_mode == "zeros" and not isinstance(m.padding, str):
+            def forward(x: torch.Tensor, m: torch.nn.Conv2d = m, plain: Any = m.forward) -> torch.Tensor:
+                if torch.is_grad_enabled() or x.dtype != torch.float32:
+                    return plain(x)
+                return torch.mkldnn_convolution(x, m.weight, m.bias, m.padding, m.stride, m.dilation, m.groups)
+
+            m.forward = forward  # type: ignore[method-assign]
+            m.register_forward_pre_hook(contiguous_input)
+        elif isinstance(m, torch.nn.GroupNorm):
+            m.register_forward_pre_hook(contiguous_input)
+        elif isinstance(m, torch.nn.Linear):
+            # attention projections see (B, tokens, C): one product per row keeps BLAS's blocking
+            # independent of B
+            def linear(x: torch.Tensor, m: torch.nn.Linear = m, plain: Any = m.forward) -> torch.Tensor:
+                if torch.is_grad_enabled() or x.dim() != 3 or x.shape[0] == 1:
+                    return plain(x)
+                return torch.cat([plain(x[i:i + 1]) for i in range(x.shape[0])])
+
+            m.forward = linear  # type: ignore[method-assign]
+    unet._occdiff_invariant_cpu = True  # type: ignore[assignment]
+
+
+def prepare_unet(unet: torch.nn.Module, settings: DeviceSettings, *, compile: bool = False) -> torch.nn.Module:
+    """Move ``unet`` to the device in eval mode with the kernel choices above; returns the module to call
+    (the compiled one when ``compile``).
+
+    Modifies ``unet`` in place: hooks that act only while autograd is off (the sampler runs under
+    ``torch.inference_mode``) and assume one timestep for the whole batch, as the sampler does. A model
+    still being trained may be passed: with grad enabled it computes exactly as before.
+    """
+    import torch
+
+    unet.eval()
+    unet.to(settings.device)
+    fmt = torch.channels_last if settings.channels_last else torch.contiguous_format
+    unet.to(memory_format=fmt)
+    _shared_timestep_embedding(unet)
+    dtype = next(unet.parameters()).dtype
+    if settings.device.type == "cpu" and dtype == torch.float32 and settings.autocast_dtype is None:
+        _batch_invariant_cpu_kernels(unet, fmt)
+    if compile:
+        return torch.compile(unet, dynamic=False)  # type: ignore[return-value]
+    return unet
+
+
+def describe_machine(device: torch.device | None = None) -> dict[str, Any]:
+    """Platform, CPU, thread count and library versions (and the GPU's name) for benchmark records."""
+    import numpy
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    info: dict[str, Any] = {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "cuda_available": torch.cuda.is_available(),
+    }
+    try:
+        import diffusers
+
+        info["diffusers"] = diffusers.__version__
+    except ImportError:
+        pass
+    if device is not None:
+        info["device"] = str(device)
+        if device.type == "cuda":
+            info["gpu"] = torch.cuda.get_device_name(device)
+            info["cuda"] = torch.version.cuda
+    return info
