@@ -1,0 +1,157 @@
+"""The diffusion engine: batched inpainting over many requests, one U-Net call per step for all cubes.
+
+:class:`Engine` implements :class:`occdiff.server.jobs.EngineProtocol`. A batch is a list of
+:class:`~occdiff.server.jobs.Job` (all with the same steps and sampler); each job contributes
+``n_samples`` rows, each row with its job's masks and its own generator seeded from ``(job.seed,
+sample index)``. Rows are cut into chunks of at most ``max_batch_samples`` and each chunk runs as one
+batch through :func:`occdiff.server.sampler.sample_inpainting`. Since a row's result depends only on
+its masks and seed, how jobs are grouped never changes what they get back.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from occdiff.server.devices import DeviceSettings, configure_threads, prepare_unet, select_device
+from occdiff.server.jobs import Job
+from occdiff.server.model import ModelCard, load_model
+from occdiff.server.sampler import row_generators, sample_inpainting
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
+from occdiff.shared.errors import ConflictingVoxels, FieldValueError, GeometryError, ShapeMismatch
+
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["Engine"]
+
+BoolArray = npt.NDArray[np.bool_]
+
+
+class Engine:
+    """Runs batches of inpainting jobs for one model on one device.
+
+    Args:
+        unet: the denoiser (its weights are used in place; see :func:`prepare_unet`).
+        card: its model card.
+        device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"``, ``"cuda:N"``.
+        threads: CPU intra-op threads (``None``: torch's default).
+        compile: wrap the U-Net in ``torch.compile`` (pays off on CUDA; first batches compile).
+        max_batch_samples: most rows per U-Net call; larger batches run as several chunks.
+        autocast: bf16 autocast around the U-Net (``None``: on for CUDA, off for CPU).
+        channels_last: NHWC tensors (``None``: on for CUDA, off for CPU).
+    """
+
+    def __init__(self, unet: Any, card: ModelCard, *, device: str | torch.device = "auto", threads: int | None = None,
+                 compile: bool = False, max_batch_samples: int = 16, autocast: bool | None = None,
+                 channels_last: bool | None = None) -> None:
+        if not isinstance(max_batch_samples, int) or max_batch_samples < 1:
+            raise FieldValueError(f"max_batch_samples must be a positive int, got {max_batch_samples!r}",
+                                  field="max_batch_samples")
+        self.device = select_device(device)
+        self.threads = configure_threads(threads) if self.device.type == "cpu" else None
+        self.settings = DeviceSettings.for_device(self.device, autocast=autocast, channels_last=channels_last)
+        self.card = card
+        self.model_id: str = card.model_id
+        self.geometry: CubeGeometry = card.cube_geometry
+        self.default_steps: int = card.default_steps
+        self.max_steps: int = card.max_steps
+        self.samplers: tuple[str, ...] = tuple(card.samplers)
+        self.max_batch_samples: int = max_batch_samples
+        self.compiled = compile
+        self.unet = prepare_unet(unet, self.settings, compile=compile)
+
+    @classmethod
+    def from_dir(cls, path: str | Path, **kwargs: Any) -> Engine:
+        """An engine for the model directory ``path`` (loaded offline; see :func:`load_model`)."""
+        unet, card = load_model(path)
+        return cls(unet, card, **kwargs)
+
+    # ------------------------------------------------------------------------------------------ batches
+
+    def _check(self, jobs: Sequence[Job]) -> tuple[int, str]:
+        if not jobs:
+            raise FieldValueError("a batch needs at least one job", field="jobs")
+        steps, sampler = jobs[0].steps, jobs[0].sampler
+        for job in jobs:
+            if (job.steps, job.sampler) != (steps, sampler):
+                raise FieldValueError(f"all jobs of a batch share steps and sampler: ({steps}, {sampler!r}) vs "
+                                      f"({job.steps}, {job.sampler!r})", field="steps")
+            for name in ("occupied", "free"):
+                arr = getattr(job, name)
+                if arr.shape != self.geometry.shape:
+                    raise ShapeMismatch(f"{name} mask has shape {arr.shape}, the model's cube is "
+                                        f"{self.geometry.shape}", field=name)
+            if np.any(np.logical_and(job.occupied, job.free)):
+                raise ConflictingVoxels("a voxel is marked both occupied and free", field="occupied")
+            if not (isinstance(job.n_samples, int) and job.n_samples >= 1):
+                raise FieldValueError(f"n_samples must be a positive int, got {job.n_samples!r}", field="n_samples")
+        if not (isinstance(steps, int) and 1 <= steps <= self.max_steps):
+            raise FieldValueError(f"steps must be in [1, {self.max_steps}], got {steps!r}", field="steps")
+        if sampler not in self.samplers:
+            raise FieldValueError(f"sampler {sampler!r} is not one of {list(self.samplers)}", field="sampler")
+        return steps, sampler
+
+    def run(self, jobs: Sequence[Job], *, on_step: Any = None) -> list[BoolArray]:
+        """Run one batch; returns per job ``(n_samples, nz, nx, ny)`` bool predicted occupancy with every
+        observed voxel kept exactly. ``on_step(step_index)`` is called after every diffusion step."""
+        import torch
+
+        steps, sampler = self._check(jobs)
+        rows: list[tuple[int, int]] = [(j, k) for j, job in enumerate(jobs) for k in range(job.n_samples)]
+        gens = {j: row_generators(job.seed, job.n_samples, self.device) for j, job in enumerate(jobs)}
+        occ_jobs = torch.from_numpy(np.stack([np.asarray(job.occupied, dtype=bool) for job in jobs]))
+        free_jobs = torch.from_numpy(np.stack([np.asarray(job.free, dtype=bool) for job in jobs]))
+        occ_jobs, free_jobs = occ_jobs.to(self.device), free_jobs.to(self.device)
+        outs: list[torch.Tensor] = []
+        for start in range(0, len(rows), self.max_batch_samples):
+            chunk = rows[start:start + self.max_batch_samples]
+            index = torch.tensor([j for j, _ in chunk], device=self.device)
+            pred = sample_inpainting(
+                self.unet, self.card, occ_jobs[index], free_jobs[index], [gens[j][k] for j, k in chunk],
+                steps=steps, sampler=sampler, settings=self.settings, on_step=on_step)
+            outs.append(pred)
+        flat = torch.cat(outs).cpu().numpy()
+        result, at = [], 0
+        for job in jobs:
+            result.append(flat[at:at + job.n_samples])
+            at += job.n_samples
+        return result
+
+    def predict_cube(self, observed: npt.ArrayLike, n_samples: int = 1, steps: int | None = None,
+                     sampler: str = "ddpm", seed: int = 0, *, progress: bool = False) -> BoolArray:
+        """Predict one ternary cube ``[z, x, y]`` (UNKNOWN/FREE/OCCUPIED uint8): ``(n_samples, nz, nx, ny)``
+        bool occupancy. ``progress`` shows a tqdm bar over the diffusion steps."""
+        cube = np.asarray(observed)
+        if cube.shape != self.geometry.shape:
+            raise ShapeMismatch(f"cube has shape {cube.shape}, the model's cube is {self.geometry.shape}",
+                                field="observed")
+        if not np.isin(cube, (UNKNOWN, FREE, OCCUPIED)).all():
+            raise GeometryError("cube values must be 0 (unknown), 1 (free) or 2 (occupied)", field="observed")
+        job = Job(occupied=cube == OCCUPIED, free=cube == FREE, n_samples=n_samples,
+                  steps=self.default_steps if steps is None else steps, sampler=sampler, seed=seed)
+        if not progress:
+            return self.run([job])[0]
+        from tqdm import tqdm
+
+        chunks = -(-n_samples // self.max_batch_samples)
+        with tqdm(total=job.steps * chunks, desc="diffusion", unit="step") as bar:
+            return self.run([job], on_step=lambda _i: bar.update(1))[0]
+
+    def warmup(self, *, steps: int = 2, batch_sizes: Sequence[int] | None = None) -> None:
+        """Run throwaway batches so first requests pay no kernel selection or compile time.
+
+        ``batch_sizes`` defaults to ``(1, max_batch_samples)`` (with ``compile``, every size from 1 up, since
+        each new shape compiles)."""
+        if batch_sizes is None:
+            batch_sizes = (range(1, self.max_batch_samples + 1) if self.compiled
+                           else sorted({1, self.max_batch_samples}))
+        empty = np.zeros(self.geometry.shape, dtype=bool)
+        for n in batch_sizes:
+            sampler = "ddpm" if "ddpm" in self.samplers else self.samplers[0]
+            self.run([Job(occupied=empty, free=empty, n_samples=n, steps=min(steps, self.max_steps),
+                          sampler=sampler, seed=0)])

@@ -1,0 +1,155 @@
+"""The engine: batching across jobs, per-job results independent of grouping, a real model dir loaded offline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from occdiff.server.devices import configure_threads, describe_machine, select_device  # noqa: E402
+from occdiff.server.engine import Engine  # noqa: E402
+from occdiff.server.jobs import EngineProtocol, Job  # noqa: E402
+from occdiff.server.model import build_unet, make_card, save_model  # noqa: E402
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
+from occdiff.shared.errors import (  # noqa: E402
+    ConflictingVoxels,
+    FieldValueError,
+    GeometryError,
+    ModelError,
+    OccdiffError,
+    ShapeMismatch,
+)
+
+GEO = CubeGeometry(shape=(5, 16, 16), voxel_size=0.1, z_below=0.3)
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    unet = build_unet("tiny", geometry=GEO)
+    card = make_card("tiny-engine", "tiny", prediction_type="v_prediction", geometry=GEO, default_steps=3,
+                     max_steps=20)
+    return save_model(tmp_path_factory.mktemp("models") / "tiny", unet, card)
+
+
+@pytest.fixture(scope="module")
+def engine(model_dir: Path) -> Engine:
+    return Engine.from_dir(model_dir, device="cpu", threads=1, max_batch_samples=3)
+
+
+def job(seed: int, n: int = 1, *, steps: int = 3, sampler: str = "ddpm") -> Job:
+    rng = np.random.default_rng(seed)
+    r = rng.random(GEO.shape)
+    return Job(occupied=r < 0.15, free=(r >= 0.15) & (r < 0.5), n_samples=n, steps=steps, sampler=sampler, seed=seed)
+
+
+def test_engine_implements_the_protocol(engine: Engine) -> None:
+    proto_attrs = [a for a in EngineProtocol.__annotations__]
+    assert all(hasattr(engine, a) for a in proto_attrs)
+    assert engine.model_id == "tiny-engine" and engine.geometry == GEO
+    assert engine.default_steps == 3 and engine.max_steps == 20
+    assert engine.samplers == ("ddpm", "ddim", "dpmsolver") and engine.max_batch_samples == 3
+    assert engine.device.type == "cpu" and engine.threads == 1
+
+
+def test_run_shapes_and_observations(engine: Engine) -> None:
+    jobs = [job(1, 2), job(2, 1)]
+    out = engine.run(jobs)
+    assert [o.shape for o in out] == [(2, *GEO.shape), (1, *GEO.shape)]
+    for j, o in zip(jobs, out, strict=True):
+        assert o.dtype == np.bool_
+        assert o[:, j.occupied].all() and not o[:, j.free].any()
+    # the samples of one job use different seeds, so they differ in unknown space
+    assert not np.array_equal(out[0][0], out[0][1])
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "dpmsolver"])
+def test_result_independent_of_grouping(engine: Engine, sampler: str) -> None:
+    """A job alone, or among others and split over chunks of max_batch_samples=3: identical bits."""
+    target = job(7, 2, sampler=sampler)
+    alone = engine.run([target])[0]
+    grouped = engine.run([job(3, 2, sampler=sampler), target, job(4, 3, sampler=sampler)])[1]  # rows 2-3 span chunks
+    assert np.array_equal(alone, grouped)
+
+
+def test_predict_cube(engine: Engine) -> None:
+    cube = np.full(GEO.shape, UNKNOWN, dtype=np.uint8)
+    cube[0] = FREE
+    cube[1, :4] = OCCUPIED
+    out = engine.predict_cube(cube, n_samples=2, seed=5, sampler="ddim", progress=True)
+    assert out.shape == (2, *GEO.shape)
+    assert out[:, 1, :4].all() and not out[:, 0].any()
+    again = engine.predict_cube(cube, n_samples=2, seed=5, sampler="ddim")
+    assert np.array_equal(out, again)
+    with pytest.raises(ShapeMismatch):
+        engine.predict_cube(np.zeros((5, 8, 8), dtype=np.uint8))
+    with pytest.raises(GeometryError):
+        engine.predict_cube(np.full(GEO.shape, 3, dtype=np.uint8))
+
+
+def test_run_errors(engine: Engine) -> None:
+    with pytest.raises(FieldValueError, match="share steps"):
+        engine.run([job(1, steps=3), job(2, steps=4)])
+    with pytest.raises(FieldValueError, match="steps"):
+        engine.run([job(1, steps=21)])
+    with pytest.raises(FieldValueError, match="sampler"):
+        engine.run([job(1, sampler="euler")])
+    with pytest.raises(FieldValueError, match="at least one"):
+        engine.run([])
+    bad = Job(occupied=np.zeros((5, 8, 8), bool), free=np.zeros((5, 8, 8), bool), n_samples=1, steps=3,
+              sampler="ddpm", seed=0)
+    with pytest.raises(ShapeMismatch):
+        engine.run([bad])
+    both = np.zeros(GEO.shape, bool)
+    both[0, 0, 0] = True
+    with pytest.raises(ConflictingVoxels):
+        engine.run([Job(occupied=both, free=both, n_samples=1, steps=3, sampler="ddpm", seed=0)])
+
+
+def test_warmup(engine: Engine) -> None:
+    engine.warmup(steps=1)
+
+
+def test_from_dir_offline_and_missing(model_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    eng = Engine.from_dir(model_dir, device="auto", threads=1)
+    assert eng.device.type in ("cpu", "cuda")
+    assert eng.run([job(1)])[0].shape == (1, *GEO.shape)
+    with pytest.raises(ModelError, match="does not exist"):
+        Engine.from_dir(tmp_path / "missing")
+
+
+def test_engine_from_a_live_unet_keeps_training_semantics() -> None:
+    """An engine built on a model still being trained must not change what training computes."""
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    unet = build_unet("tiny", geometry=GEO).eval()  # (the engine puts it in eval mode)
+    x, t = torch.randn(3, *GEO.shape), torch.tensor([10, 500, 900])
+    before = unet(x, t).sample.detach()
+    Engine(unet, make_card("live", "tiny", geometry=GEO), device="cpu", threads=1)
+    after = unet(x, t).sample.detach()  # grad enabled: the hooks step aside
+    assert torch.equal(before, after)
+
+
+def test_device_helpers() -> None:
+    assert select_device("cpu").type == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(OccdiffError, match="CUDA is not available"):
+            select_device("cuda")
+    with pytest.raises(OccdiffError, match="only cpu and cuda"):
+        select_device("meta")
+    with pytest.raises(OccdiffError, match="unknown device"):
+        select_device("gpu0")
+    with pytest.raises(OccdiffError, match="threads"):
+        configure_threads(0)
+    assert configure_threads(None) >= 1
+    info = describe_machine(torch.device("cpu"))
+    assert {"platform", "cpu_count", "torch", "numpy", "device"} <= set(info)
+
+
+def test_bad_max_batch_samples(model_dir: Path) -> None:
+    with pytest.raises(FieldValueError, match="max_batch_samples"):
+        Engine.from_dir(model_dir, device="cpu", max_batch_samples=0)
