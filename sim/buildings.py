@@ -37,7 +37,7 @@ from occdiff.sim.world import ChunkedGrid, World
 
 __all__ = ["GENERATOR_VERSION", "Plan", "env1", "env2", "make_world", "procedural"]
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 VS = 0.1  # metres per voxel; the generator works in voxel units
 MARGIN = 36  # cells of free space kept around the plan: a 6.4 m cube at any navigable point stays inside
 K_LO = -20  # lowest lattice layer in bounds (-2.0 m)
@@ -66,6 +66,7 @@ class Plan:
     regions: list[dict[str, Any]] = field(default_factory=list)
     doors: list[dict[str, Any]] = field(default_factory=list)
     boxes: list[tuple[int, int, int, int, int, int]] = field(default_factory=list)
+    stairwells: list[Rect] = field(default_factory=list)
     holes: npt.NDArray[np.bool_] = field(init=False)
     blocked: npt.NDArray[np.bool_] = field(init=False)
     lintel: npt.NDArray[np.int16] = field(init=False)
@@ -143,6 +144,7 @@ class Plan:
     def stairwell(self, r: Rect, along_a: bool, rng: np.random.Generator) -> None:
         """A floor opening with steps descending away from the open end, railed on the other three sides."""
         a0, a1, b0, b1 = r
+        self.stairwells.append(r)
         self.holes[a0:a1, b0:b1] = True
         self.blocked[a0 - 2:a1 + 2, b0 - 2:b1 + 2] = True
         tread, rise = 3, 2  # 0.3 m treads, 0.2 m risers (rounded to the lattice)
@@ -193,7 +195,7 @@ class Plan:
         free_2d[MARGIN:-MARGIN, MARGIN:-MARGIN] = free & ~self.blocked
         meta = {**meta, "doors": self.doors, "regions": [
             {k: v for k, v in r.items() if k in ("id", "kind", "rect", "ceil_h")} for r in self.regions],
-            "wall": self.wall, "slab": self.slab}
+            "wall": self.wall, "slab": self.slab, "stairwells": self.stairwells}
         return World.from_grid(name, grid, voxel_size=VS, free_2d=free_2d, floor_z=0.0, meta=meta)
 
 
@@ -459,20 +461,20 @@ def procedural(seed: int) -> World:
     corr_rects: dict[Any, Rect] = {}
     # halls first (they own their junction), then corridors
     for n in sorted(halls):
-        ha, hb = int(rng.integers(60, 111)), int(rng.integers(60, 111))
+        ha, hb = int(rng.integers(60, 121)), int(rng.integers(60, 121))
         ca, cb = pos[n]
         r = (ca - ha // 2, ca + ha // 2, cb - hb // 2, cb + hb // 2)
         rid = plan.add("hall", r, float(np.round(rng.uniform(2.9, 3.2), 1)))
-        if rng.random() < 0.5:
-            along = bool(rng.random() < 0.5)
-            sw = int(rng.integers(12, 19))
-            sl = int(rng.integers(27, 40))
-            a0 = r[0] + 15 if rng.random() < 0.5 else r[1] - 15 - (sl if along else sw)
-            b0 = r[2] + 15 if rng.random() < 0.5 else r[3] - 15 - (sw if along else sl)
-            sr = (a0, a0 + (sl if along else sw), b0, b0 + (sw if along else sl))
-            # keep the stairwell off the corridors' mouths: clear of the hall's centre cross
-            if not (sr[0] < ca + 20 and sr[1] > ca - 20) and not (sr[2] < cb + 20 and sr[3] > cb - 20):
-                plan.stairwell(sr, along, rng)
+        # a stairwell in one quadrant, clear of the 4 m wide lanes where corridors cross the hall
+        room_a, room_b = ha // 2 - 20 - 4, hb // 2 - 20 - 4
+        if rng.random() < 0.6 and max(room_a, room_b) >= 20 and min(room_a, room_b) >= 11:
+            along = room_a >= room_b
+            sl = min(int(rng.integers(21, 40)), room_a if along else room_b)
+            sw = min(int(rng.integers(11, 19)), room_b if along else room_a)
+            la, lb = (sl, sw) if along else (sw, sl)
+            a0 = r[0] + 4 if rng.random() < 0.5 else r[1] - 4 - la
+            b0 = r[2] + 4 if rng.random() < 0.5 else r[3] - 4 - lb
+            plan.stairwell((a0, a0 + la, b0, b0 + lb), along, rng)
         plan.regions[rid - 1]["node"] = n
     for u, v in edges:
         w = widths[(u, v)]

@@ -54,16 +54,17 @@ def test_wall_thickness_and_corridor_widths():
 
 
 def test_variety_across_seeds():
-    kinds, open_doors, closed_doors, loops = set(), 0, 0, 0
+    kinds, open_doors, closed_doors, loops, stairs = set(), 0, 0, 0, 0
     for seed in range(12):
         w = make_world(seed)
+        stairs += len(w.meta["stairwells"])
         kinds |= {r["kind"] for r in w.meta["regions"]}
         open_doors += sum(d["open"] for d in w.meta["doors"])
         closed_doors += sum(not d["open"] for d in w.meta["doors"])
         grid = w.meta["params"]["grid"]
         loops += w.meta["params"]["edges"] > grid[0] * grid[1] - 1
     assert {"corridor", "room", "hall", "cutout", "door"} <= kinds
-    assert open_doors > 5 and closed_doors > 2 and loops > 0
+    assert open_doors > 5 and closed_doors > 2 and loops > 0 and stairs > 0
 
 
 def test_env_layouts():

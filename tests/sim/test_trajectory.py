@@ -61,3 +61,16 @@ def test_loaded_world_without_waypoints():
     poses = trajectory(w, seed=1)
     assert len(poses) > 20 and is_collision_free(w, poses)
     assert clearance_map(w).max() > 0.5
+
+
+def test_trajectory_on_a_loaded_map(tmp_path):
+    from occdiff.sim.loaders import load_world, write_ply
+
+    w = make_world("env2")
+    write_ply(tmp_path / "env2.ply", (w.occupied_voxels() + 0.5) * 0.1)
+    loaded = load_world(tmp_path / "env2.ply")
+    assert loaded.meta["plan"] == "derived" and loaded.floor_z == pytest.approx(0.0)
+    # the derived plan is the generator's plan up to the cells under furniture tops
+    assert abs(int(loaded.free_2d.sum()) - int(w.free_2d.sum())) < 0.01 * w.free_2d.sum()
+    poses = trajectory(loaded, seed=0)
+    assert len(poses) > 100 and is_collision_free(loaded, poses) and is_collision_free(w, poses)
