@@ -6,7 +6,8 @@ Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.serve
 
 - **grouping**: a batch holds jobs of one ``(sampler, steps)`` group, since one scheduler steps them all;
 - **size or wait**: it starts as soon as it holds ``max_batch_samples`` samples, or ``max_wait_s`` after
-  its oldest request was queued, whichever comes first;
+  its oldest request was queued, whichever comes first, or at once when every recently active robot
+  already has a request waiting (``early_start``: more waiting would only add latency);
 - **fairness**: requests queue per robot and a batch is filled round-robin, one request per robot per pass;
   the group is chosen by the robot whose turn it is, and served robots move to the back of the rotation;
 - **deadlines**: a request whose deadline passes while it waits is answered
@@ -52,11 +53,16 @@ class BatchPolicy:
         max_batch_samples: samples per engine batch (a single bigger request still runs, alone).
         max_wait_s: longest wait, seconds from the oldest queued request, for a batch to fill.
         max_queue_samples: queued (not yet running) samples before new work is shed.
+        early_start: start at once, without waiting, when every robot seen within the last
+            ``active_window_s`` (at least 3 batch durations) already has a request queued.
+        active_window_s: seconds a robot counts as active after its last request.
     """
 
     max_batch_samples: int = 8
     max_wait_s: float = 0.010
     max_queue_samples: int = 8
+    early_start: bool = True
+    active_window_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
@@ -65,6 +71,8 @@ class BatchPolicy:
             raise ValueError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}")
         if not (isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1):
             raise ValueError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}")
+        if not (isinstance(self.active_window_s, int | float) and 0 <= self.active_window_s <= 3600):
+            raise ValueError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}")
 
 
 @dataclass(frozen=True)
@@ -145,6 +153,7 @@ class Batcher:
         self._stopped = False
         self._batch_started: float | None = None
         self._ema_batch_s: float | None = None
+        self._last_seen: dict[str, float] = {}  # robot -> last submit (clock), for early start
 
     # ----------------------------------------------------------------------------------------- public
 
@@ -188,6 +197,10 @@ class Batcher:
                 for victim in evicted:
                     self._remove_locked(victim)
             self._robots.setdefault(robot_id, deque()).append(ticket)
+            self._last_seen[robot_id] = now
+            if len(self._last_seen) > 4096:  # forget robots long gone
+                cutoff = now - 3600.0
+                self._last_seen = {r: t for r, t in self._last_seen.items() if t > cutoff}
             self._samples += ticket.samples
             self._requests += 1
             depth = (self._requests, self._samples)
@@ -291,7 +304,7 @@ class Batcher:
                     oldest = min(t.queued_at for q in self._robots.values() for t in q if t.group == group)
                     wait = oldest + self.policy.max_wait_s - self._clock()
                     full = self._group_samples_locked(group) >= self.policy.max_batch_samples
-                    if full or wait <= 0 or self._closing:
+                    if full or wait <= 0 or self._closing or self._everyone_waiting_locked(group):
                         batch = self._take_batch_locked(group)
                         self._batch_started = self._clock()
                         return batch
@@ -350,6 +363,17 @@ class Batcher:
             if q:
                 return q[0]
         return None
+
+    def _everyone_waiting_locked(self, group: Group) -> bool:
+        """Whether every recently active robot already has a request of ``group`` queued: waiting longer
+        would add latency and gain nothing (a lone robot never pays ``max_wait_s``)."""
+        if not self.policy.early_start:
+            return False
+        now = self._clock()
+        window = max(self.policy.active_window_s, 3.0 * (self._ema_batch_s or 0.0))
+        active = {r for r, t in self._last_seen.items() if now - t <= window}
+        waiting = {r for r, q in self._robots.items() if any(t.group == group for t in q)}
+        return active <= waiting
 
     def _group_samples_locked(self, group: Group) -> int:
         return sum(t.samples for q in self._robots.values() for t in q if t.group == group)

@@ -65,7 +65,7 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
 
     metrics = ServerMetrics()
     policy = BatchPolicy(max_batch_samples=cfg.max_batch_samples, max_wait_s=cfg.max_wait_ms / 1000.0,
-                         max_queue_samples=cfg.queue_samples)
+                         max_queue_samples=cfg.queue_samples, early_start=cfg.early_start)
     batcher = Batcher(engine, policy, observer=metrics)
     service = PredictionService(engine, batcher, metrics=metrics, server_id=cfg.server_id,
                                 max_message_bytes=cfg.max_body_bytes)
@@ -98,7 +98,7 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
               f"server_id={cfg.server_id} model={engine.model_id}", flush=True)
         if on_ready is not None:
             on_ready(where)
-        while not stop.wait(0.5):
+        while not stop.wait(0.1):
             if http is not None and not http.is_alive():
                 log.error("the HTTP server stopped on its own")
                 break

@@ -48,6 +48,7 @@ class Settings:
     max_batch_samples: int = 8
     max_wait_ms: float = 10.0
     max_queue_samples: int | None = None  # None: = max_batch_samples
+    early_start: bool = True
     max_body_bytes: int = MAX_MESSAGE_BYTES
     max_batch_items: int = 64
     drain_timeout_s: float = 30.0
@@ -181,7 +182,7 @@ def _parse(name: str, raw: str) -> Any:
             return float(text)
         except ValueError:
             raise ConfigError(f"{env} must be a number, got {raw!r}", field=name) from None
-    if name == "compile":
+    if name in ("compile", "early_start"):
         if text.lower() in ("1", "true", "yes", "on"):
             return True
         if text.lower() in _OFF:
@@ -207,6 +208,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--max-wait-ms", type=float, help="longest wait for a batch to fill, ms (default 10) [OCCDIFF_MAX_WAIT_MS]")
     a("--max-queue-samples", type=int,
       help="queued samples before shedding (default = max batch samples) [OCCDIFF_MAX_QUEUE_SAMPLES]")
+    a("--no-early-start", dest="early_start", action="store_const", const=False,
+      help="always wait --max-wait-ms for a batch to fill, even when every active robot is already queued "
+           "[OCCDIFF_EARLY_START=false]")
     a("--max-body-bytes", type=int, help=f"HTTP body / Zenoh payload limit (default {MAX_MESSAGE_BYTES}) "
                                          "[OCCDIFF_MAX_BODY_BYTES]")
     a("--max-batch-items", type=int, help="items per /v1/predict/batch (default 64) [OCCDIFF_MAX_BATCH_ITEMS]")

@@ -74,7 +74,7 @@ def test_batches_fill_up_to_max_samples(engine):
 
 
 def test_a_lone_request_waits_at_most_max_wait(engine):
-    b = make(engine, max_batch_samples=8, max_wait_s=0.15, max_queue_samples=64)
+    b = make(engine, max_batch_samples=8, max_wait_s=0.15, max_queue_samples=64, early_start=False)
     try:
         t0 = time.monotonic()
         b.submit("r1", make_job(1)).result(5)
@@ -84,8 +84,27 @@ def test_a_lone_request_waits_at_most_max_wait(engine):
         b.close()
 
 
+def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
+    b = make(engine, max_batch_samples=8, max_wait_s=0.6, max_queue_samples=64)
+    try:
+        t0 = time.monotonic()
+        b.submit("solo", make_job(1)).result(5)
+        assert time.monotonic() - t0 < 0.3  # the only robot around: no reason to wait
+        b.submit("other", make_job(2)).result(5)  # waits max_wait for "solo", who is active
+        # two robots active now: one's request waits for the other's, and they share a batch
+        first = b.submit("solo", make_job(3))
+        time.sleep(0.2)
+        assert not first.done()
+        t1 = time.monotonic()
+        second = b.submit("other", make_job(4))
+        assert first.result(5).batch_requests == 2 and second.result(5).batch_requests == 2
+        assert time.monotonic() - t1 < 0.3
+    finally:
+        b.close()
+
+
 def test_a_full_batch_does_not_wait(engine):
-    b = make(engine, max_batch_samples=4, max_wait_s=5.0, max_queue_samples=64)
+    b = make(engine, max_batch_samples=4, max_wait_s=5.0, max_queue_samples=64, early_start=False)
     try:
         t0 = time.monotonic()
         futs = [b.submit(f"r{i}", make_job(i)) for i in range(4)]

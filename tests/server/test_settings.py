@@ -1,0 +1,59 @@
+"""Server settings: flags over OCCDIFF_* variables over defaults, each bad value one precise ConfigError."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from occdiff.server import settings as settings_mod
+from occdiff.server.settings import Settings
+from occdiff.shared.errors import ConfigError
+
+
+def parse(argv: list[str], env: dict[str, str] | None = None) -> Settings:
+    parser = argparse.ArgumentParser()
+    settings_mod.add_arguments(parser)
+    return Settings.from_args(parser.parse_args(argv), env or {})
+
+
+def test_defaults_bind_loopback():
+    s = parse(["--model", "m"])
+    assert s.http == ("127.0.0.1", 8000) and s.zenoh == "tcp/127.0.0.1:7447" and s.zenoh_mode == "router"
+    assert s.queue_samples == s.max_batch_samples == 8
+    assert s.api_token is None and s.http_url == "http://127.0.0.1:8000"
+
+
+def test_flags_win_over_environment_over_defaults():
+    env = {"OCCDIFF_MODEL": "from-env", "OCCDIFF_MAX_BATCH_SAMPLES": "4", "OCCDIFF_MAX_WAIT_MS": "2.5",
+           "OCCDIFF_ZENOH_MODE": "client", "OCCDIFF_HTTP": "0.0.0.0:9000", "OCCDIFF_API_TOKEN": "tok",
+           "OCCDIFF_COMPILE": "true", "OCCDIFF_SERVER_ID": "gpu-1"}
+    s = parse(["--max-batch-samples", "16"], env)
+    assert str(s.model) == "from-env" and s.max_batch_samples == 16 and s.max_wait_ms == 2.5
+    assert s.zenoh_mode == "client" and s.http == ("0.0.0.0", 9000) and s.compile and s.server_id == "gpu-1"
+    assert s.api_token == "tok" and s.describe()["api_token"] == "set"
+    assert parse(["--model", "flag"], env).model.name == "flag"
+
+
+def test_off_turns_a_front_end_off():
+    s = parse(["--model", "m", "--http", "off"])
+    assert s.http is None and s.http_url is None
+    assert parse(["--model", "m"], {"OCCDIFF_ZENOH": "off"}).zenoh is None
+    with pytest.raises(ConfigError, match="serve nobody"):
+        parse(["--model", "m", "--http", "off", "--zenoh", "off"])
+
+
+@pytest.mark.parametrize(("argv", "env", "words"), [
+    ([], {}, "no model"),
+    (["--model", "m", "--http", "localhost"], {}, "HOST:PORT"),
+    (["--model", "m", "--zenoh", "127.0.0.1:7447"], {}, "Zenoh endpoint"),
+    (["--model", "m", "--max-batch-samples", "0"], {}, "--max-batch-samples must lie in"),
+    (["--model", "m"], {"OCCDIFF_MAX_WAIT_MS": "soon"}, "OCCDIFF_MAX_WAIT_MS must be a number"),
+    (["--model", "m"], {"OCCDIFF_MAX_QUEUE_SAMPLES": "1.5"}, "must be an integer"),
+    (["--model", "m"], {"OCCDIFF_COMPILE": "maybe"}, "true or false"),
+    (["--model", "m", "--server-id", "a/b"], {}, "--server-id"),
+    (["--model", "m", "--log-level", "loud"], {}, "--log-level"),
+])
+def test_bad_values_are_precise_config_errors(argv, env, words):
+    with pytest.raises(ConfigError, match=words):
+        parse(argv, env)
