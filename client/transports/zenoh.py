@@ -200,6 +200,14 @@ class ZenohPredictor:
             # the server drops it unanswered once this side has stopped waiting
             request = replace(request, deadline_s=max(0.0, min(budget, 3600.0)))
         error: OccdiffError | None = None
+        try:
+            payload = encode(request)
+            # the server's decoder, run here: a request it cannot decode would be answered without
+            # its request id (unmatchable), so it fails now with the server's precise error (~0.1 ms)
+            decode(payload, expect=PredictRequest)
+        except (OccdiffError, TypeError, ValueError) as exc:
+            fail_future(fut, exc if isinstance(exc, OccdiffError) else FieldValueError(str(exc)))
+            return fut
         with self._lock:
             if self._closed.is_set():
                 error = TransportError("Zenoh predictor is closed")
@@ -214,15 +222,10 @@ class ZenohPredictor:
                                         field="request_id")
             if error is None:
                 assert server_id is not None
-                try:
-                    payload = encode(request)
-                except (OccdiffError, TypeError, ValueError) as exc:
-                    error = exc if isinstance(exc, OccdiffError) else FieldValueError(str(exc))
-                else:
-                    p = _Pending(request, fut, server_id, now + budget, budget, payload)
-                    self._pending[request.request_id] = p
-                    self._outstanding[server_id] += 1
-                    heapq.heappush(self._heap, (p.deadline, next(self._seq), request.request_id))
+                p = _Pending(request, fut, server_id, now + budget, budget, payload)
+                self._pending[request.request_id] = p
+                self._outstanding[server_id] += 1
+                heapq.heappush(self._heap, (p.deadline, next(self._seq), request.request_id))
         if error is not None:
             fail_future(fut, error)
             return fut
