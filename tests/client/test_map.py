@@ -188,7 +188,7 @@ def _state(m: OccupancyMap) -> dict[str, np.ndarray]:
 
 def test_save_load_is_lossless(tmp_path, room, scan):
     g = CubeGeometry(shape=(8, 16, 16), z_below=0.4)
-    origin = g.origin_for_center(ORIGIN + [2.0, 0.5, 1.7])  # the ceiling: observed and unknown
+    origin = g.origin_for_center(ORIGIN + [-3.8, 0.0, -1.0])  # floor and wall corner: seen and unknown
     rng = np.random.default_rng(0)
     assert room.merge(origin, g, rng.random((3, *g.shape)) < 0.3, method="pmm") > 0
     assert room.merge(origin, g, rng.random(g.shape) < 0.3, method="osmm") > 0
