@@ -131,7 +131,7 @@ class _Ticket:
 
     @property
     def samples(self) -> int:
-        return self.job.n_samples
+        return int(self.job.n_samples)
 
 
 class Batcher:
@@ -189,11 +189,12 @@ class Batcher:
                                        field="deadline_s")
             expired = self._expire_locked(now)
             if self._samples > 0 and self._samples + ticket.samples > self.policy.max_queue_samples:
-                evicted = self._plan_eviction_locked(robot_id, ticket.samples)
-                if evicted is None:
+                plan = self._plan_eviction_locked(robot_id, ticket.samples)
+                if plan is None:
                     retry = self._retry_after_locked(now)
                     raise Overloaded(f"the queue is full ({self._samples} of {self.policy.max_queue_samples} "
                                      f"samples waiting); retry after {retry:.2f} s", retry_after_s=retry)
+                evicted = plan
                 for victim in evicted:
                     self._remove_locked(victim)
             self._robots.setdefault(robot_id, deque()).append(ticket)

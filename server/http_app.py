@@ -149,7 +149,7 @@ def create_app(service: PredictionService, *, max_body_bytes: int = MAX_MESSAGE_
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         what = {404: "no such path", 405: "method not allowed on this path"}.get(exc.status_code, str(exc.detail))
         err = MalformedMessage(f"{request.method} {request.url.path}: {what}")
-        err.http_status = exc.status_code  # type: ignore[misc]  # keep 404/405, the code stays 'malformed'
+        err.http_status = exc.status_code  # keep 404/405, the code stays 'malformed'
         resp = _error_response(request.url.path, err)
         if exc.headers:
             resp.headers.update(exc.headers)

@@ -31,7 +31,7 @@ def outcome_of(exc: BaseException | None) -> str:
     if exc is None:
         return "ok"
     if isinstance(exc, ServiceError):
-        return exc.code
+        return str(exc.code)
     if isinstance(exc, ProtocolError | OccdiffError):
         return "bad_request"
     return "internal"

@@ -166,7 +166,7 @@ class PredictionService:
             geometry=req.geometry, origin=req.origin,
             timings=Timings(queued_s=result.queued_s, compute_s=result.compute_s,
                             batch_size=result.batch_samples, steps=result.steps),
-            sampler=result.sampler)  # type: ignore[arg-type]
+            sampler=result.sampler)
 
     # ----------------------------------------------------------------------------------------- the path
 
