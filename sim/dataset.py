@@ -107,7 +107,7 @@ class DatasetParams:
     @property
     def cube_geometry(self) -> CubeGeometry:
         shape, vs, zb = self.geometry
-        return CubeGeometry(shape=tuple(int(s) for s in shape), voxel_size=float(vs), z_below=float(zb))  # type: ignore[arg-type]
+        return CubeGeometry(shape=(int(shape[0]), int(shape[1]), int(shape[2])), voxel_size=float(vs), z_below=float(zb))
 
 
 def world_seed(seed: int, world_id: int) -> int:
@@ -153,7 +153,7 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     fc_at = np.sort(rng.choice(pick, size=n_fc, replace=n_fc > len(pick))) if n_fc else np.zeros(0, int)
     out: dict[str, list[Any]] = {k: [] for k in ARRAYS}
 
-    def emit(origin: tuple[int, int, int], kind: int, center: Sequence[float]) -> None:
+    def emit(origin: tuple[int, int, int], kind: int, center: npt.ArrayLike) -> None:
         out["truth"].append(world.cube(origin, geo))
         out["observed"].append(obs.cube(origin, geo))
         out["origin"].append(origin)
@@ -230,14 +230,14 @@ def write_shard(path: str | os.PathLike[str], arrays: dict[str, npt.NDArray[Any]
         raise DataError(f"shard arrays disagree on length: { {k: len(arrays[k]) for k in ARRAYS} }")
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp.npz")
-    np.savez_compressed(tmp, **{k: arrays[k] for k in ARRAYS})
+    np.savez_compressed(tmp, **{k: arrays[k] for k in ARRAYS})  # type: ignore[arg-type]
     os.replace(tmp, p)
 
 
 def read_manifest(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
     p = Path(data_dir) / "manifest.json"
     try:
-        m = json.loads(p.read_text())
+        m: dict[str, Any] = json.loads(p.read_text())
     except FileNotFoundError:
         raise DataError(f"{data_dir}: no manifest.json (not a dataset directory, or still being generated)") from None
     except (OSError, ValueError) as exc:

@@ -116,8 +116,8 @@ class Observer:
         shape = tuple(int(b) - int(a) for a, b in zip(lo, hi, strict=True))
         if any(s < 1 for s in shape):
             raise GeometryError(f"empty observer box {lo} .. {hi}", field="hi")
-        self.lo = tuple(int(v) for v in lo)
-        self.hi = tuple(int(v) for v in hi)
+        self.lo: tuple[int, int, int] = (int(lo[0]), int(lo[1]), int(lo[2]))
+        self.hi: tuple[int, int, int] = (int(hi[0]), int(hi[1]), int(hi[2]))
         self.voxel_size = float(voxel_size)
         self.logodds = np.zeros(shape, dtype=np.int8)
         self.stamp = np.zeros(shape, dtype=np.uint16)  # 0: never observed

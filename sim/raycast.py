@@ -129,4 +129,5 @@ def cast(world: World, origin: npt.ArrayLike, dirs: npt.ArrayLike, max_range: fl
     d = np.ascontiguousarray(np.asarray(dirs, dtype=np.float64).reshape(-1, 3))
     shape = np.asarray(world.hi, dtype=np.int64) - np.asarray(world.lo, dtype=np.int64)
     t = cast_local(world.index, world.pool, shape, o, d, float(max_range) / vs)
-    return t * vs
+    out: npt.NDArray[np.float64] = np.asarray(t, dtype=np.float64) * vs
+    return out

@@ -32,7 +32,9 @@ def clearance_map(world: World) -> FloatArray:
     """Distance (metres) from each plan cell's centre to the nearest non-navigable cell; 0 off the plan."""
     if world.free_2d is None:
         raise DataError(f"world {world.name!r} has no navigable plan (free_2d)")
-    return ndimage.distance_transform_edt(world.free_2d) * world.voxel_size
+    dist: FloatArray = np.asarray(ndimage.distance_transform_edt(world.free_2d), dtype=np.float64)
+    out: FloatArray = dist * float(world.voxel_size)
+    return out
 
 
 def is_collision_free(world: World, poses: npt.ArrayLike, robot_radius: float = 0.3) -> bool:
@@ -134,9 +136,9 @@ def trajectory(world: World, *, spacing: float = 0.5, robot_radius: float = 0.3,
     cells: list[tuple[int, int]] = []
     for wp in wps:
         c = tuple(int(v) for v in (np.floor(np.asarray(wp[:2]) / vs) - lo))
-        s = _snap(nav, (c[0], c[1]))
-        if s is not None:
-            cells.append(s)
+        snapped = _snap(nav, (c[0], c[1]))
+        if snapped is not None:
+            cells.append(snapped)
     if len(cells) < 2:
         raise DataError(f"world {world.name!r}: fewer than two reachable waypoints")
     # the polyline, leg by leg, as cell-centre points
@@ -174,7 +176,8 @@ def trajectory(world: World, *, spacing: float = 0.5, robot_radius: float = 0.3,
     poses = np.stack([px, py, np.full_like(px, world.floor_z), yaw], axis=1)
     # interpolation between two navigable cells can cut a corner by a hair: nudge such poses to a clear cell
     bad = _clear_at(world, clear, poses[:, :2]) < robot_radius
-    for n in np.nonzero(bad)[0]:
+    for m in np.nonzero(bad)[0]:
+        n = int(m)
         c = tuple(int(v) for v in (np.floor(poses[n, :2] / vs) - lo))
         sn = _snap(nav, (c[0], c[1]))
         if sn is not None:

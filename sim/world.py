@@ -205,7 +205,7 @@ class World:
 
     def inside(self, ijk: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         a = np.asarray(ijk)
-        return np.all((a >= np.asarray(self.lo)) & (a < np.asarray(self.hi)), axis=-1)
+        return np.asarray(np.all((a >= np.asarray(self.lo)) & (a < np.asarray(self.hi)), axis=-1), dtype=bool)
 
     def occupied(self, ijk: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """Occupancy of lattice voxels ``ijk`` ``(..., 3)`` int; False outside the bounds."""
