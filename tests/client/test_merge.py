@@ -1,0 +1,169 @@
+"""Merging predictions: PMM (Eq. 2 in log-odds) and OSMM, as pure rules and inside the map."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from occdiff.client.mapping import OccupancyMap, PredictionModel
+from occdiff.client.mapping.log_odds import log_odds
+from occdiff.client.merge import as_samples, osmm_layer, pmm_update
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
+from occdiff.shared.errors import ConfigError, GeometryError
+
+GEOM = CubeGeometry(shape=(5, 9, 7), z_below=0.2)
+
+
+def _scene_map(seed: int, prediction: PredictionModel | None = None) -> OccupancyMap:
+    """A small map: a few beams from (0.05, 0.05, 0.05), some voxels hit twice, others missed."""
+    rng = np.random.default_rng(seed)
+    m = OccupancyMap(0.1, prediction=prediction)
+    o = np.array([0.05, 0.05, 0.05])
+    for _ in range(2):
+        m.insert_scan(o + rng.normal(0, 0.5, (25, 3)), o)
+    return m
+
+
+def _box(m: OccupancyMap, origin):
+    nz, nx, ny = GEOM.shape
+    z, x, y = np.meshgrid(np.arange(nz), np.arange(nx), np.arange(ny), indexing="ij")
+    ijk = np.stack([x + origin[0], y + origin[1], z + origin[2]], axis=-1).reshape(-1, 3)
+    merged, _ = m.log_odds(ijk, "merged")
+    sensor, _ = m.log_odds(ijk, "sensor")
+    observed = m.is_observed(m.voxel_center(ijk))
+    return merged.reshape(GEOM.shape), sensor.reshape(GEOM.shape), observed.reshape(GEOM.shape)
+
+
+models = st.builds(
+    PredictionModel,
+    p_occupied=st.sampled_from([0.55, 0.6, 0.7, 0.9]),
+    p_free=st.sampled_from([0.45, 0.4, 0.2]),
+    clamp_min=st.sampled_from([0.3, 0.12]),
+    clamp_max=st.sampled_from([0.7, 0.97]),
+)
+origins = st.tuples(st.integers(-12, 4), st.integers(-12, 4), st.integers(-6, 2))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10), model=models, steps=st.lists(st.tuples(origins, st.integers(1, 5), st.integers(0, 99)),
+                                                               min_size=1, max_size=4))
+def test_map_merge_equals_the_pure_rule_and_never_touches_observed_voxels(seed, model, steps):
+    m = _scene_map(seed, model)
+    for origin, n_samples, pseed in steps:
+        pred = np.random.default_rng(pseed).random((n_samples, *GEOM.shape)) < 0.4
+        merged, sensor, observed = _box(m, origin)
+        expected, touched = pmm_update(merged, observed, pred, model)
+        changed = m.merge(origin, GEOM, pred, method="pmm")
+        merged2, sensor2, observed2 = _box(m, origin)
+        assert changed == int((~observed).sum())
+        assert np.array_equal(merged2.view(np.int32), expected.view(np.int32))  # bit for bit
+        assert np.array_equal(sensor2, sensor) and np.array_equal(observed2, observed)
+        assert np.array_equal(merged2[observed], merged[observed])
+        assert (merged2[touched] >= model.clamp_min_log).all() and (merged2[touched] <= model.clamp_max_log).all()
+        # the merged view shows the merged belief on unobserved voxels, the sensor view does not move
+        cube = m.cut(origin, GEOM, "merged")
+        assert np.array_equal(cube[~observed] == OCCUPIED, merged2[~observed] >= 0)
+        assert (m.cut(origin, GEOM, "sensor")[~observed] == UNKNOWN).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(n_occ=st.integers(0, 4), n_free=st.integers(0, 4), order_seed=st.integers(0, 1000))
+def test_default_samples_vote_by_majority(n_occ, n_free, order_seed):
+    """p_occupied 0.55 / p_free 0.45: with up to 4 samples (no clamping yet) the merged voxel is
+    occupied iff more samples said occupied than free, in any order."""
+    if n_occ + n_free == 0 or n_occ == n_free:
+        return
+    votes = np.array([True] * n_occ + [False] * n_free)
+    np.random.default_rng(order_seed).shuffle(votes)
+    lo, _ = pmm_update(np.zeros(1, np.float32), np.zeros(1, bool), votes[:, None], PredictionModel())
+    assert bool(lo[0] >= 0) == (n_occ > n_free)
+
+
+def test_prediction_is_weaker_than_the_sensor_and_the_sensor_overrides_it_quickly():
+    model = PredictionModel()
+    hit, miss = log_odds(0.7), log_odds(0.4)
+    assert 0 < model.occupied_increment < hit and miss < model.free_increment < 0
+    # fully predicted free (at the clamp): one sensor hit makes it occupied
+    m = OccupancyMap(0.1)
+    g = CubeGeometry(shape=(1, 1, 1), z_below=0.0)
+    m.merge((5, 0, 0), g, np.zeros((10, 1, 1, 1), bool))
+    assert m.log_odds([[5, 0, 0]], "merged")[0][0] == model.clamp_min_log
+    m.insert_scan([[0.55, 0.05, 0.05]], [0.05, 0.05, 0.05])  # the beam ends in (5, 0, 0)
+    assert m.probability([[0.55, 0.05, 0.05]], "merged")[0] >= 0.5
+    assert m.probability([[0.55, 0.05, 0.05]], "sensor")[0] == pytest.approx(0.7)
+    # fully predicted occupied: free after three sensor misses, not before
+    m.merge((0, 0, 3), g, np.ones((10, 1, 1, 1), bool))
+    voxel = [[0.05, 0.05, 0.35]]
+    states = []
+    for _ in range(3):
+        m.insert_scan([[0.05, 0.05, 0.95]], [0.05, 0.05, 0.05])  # passes through (0, 0, 3)
+        states.append(m.cut((0, 0, 3), g, "merged")[0, 0, 0])
+    assert states == [OCCUPIED, OCCUPIED, FREE]
+    assert m.is_observed(voxel)[0]
+
+
+def test_predicted_then_observed_continues_from_the_merged_value():
+    m = OccupancyMap(0.1)
+    g = CubeGeometry(shape=(1, 1, 1), z_below=0.0)
+    m.merge((0, 0, 4), g, np.array([True, True, False, True]).reshape(4, 1, 1, 1))
+    before = m.log_odds([[0, 0, 4]], "merged")[0][0]
+    expected, _ = pmm_update(np.zeros(1, np.float32), np.zeros(1, bool),
+                             np.array([True, True, False, True])[:, None], PredictionModel())
+    assert before == expected[0] > 0
+    m.insert_scan([[0.05, 0.05, 0.95]], [0.05, 0.05, 0.05])  # a miss through (0, 0, 4)
+    after = m.log_odds([[0, 0, 4]], "merged")[0][0]
+    assert after == np.float32(before + m.sensor.miss_log)
+    assert m.log_odds([[0, 0, 4]], "sensor")[0][0] == m.sensor.miss_log  # the sensor layer knows only the miss
+    # from now on predictions leave it alone
+    m.merge((0, 0, 4), g, np.ones((3, 1, 1, 1), bool))
+    assert m.log_odds([[0, 0, 4]], "merged")[0][0] == after
+
+
+def test_osmm_keeps_only_the_newest_prediction_and_never_observed_voxels():
+    m = _scene_map(0)
+    a, b = (-6, -6, -3), (-2, -4, -2)
+    pa = np.random.default_rng(1).random((3, *GEOM.shape)) < 0.5
+    pb = np.random.default_rng(2).random(GEOM.shape) < 0.5
+    sensor_before = m.occupied_voxels("sensor")
+    _, _, obs_a = _box(m, a)
+    n_a = m.merge(a, GEOM, pa, method="osmm")
+    assert n_a == int(osmm_layer(obs_a, pa).sum()) > 0
+    cube_a = m.cut(a, GEOM, "merged")
+    assert (cube_a[osmm_layer(obs_a, pa)] == OCCUPIED).all()  # the last sample's unobserved occupied voxels
+    assert np.allclose(m.probability(m.voxel_center(_idx(a, osmm_layer(obs_a, pa)))), 1.0)
+    m.merge(b, GEOM, pb, method="osmm")
+    _, _, obs_b = _box(m, b)
+    layer_b = {tuple(v) for v in _idx(b, osmm_layer(obs_b, pb))}
+    layer_now = {tuple(v) for v in m.predicted_voxels()}
+    assert layer_now == layer_b  # the first layer is gone (nothing was merged with PMM here)
+    assert np.array_equal(m.occupied_voxels("sensor"), sensor_before)
+    m.clear_osmm()
+    assert len(m.predicted_voxels()) == 0
+
+
+def _idx(origin, mask):
+    z, x, y = np.nonzero(mask)
+    return np.stack([x + origin[0], y + origin[1], z + origin[2]], axis=1)
+
+
+def test_bad_predictions_raise_precise_errors():
+    m = OccupancyMap(0.1)
+    with pytest.raises(GeometryError, match="predicted_occupied"):
+        m.merge((0, 0, 0), GEOM, np.zeros((2, 5, 9, 6), bool))
+    with pytest.raises(GeometryError, match="predicted_occupied"):
+        m.merge((0, 0, 0), GEOM, np.full(GEOM.shape, 0.5))
+    with pytest.raises(ConfigError, match="method"):
+        m.merge((0, 0, 0), GEOM, np.zeros(GEOM.shape, bool), method="max")  # type: ignore[arg-type]
+    with pytest.raises(GeometryError, match="origin"):
+        m.merge((0, 0), GEOM, np.zeros(GEOM.shape, bool))
+    assert as_samples(np.zeros(GEOM.shape, np.uint8), GEOM.shape).shape == (1, *GEOM.shape)
+    with pytest.raises(ConfigError):
+        PredictionModel(p_occupied=0.4)
+    with pytest.raises(ConfigError):
+        PredictionModel(p_free=0.6)
+    with pytest.raises(ConfigError):
+        PredictionModel(clamp_min=0.6)
+    with pytest.raises(ConfigError):
+        PredictionModel(prior=1.0)
