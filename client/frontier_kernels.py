@@ -18,28 +18,51 @@ _FREE = 1
 _OCCUPIED = 2
 
 
+@numba.njit(cache=True, inline="always")
+def _cell_ok(passable, cx, cy):  # type: ignore[no-untyped-def]
+    return 0 <= cx < passable.shape[0] and 0 <= cy < passable.shape[1] and passable[cx, cy]
+
+
 @numba.njit(cache=True)
-def edges_clear(passable, xy, pairs, step):  # type: ignore[no-untyped-def]
-    """For each vertex pair ``(i, j)`` of ``pairs`` (E, 2), is every cell the straight segment between
-    ``xy[i]`` and ``xy[j]`` (continuous cell units, (V, 2)) crosses passable? Sampled every ``step`` cells."""
-    nx, ny = passable.shape
+def edges_clear(passable, xy, pairs):  # type: ignore[no-untyped-def]
+    """For each vertex pair ``(i, j)`` of ``pairs`` (E, 2): is every cell the straight segment between
+    ``xy[i]`` and ``xy[j]`` (continuous cell units, (V, 2)) passes through passable? An exact 2D
+    traversal; where the segment crosses a cell corner both side cells must be passable too."""
     out = np.zeros(pairs.shape[0], dtype=np.bool_)
     for e in range(pairs.shape[0]):
-        a = pairs[e, 0]
-        b = pairs[e, 1]
-        x0 = xy[a, 0]
-        y0 = xy[a, 1]
-        dx = xy[b, 0] - x0
-        dy = xy[b, 1] - y0
-        n = int(math.ceil(math.sqrt(dx * dx + dy * dy) / step)) + 1
-        ok = True
-        for s in range(n + 1):
-            t = s / n
-            cx = int(math.floor(x0 + t * dx))
-            cy = int(math.floor(y0 + t * dy))
-            if cx < 0 or cy < 0 or cx >= nx or cy >= ny or not passable[cx, cy]:
-                ok = False
-                break
+        x0 = xy[pairs[e, 0], 0]
+        y0 = xy[pairs[e, 0], 1]
+        x1 = xy[pairs[e, 1], 0]
+        y1 = xy[pairs[e, 1], 1]
+        cx = int(math.floor(x0))
+        cy = int(math.floor(y0))
+        ex = int(math.floor(x1))
+        ey = int(math.floor(y1))
+        dx = x1 - x0
+        dy = y1 - y0
+        sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+        sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
+        tx = ((cx + (sx > 0)) - x0) / dx if sx != 0 else np.inf
+        ty = ((cy + (sy > 0)) - y0) / dy if sy != 0 else np.inf
+        ddx = abs(1.0 / dx) if sx != 0 else np.inf
+        ddy = abs(1.0 / dy) if sy != 0 else np.inf
+        ok = _cell_ok(passable, cx, cy)
+        budget = abs(ex - cx) + abs(ey - cy) + 2
+        while ok and (cx != ex or cy != ey) and budget > 0:
+            budget -= 1
+            if tx < ty - 1e-9:
+                cx += sx
+                tx += ddx
+            elif ty < tx - 1e-9:
+                cy += sy
+                ty += ddy
+            else:  # through a corner: both side cells count
+                ok = _cell_ok(passable, cx + sx, cy) and _cell_ok(passable, cx, cy + sy)
+                cx += sx
+                cy += sy
+                tx += ddx
+                ty += ddy
+            ok = ok and _cell_ok(passable, cx, cy)
         out[e] = ok
     return out
 

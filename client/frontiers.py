@@ -140,6 +140,8 @@ class FrontierConfig:
         for name in ("max_distance", "vertex_spacing", "edge_max"):
             _positive(name, getattr(self, name))
         _positive("max_vertices", self.max_vertices, integer=True)
+        if self.max_vertices > 32767:  # the gain kernel stamps voxels with int16 vertex ids
+            raise ConfigError(f"max_vertices must be at most 32767, got {self.max_vertices}", field="max_vertices")
         _positive("n_max", self.n_max, integer=True)
         for name in ("lambda_distance", "lambda_direction", "min_separation"):
             _positive(name, getattr(self, name), allow_zero=True)
@@ -281,6 +283,7 @@ def find_frontiers(block: Any, block_origin: Any, resolution: float, robot_posit
     ccx, ccy = gx + 0.5 - rv[0], gy + 0.5 - rv[1]
     near = (ccx * ccx + ccy * ccy) <= (cfg.max_distance / res) ** 2
     cand = np.flatnonzero(passable & near)
+    cand = cand[cand != rx * ny + ry]  # the robot's cell is the root already
     rng = np.random.default_rng(cfg.seed)
     cand = cand[rng.permutation(len(cand))]
     cell = max(1, int(round(cfg.vertex_spacing / res)))
@@ -302,7 +305,7 @@ def find_frontiers(block: Any, block_origin: Any, resolution: float, robot_posit
     length = np.hypot(diff[..., 0], diff[..., 1])
     ii, jj = np.nonzero(np.triu(length <= cfg.edge_max, k=1))
     pairs = np.stack([ii, jj], axis=1).astype(np.int64)
-    clear = fk.edges_clear(passable, vxy, pairs, 0.5) if len(pairs) else np.zeros(0, dtype=bool)
+    clear = fk.edges_clear(passable, vxy, pairs) if len(pairs) else np.zeros(0, dtype=bool)
     edges = pairs[clear]
     weights = np.full((n_v, n_v), np.inf)
     weights[edges[:, 0], edges[:, 1]] = length[edges[:, 0], edges[:, 1]]
