@@ -60,14 +60,22 @@ class GeoParams:
     The defaults are the values tuned on a validation split (see the comment at their definition).
     """
 
+    # Defaults tuned on data/v1 (seed 0, 50 worlds), val split (5 worlds) plus the first 25 train worlds:
+    #   occdiff eval tune-geo --data data/v1 --split train,val --limit 600
+    # (coordinate search, 2 passes, 32 settings, 720 RC + 720 FC cubes): mean whole-cube IoU 0.5895; RC 0.6620,
+    # FC 0.5170 against sensor-only RC 0.5460, FC 0.3966. val alone (--split val --limit 200) picked
+    # floor_grow 32 (val RC 0.7134, FC 0.5504), which scores 0.5706 on train against 0.5850 for 16: five
+    # worlds are too few to tune on. floor_thickness 2 is a bet on unobservable slab thickness (1 or 2 voxels,
+    # drawn per world): over all 40 train worlds the added layer is 47% (RC) / 38% (FC) right and raises
+    # IoU from 0.591 to 0.633 (RC), 0.467 to 0.490 (FC); on data/v1's test split it is only 23-25% right.
     floor_min_cells: int = 20
     floor_grow: int = 16
-    floor_thickness: int = 1
+    floor_thickness: int = 2
     floor_through_walls: bool = False
-    ceiling: bool = True
-    wall_min_voxels: int = 3
-    wall_min_top: int = 12
-    wall_min_share: float = 0.5
+    ceiling: bool = False
+    wall_min_voxels: int = 2
+    wall_min_top: int = 6
+    wall_min_share: float = 0.3
     wall_extend: int = 0
     wall_min_run: int = 4
     wall_thicken: int = 0

@@ -1,4 +1,4 @@
-"""``occdiff eval tune-geo``: tune :class:`~occdiff.eval.baselines.GeoParams` on a validation split.
+"""``occdiff eval tune-geo``: tune :class:`~occdiff.eval.baselines.GeoParams` on validation (and training) cubes.
 
 Prints the best parameters and their validation score (mean over kinds of pooled whole-cube IoU)
 and the per-kind IoU of the defaults and of the best; ``--json`` writes every evaluated setting.
@@ -19,6 +19,7 @@ from occdiff.eval.baselines import GeoParams, geometric_completion, sensor_only,
 from occdiff.eval.heldout import KIND_CODES, load_cubes
 from occdiff.eval.metrics import occupancy_metrics
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
+from occdiff.shared.errors import DataError
 
 __all__ = ["add_arguments", "run"]
 
@@ -26,9 +27,10 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     a = parser.add_argument
     a("--data", type=Path, required=True, help="dataset folder (manifest.json, val/shard-*.npz)")
-    a("--split", default="val", choices=("train", "val", "test"), help="split to tune on (default: val)")
+    a("--split", default="val",
+      help="split(s) to tune on, comma-separated: val, train or train,val (default: val); never test")
     a("--kinds", default="rc,fc", help="comma-separated cube kinds to tune on (default: rc,fc)")
-    a("--limit", type=int, default=200, help="cubes per kind (default: 200)")
+    a("--limit", type=int, default=200, help="cubes per kind and split, the first in shard order (default: 200)")
     a("--method", default="coordinate", choices=("coordinate", "full"), help="search method")
     a("--passes", type=int, default=2, help="passes of the coordinate search (default: 2)")
     a("--json", type=Path, default=None, help="write best parameters and the search history here")
@@ -48,7 +50,12 @@ def _per_kind(data: dict[str, Any], params: GeoParams | None) -> dict[str, float
 
 def run(args: argparse.Namespace) -> int:
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
-    data = load_cubes(args.data, args.split, kinds=kinds, limit=args.limit)
+    splits = [sp.strip() for sp in args.split.split(",") if sp.strip()]
+    if not splits or any(sp not in ("train", "val") for sp in splits):
+        raise DataError(f"--split takes train and/or val (tuning on test would leak it), got {args.split!r}",
+                        field="split")
+    parts = [load_cubes(args.data, sp, kinds=kinds, limit=args.limit) for sp in splits]
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     t0 = time.perf_counter()
     best, history = tune_geometric(data, method=args.method, passes=args.passes, progress=True)
     wall = time.perf_counter() - t0

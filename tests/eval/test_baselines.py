@@ -113,11 +113,11 @@ def test_ceiling_is_found_and_grown():
     observed = corridor_observed(truth)
     observed[20, :, 30:] = UNKNOWN  # ceiling seen over y < 30 only
     observed[21:] = UNKNOWN
-    on = geometric_completion(observed, GeoParams(floor_grow=4, ceiling=True))
-    off = geometric_completion(observed, GeoParams(floor_grow=4, ceiling=False))
+    on = geometric_completion(observed, GeoParams(floor_grow=4, floor_thickness=1, ceiling=True))
+    off = geometric_completion(observed, GeoParams(floor_grow=4, floor_thickness=1, ceiling=False))
     assert on[20, 30, 33] and not off[20, 30, 33]
-    # walls stop below the ceiling when there is one
-    assert not on[21:, 11, :].any()
+    # walls stop at the ceiling slab when there is one
+    assert not on[21:, 11, :].any() and not on[21:].any()
 
 
 def test_completion_beats_sensor_only_on_the_corridor(corridor):

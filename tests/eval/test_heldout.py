@@ -118,3 +118,19 @@ def test_cli_tune_geo(tmp_path, capsys):
 def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["eval", "heldout", "--data", str(tmp_path / "missing")]) == 2
     assert "no shards" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_on_a_dataset_the_simulator_wrote(tmp_path):
+    """The real generator's shards (three small procedural buildings) through both baselines."""
+    from occdiff.sim.dataset import DatasetParams, generate
+
+    generate(tmp_path / "sim", 3, seed=11, params=DatasetParams(cubes_per_world=6, max_poses=8), progress=False)
+    base = evaluate_predictor(sensor_only, tmp_path / "sim", "test", progress=False)
+    geo = evaluate_predictor(geometric_completion, tmp_path / "sim", "test", progress=False)
+    for kind in ("rc", "fc"):
+        b, g = base["kinds"][kind], geo["kinds"][kind]
+        assert b["n_cubes"] == g["n_cubes"] > 0
+        assert 0.0 < b["unknown_fraction"] < 1.0
+        assert b["whole"]["pooled"]["iou"] > 0.2
+        assert g["unobserved"]["pooled"]["tp"] > 0 == b["unobserved"]["pooled"]["tp"]
