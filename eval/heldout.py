@@ -272,29 +272,26 @@ def evaluate_predictor(predict_fn: PredictFn, data_dir: str | Path, split: str =
 
 
 def model_predictor(model_dir: str | Path, *, steps: int | None = None, sampler: str = "ddpm", seed: int = 0,
-                    device: str = "auto") -> PredictFn:
-    """A predictor running the diffusion model of ``model_dir`` (one sample per cube, inpainting).
+                    device: str = "auto", threads: int | None = None) -> PredictFn:
+    """A predictor running the diffusion model of ``model_dir`` (one inpainting sample per cube).
 
-    Cube ``i`` of the run (counted across calls) gets seed ``seed + i``, so reruns are identical.
-    Imports ``occdiff.server.engine`` (torch) when called.
+    Cube ``i`` of the run (counted across calls) gets seed ``seed + i``, so a rerun over the same cubes
+    gives the same predictions. Imports ``occdiff.server.engine`` (torch) when called.
     """
     from occdiff.server.engine import Engine
     from occdiff.server.jobs import Job
     from occdiff.shared.cube import FREE
 
-    engine = Engine.from_dir(model_dir, device=device)
+    engine = Engine.from_dir(model_dir, device=device, threads=threads)
     n_steps = steps if steps is not None else engine.default_steps
     counter = [0]
 
     def predict(observed: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
-        out: list[npt.NDArray[np.bool_]] = []
-        for s in range(0, len(observed), max(engine.max_batch_samples, 1)):
-            chunk = observed[s:s + engine.max_batch_samples]
-            jobs = [Job(occupied=c == OCCUPIED, free=c == FREE, n_samples=1, steps=n_steps, sampler=sampler,
-                        seed=seed + counter[0] + i) for i, c in enumerate(chunk)]
-            counter[0] += len(chunk)
-            out.extend(r[0] for r in engine.run(jobs))
-        return np.stack(out).astype(bool)
+        jobs = [Job(occupied=c == OCCUPIED, free=c == FREE, n_samples=1, steps=n_steps, sampler=sampler,
+                    seed=seed + counter[0] + i) for i, c in enumerate(observed)]
+        counter[0] += len(jobs)
+        # the engine splits the batch into U-Net calls of at most max_batch_samples rows itself
+        return np.stack([r[0] for r in engine.run(jobs)]).astype(bool)
 
     return predict
 
@@ -311,6 +308,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--sampler", default="ddpm", help="sampler for --model: ddpm, ddim, dpmsolver (default: ddpm)")
     a("--seed", type=int, default=0, help="seed of the model's sampling and of the kernel distance")
     a("--device", default="auto", help="device for --model (default: auto)")
+    a("--threads", type=int, default=None, help="CPU threads for --model (default: torch's)")
     a("--inception", type=Path, default=None,
       help="clean-fid Inception-v3 torchscript file (inception-2015-12-05.pt): also compute FID / KID")
 
@@ -330,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.model is not None:
         methods["model"] = model_predictor(args.model, steps=args.steps, sampler=args.sampler, seed=args.seed,
-                                           device=args.device)
+                                           device=args.device, threads=args.threads)
     results: dict[str, Any] = {"geo_params": asdict(GeoParams()), "methods": {}}
     for name, fn in methods.items():
         results["methods"][name] = evaluate_predictor(fn, args.data, args.split, kinds, args.limit,

@@ -134,3 +134,32 @@ def test_on_a_dataset_the_simulator_wrote(tmp_path):
         assert 0.0 < b["unknown_fraction"] < 1.0
         assert b["whole"]["pooled"]["iou"] > 0.2
         assert g["unobserved"]["pooled"]["tp"] > 0 == b["unobserved"]["pooled"]["tp"]
+
+
+@pytest.mark.slow
+def test_cli_heldout_scores_a_real_model_dir(dataset, tmp_path):
+    """A tiny untrained U-Net saved as a model dir, through `occdiff eval heldout --model` (real engine)."""
+    torch = pytest.importorskip("torch")
+    from occdiff.server.model import build_unet, make_card, save_model
+
+    torch.manual_seed(0)
+    model = save_model(tmp_path / "tiny", build_unet("tiny"), make_card("tiny-eval", "tiny", default_steps=2))
+    runs = []
+    for name in ("a.json", "b.json"):
+        out = tmp_path / name
+        assert main(["eval", "heldout", "--data", str(dataset), "--model", str(model), "--limit", "2",
+                     "--threads", "1", "--json", str(out)]) == 0
+        runs.append(json.loads(out.read_text()))
+    res = runs[0]
+    assert set(res["methods"]) == {"sensor_only", "geometric", "model"}
+    assert res["model"]["dir"] == str(model)
+    m, base = res["methods"]["model"]["kinds"]["fc"], res["methods"]["sensor_only"]["kinds"]["fc"]
+    assert m["n_cubes"] == 2
+    # inpainting keeps every observed voxel: nothing the sensor saw occupied is lost
+    assert m["whole"]["pooled"]["recall"] >= base["whole"]["pooled"]["recall"]
+
+    def without_timings(r):
+        return {k: {m: v for m, v in kind.items() if m != "predict_seconds"}
+                for k, kind in r["methods"]["model"]["kinds"].items()}
+
+    assert without_timings(runs[0]) == without_timings(runs[1])  # seeded: a rerun gives the same numbers
