@@ -221,6 +221,7 @@ class _Tally:
     queued: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
     batch: Counter[int] = field(default_factory=Counter)
+    done_at: list[tuple[float, int]] = field(default_factory=list)  # (completion time, samples)
     samples_ok: int = 0
     finished: int = 0
     mismatched: int = 0
@@ -289,6 +290,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
                     tally.timeline.append((t_sent, res.latency_s, "ok"))
                     tally.transports[res.transport] += 1
                     tally.samples_ok += len(res.response.samples)
+                    tally.done_at.append((t_sent + res.latency_s, len(res.response.samples)))
                     tm = res.response.timings
                     tally.queued.append(tm.queued_s)
                     tally.compute.append(tm.compute_s)
@@ -404,6 +406,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
             "shed": tally.errors.get("overloaded", 0),
             "throughput_rps": ok / offered_s,
             "samples_per_s": tally.samples_ok / offered_s,
+            "steady_samples_per_s": _steady_rate(tally.done_at),
             "latency_s": latency_summary(tally.latencies),
             "server_queued_s": latency_summary(tally.queued),
             "server_compute_s": latency_summary(tally.compute),
@@ -416,6 +419,20 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
         }
     report["setup_s"] = t0 - t_start
     return report
+
+
+def _steady_rate(done_at: list[tuple[float, int]], group_s: float = 0.05) -> float | None:
+    """Samples per second between the first and the last completion, not counting the first
+    completed batch (completions within ``group_s`` of the first): with batched serving this is
+    the rate in steady state, free of the start-up and the batch cut off at the end."""
+    if len(done_at) < 2:
+        return None
+    done = sorted(done_at)
+    t_first, t_last = done[0][0], done[-1][0]
+    if t_last - t_first <= group_s:
+        return None
+    later = sum(n for t, n in done if t > t_first + group_s)
+    return later / (t_last - t_first)
 
 
 def _rss_report(samples: list[tuple[float, float]]) -> dict[str, Any] | None:

@@ -312,7 +312,7 @@ class PredictionClient:
             else:
                 closed = False
                 self._active[id(st)] = st
-        self.stats["submitted"] += 1
+        self._count("submitted")
         if closed:
             self._end(st, error=TransportError("prediction client is closed"), track=False)
             return fut
@@ -346,7 +346,10 @@ class PredictionClient:
             outstanding = dict(self._outstanding)
         turn = next(self._turn)
         if self._zenoh is not None and not (last_shed and st.transport == "http"):
-            live = [s for s in self._zenoh.live_servers() if f"zenoh:{s}" not in suspended]
+            live_all = self._zenoh.live_servers()
+            live = [s for s in live_all if f"zenoh:{s}" not in suspended]
+            if not live and not self._http:
+                live = sorted(live_all)  # passing a slow server over only helps with somewhere else to go
             fresh = [s for s in live if f"zenoh:{s}" not in st.tried]
             zo = {s: outstanding.get(f"zenoh:{s}", 0) for s in live}
             pick = choose_server(fresh, zo, turn, self.config.strategy)
@@ -388,7 +391,7 @@ class PredictionClient:
             wait = min(most, first * (2 ** min(st.waits, 16)), remaining)
             st.waits += 1
             if st.waits == 1:
-                self.stats["waited_for_server"] += 1
+                self._count("waited_for_server")
             if remaining - wait <= 0:
                 self._end(st, error=NoServerAvailable(
                     f"no prediction server was available for request {st.request.request_id} within its "
@@ -411,10 +414,10 @@ class PredictionClient:
         st.tried.add(key)
         st.transport, st.server = transport, server
         if st.attempts > 1:
-            self.stats["retries"] += 1
+            self._count("retries")
         if transport == "http" and self._zenoh is not None:
-            self.stats["http_fallbacks"] += 1
-        self.stats[f"sent_{transport}"] += 1
+            self._count("http_fallbacks")
+        self._count(f"sent_{transport}")
         with self._lock:
             self._outstanding[key] += 1
         try:
@@ -438,7 +441,7 @@ class PredictionClient:
             return
         err = to_tree(exc)
         st.last_error = err
-        self.stats[f"attempt_error_{err.code}"] += 1
+        self._count(f"attempt_error_{err.code}")
         if self._closed or not is_retryable(err):
             self._end(st, error=err)
             return
@@ -450,6 +453,10 @@ class PredictionClient:
                     self._suspended[key] = time.monotonic() + self.config.suspend_s
                 log.info("passing over %s for %.1f s: %s", key, self.config.suspend_s, err.message)
         self._attempt(st)
+
+    def _count(self, key: str) -> None:
+        with self._lock:  # several threads count: caller, worker
+            self.stats[key] += 1
 
     def _on_liveliness(self, server_id: str, alive: bool) -> None:
         # a server that (re)announces itself is worth trying again at once
@@ -470,17 +477,17 @@ class PredictionClient:
         res = PredictionResult(st.request, response, error, st.transport, st.server, st.attempts,
                                time.monotonic() - st.submitted, st.tag)
         if response is not None:
-            self.stats["ok"] += 1
+            self._count("ok")
             resolve_future(st.future, response)
         else:
             assert error is not None
-            self.stats[f"failed_{error.code}"] += 1
+            self._count(f"failed_{error.code}")
             fail_future(st.future, error)
         if self.config.max_results:
             with self._lock:
                 if len(self._results) >= self.config.max_results:
                     self._results.popleft()
-                    self.stats["results_dropped"] += 1
+                    self.stats["results_dropped"] += 1  # under the lock already
                 self._results.append(res)
         if st.callback is not None:
             try:

@@ -226,12 +226,12 @@ class ZenohPredictor:
                 self._pending[request.request_id] = p
                 self._outstanding[server_id] += 1
                 heapq.heappush(self._heap, (p.deadline, next(self._seq), request.request_id))
+                self.stats["submitted"] += 1
         if error is not None:
             fail_future(fut, error)
             return fut
         self._events.put(None)  # wake the dispatcher: this may be the earliest deadline
         self._sends.put(p)
-        self.stats["submitted"] += 1
         return fut
 
     def _finish(self, request_id: str, *, expect: _Pending | None = None) -> _Pending | None:

@@ -295,3 +295,14 @@ def test_config_validates():
         with pytest.raises(ValueError):
             ClientConfig(**kw)
     assert ClientConfig(robot_id="r", http="http://x").http == ("http://x",)
+
+
+def test_a_slow_only_server_is_not_passed_over():
+    # no HTTP and no other server: suspending it would only delay the next requests
+    z = Scripted("zenoh", lambda req, s: None, live={"only"})
+    with make_client(z, deadline_s=0.2, suspend_s=30.0) as c:
+        assert isinstance(c.submit(make_request(0)).exception(2), DeadlineExceeded)
+        z.behavior = lambda req, s: echo_response(req)
+        t0 = time.monotonic()
+        assert c.submit(make_request(1), deadline_s=5).result(2)
+        assert time.monotonic() - t0 < 0.2
