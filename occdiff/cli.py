@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("occdiff.server.serve", "run the prediction server (HTTP and Zenoh, batched diffusion)"),
     "loadtest": ("occdiff.client.loadtest", "drive a prediction server with simulated robots and report latency"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
+    "bench": ("occdiff.commands_bench", "benchmarks writing JSON to bench/results/ (targets: engine)"),
 }
 
 

@@ -153,3 +153,20 @@ def test_device_helpers() -> None:
 def test_bad_max_batch_samples(model_dir: Path) -> None:
     with pytest.raises(FieldValueError, match="max_batch_samples"):
         Engine.from_dir(model_dir, device="cpu", max_batch_samples=0)
+
+
+def test_bench_engine_cli(tmp_path: Path) -> None:
+    import json
+
+    from occdiff.cli import main
+
+    out = tmp_path / "engine.json"
+    rc = main(["bench", "engine", "--preset", "tiny", "--batch", "1,2", "--steps", "1", "--repeats", "1",
+               "--threads", "1", "--baseline-batch", "1", "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    entry = res["presets"]["tiny"]
+    assert entry["parameters"] > 0 and entry["gflop_per_forward"] > 0
+    assert set(entry["batches"]) == {"1", "2"} and set(entry["baseline"]) == {"1"}
+    assert entry["batches"]["2"]["step_ms"] > 0 and "throughput_b2_over_b1" in entry["ratios"]
+    assert {"platform", "cpu_count", "torch", "numpy", "loadavg_before"} <= set(res["machine"])

@@ -1,0 +1,40 @@
+"""``occdiff bench TARGET``: benchmarks that write JSON to ``bench/results/``.
+
+Each target lives in the package it measures, in a module exposing ``add_arguments(parser)`` and
+``run(args) -> int`` that imports heavy things only inside ``run``. Add a target to :data:`TARGETS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+__all__ = ["TARGETS", "add_arguments", "run"]
+
+# target -> (module, one-line help)
+TARGETS: dict[str, tuple[str, str]] = {
+    "engine": ("occdiff.server.bench_engine",
+               "diffusion engine: per-step latency, per-sample throughput and GFLOP/s by batch size"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
+    for name, (module, help_text) in TARGETS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name and not exc.name.startswith("occdiff"):
+                p.set_defaults(_bench_missing=module)
+                continue
+            raise
+        mod.add_arguments(p)
+        p.set_defaults(_bench_run=mod.run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if getattr(args, "_bench_missing", None):
+        print(f"occdiff bench {args.target}: needs an extra that is not installed (try: pip install 'occdiff[all]')")
+        return 2
+    return int(args._bench_run(args) or 0)
