@@ -193,66 +193,85 @@ def insert_scan_kernel(points, origin, max_range, res, rf, table, tlo, n_chunks,
         sy, tmy, tdy = _axis_setup(oky, oy, dy / length, res)
         sz, tmz, tdz = _axis_setup(okz, oz, dz / length, res)
         kx, ky, kz = okx, oky, okz
+        # flat-index steps along x, y, z inside a chunk, and the local coordinate that means "entered
+        # a new chunk" after a step (0 going up, 15 going down)
+        fx, fy, fz = sx * 16, sy, sz * 256
+        wx = 0 if sx > 0 else 15
+        wy = 0 if sy > 0 else 15
+        wz = 0 if sz > 0 else 15
         # a beam visits at most |dk|_1 + 1 voxels; the budget only guards against looping forever
         budget = abs(ekx - okx) + abs(eky - oky) + abs(ekz - okz) + 8
-        first = True
+        lookup = True  # the origin's voxel (the beam's first free cell) needs a table lookup
+        f = np.int64(0)
         while budget > 0:
             budget -= 1
-            if first:
-                first = False  # the origin's voxel is the beam's first free cell
-            else:
-                if tmx < tmy:
-                    dim = 0 if tmx < tmz else 2
-                else:
-                    dim = 1 if tmy < tmz else 2
-                if dim == 0:
-                    kx += sx
-                    tmx += tdx
-                elif dim == 1:
-                    ky += sy
-                    tmy += tdy
-                else:
-                    kz += sz
-                    tmz += tdz
-                if kx == ekx and ky == eky and kz == ekz:
-                    break
-                if min(min(tmx, tmy), tmz) > length64:
-                    break
-            # ---- voxel slot (see the module note); the last chunk is cached
-            cx = (kx >> 4) - tx0
-            cy = (ky >> 4) - ty0
-            cz = (kz >> 4) - tz0
-            if cx != lcx or cy != lcy or cz != lcz:
-                status = DONE
-                cid = np.int64(-1)
-                if cx < 0 or cy < 0 or cz < 0 or cx >= ntx or cy >= nty or cz >= ntz:
-                    status = NEED_TABLE
-                else:
-                    cid = np.int64(table[cx, cy, cz])
-                    if cid < 0:
-                        cid = _new_chunk(table, n_chunks, chunk_coords, cx, cy, cz, tlo)
+            if lookup:
+                # ---- voxel slot (see the module note); the last chunk is cached
+                lookup = False
+                cx = (kx >> 4) - tx0
+                cy = (ky >> 4) - ty0
+                cz = (kz >> 4) - tz0
+                if cx != lcx or cy != lcy or cz != lcz:
+                    status = DONE
+                    cid = np.int64(-1)
+                    if cx < 0 or cy < 0 or cz < 0 or cx >= ntx or cy >= nty or cz >= ntz:
+                        status = NEED_TABLE
+                    else:
+                        cid = np.int64(table[cx, cy, cz])
                         if cid < 0:
-                            status = NEED_CHUNKS
-                if status != DONE:
-                    progress[0] = 1
-                    progress[1] = i
-                    progress[2] = status
-                    progress[3] = kx >> 4
-                    progress[4] = ky >> 4
-                    progress[5] = kz >> 4
-                    progress[6] += n_hit
-                    progress[7] += n_miss
-                    return
-                lcx, lcy, lcz = cx, cy, cz
-                base = cid * 4096
-            f = base + (((kz & 15) << 8) | ((kx & 15) << 4) | (ky & 15))
+                            cid = _new_chunk(table, n_chunks, chunk_coords, cx, cy, cz, tlo)
+                            if cid < 0:
+                                status = NEED_CHUNKS
+                    if status != DONE:
+                        progress[0] = 1
+                        progress[1] = i
+                        progress[2] = status
+                        progress[3] = kx >> 4
+                        progress[4] = ky >> 4
+                        progress[5] = kz >> 4
+                        progress[6] += n_hit
+                        progress[7] += n_miss
+                        return
+                    lcx, lcy, lcz = cx, cy, cz
+                    base = cid * 4096
+                f = base + (((kz & 15) << 8) | ((kx & 15) << 4) | (ky & 15))
             # ---- miss update
             if stamp[f] != cur:
                 stamp[f] = cur
                 sensor[f] = _clamped(sensor[f], miss, lmin, lmax)
                 merged[f] = _clamped(merged[f], miss, lmin, lmax)
                 flags[f] |= _OBSERVED
-                progress[7] += 1
+                n_miss += 1
+            # ---- next voxel, as computeRayKeys steps
+            if tmx < tmy:
+                dim = 0 if tmx < tmz else 2
+            else:
+                dim = 1 if tmy < tmz else 2
+            if dim == 0:
+                kx += sx
+                tmx += tdx
+                if (kx & 15) == wx:
+                    lookup = True
+                else:
+                    f += fx
+            elif dim == 1:
+                ky += sy
+                tmy += tdy
+                if (ky & 15) == wy:
+                    lookup = True
+                else:
+                    f += fy
+            else:
+                kz += sz
+                tmz += tdz
+                if (kz & 15) == wz:
+                    lookup = True
+                else:
+                    f += fz
+            if kx == ekx and ky == eky and kz == ekz:
+                break
+            if min(min(tmx, tmy), tmz) > length64:
+                break
     progress[6] += n_hit
     progress[7] += n_miss
     progress[0] = 2
