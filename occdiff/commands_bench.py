@@ -15,6 +15,8 @@ __all__ = ["TARGETS", "add_arguments", "run"]
 TARGETS: dict[str, tuple[str, str]] = {
     "engine": ("occdiff.server.bench_engine",
                "diffusion engine: per-step latency, per-sample throughput and GFLOP/s by batch size"),
+    "map": ("occdiff.client.bench_map",
+            "robot map vs OctoMap: scan insertion, cube cut, merge, frontier selection, client import time"),
 }
 
 
