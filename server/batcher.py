@@ -110,6 +110,9 @@ class BatchObserver:
     def on_queue(self, requests: int, samples: int) -> None:
         pass
 
+    def on_batch_start(self, requests: int, samples: int) -> None:
+        """A batch of ``requests`` / ``samples`` entered the engine (``on_batch`` follows when it ends)."""
+
     def on_dropped(self, reason: str, count: int) -> None:
         """``reason``: ``"deadline_exceeded"``, ``"overloaded"`` (evicted) or ``"shutting_down"``."""
 
@@ -323,6 +326,7 @@ class Batcher:
             return
         sampler, steps = batch[0].group
         samples = sum(t.samples for t in batch)
+        self._observer.on_batch_start(len(batch), samples)
         start = self._clock()
         queued = tuple(start - t.received_s for t in batch)
         failed = False

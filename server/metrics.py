@@ -4,6 +4,7 @@
   (any 4xx of the protocol), or the service error's code (``overloaded``, ``deadline_exceeded``, ...).
 - ``occdiff_request_seconds{transport}``: receipt to answer.
 - ``occdiff_queue_depth`` / ``occdiff_queue_samples``: requests / samples waiting.
+- ``occdiff_running_requests``: requests in the batch being computed.
 - ``occdiff_batch_samples`` / ``occdiff_batch_requests``: per engine batch.
 - ``occdiff_queue_seconds`` (per computed request) and ``occdiff_compute_seconds`` (per batch).
 - ``occdiff_samples_total`` (rate() gives samples/s) and ``occdiff_samples_per_second`` (moving average).
@@ -57,6 +58,7 @@ class ServerMetrics(BatchObserver):
                                        buckets=_SECONDS, registry=r)
         self.compute_seconds = Histogram("occdiff_compute_seconds", "Engine time per batch", buckets=_SECONDS,
                                          registry=r)
+        self.running = Gauge("occdiff_running_requests", "Requests in the engine batch being computed", registry=r)
         self.samples = Counter("occdiff_samples", "Samples computed", registry=r)
         self.samples_per_second = Gauge("occdiff_samples_per_second",
                                         "Samples per second over recent batches (moving average)", registry=r)
@@ -76,7 +78,11 @@ class ServerMetrics(BatchObserver):
 
     # ------------------------------------------------------------------ batcher observer
 
+    def on_batch_start(self, requests: int, samples: int) -> None:
+        self.running.set(requests)
+
     def on_batch(self, report: BatchReport) -> None:
+        self.running.set(0)
         self.batch_samples.observe(report.samples)
         self.batch_requests.observe(report.requests)
         self.compute_seconds.observe(report.compute_s)

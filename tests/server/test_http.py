@@ -281,14 +281,15 @@ def test_real_uvicorn_on_loopback_serves_and_drains(free_port):
         senders = [threading.Thread(target=send, args=(i,)) for i in range(4)]
         for s in senders:
             s.start()
-        # wait until 2 run (held in the engine) and 2 are queued, then stop as SIGTERM would
+        # wait until all 4 are in: some running (held in the engine), the rest queued; then stop as SIGTERM would
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
+        inside = 0
+        while time.monotonic() < deadline and inside < 4:
             text = httpx.get(url + "/metrics", timeout=5).text
-            if "occdiff_queue_depth 2.0" in text and len(engine.batches) == 2:
-                break
+            inside = sum(int(float(line.split()[1])) for line in text.splitlines()
+                         if line.startswith(("occdiff_queue_depth ", "occdiff_running_requests ")))
             time.sleep(0.02)
-        assert "occdiff_queue_depth 2.0" in text
+        assert inside == 4
         stop.set()
         time.sleep(0.3)
         with httpx.Client(base_url=url, timeout=5) as c:  # draining: new work is refused, 503 shutting_down

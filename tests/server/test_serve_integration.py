@@ -73,6 +73,11 @@ def zenoh_roundtrip(session: zenoh.Session, inbox: queue.Queue, req: PredictRequ
     raise AssertionError(f"no Zenoh answer to {req.request_id} within {timeout_s} s")
 
 
+def metric(url: str, name: str) -> int:
+    text = httpx.get(url + "/metrics", timeout=5).text
+    return int(next(float(line.split()[1]) for line in text.splitlines() if line.startswith(name + " ")))
+
+
 def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
     from occdiff.server.engine import Engine
     from occdiff.server.serve import serve
@@ -193,10 +198,11 @@ def test_subprocess_survives_sigkill_restart_and_drains_on_sigterm(model_dir, tm
         for s in senders:
             s.start()
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # 2 running, 1 queued
-            if "occdiff_queue_depth 1.0" in httpx.get(srv.url + "/metrics", timeout=5).text:
-                break
+        inside = 0
+        while time.monotonic() < deadline and inside < 3:  # all 3 received: some running, the rest queued
+            inside = sum(metric(srv.url, name) for name in ("occdiff_queue_depth", "occdiff_running_requests"))
             time.sleep(0.02)
+        assert inside == 3
         assert srv.terminate(60) == 0, srv.log()[-2000:]
         for s in senders:
             s.join(60)
