@@ -92,7 +92,10 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
         service.mark_ready()
         if zenoh_svc is not None:
             zenoh_svc.announce()
-        where = {"http": cfg.http_url, "zenoh": cfg.zenoh, "zenoh_mode": cfg.zenoh_mode, "server_id": cfg.server_id,
+        http_url = cfg.http_url
+        if http is not None and cfg.http is not None and cfg.http[1] == 0:  # port 0: say which one it got
+            http_url = http_url.rsplit(":", 1)[0] + f":{http.bound_port()}" if http_url else None
+        where = {"http": http_url, "zenoh": cfg.zenoh, "zenoh_mode": cfg.zenoh_mode, "server_id": cfg.server_id,
                  "model_id": engine.model_id}
         print(f"{READY_LINE} http={where['http']} zenoh={where['zenoh']} mode={cfg.zenoh_mode} "
               f"server_id={cfg.server_id} model={engine.model_id}", flush=True)
@@ -147,6 +150,13 @@ class _HttpThread:
 
     def is_alive(self) -> bool:
         return self.thread.is_alive()
+
+    def bound_port(self) -> int:
+        """The port actually listened on (differs from the asked one for port 0)."""
+        for srv in getattr(self.server, "servers", []):
+            for sock in srv.sockets:
+                return int(sock.getsockname()[1])
+        return self.port
 
     def stop(self, timeout_s: float) -> None:
         self.server.should_exit = True
