@@ -96,10 +96,10 @@ def _bench_insert(scans: list[tuple[np.ndarray, np.ndarray]], repeats: int, bar:
         last = (m, tree)
     m, tree = last
     identical, n_voxels = _identical(m, tree)
-    o, b, lz = _stats(ours), _stats(octo), _stats(octo_lazy)
-    return {"ours": o, "pyoctomap": b, "pyoctomap_lazy_eval": lz,
-            "speedup_vs_pyoctomap": b["median_ms"] / o["median_ms"],
-            "speedup_vs_pyoctomap_lazy": lz["median_ms"] / o["median_ms"],
+    us, b, lz = _stats(ours), _stats(octo), _stats(octo_lazy)
+    return {"ours": us, "pyoctomap": b, "pyoctomap_lazy_eval": lz,
+            "speedup_vs_pyoctomap": b["median_ms"] / us["median_ms"],
+            "speedup_vs_pyoctomap_lazy": lz["median_ms"] / us["median_ms"],
             "paired_speedup_median": statistics.median(x / y for x, y in zip(octo, ours, strict=True)),
             "identical_voxel_states": identical, "voxels_compared": n_voxels,
             "points_per_scan": int(len(scans[0][0])), "scans_per_round": len(scans), "rounds": repeats}
@@ -238,7 +238,7 @@ def bench_map(*, repeats: int = 5, n_scans: int = 4, quick: bool = False) -> dic
     warm = OccupancyMap(0.1)
     warm.insert_scan(scans[0][0], scans[0][1], max_range=7.0)  # compile / load the kernels before timing
     for method in ("pmm", "osmm"):
-        warm.merge((0, 0, 0), DEFAULT_GEOMETRY, np.zeros(DEFAULT_GEOMETRY.shape, bool), method=method)  # type: ignore[arg-type]
+        warm.merge((0, 0, 0), DEFAULT_GEOMETRY, np.zeros(DEFAULT_GEOMETRY.shape, bool), method=method)
     warm.extract_cube(scans[0][1])
     with tqdm(total=repeats * n_scans + 10, desc="bench map", unit="step") as bar:
         rec["insert"] = _bench_insert(scans, repeats, bar)

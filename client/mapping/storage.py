@@ -45,7 +45,7 @@ class ChunkStore:
     """The arrays behind :class:`~occdiff.client.mapping.map.OccupancyMap` (no semantics of their own)."""
 
     def __init__(self, capacity: int = 64) -> None:
-        self.table = np.full((1, 1, 1), -1, dtype=np.int32)
+        self.table: npt.NDArray[np.int32] = np.full((1, 1, 1), -1, dtype=np.int32)
         self.table_lo = np.zeros(3, dtype=np.int64)  # chunk coords (cx, cy, cz) of table[0, 0, 0]
         self.n_chunks = np.zeros(1, dtype=np.int64)  # an array so numba kernels can bump it in place
         self._alloc(max(1, capacity))
@@ -79,11 +79,12 @@ class ChunkStore:
             return
         cap = max(need, 2 * self.capacity)
         n = self.count * CHUNK_VOXELS
-        old = (self.chunk_coords, self.sensor, self.merged, self.flags, self.stamp)
+        names = ("sensor", "merged", "flags", "stamp")
+        old_coords, old = self.chunk_coords, {k: getattr(self, k) for k in names}
         self._alloc(cap)
-        self.chunk_coords[: self.count] = old[0][: self.count]
-        for new, prev in zip((self.sensor, self.merged, self.flags, self.stamp), old[1:], strict=True):
-            new[:n] = prev[:n]
+        self.chunk_coords[: self.count] = old_coords[: self.count]
+        for k in names:
+            getattr(self, k)[:n] = old[k][:n]
 
     def ensure_table(self, chunk_lo: Any, chunk_hi: Any) -> None:
         """Make the table cover chunk coords ``chunk_lo..chunk_hi`` (inclusive, ``(cx, cy, cz)``)."""
