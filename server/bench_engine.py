@@ -54,13 +54,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
 
 
-def _gflop_per_forward(unet: Any, in_channels: int, shape: tuple[int, int, int], device: Any) -> float:
+def _gflop_per_forward(unet: Any, shape: tuple[int, int, int]) -> float:
+    """GFLOP of one one-cube forward, counted on a weightless (meta-device) copy of the network."""
     import torch
+    from diffusers import UNet2DModel
     from torch.utils.flop_counter import FlopCounterMode
 
-    x = torch.zeros(1, in_channels, shape[1], shape[2], device=device)
-    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
-        unet(x, torch.tensor(500, device=device))
+    with torch.device("meta"):
+        shadow = UNet2DModel.from_config(unet.config)
+        x = torch.zeros(1, unet.config.in_channels, shape[1], shape[2])
+        with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+            shadow(x, torch.tensor(500))
     return counter.get_total_flops() / 1e9
 
 
@@ -137,7 +141,7 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
         for preset, unet, card in models:
             geo = card.cube_geometry
             plain = copy.deepcopy(unet).eval().to(dev)
-            gflop = _gflop_per_forward(plain, unet.config.in_channels, geo.shape, dev)
+            gflop = _gflop_per_forward(unet, geo.shape)
             entry: dict[str, Any] = {
                 "model_id": card.model_id, "model_type": card.model_type, "parameters": count_parameters(unet),
                 "gflop_per_forward": round(gflop, 3), "geometry": geo.to_dict(), "batches": {}, "baseline": {},

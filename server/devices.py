@@ -158,7 +158,9 @@ def prepare_unet(unet: torch.nn.Module, settings: DeviceSettings, *, compile: bo
     if settings.device.type == "cpu" and dtype == torch.float32 and settings.autocast_dtype is None:
         _batch_invariant_cpu_kernels(unet, fmt)
     if compile:
-        return torch.compile(unet, dynamic=False)  # type: ignore[return-value]
+        # default dynamic=None: the first batch size compiles static, the next one recompiles with a
+        # dynamic batch dimension, after which no size compiles again
+        return torch.compile(unet)  # type: ignore[return-value]
     return unet
 
 

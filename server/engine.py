@@ -145,11 +145,10 @@ class Engine:
     def warmup(self, *, steps: int = 2, batch_sizes: Sequence[int] | None = None) -> None:
         """Run throwaway batches so first requests pay no kernel selection or compile time.
 
-        ``batch_sizes`` defaults to ``(1, max_batch_samples)`` (with ``compile``, every size from 1 up, since
-        each new shape compiles)."""
+        ``batch_sizes`` defaults to ``(1, max_batch_samples)``, and with ``compile`` also 2 (the second
+        shape is where torch.compile switches to a dynamic batch dimension)."""
         if batch_sizes is None:
-            batch_sizes = (range(1, self.max_batch_samples + 1) if self.compiled
-                           else sorted({1, self.max_batch_samples}))
+            batch_sizes = sorted({1, 2, self.max_batch_samples} if self.compiled else {1, self.max_batch_samples})
         empty = np.zeros(self.geometry.shape, dtype=bool)
         for n in batch_sizes:
             sampler = "ddpm" if "ddpm" in self.samplers else self.samplers[0]
