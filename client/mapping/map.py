@@ -120,7 +120,8 @@ class OccupancyMap:
         return (np.asarray(ijk, dtype=np.float64).reshape(-1, 3) + 0.5) * self.resolution
 
     # ------------------------------------------------------------------ sensor
-    def insert_scan(self, points: Any, origin: Any, max_range: float | None = None) -> ScanStats:
+    def insert_scan(self, points: Any, origin: Any, max_range: float | None = None, *,
+                    discretize: bool = False) -> ScanStats:
         """Integrate one LiDAR scan exactly as OctoMap's ``insertPointCloud`` would.
 
         Args:
@@ -129,8 +130,13 @@ class OccupancyMap:
             origin: ``(3,)`` sensor origin, metres, map frame.
             max_range: metres; beams longer are cut there and leave no hit. ``None`` uses
                 ``sensor.max_range`` (``None`` there: whole beams).
+            discretize: OctoMap's ``discretize``: first replace the points by the centres of the
+                distinct voxels they fall in (fewer beams, slightly different free space).
         """
         pts = _points(points)
+        if discretize and len(pts):
+            keys = np.unique(np.floor(pts.astype(np.float64) * self._rf).astype(np.int64), axis=0)
+            pts = np.ascontiguousarray((keys + 0.5) * self.resolution, dtype=np.float32)
         o = _xyz(origin, "origin")[0].astype(np.float32)
         mr = max_range if max_range is not None else self.sensor.max_range
         if mr is not None and not (isinstance(mr, float | int) and math.isfinite(mr) and mr > 0):

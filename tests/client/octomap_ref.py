@@ -50,6 +50,8 @@ def same(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> 
     return np.array_equal(a[0], b[0]) and np.array_equal(a[1].view(np.int32), b[1].view(np.int32))
 
 
-def octomap_insert(tree: pyoctomap.OcTree, points: np.ndarray, origin: np.ndarray, max_range: float | None) -> None:
+def octomap_insert(tree: pyoctomap.OcTree, points: np.ndarray, origin: np.ndarray, max_range: float | None,
+                   *, discretize: bool = False, lazy_eval: bool = False) -> None:
     pts = np.ascontiguousarray(points[np.isfinite(points).all(axis=1)], dtype=np.float64)
-    tree.insertPointCloud(pts, np.asarray(origin, dtype=np.float64), max_range=-1.0 if max_range is None else max_range)
+    tree.insertPointCloud(pts, np.asarray(origin, dtype=np.float64), max_range=-1.0 if max_range is None else max_range,
+                          discretize=discretize, lazy_eval=lazy_eval)

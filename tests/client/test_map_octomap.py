@@ -41,13 +41,16 @@ def test_real_scans_match_octomap_voxel_for_voxel(room_scans):
     assert np.array_equal(np.sort(encode(m.free_voxels())), free_ref)
 
 
-def test_unlimited_range_matches_octomap(room_scans):
-    """Whole beams (``max_range=None``): the ones through the door run 18 m down the corridor."""
-    pts, o = room_scans[0]
+def test_unlimited_range_and_discretize_match_octomap(room_scans):
+    """Whole beams (``max_range=None``): the ones through the door run 18 m down the corridor; then a
+    discretized scan (OctoMap's ``discretize=True``) on top."""
+    (pts, o), (pts2, o2) = room_scans[:2]
     m = OccupancyMap(0.1)
     m.insert_scan(pts, o)
+    m.insert_scan(pts2, o2, max_range=7.0, discretize=True)
     tree = pyoctomap.OcTree(0.1)
     octomap_insert(tree, pts, o, None)
+    octomap_insert(tree, pts2, o2, 7.0, discretize=True)
     assert same(map_voxels(m), octomap_voxels(tree))
 
 
@@ -75,16 +78,18 @@ point = st.tuples(coords, coords, coords)
 
 @settings(max_examples=120, deadline=None)
 @given(origin=point, pts=st.lists(point, min_size=1, max_size=40),
-       max_range=st.sampled_from([None, 0.35, 1.0, 2.5]), resolution=st.sampled_from([0.1, 0.05, 0.25]))
-def test_random_rays_match_octomap(origin, pts, max_range, resolution):
+       max_range=st.sampled_from([None, 0.35, 1.0, 2.5]), resolution=st.sampled_from([0.1, 0.05, 0.25]),
+       discretize=st.booleans(), lazy_eval=st.booleans())
+def test_random_rays_match_octomap(origin, pts, max_range, resolution, discretize, lazy_eval):
     """Edge cases: end points and origins on voxel faces, axis-aligned beams, beams inside one voxel,
-    repeated points, max-range cuts, other resolutions."""
+    repeated points, max-range cuts, other resolutions; OctoMap's discretize and lazy_eval options
+    (lazy_eval only defers inner nodes, so leaves must not change)."""
     o = np.asarray(origin, dtype=np.float64)
     p = np.asarray(pts, dtype=np.float64)
     m = OccupancyMap(resolution)
-    m.insert_scan(p, o, max_range=max_range)
-    m.insert_scan(p[::-1], o + 0.013, max_range=max_range)
+    m.insert_scan(p, o, max_range=max_range, discretize=discretize)
+    m.insert_scan(p[::-1], o + 0.013, max_range=max_range, discretize=discretize)
     tree = pyoctomap.OcTree(resolution)
-    octomap_insert(tree, p, o, max_range)
-    octomap_insert(tree, p[::-1], o + 0.013, max_range)
+    octomap_insert(tree, p, o, max_range, discretize=discretize, lazy_eval=lazy_eval)
+    octomap_insert(tree, p[::-1], o + 0.013, max_range, discretize=discretize, lazy_eval=lazy_eval)
     assert same(map_voxels(m), octomap_voxels(tree))
