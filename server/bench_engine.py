@@ -82,36 +82,42 @@ def _random_jobs(geometry: Any, n: int, steps: int, sampler: str, seed: int) -> 
     return jobs
 
 
-def _time_plain_loop(unet: Any, card: Any, batch: int, steps: int, repeats: int, device: Any) -> list[float]:
-    """Seconds per run of the plain diffusers DDPM loop (what DESIGN.md measured), one entry per repeat."""
+def _plain_loop(unet: Any, card: Any, batch: int, steps: int, device: Any) -> float:
+    """Seconds for one run of the plain diffusers DDPM loop (what DESIGN.md measured): no inpainting."""
     import torch
     from diffusers import DDPMScheduler
 
     nz, nx, ny = card.cube_geometry.shape
-    in_ch = unet.config.in_channels
-    times = []
-    for r in range(repeats + 1):  # the first run warms up
-        sched = DDPMScheduler.from_config(card.scheduler)
-        sched.set_timesteps(steps)
-        x = torch.randn(batch, nz, nx, ny, device=device)
-        start = time.perf_counter()
-        with torch.inference_mode():
-            for t in sched.timesteps:
-                inp = x if in_ch == nz else torch.cat([x, torch.zeros(batch, in_ch - nz, nx, ny, device=device)], 1)
-                out = unet(inp, t).sample
-                x = sched.step(out, t, x).prev_sample
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        if r:
-            times.append(time.perf_counter() - start)
-    return times
+    extra = unet.config.in_channels - nz  # zero masks for a conditioned model
+    sched = DDPMScheduler.from_config(card.scheduler)
+    sched.set_timesteps(steps)
+    x = torch.randn(batch, nz, nx, ny, device=device)
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for t in sched.timesteps:
+            inp = torch.cat([x, torch.zeros(batch, extra, nx, ny, device=device)], 1) if extra else x
+            out = unet(inp, t).sample
+            x = sched.step(out, t, x).prev_sample
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - start
+
+
+def _engine_run(engine: Any, jobs: list[Any]) -> float:
+    start = time.perf_counter()
+    engine.run(jobs)  # returns host arrays: the device work is done
+    return time.perf_counter() - start
 
 
 def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_type: str = "unconditional",
                  batches: list[int], steps: int, repeats: int = 3, sampler: str = "ddpm",
                  baseline_batches: list[int] | None = None, device: str = "auto",
                  threads: int | None = None, compile: bool = False) -> dict[str, Any]:
-    """Time the engine (and the plain loop) for each preset or the model; returns the JSON-ready results."""
+    """Time the engine (and the plain loop) for each preset or the model; returns the JSON-ready results.
+
+    Every case (preset x engine/plain x batch size) is warmed up once, then the repeats run round-robin
+    over all cases, so a burst of load from other processes on a shared machine hits every case alike.
+    """
     import copy
 
     import torch
@@ -135,38 +141,42 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
             models.append((preset, build_unet(preset, model_type=model_type),
                            make_card(f"bench-{preset}", preset, model_type=model_type)))
     base_batches = sorted(set([1, 8] if baseline_batches is None else baseline_batches) & set(batches))
-    total = sum(len(batches) + len(base_batches) for _ in models)
     results: dict[str, Any] = {"presets": {}}
-    with tqdm(total=total, desc="bench engine", unit="run") as bar:
-        for preset, unet, card in models:
-            geo = card.cube_geometry
-            plain = copy.deepcopy(unet).eval().to(dev)
-            gflop = _gflop_per_forward(unet, geo.shape)
-            entry: dict[str, Any] = {
-                "model_id": card.model_id, "model_type": card.model_type, "parameters": count_parameters(unet),
-                "gflop_per_forward": round(gflop, 3), "geometry": geo.to_dict(), "batches": {}, "baseline": {},
-            }
-            engine = Engine(unet, card, device=dev, threads=threads, compile=compile,
-                            max_batch_samples=max(batches))
-            for b in batches:
-                bar.set_postfix_str(f"{preset} engine b={b}")
-                jobs = _random_jobs(geo, b, steps, sampler, seed=1000 * b)
-                engine.run(_random_jobs(geo, b, 1, sampler, seed=7))  # warm-up: one step at this batch size
-                runs = []
-                for _ in range(repeats):
-                    start = time.perf_counter()
-                    engine.run(jobs)
-                    runs.append(time.perf_counter() - start)
-                entry["batches"][str(b)] = _summary(runs, b, steps, gflop, card.default_steps)
+    cases: list[tuple[str, str, int, Any, Any]] = []  # (preset, "engine" | "baseline", batch, timed run, warm-up)
+    for preset, unet, card in models:
+        geo = card.cube_geometry
+        gflop = _gflop_per_forward(unet, geo.shape)
+        results["presets"][preset] = {
+            "model_id": card.model_id, "model_type": card.model_type, "parameters": count_parameters(unet),
+            "gflop_per_forward": round(gflop, 3), "geometry": geo.to_dict(), "batches": {}, "baseline": {},
+        }
+        plain = copy.deepcopy(unet).eval().to(dev)
+        engine = Engine(unet, card, device=dev, threads=threads, compile=compile, max_batch_samples=max(batches))
+        for b in batches:
+            jobs, warm = _random_jobs(geo, b, steps, sampler, 1000 * b), _random_jobs(geo, b, 1, sampler, 7)
+            cases.append((preset, "engine", b, lambda e=engine, j=jobs: _engine_run(e, j),
+                          lambda e=engine, j=warm: _engine_run(e, j)))
+        for b in base_batches:
+            cases.append((preset, "baseline", b, lambda u=plain, c=card, b=b: _plain_loop(u, c, b, steps, dev),
+                          lambda u=plain, c=card, b=b: _plain_loop(u, c, b, 1, dev)))
+    runs: dict[int, list[float]] = {i: [] for i in range(len(cases))}
+    with tqdm(total=len(cases) * (repeats + 1), desc="bench engine", unit="run") as bar:
+        for preset, kind, b, _timed, warm in cases:
+            bar.set_postfix_str(f"warm-up {preset} {kind} b={b}")
+            warm()
+            bar.update(1)
+        for r in range(repeats):
+            for i, (preset, kind, b, timed, _warm) in enumerate(cases):
+                bar.set_postfix_str(f"repeat {r + 1} {preset} {kind} b={b}")
+                runs[i].append(timed())
                 bar.update(1)
-            for b in base_batches:
-                bar.set_postfix_str(f"{preset} plain loop b={b}")
-                runs = _time_plain_loop(plain, card, b, steps, repeats, dev)
-                entry["baseline"][str(b)] = _summary(runs, b, steps, gflop, card.default_steps)
-                bar.update(1)
-            entry["ratios"] = _ratios(entry)
-            results["presets"][preset] = entry
-            del plain, engine
+    for i, (preset, kind, b, _timed, _warm) in enumerate(cases):
+        entry = results["presets"][preset]
+        card = next(c for p, _, c in models if p == preset)
+        key = "batches" if kind == "engine" else "baseline"
+        entry[key][str(b)] = _summary(runs[i], b, steps, entry["gflop_per_forward"], card.default_steps)
+    for entry in results["presets"].values():
+        entry["ratios"] = _ratios(entry)
     results.update(steps=steps, repeats=repeats, sampler=sampler, batches=batches, compile=compile,
                    machine={**describe_machine(dev), "loadavg_before": [round(v, 2) for v in load_before],
                             "loadavg_after": [round(v, 2) for v in os.getloadavg()]})
@@ -177,6 +187,7 @@ def _summary(runs: list[float], batch: int, steps: int, gflop: float, default_st
     step_s = statistics.median(runs) / steps
     return {
         "step_ms": round(step_s * 1000, 2),
+        "step_ms_min": round(min(runs) / steps * 1000, 2),
         "step_ms_runs": [round(r / steps * 1000, 2) for r in runs],
         "sample_step_ms": round(step_s * 1000 / batch, 2),
         "samples_per_s": round(batch / (step_s * default_steps), 3),
@@ -186,15 +197,18 @@ def _summary(runs: list[float], batch: int, steps: int, gflop: float, default_st
 
 
 def _ratios(entry: dict[str, Any]) -> dict[str, float]:
+    """Per-sample throughput of each batch size over batch 1, and plain-loop time over engine time
+    (> 1: the engine is faster), from medians and (``_best``) from the fastest runs."""
     out: dict[str, float] = {}
-    b = entry["batches"]
-    if "1" in b:
-        for k, v in b.items():
-            if k != "1":
-                out[f"throughput_b{k}_over_b1"] = round(b["1"]["sample_step_ms"] / v["sample_step_ms"], 3)
-    for k, v in entry["baseline"].items():
-        if k in b:
-            out[f"plain_over_engine_step_b{k}"] = round(v["step_ms"] / b[k]["step_ms"], 3)
+    b, base = entry["batches"], entry["baseline"]
+    for stat, suffix in (("step_ms", ""), ("step_ms_min", "_best")):
+        if "1" in b:
+            for k, v in b.items():
+                if k != "1":
+                    out[f"throughput_b{k}_over_b1{suffix}"] = round(b["1"][stat] * int(k) / v[stat], 3)
+        for k, v in base.items():
+            if k in b:
+                out[f"plain_over_engine_b{k}{suffix}"] = round(v[stat] / b[k][stat], 3)
     return out
 
 
