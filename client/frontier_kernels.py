@@ -23,7 +23,7 @@ def _cell_ok(passable, cx, cy):  # type: ignore[no-untyped-def]
     return 0 <= cx < passable.shape[0] and 0 <= cy < passable.shape[1] and passable[cx, cy]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def edges_clear(passable, xy, pairs):  # type: ignore[no-untyped-def]
     """For each vertex pair ``(i, j)`` of ``pairs`` (E, 2): is every cell the straight segment between
     ``xy[i]`` and ``xy[j]`` (continuous cell units, (V, 2)) passes through passable? An exact 2D
@@ -67,7 +67,7 @@ def edges_clear(passable, xy, pairs):  # type: ignore[no-untyped-def]
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def dijkstra_dense(weights, root):  # type: ignore[no-untyped-def]
     """Shortest path lengths and predecessors from ``root`` over a dense (V, V) weight matrix
     (``inf`` = no edge). O(V^2), which is the fastest choice at a few hundred vertices."""
@@ -94,7 +94,7 @@ def dijkstra_dense(weights, root):  # type: ignore[no-untyped-def]
     return dist, pred
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def volumetric_counts(block, origins, dirs, max_t):  # type: ignore[no-untyped-def]
     """Unknown, free and occupied voxels seen from each origin (continuous voxel units ``(V, 3)``
     as ``(x, y, z)``) along unit ``dirs`` (R, 3), each voxel counted once per origin. A ray stops

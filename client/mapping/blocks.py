@@ -32,7 +32,7 @@ def _chunk_id(table, tlo, ix, iy, iz):  # type: ignore[no-untyped-def]
     return np.int64(table[cx, cy, cz])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def cut_ternary(table, tlo, sensor, merged, flags, lo, view, threshold, out):  # type: ignore[no-untyped-def]
     """Fill ``out`` (nz, nx, ny) uint8 with the ternary state of the box at ``lo``.
 
@@ -73,7 +73,7 @@ def cut_ternary(table, tlo, sensor, merged, flags, lo, view, threshold, out):  #
                 y += run
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def merge_pmm_kernel(table, tlo, merged, flags, lo, predicted, inc_occupied, inc_free, lmin, lmax):  # type: ignore[no-untyped-def]
     """Eq. 2, prediction branch, for every unobserved voxel of the box; returns how many were updated.
 
@@ -110,7 +110,7 @@ def merge_pmm_kernel(table, tlo, merged, flags, lo, predicted, inc_occupied, inc
     return count
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def merge_osmm_kernel(table, tlo, flags, lo, predicted, previous, out):  # type: ignore[no-untyped-def]
     """Replace the one-shot layer: clear the voxels in ``previous`` (flat indices), then mark every
     unobserved voxel ``predicted`` (nz, nx, ny) bool calls occupied. Writes their flat indices to

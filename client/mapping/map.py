@@ -17,10 +17,13 @@ Two views of the same voxels:
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Concatenate, Literal, NamedTuple, ParamSpec, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -83,6 +86,21 @@ def _xyz(xyz: Any, field: str = "xyz") -> F64:
     return arr
 
 
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def _locked(fn: Callable[Concatenate[OccupancyMap, P], R]) -> Callable[Concatenate[OccupancyMap, P], R]:
+    """Run a method under the map's lock."""
+
+    @functools.wraps(fn)
+    def wrapper(self: OccupancyMap, *args: P.args, **kwargs: P.kwargs) -> R:
+        with self._lock:
+            return fn(self, *args, **kwargs)
+
+    return wrapper
+
+
 class OccupancyMap:
     """Log-odds occupancy map with sensor and merged layers.
 
@@ -109,6 +127,9 @@ class OccupancyMap:
         self._stamp = 0
         self.scans = 0
         self._osmm = np.zeros(0, dtype=np.int64)  # flat indices of the current one-shot layer
+        # the kernels release the GIL (so transports keep running during a scan); the lock keeps two
+        # threads from working on the store at once (e.g. a merge from a prediction callback)
+        self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ lattice
     def voxel_index(self, xyz: Any) -> I64:
@@ -120,6 +141,7 @@ class OccupancyMap:
         return (np.asarray(ijk, dtype=np.float64).reshape(-1, 3) + 0.5) * self.resolution
 
     # ------------------------------------------------------------------ sensor
+    @_locked
     def insert_scan(self, points: Any, origin: Any, max_range: float | None = None, *,
                     discretize: bool = False) -> ScanStats:
         """Integrate one LiDAR scan exactly as OctoMap's ``insertPointCloud`` would.
@@ -214,6 +236,7 @@ class OccupancyMap:
             raise GeometryError(f"origin {tuple(int(v) for v in o)} is outside the map's key range", field="origin")
         return o.astype(np.int64)
 
+    @_locked
     def cut_box(self, lo: Any, shape: tuple[int, int, int], view: View = "sensor") -> U8:
         """Ternary uint8 array ``[z, x, y]`` of ``shape = (nz, nx, ny)`` voxels whose min corner is
         lattice index ``lo = (ix, iy, iz)``; UNKNOWN / FREE / OCCUPIED as in :mod:`occdiff.shared.cube`."""
@@ -255,6 +278,7 @@ class OccupancyMap:
         raise ConfigError(f"view must be 'sensor' or 'merged', got {view!r}", field="view")
 
     # ------------------------------------------------------------------ merging
+    @_locked
     def merge(self, origin: Any, geometry: CubeGeometry, predicted_occupied: Any,
               method: MergeMethod = "pmm") -> int:
         """Merge a predicted cube at lattice ``origin`` into the map; returns the voxels changed.
@@ -275,6 +299,7 @@ class OccupancyMap:
             return len(self._osmm)
         raise ConfigError(f"method must be 'pmm' or 'osmm', got {method!r}", field="method")
 
+    @_locked
     def clear_osmm(self) -> None:
         """Drop the one-shot prediction layer."""
         self.store.flags[self._osmm] &= np.uint8(255 - OSMM)
@@ -284,6 +309,7 @@ class OccupancyMap:
     def _flat(self, xyz: Any) -> I64:
         return self.store.flat_index(self.voxel_index(xyz))
 
+    @_locked
     def probability(self, xyz: Any, view: View = "merged") -> F64:
         """Occupancy probability ``(N,)`` at map-frame points ``(N, 3)`` metres.
 
@@ -306,6 +332,7 @@ class OccupancyMap:
         out[ok] = vals
         return out
 
+    @_locked
     def is_observed(self, xyz: Any) -> B:
         """``(N,)`` bool: has the sensor ever updated the voxel of each point ``(N, 3)`` metres?"""
         f = self._flat(xyz)
@@ -315,6 +342,7 @@ class OccupancyMap:
         return out
 
     # ------------------------------------------------------------------ voxel sets
+    @_locked
     def _state(self, view: View) -> tuple[B, B]:
         """(occupied, free) masks over the used pool for ``view``."""
         self._view_code(view)
@@ -338,10 +366,12 @@ class OccupancyMap:
         """Lattice indices ``(M, 3)`` of the voxels ``view`` calls free."""
         return self.store.lattice_of(np.flatnonzero(self._state(view)[1]))
 
+    @_locked
     def observed_voxels(self) -> I64:
         """Lattice indices ``(M, 3)`` of every voxel the sensor has updated."""
         return self.store.lattice_of(np.flatnonzero(self.store.flags[self.store.used()] & OBSERVED))
 
+    @_locked
     def predicted_voxels(self) -> I64:
         """Lattice indices ``(M, 3)`` of never-observed voxels the merged view calls occupied (the
         "red" voxels of the paper's figures: PMM beliefs above the threshold and the OSMM layer)."""
@@ -349,6 +379,7 @@ class OccupancyMap:
         occ, _ = self._state("merged")
         return self.store.lattice_of(np.flatnonzero(occ & ((self.store.flags[u] & OBSERVED) == 0)))
 
+    @_locked
     def log_odds(self, ijk: Any, layer: View = "sensor") -> tuple[npt.NDArray[np.float32], B]:
         """Raw float32 log-odds of lattice voxels ``(N, 3)`` in ``layer`` and whether each exists
         (a chunk holds it and the sensor or a merge has touched it)."""
@@ -367,6 +398,7 @@ class OccupancyMap:
     def n_observed(self) -> int:
         return int(np.count_nonzero(self.store.flags[self.store.used()] & OBSERVED))
 
+    @_locked
     def bounds(self) -> tuple[tuple[int, int, int], tuple[int, int, int]] | None:
         """Lattice box ``(lo, hi)`` (half-open) of the allocated chunks, or ``None`` for an empty map."""
         n = self.store.count
@@ -378,6 +410,7 @@ class OccupancyMap:
         return (tuple(int(v) for v in lo), tuple(int(v) for v in hi))  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ persistence
+    @_locked
     def copy(self) -> OccupancyMap:
         """A deep copy."""
         other = OccupancyMap(self.resolution, self.sensor, self.prediction, initial_chunks=1)
@@ -386,6 +419,7 @@ class OccupancyMap:
         other._osmm = self._osmm.copy()
         return other
 
+    @_locked
     def save(self, path: str | Path) -> Path:
         """Write the whole map, losslessly, to an ``.npz`` file; returns the path written."""
         p = Path(path)

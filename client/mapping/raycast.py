@@ -88,7 +88,7 @@ def _axis_setup(k, o, d, res):  # type: ignore[no-untyped-def]
     return s, (border - np.float64(o)) / np.float64(d), res / abs(np.float64(d))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def insert_scan_kernel(points, origin, max_range, res, rf, table, tlo, n_chunks, chunk_coords, sensor, merged,  # type: ignore[no-untyped-def]
                        flags, stamp, cur, hit, miss, lmin, lmax, progress):
     """Insert one scan. ``points`` (N, 3) float32 and ``origin`` (3,) float32, metres, map frame.

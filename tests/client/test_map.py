@@ -276,3 +276,34 @@ def test_import_is_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out[1:] == ["False"] * 5
     assert float(out[0]) < 0.5
+
+
+def test_merges_from_another_thread_while_scanning(scan):
+    """Prediction callbacks may merge while the main loop inserts scans (the kernels drop the GIL;
+    the map's lock serialises them). Disjoint regions: the result must equal doing it in sequence."""
+    import threading
+
+    g = CubeGeometry(shape=(8, 16, 16), z_below=0.4)
+    rng = np.random.default_rng(5)
+    preds = [(g.origin_for_center((100.0 + 2 * k, -50.0, 1.0)), rng.random((3, *g.shape)) < 0.3) for k in range(30)]
+    shifts = [np.array([0.37 * k, 0.11 * k, 0.0]) for k in range(6)]
+
+    def merges(m: OccupancyMap) -> None:
+        for origin, p in preds:
+            m.merge(origin, g, p)
+
+    def scans(m: OccupancyMap) -> None:
+        for d in shifts:
+            m.insert_scan(scan + d, ORIGIN + d, max_range=7.0)
+
+    seq = OccupancyMap(0.1, initial_chunks=1)
+    scans(seq)
+    merges(seq)
+    par = OccupancyMap(0.1, initial_chunks=1)
+    t = threading.Thread(target=merges, args=(par,))
+    t.start()
+    scans(par)
+    t.join()
+    assert same(map_voxels(par), map_voxels(seq))
+    for origin, _ in preds:
+        assert np.array_equal(par.cut(origin, g, "merged"), seq.cut(origin, g, "merged"))
