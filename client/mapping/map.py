@@ -41,6 +41,7 @@ View = Literal["sensor", "merged"]
 MergeMethod = Literal["pmm", "osmm"]
 MAP_FORMAT = "occdiff-map-v1"
 KEY_LIMIT = 32768  # OctoMap's 16-level tree spans lattice indices [-32768, 32768)
+MAX_BOX_VOXELS = 1 << 27  # one cut: 128 MB of uint8, a 100 m x 100 m x 13 m block at 0.1 m
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -244,6 +245,8 @@ class OccupancyMap:
         nz, nx, ny = (int(v) for v in shape)
         if min(nz, nx, ny) < 1:
             raise GeometryError(f"box shape must be positive, got {shape}", field="shape")
+        if nz * nx * ny > MAX_BOX_VOXELS:
+            raise GeometryError(f"a box of {nz * nx * ny} voxels is over the {MAX_BOX_VOXELS} limit", field="shape")
         from occdiff.client.mapping import blocks
 
         out = np.empty((nz, nx, ny), dtype=np.uint8)

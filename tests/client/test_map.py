@@ -168,6 +168,8 @@ def test_bad_arguments_raise_precise_errors(room):
         room.cut_box((0, 0, 0), (2, 2, 2), view="both")  # type: ignore[arg-type]
     with pytest.raises(GeometryError, match="shape"):
         room.cut_box((0, 0, 0), (0, 2, 2))
+    with pytest.raises(GeometryError, match="limit"):
+        room.cut_box((0, 0, 0), (1000, 1000, 1000))
     with pytest.raises(GeometryError):
         room.probability([[np.nan, 0, 0]])
     with pytest.raises(ConfigError):
