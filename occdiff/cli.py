@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("occdiff.server.train", "train the occupancy diffusion U-Net on a dataset of cubes"),
     "serve": ("occdiff.server.serve", "run the prediction server (HTTP and Zenoh, batched diffusion)"),
     "loadtest": ("occdiff.client.loadtest", "drive a prediction server with simulated robots and report latency"),
+    "robot": ("occdiff.client.robot_cli", "run the online robot loop (simulated world or recording) against a server"),
+    "demo": ("occdiff.demo", "start a server in-process and drive a simulated robot through env2; writes a report"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
     "bench": ("occdiff.commands_bench", "benchmarks writing JSON to bench/results/ (targets: engine)"),
 }

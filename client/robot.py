@@ -1,0 +1,717 @@
+"""The online robot loop (paper, III and Fig. 1): map every scan, ask a prediction server for
+robot-centric (RC) and frontier-centric (FC) predictions at a configurable rate, merge what comes
+back with PMM (Eq. 2) or OSMM, and log map quality against ground truth over time.
+
+One pose of :meth:`RobotLoop.process`:
+
+1. **Map.** Insert the scan into the occupancy map (one map per merge method compared; the sensor
+   layer of each is the same OctoMap-exact map).
+2. **Merge.** Pick up finished predictions (:meth:`PredictionClient.poll`, never waiting) and
+   merge each sample into the unobserved voxels of its cube (several samples per cube: the
+   paper's multi-prediction refinement).
+3. **Predict.** When a round is due (every ``predict_every`` poses) and fewer than
+   ``max_rounds_in_flight`` rounds are unanswered: cut the RC cube around the sensor, select
+   frontiers (GBPlanner-style, :func:`~occdiff.client.frontiers.select_frontiers`) and cut an FC
+   cube around each; submit them all (``rc_samples`` / ``fc_samples`` samples each) without
+   blocking. A due round that finds the server busy goes out at the first pose with room.
+4. **Evaluate** every ``metrics_every`` poses: IoU / precision / recall of occupied voxels against
+   the ground truth, for the sensor-only map (BL) and each merged map, in the *explored region*
+   (the union of the RC cube boxes at every pose so far) and the *frontier region* (the union of
+   the FC cubes requested), each also restricted to its still-unobserved voxels.
+
+Nothing here waits on the network. The cube geometry comes from the server's model description,
+fetched in a background thread; until it is known, and whenever requests fail (server killed,
+unreachable, deadline passed), predictions are marked *unavailable* in :attr:`RobotLoop.status`
+and :attr:`RobotLoop.events` while mapping goes on; the next round that succeeds marks them
+available again. Errors of the tree from the network never reach the caller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections import Counter, defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from occdiff.client.frontiers import FrontierConfig, FrontierResult, select_frontiers
+from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
+from occdiff.client.render import MapSnapshot, take_snapshot
+from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
+from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
+from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError
+from occdiff.shared.protocol import PredictRequest
+
+if TYPE_CHECKING:
+    from occdiff.client.transports.client import PredictionClient, PredictionResult
+
+__all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "occupancy_scores"]
+
+log = logging.getLogger(__name__)
+
+MergeMethod = Literal["pmm", "osmm"]
+Status = Literal["disabled", "waiting", "available", "unavailable"]
+B = npt.NDArray[np.bool_]
+
+
+def _positive_int(name: str, v: Any, *, zero: bool = False) -> None:
+    if not isinstance(v, int) or isinstance(v, bool) or v < (0 if zero else 1):
+        raise ConfigError(f"{name} must be an int >= {0 if zero else 1}, got {v!r}", field=name)
+
+
+def _positive(name: str, v: Any) -> None:
+    if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        raise ConfigError(f"{name} must be a positive number, got {v!r}", field=name)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Settings of the online loop. Built once at the entry point.
+
+    Attributes:
+        merge: merge methods, ``"pmm"`` and/or ``"osmm"``; the first is the primary map (the one
+            cubes are cut from and pictures show); a second keeps its own map fed with the same
+            scans and the same predictions, for a side-by-side comparison.
+        predict_every: poses between prediction rounds (0: never predict, BL only).
+        robot_centric: ask for an RC prediction in every round.
+        frontier_centric: ask for FC predictions at the selected frontiers in every round.
+        rc_samples, fc_samples: samples per RC / FC cube (the paper merges 3-5 per pose).
+        frontier: the frontier search (``n_max`` frontiers per round, 7 m range, ...).
+        steps, sampler: diffusion steps and sampler asked for (None: the server's defaults).
+        deadline_s: budget of one request, seconds; a request unanswered past it fails.
+        max_rounds_in_flight: rounds submitted and not finished at once.
+        metrics_every: poses between evaluations against ground truth (0: only at the end).
+        drain_s: seconds :meth:`RobotLoop.run` waits at the end for predictions in flight.
+        geometry_retry_s: seconds between tries to fetch the server's model description.
+        snapshots: map snapshots for pictures, spread over the run (each after a round merged).
+        snapshot_half_extent: metres; a snapshot box reaches this far from the robot in x and y.
+        region_geometry: the box around each pose that makes up the explored region.
+        max_range: metres; beams longer are cut (None: the sensor model's, i.e. whole beams).
+        sensor, prediction: the map's inverse sensor model and Eq. 2's prediction model.
+        lidar: the simulated LiDAR and driving (only for a world source).
+        max_poses: stop after this many poses (None: the whole source).
+        seed: seeds the diffusion requests (request ``k`` uses ``seed * 1_000_003 + k``).
+    """
+
+    merge: tuple[MergeMethod, ...] = ("pmm",)
+    predict_every: int = 4
+    robot_centric: bool = True
+    frontier_centric: bool = True
+    rc_samples: int = 3
+    fc_samples: int = 3
+    frontier: FrontierConfig = field(default_factory=FrontierConfig)
+    steps: int | None = None
+    sampler: str | None = None
+    deadline_s: float = 15.0
+    max_rounds_in_flight: int = 1
+    metrics_every: int = 10
+    drain_s: float = 30.0
+    geometry_retry_s: float = 2.0
+    snapshots: int = 4
+    snapshot_half_extent: float = 8.0
+    region_geometry: CubeGeometry = DEFAULT_GEOMETRY
+    max_range: float | None = None
+    sensor: SensorModel = field(default_factory=SensorModel)
+    prediction: PredictionModel = field(default_factory=PredictionModel)
+    lidar: LidarSettings = field(default_factory=LidarSettings)
+    max_poses: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        merge = (self.merge,) if isinstance(self.merge, str) else tuple(self.merge)
+        object.__setattr__(self, "merge", merge)
+        if not merge or any(m not in ("pmm", "osmm") for m in merge) or len(set(merge)) != len(merge):
+            raise ConfigError(f"merge must name 'pmm' and/or 'osmm' once each, got {self.merge!r}", field="merge")
+        _positive_int("predict_every", self.predict_every, zero=True)
+        _positive_int("rc_samples", self.rc_samples)
+        _positive_int("fc_samples", self.fc_samples)
+        _positive_int("max_rounds_in_flight", self.max_rounds_in_flight)
+        _positive_int("metrics_every", self.metrics_every, zero=True)
+        _positive_int("snapshots", self.snapshots, zero=True)
+        if self.steps is not None:
+            _positive_int("steps", self.steps)
+        if self.sampler is not None and self.sampler not in ("ddpm", "ddim", "dpmsolver"):
+            raise ConfigError(f"sampler must be ddpm, ddim or dpmsolver, got {self.sampler!r}", field="sampler")
+        for name in ("deadline_s", "geometry_retry_s", "snapshot_half_extent"):
+            _positive(name, getattr(self, name))
+        if not (isinstance(self.drain_s, int | float) and self.drain_s >= 0):
+            raise ConfigError(f"drain_s must be >= 0 s, got {self.drain_s!r}", field="drain_s")
+        if self.max_range is not None:
+            _positive("max_range", self.max_range)
+        if self.max_poses is not None:
+            _positive_int("max_poses", self.max_poses)
+        for name, cls in (("frontier", FrontierConfig), ("region_geometry", CubeGeometry), ("sensor", SensorModel),
+                          ("prediction", PredictionModel), ("lidar", LidarSettings)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"{name} must be a {cls.__name__}", field=name)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ------------------------------------------------------------------------------------ metrics
+
+def occupancy_scores(pred: B, true: B, region: B | None = None) -> dict[str, Any]:
+    """IoU, precision, recall and F1 of occupied voxels (``None`` where a ratio is 0/0), with the
+    counts behind them. All arrays share one shape; ``region`` restricts the comparison."""
+    if region is not None:
+        pred, true = pred & region, true & region
+    tp = int(np.count_nonzero(pred & true))
+    n_pred, n_true = int(np.count_nonzero(pred)), int(np.count_nonzero(true))
+    fp, fn = n_pred - tp, n_true - tp
+
+    def ratio(a: int, b: int) -> float | None:
+        return a / b if b else None
+
+    p, r = ratio(tp, n_pred), ratio(tp, n_true)
+    f1 = 2 * p * r / (p + r) if p is not None and r is not None and p + r > 0 else None
+    return {"iou": ratio(tp, tp + fp + fn), "precision": p, "recall": r, "f1": f1, "predicted": n_pred,
+            "true": n_true, "tp": tp}
+
+
+class RegionTracker:
+    """A growing union of lattice boxes, as a dense ``[z, x, y]`` bool mask over its bounding box.
+
+    The mask is reallocated with ``margin`` voxels (``margin_z`` vertically) to spare when a box
+    falls outside it, so adding the box of every pose is mostly a slice assignment.
+    """
+
+    def __init__(self, margin: int = 64, margin_z: int = 4) -> None:
+        self.margin = np.array([margin, margin, margin_z], dtype=np.int64)  # (x, y, z): robots roam in x, y
+        self.lo: npt.NDArray[np.int64] | None = None  # (ix, iy, iz) of mask[0, 0, 0]
+        self.mask: B = np.zeros((0, 0, 0), dtype=bool)
+        self.boxes = 0
+
+    def add(self, origin: tuple[int, int, int], shape: tuple[int, int, int]) -> None:
+        """Add the box of ``shape = (nz, nx, ny)`` voxels at lattice ``origin = (ix, iy, iz)``."""
+        o = np.asarray(origin, dtype=np.int64)
+        ext = np.array([shape[1], shape[2], shape[0]], dtype=np.int64)  # (x, y, z)
+        if self.lo is None:
+            self.lo = o - self.margin
+            nx, ny, nz = (ext + 2 * self.margin).tolist()
+            self.mask = np.zeros((nz, nx, ny), dtype=bool)
+        size = np.array([self.mask.shape[1], self.mask.shape[2], self.mask.shape[0]])
+        if np.any(o < self.lo) or np.any(o + ext > self.lo + size):
+            new_lo = np.minimum(self.lo, o - self.margin)
+            new_hi = np.maximum(self.lo + size, o + ext + self.margin)
+            nsz = new_hi - new_lo
+            grown = np.zeros((nsz[2], nsz[0], nsz[1]), dtype=bool)
+            d = self.lo - new_lo
+            grown[d[2]:d[2] + size[2], d[0]:d[0] + size[0], d[1]:d[1] + size[1]] = self.mask
+            self.lo, self.mask = new_lo, grown
+        a = o - self.lo
+        self.mask[a[2]:a[2] + ext[2], a[0]:a[0] + ext[0], a[1]:a[1] + ext[1]] = True
+        self.boxes += 1
+
+    @property
+    def box(self) -> tuple[tuple[int, int, int], tuple[int, int, int]] | None:
+        """``(lo (ix, iy, iz), shape (nz, nx, ny))`` of the mask, or None before the first box."""
+        if self.lo is None:
+            return None
+        return (tuple(int(v) for v in self.lo), tuple(int(v) for v in self.mask.shape))  # type: ignore[return-value]
+
+
+# ------------------------------------------------------------------------------------ records
+
+@dataclass
+class PredictionRecord:
+    """One request of a round and how it ended.
+
+    Times in seconds; ``submitted_pose`` / ``merged_pose`` are pose indices.
+    """
+
+    request_id: str
+    round: int
+    kind: str  # "rc" | "fc"
+    origin: tuple[int, int, int]
+    n_samples: int
+    submitted_pose: int
+    unknown_fraction: float
+    ok: bool | None = None
+    error: str | None = None
+    transport: str | None = None
+    server: str | None = None
+    attempts: int = 0
+    latency_s: float | None = None
+    queued_s: float | None = None
+    compute_s: float | None = None
+    batch_size: int | None = None
+    merged_pose: int | None = None
+    merged_voxels: dict[str, int] = field(default_factory=dict)
+    merge_ms: float | None = None
+
+
+@dataclass
+class PoseRecord:
+    """What one pose did. Times in milliseconds."""
+
+    index: int
+    stamp: float
+    origin: tuple[float, float, float]
+    points: int
+    status: str
+    in_flight: int
+    timings_ms: dict[str, float]
+
+
+@dataclass
+class _Round:
+    id: int
+    pose: int
+    pending: set[str]
+    frontiers: FrontierResult | None
+    cubes: list[tuple[tuple[int, int, int], tuple[int, int, int], str]]
+    ok: int = 0
+    failed: int = 0
+
+
+def _median_p90(values: list[float]) -> dict[str, float | int | None]:
+    if not values:
+        return {"n": 0, "median": None, "p90": None, "max": None, "mean": None}
+    a = np.asarray(values, dtype=np.float64)
+    return {"n": len(a), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "max": float(a.max()), "mean": float(a.mean())}
+
+
+# ------------------------------------------------------------------------------------ the loop
+
+class RobotLoop:
+    """The online loop over a world (simulated robot) or a recording.
+
+    Args:
+        source: an :class:`occdiff.sim.world.World` (driven with the simulated LiDAR along its
+            tour; it is also the ground truth) or a :class:`~occdiff.client.scans.ScanSource`
+            (:class:`~occdiff.client.recordings.FolderRecording`, :class:`~occdiff.client.recordings.BagRecording`).
+        client: the :class:`~occdiff.client.transports.client.PredictionClient` to ask (None: no
+            predictions, the sensor-only map). The loop does not close it.
+        config: settings.
+        truth: ground truth for the metrics: anything with ``occupied_block(lo, shape) -> bool
+            [i, j, k]`` (a World); default the world of a world source, else none (no metrics).
+    """
+
+    def __init__(self, source: Any, client: PredictionClient | None = None, config: RobotConfig | None = None,
+                 *, truth: Any = None) -> None:
+        self.config = cfg = config if config is not None else RobotConfig()
+        if isinstance(source, ScanSource):
+            self.source: ScanSource = source
+        elif hasattr(source, "occupied_block") and hasattr(source, "bounds"):
+            self.source = SimulatedSource(source, cfg.lidar, max_frames=cfg.max_poses)
+            truth = source if truth is None else truth
+        else:
+            raise ConfigError(f"source must be a World or a ScanSource (recording), got {type(source).__name__}",
+                              field="source")
+        if truth is not None and not hasattr(truth, "occupied_block"):
+            raise ConfigError("truth must offer occupied_block(lo, shape) (e.g. an occdiff.sim World)", field="truth")
+        self.truth = truth
+        self.client = client
+        res = cfg.region_geometry.voxel_size
+        self.maps: dict[str, OccupancyMap] = {m: OccupancyMap(res, cfg.sensor, cfg.prediction) for m in cfg.merge}
+        self.primary = self.maps[cfg.merge[0]]
+        self.explored = RegionTracker()
+        self.frontier_region = RegionTracker()
+        self.trajectory: list[tuple[float, float, float]] = []
+        self.poses: list[PoseRecord] = []
+        self.predictions: dict[str, PredictionRecord] = {}
+        self.history: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        self.snapshots: list[MapSnapshot] = []
+        self.timings: defaultdict[str, list[float]] = defaultdict(list)
+        self.counts: Counter[str] = Counter()
+        self.status: Status = "disabled" if client is None or cfg.predict_every == 0 else "waiting"
+        self.geometry: CubeGeometry | None = None
+        self.model_id: str | None = None
+        self._rounds: dict[int, _Round] = {}
+        self._round_ids = 0
+        self._request_seq = 0
+        self._next_round_pose = 0
+        self._pose = -1
+        self._t0 = time.monotonic()
+        self._last_frontiers: FrontierResult | None = None
+        self._snapshot_every = 0
+        self._next_snapshot_pose = 0
+        self._truth_cache: dict[str, tuple[Any, B]] = {}
+        self._fetch_lock = threading.Lock()
+        self._fetch_thread: threading.Thread | None = None
+        self._fetched: Any = None  # ModelInfo or OccdiffError, handed over by the fetch thread
+        self._next_fetch = 0.0
+        self._event(self.status, "no prediction client" if self.status == "disabled" else "fetching the model")
+        if self.status == "waiting":
+            self._start_fetch()
+
+    # ------------------------------------------------------------------ availability
+    def _event(self, status: str, reason: str) -> None:
+        self.events.append({"pose": self._pose, "t_s": round(time.monotonic() - self._t0, 3), "status": status,
+                            "reason": reason})
+
+    def _set_status(self, status: Status, reason: str) -> None:
+        if status != self.status:
+            log.info("predictions %s at pose %d: %s", status, self._pose, reason)
+            self.status = status
+            self._event(status, reason)
+
+    def _start_fetch(self) -> None:
+        assert self.client is not None
+        client = self.client
+
+        def fetch() -> None:
+            try:
+                out: Any = client.model_info(timeout_s=min(5.0, self.config.deadline_s), refresh=True)
+            except OccdiffError as exc:
+                out = exc
+            except Exception as exc:  # never let a transport bug escape a thread silently
+                out = OccdiffError(f"model description failed: {type(exc).__name__}: {exc}")
+            with self._fetch_lock:
+                self._fetched = out
+
+        self._next_fetch = time.monotonic() + self.config.geometry_retry_s
+        self._fetch_thread = threading.Thread(target=fetch, name="occdiff-robot-model", daemon=True)
+        self._fetch_thread.start()
+
+    def _check_fetch(self) -> None:
+        if self.geometry is not None or self.client is None or self.status == "disabled":
+            return
+        with self._fetch_lock:
+            got, self._fetched = self._fetched, None
+        if got is None:
+            if (self._fetch_thread is None or not self._fetch_thread.is_alive()) and time.monotonic() >= self._next_fetch:
+                self._start_fetch()
+            return
+        if isinstance(got, OccdiffError):
+            self._set_status("unavailable", f"no model description: {got.message}")
+            return
+        geo = got.geometry
+        if not math.isclose(geo.voxel_size, self.primary.resolution, rel_tol=1e-9):
+            self._set_status("disabled", f"the server's cubes have {geo.voxel_size} m voxels, the map "
+                             f"{self.primary.resolution} m (cubes are cut without resampling)")
+            return
+        self.geometry, self.model_id = geo, got.model_id
+        self._set_status("waiting", f"model {got.model_id}, cube {geo.shape}")
+
+    # ------------------------------------------------------------------ one pose
+    def process(self, frame: Frame) -> PoseRecord:
+        """Map one scan, merge finished predictions, submit a round when due, evaluate when due."""
+        cfg = self.config
+        self._pose = frame.index if frame.index > self._pose else self._pose + 1
+        tm: dict[str, float] = {}
+        t_pose = t = time.perf_counter()
+        for name, m in self.maps.items():
+            t1 = time.perf_counter()
+            m.insert_scan(frame.points, frame.origin, max_range=cfg.max_range)
+            tm[f"insert_{name}"] = (time.perf_counter() - t1) * 1e3
+        self.trajectory.append((float(frame.origin[0]), float(frame.origin[1]), float(frame.origin[2])))
+        rg = cfg.region_geometry
+        self.explored.add(rg.origin_for_center(frame.origin), rg.shape)
+        tm["insert"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        self._check_fetch()
+        self.poll()
+        tm["merge"] = (time.perf_counter() - t) * 1e3
+        if cfg.predict_every and self._pose >= self._next_round_pose and self.geometry is not None:
+            if len(self._rounds) < cfg.max_rounds_in_flight:
+                self._submit_round(frame, tm)
+                self._next_round_pose = self._pose + cfg.predict_every
+            else:
+                self.counts["rounds_deferred_busy"] += 1
+        if cfg.metrics_every and self.truth is not None and self._pose % cfg.metrics_every == 0:
+            t = time.perf_counter()
+            self.history.append(self.evaluate())
+            tm["metrics"] = (time.perf_counter() - t) * 1e3
+        tm["total"] = (time.perf_counter() - t_pose) * 1e3
+        for k, v in tm.items():
+            self.timings[k].append(v)
+        rec = PoseRecord(self._pose, float(frame.stamp), self.trajectory[-1], len(frame.points), self.status,
+                         len(self._rounds), {k: round(v, 3) for k, v in tm.items()})
+        self.poses.append(rec)
+        return rec
+
+    def _submit_round(self, frame: Frame, tm: dict[str, float]) -> None:
+        cfg, geo, client = self.config, self.geometry, self.client
+        assert geo is not None and client is not None
+        centres: list[tuple[str, Any, int]] = []
+        if cfg.robot_centric:
+            centres.append(("rc", frame.origin, cfg.rc_samples))
+        frontiers = None
+        if cfg.frontier_centric:
+            t = time.perf_counter()
+            try:
+                frontiers = select_frontiers(self.primary, frame.origin, cfg.frontier, exploration_direction=frame.yaw)
+            except GeometryError as exc:  # e.g. the robot stands outside anything mapped yet
+                log.warning("frontier selection failed at pose %d: %s", self._pose, exc.message)
+            tm["frontiers"] = (time.perf_counter() - t) * 1e3
+            if frontiers is not None:
+                self._last_frontiers = frontiers
+                centres += [("fc", f.position, cfg.fc_samples) for f in frontiers.frontiers]
+        if not centres:
+            return
+        t = time.perf_counter()
+        rnd = _Round(self._round_ids, self._pose, set(), frontiers, [])
+        self._round_ids += 1
+        for kind, centre, n in centres:
+            cube, origin = self.primary.extract_cube(centre, geo, view="sensor")
+            seed = (cfg.seed * 1_000_003 + self._request_seq) % (1 << 31)
+            self._request_seq += 1
+            try:
+                req = PredictRequest.from_cube(cube, request_id=client.new_request_id(),
+                                               robot_id=client.config.robot_id, geometry=geo, origin=origin,
+                                               n_samples=n, steps=cfg.steps, sampler=cfg.sampler,  # type: ignore[arg-type]
+                                               seed=seed)
+                client.submit(req, deadline_s=cfg.deadline_s, tag=("occdiff-robot", id(self), rnd.id))
+            except OccdiffError as exc:  # the request itself is wrong (a bug or a bad model geometry)
+                self.counts["submit_errors"] += 1
+                self._set_status("unavailable", f"request rejected before sending: {exc.message}")
+                continue
+            req_id = req.request_id
+            rec = PredictionRecord(req_id, rnd.id, kind, tuple(int(v) for v in origin), n, self._pose,  # type: ignore[arg-type]
+                                   float(np.count_nonzero(cube == UNKNOWN)) / cube.size)
+            self.predictions[req_id] = rec
+            rnd.pending.add(req_id)
+            rnd.cubes.append((rec.origin, geo.shape, kind))
+            if kind == "fc":
+                self.frontier_region.add(rec.origin, geo.shape)
+            self.counts[f"submitted_{kind}"] += 1
+        if rnd.pending:
+            self._rounds[rnd.id] = rnd
+            self.counts["rounds"] += 1
+        tm["submit"] = (time.perf_counter() - t) * 1e3
+
+    # ------------------------------------------------------------------ results
+    def poll(self) -> int:
+        """Merge every finished prediction (never waits); returns how many results were handled."""
+        if self.client is None:
+            return 0
+        n = 0
+        for res in self.client.poll():
+            tag = res.tag
+            if not (isinstance(tag, tuple) and len(tag) == 3 and tag[0] == "occdiff-robot" and tag[1] == id(self)):
+                continue  # someone else's request on a shared client
+            self._handle(res, tag[2])
+            n += 1
+        return n
+
+    def _handle(self, res: PredictionResult, round_id: int) -> None:
+        rec = self.predictions.get(res.request_id)
+        rnd = self._rounds.get(round_id)
+        if rec is None:
+            return
+        rec.transport, rec.server, rec.attempts = res.transport, res.server, res.attempts
+        rec.latency_s = round(res.latency_s, 4)
+        if res.ok:
+            resp = res.response
+            assert resp is not None and self.geometry is not None
+            t = time.perf_counter()
+            try:
+                occupied = resp.occupied()
+                for name, m in self.maps.items():
+                    rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name)  # type: ignore[arg-type]
+            except OccdiffError as exc:  # a reply that does not fit the map: count it, keep mapping
+                rec.ok, rec.error = False, exc.code
+                self.counts[f"failed_{exc.code}"] += 1
+            else:
+                rec.ok = True
+                rec.merge_ms = round((time.perf_counter() - t) * 1e3, 3)
+                rec.queued_s, rec.compute_s = resp.timings.queued_s, resp.timings.compute_s
+                rec.batch_size = resp.timings.batch_size
+                self.timings["merge_cube"].append(rec.merge_ms)
+                self.counts[f"ok_{rec.kind}"] += 1
+                self._set_status("available", f"prediction {res.request_id} merged")
+        else:
+            err = res.error
+            rec.ok, rec.error = False, err.code if err is not None else "unknown"
+            self.counts[f"failed_{rec.error}"] += 1
+            self._set_status("unavailable", f"{rec.error}: {err.message if err is not None else ''}")
+        rec.merged_pose = self._pose
+        if rnd is not None:
+            rnd.pending.discard(res.request_id)
+            if rec.ok:
+                rnd.ok += 1
+            else:
+                rnd.failed += 1
+            if not rnd.pending:
+                del self._rounds[round_id]
+                if rnd.ok:
+                    self._maybe_snapshot(rnd)
+
+    # ------------------------------------------------------------------ snapshots
+    def _maybe_snapshot(self, rnd: _Round | None, *, final: bool = False) -> None:
+        cfg = self.config
+        if cfg.snapshots == 0 or (not final and len(self.snapshots) >= cfg.snapshots):
+            return
+        if not final:
+            if not self._snapshot_every:
+                total = max(1, len(self.source))
+                self._snapshot_every = max(1, total // cfg.snapshots)
+                self._next_snapshot_pose = self._snapshot_every // 2
+            if self._pose < self._next_snapshot_pose:
+                return
+            self._next_snapshot_pose = self._pose + self._snapshot_every
+        self.snapshots.append(self.snapshot(rnd, title=f"pose {self._pose}" + (" (end)" if final else "")))
+
+    def snapshot(self, rnd: Any = None, *, title: str = "") -> MapSnapshot:
+        """The primary map around the robot now, with the frontiers and cubes of round ``rnd``."""
+        cfg, res = self.config, self.primary.resolution
+        robot = np.asarray(self.trajectory[-1])
+        h = int(math.ceil(cfg.snapshot_half_extent / res))
+        oz = cfg.region_geometry.origin_for_center(robot)[2]
+        c = np.floor(robot / res).astype(int)
+        lo = (int(c[0]) - h, int(c[1]) - h, oz)
+        fr = rnd.frontiers if rnd is not None and rnd.frontiers is not None else self._last_frontiers
+        return take_snapshot(self.primary, lo, (cfg.region_geometry.nz, 2 * h, 2 * h), robot=robot,
+                             trajectory=np.asarray(self.trajectory), title=title, pose_index=self._pose,
+                             frontiers=fr.positions if fr is not None else np.zeros((0, 3)),
+                             vertices=fr.vertices if fr is not None else np.zeros((0, 3)),
+                             cubes=list(rnd.cubes) if rnd is not None else [])
+
+    # ------------------------------------------------------------------ evaluation
+    def _truth_block(self, region: str, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> B:
+        key = (lo, shape)
+        cached = self._truth_cache.get(region)
+        if cached is not None and cached[0] == key:
+            return cached[1]  # the truth is static: only a grown region box needs a new cut
+        nz, nx, ny = shape
+        occ = np.asarray(self.truth.occupied_block(lo, (nx, ny, nz)), dtype=bool)  # [i, j, k]
+        block = np.ascontiguousarray(occ.transpose(2, 0, 1))
+        self._truth_cache[region] = (key, block)
+        return block
+
+    def evaluate(self) -> dict[str, Any]:
+        """Map quality now: per region (``explored``, ``explored_unobserved``, ``frontier``,
+        ``frontier_unobserved``) the :func:`occupancy_scores` of BL and each merged map."""
+        out: dict[str, Any] = {"pose": self._pose, "t_s": round(time.monotonic() - self._t0, 3)}
+        if self.truth is None:
+            return out
+        for region_name, tracker in (("explored", self.explored), ("frontier", self.frontier_region)):
+            box = tracker.box
+            if box is None:
+                continue
+            lo, shape = box
+            true = self._truth_block(region_name, lo, shape)
+            region = tracker.mask
+            sensor = self.primary.cut_box(lo, shape, "sensor")
+            unobserved = region & (sensor == UNKNOWN)
+            views = {"bl": sensor == OCCUPIED}
+            for name, m in self.maps.items():
+                views[name] = m.cut_box(lo, shape, "merged") == OCCUPIED
+            out[region_name] = {k: occupancy_scores(v, true, region) for k, v in views.items()}
+            out[f"{region_name}_unobserved"] = {k: occupancy_scores(v, true, unobserved) for k, v in views.items()}
+        return out
+
+    # ------------------------------------------------------------------ whole runs
+    def in_flight(self) -> int:
+        """Requests of this loop submitted and not finished."""
+        return sum(len(r.pending) for r in self._rounds.values())
+
+    def drain(self, timeout_s: float) -> bool:
+        """Merge what is still in flight, waiting up to ``timeout_s``; True when nothing is left."""
+        end = time.monotonic() + timeout_s
+        while True:
+            self._check_fetch()
+            self.poll()
+            if not self._rounds or time.monotonic() >= end:
+                return not self._rounds
+            time.sleep(0.05)
+
+    def frames(self) -> Iterable[Frame]:
+        """The source's frames (cut to ``max_poses``)."""
+        for i, f in enumerate(self.source):
+            if self.config.max_poses is not None and i >= self.config.max_poses:
+                return
+            yield f
+
+    def run(self, *, progress: bool = True, description: str | None = None) -> dict[str, Any]:
+        """Drive the whole source, drain, evaluate; returns :meth:`summary`."""
+        total = len(self.source)
+        if self.config.max_poses is not None:
+            total = min(total, self.config.max_poses)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc=description or f"robot {self.source.name}", unit="pose", leave=True)
+        try:
+            t_src = time.perf_counter()
+            for frame in self.frames():
+                self.timings["source"].append((time.perf_counter() - t_src) * 1e3)
+                rec = self.process(frame)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(self._postfix(rec), refresh=False)
+                t_src = time.perf_counter()
+            if bar is not None and self._rounds:
+                bar.set_postfix_str(f"waiting for {self.in_flight()} prediction(s)")
+            t = time.perf_counter()
+            drained = self.drain(self.config.drain_s) if self.client is not None else True
+            self.timings["drain"].append((time.perf_counter() - t) * 1e3)
+            if not drained:
+                self.counts["undrained"] += self.in_flight()
+            self._maybe_snapshot(None, final=True)
+            if self.truth is not None:
+                self.history.append(self.evaluate())
+        finally:
+            if bar is not None:
+                bar.close()
+        return self.summary()
+
+    def _postfix(self, rec: PoseRecord) -> str:
+        ok = self.counts["ok_rc"] + self.counts["ok_fc"]
+        s = f"pred {self.status} merged {ok} in-flight {self.in_flight()}"
+        last = self.history[-1] if self.history else None
+        if last and "explored" in last:
+            bl = last["explored"]["bl"]["iou"]
+            mm = last["explored"][self.config.merge[0]]["iou"]
+            if bl is not None and mm is not None:
+                s += f" IoU bl {bl:.3f} {self.config.merge[0]} {mm:.3f}"
+        return s
+
+    def summary(self) -> dict[str, Any]:
+        """Everything a report needs, JSON-ready."""
+        recs = list(self.predictions.values())
+        done = [r for r in recs if r.ok is not None]
+        ok = [r for r in done if r.ok]
+        failed = Counter(r.error for r in done if not r.ok)
+        by_kind: dict[str, Any] = {}
+        for kind in ("rc", "fc"):
+            rs = [r for r in recs if r.kind == kind]
+            by_kind[kind] = {"submitted": len(rs), "ok": sum(1 for r in rs if r.ok),
+                             "unknown_fraction_mean": float(np.mean([r.unknown_fraction for r in rs])) if rs else None}
+        return {
+            "source": self.source.name,
+            "poses": len(self.poses),
+            "model_id": self.model_id,
+            "geometry": self.geometry.to_dict() if self.geometry is not None else None,
+            "merge": list(self.config.merge),
+            "final": self.history[-1] if self.history else None,
+            "predictions": {
+                "rounds": self.counts["rounds"], "rounds_deferred_busy": self.counts["rounds_deferred_busy"],
+                "submitted": len(recs), "ok": len(ok), "failed": dict(failed),
+                "unfinished": len(recs) - len(done), "by_kind": by_kind,
+                "latency_s": _median_p90([r.latency_s for r in ok if r.latency_s is not None]),
+                "compute_s": _median_p90([r.compute_s for r in ok if r.compute_s is not None]),
+                "queued_s": _median_p90([r.queued_s for r in ok if r.queued_s is not None]),
+                "transports": dict(Counter(r.transport for r in ok)),
+            },
+            "status": self.status,
+            "availability": list(self.events),
+            "map": {name: {"observed_voxels": m.n_observed, "predicted_voxels": int(len(m.predicted_voxels())),
+                           "scans": m.scans} for name, m in self.maps.items()},
+            "timings_ms": {k: _median_p90(v) for k, v in self.timings.items()},
+            "history": self.history,
+        }
+
+    def close(self) -> None:
+        """Stop the background model fetch (the client is the caller's to close)."""
+        t = self._fetch_thread
+        if t is not None and t.is_alive():
+            t.join(timeout=6.0)
+
+    def __enter__(self) -> RobotLoop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

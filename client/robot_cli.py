@@ -1,0 +1,160 @@
+"""``occdiff robot``: the online loop from the command line.
+
+    occdiff robot --world env2 --server tcp/127.0.0.1:7447 --server http://127.0.0.1:8000 --out run/
+    occdiff robot --recording scans/ --world env2 --server http://127.0.0.1:8000 --out run/   # scored on env2
+    occdiff robot --recording run.bag --truth building.bt --server none --out run/              # sensor only
+
+``--server`` takes Zenoh endpoints (``tcp/HOST:PORT``, optionally ``zenoh:``-prefixed: Zenoh first)
+and HTTP base URLs (``http://...``: the fallback), repeated or comma-separated; ``none`` runs without
+predictions. The bearer token for HTTP comes from ``--token`` or ``OCCDIFF_API_TOKEN``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+__all__ = ["add_arguments", "parse_servers", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_argument_group("input")
+    src.add_argument("--world", default=None,
+                     help="env1, env2 or an int seed: the simulated building to drive (default env2); with "
+                          "--recording, the ground truth to score it against")
+    src.add_argument("--recording", type=Path, default=None,
+                     help="recorded input: a folder of PCD/PLY/npy clouds with poses.csv/poses.json, a ROS 1 .bag "
+                          "or a ROS 2 bag folder")
+    src.add_argument("--truth", type=Path, default=None,
+                     help="ground-truth map file for a recording (.bt/.ot/.pcd/.ply/.npy)")
+    src.add_argument("--cloud-topic", default=None, help="bag: the PointCloud2 topic (default: the only one)")
+    src.add_argument("--odom-topic", default=None, help="bag: the Odometry topic ('' for TF only)")
+    src.add_argument("--map-frame", default=None, help="bag: the map frame (default: odometry's frame or TF root)")
+    src.add_argument("--points-frame", choices=("sensor", "map"), default=None,
+                     help="folder: the frame the clouds are in (default: poses.json's 'frame', else sensor)")
+    src.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
+    src.add_argument("--spacing", type=float, default=0.5, help="simulated poses every this many metres")
+    src.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (64 beams)")
+    srv = parser.add_argument_group("server")
+    srv.add_argument("--server", action="append", default=None,
+                     help="tcp/HOST:PORT (Zenoh) or http://HOST:PORT, repeatable or comma-separated; 'none': no "
+                          "predictions (required)")
+    srv.add_argument("--robot-id", default="robot", help="this robot's id (default robot)")
+    srv.add_argument("--token", default=None, help="HTTP bearer token (default: $OCCDIFF_API_TOKEN)")
+    srv.add_argument("--deadline-s", type=float, default=15.0, help="budget of one request, seconds")
+    pred = parser.add_argument_group("predictions")
+    pred.add_argument("--merge", choices=("pmm", "osmm", "both"), default="pmm",
+                      help="merge method; both: PMM primary and OSMM in a second map (default pmm)")
+    pred.add_argument("--predict-every", type=int, default=4, help="poses between prediction rounds (0: never)")
+    pred.add_argument("--rc-samples", type=int, default=3, help="samples per robot-centric cube")
+    pred.add_argument("--fc-samples", type=int, default=3, help="samples per frontier-centric cube")
+    pred.add_argument("--frontiers", type=int, default=3, help="frontier-centric cubes per round at most (n_max)")
+    pred.add_argument("--no-rc", action="store_true", help="no robot-centric predictions")
+    pred.add_argument("--no-fc", action="store_true", help="no frontier-centric predictions")
+    pred.add_argument("--steps", type=int, default=None, help="diffusion steps (default: the server's)")
+    pred.add_argument("--sampler", choices=("ddpm", "ddim", "dpmsolver"), default=None,
+                      help="diffusion sampler (default: the server's)")
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", type=Path, required=True, help="report folder")
+    out.add_argument("--metrics-every", type=int, default=10, help="poses between evaluations (0: only at the end)")
+    out.add_argument("--snapshots", type=int, default=4, help="Fig.-1-like snapshots during the run")
+    out.add_argument("--drain-s", type=float, default=30.0, help="seconds to wait at the end for predictions")
+    out.add_argument("--save-map", action="store_true", help="also write the primary map (map.npz) and map.ply")
+    out.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    out.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def parse_servers(values: list[str] | None) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(zenoh endpoints, http urls)`` from ``--server`` values; both empty for ``none``."""
+    from occdiff.shared.errors import ConfigError
+
+    if not values:
+        raise ConfigError("--server is required: tcp/HOST:PORT (Zenoh), http://HOST:PORT, or 'none'", field="server")
+    zenoh: list[str] = []
+    http: list[str] = []
+    items = [v.strip() for raw in values for v in raw.split(",") if v.strip()]
+    if items == ["none"]:
+        return (), ()
+    for v in items:
+        if v == "none":
+            raise ConfigError("--server none cannot be combined with servers", field="server")
+        if v.startswith(("http://", "https://")):
+            http.append(v.rstrip("/"))
+        elif v.startswith("zenoh:"):
+            zenoh.append(v[len("zenoh:"):])
+        elif v.startswith(("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/")):
+            zenoh.append(v)
+        else:
+            raise ConfigError(f"--server {v!r}: expected tcp/HOST:PORT (Zenoh), http://HOST:PORT or 'none'",
+                              field="server")
+    return tuple(zenoh), tuple(http)
+
+
+def run(args: argparse.Namespace) -> int:
+    from occdiff.client.frontiers import FrontierConfig
+    from occdiff.client.recordings import open_recording
+    from occdiff.client.report import write_report
+    from occdiff.client.robot import RobotConfig, RobotLoop
+    from occdiff.client.scans import LidarSettings
+    from occdiff.shared.errors import ConfigError
+
+    t0 = time.monotonic()
+    zenoh, http = parse_servers(args.server)
+    merge = ("pmm", "osmm") if args.merge == "both" else (args.merge,)
+    cfg = RobotConfig(merge=merge, predict_every=args.predict_every, robot_centric=not args.no_rc,  # type: ignore[arg-type]
+                      frontier_centric=not args.no_fc, rc_samples=args.rc_samples, fc_samples=args.fc_samples,
+                      frontier=FrontierConfig(n_max=args.frontiers), steps=args.steps, sampler=args.sampler,
+                      deadline_s=args.deadline_s, metrics_every=args.metrics_every, snapshots=args.snapshots,
+                      drain_s=args.drain_s, lidar=LidarSettings(columns=args.columns, spacing=args.spacing),
+                      max_poses=args.max_poses)
+    world = None
+    if args.world is not None or args.recording is None:
+        from occdiff.sim.buildings import make_world
+
+        world = make_world(args.world or "env2")
+    truth = world
+    if args.truth is not None:
+        if world is not None and args.world is not None:
+            raise ConfigError("give either --world or --truth as the ground truth, not both", field="truth")
+        from occdiff.sim.loaders import load_world
+
+        truth = load_world(args.truth, plan=False)
+    if args.recording is not None:
+        kw = {}
+        if args.recording.is_dir() and ((args.recording / "poses.csv").is_file()
+                                        or (args.recording / "poses.json").is_file()):
+            if args.points_frame:
+                kw["points_frame"] = args.points_frame
+        else:
+            kw = {k: v for k, v in (("cloud_topic", args.cloud_topic), ("odom_topic", args.odom_topic),
+                                    ("map_frame", args.map_frame)) if v is not None}
+        source = open_recording(args.recording, **kw)
+    else:
+        source = world
+    client = None
+    if zenoh or http:
+        from occdiff.client.transports import ClientConfig, PredictionClient
+
+        token = args.token if args.token is not None else os.environ.get("OCCDIFF_API_TOKEN") or None
+        client = PredictionClient(ClientConfig(robot_id=args.robot_id, zenoh=zenoh, http=http, token=token,
+                                               deadline_s=args.deadline_s))
+    try:
+        with RobotLoop(source, client, cfg, truth=truth) as loop:
+            loop.run(progress=not args.no_progress)
+    finally:
+        if client is not None:
+            client.close()
+    files = write_report(loop, args.out, title=f"occdiff robot: {loop.source.name}", pictures=not args.no_pictures,
+                         wall_s=time.monotonic() - t0,
+                         notes=[f"servers: Zenoh {list(zenoh) or '-'}, HTTP {list(http) or '-'}"])
+    if args.save_map:
+        files["map"] = loop.primary.save(args.out / "map.npz")
+        files["ply"] = loop.primary.export_ply(args.out / "map.ply")
+    final = loop.summary()["final"] or {}
+    ex = final.get("explored", {})
+    line = " ".join(f"{k} IoU {v['iou']:.3f}" for k, v in ex.items() if v.get("iou") is not None)
+    print(f"occdiff robot: {len(loop.poses)} poses, predictions {loop.status}; {line}; report in {args.out}/",
+          flush=True)
+    return 0

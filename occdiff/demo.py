@@ -1,0 +1,232 @@
+"""``occdiff demo``: the whole system on one machine in a few minutes.
+
+1. Starts a prediction server in this process with the shipped ``cpu`` model
+   (``models/occdiff-cpu``): the real engine, batcher, HTTP app on uvicorn and a Zenoh router-mode
+   session, both on loopback at free ports.
+2. Connects a robot client to it (Zenoh first, HTTP as the fallback).
+3. Drives the simulated robot through ``env2`` (a square of four hallways) with the simulated
+   OS1-64, mapping every scan and asking for robot-centric and frontier-centric predictions,
+   merged with PMM (and, side by side, OSMM into a second map fed the same scans and predictions).
+4. Writes the report folder (default ``demo-report/``): Fig.-1-like pictures, metrics JSON,
+   timings, a README.md summary.
+
+The prediction load is sized for a 2-core CPU (see :data:`FULL` / :data:`QUICK`): about 3 minutes
+for the full tour, well under 90 s with ``--quick``.
+
+This module lives in the top-level ``occdiff`` package because it is the one place that imports
+both halves (the client never imports the server).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["FULL", "QUICK", "DemoPlan", "InProcessServer", "add_arguments", "default_model_dir", "run"]
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """How much the demo does (the knobs that decide its run time on a CPU).
+
+    Attributes:
+        max_poses: poses of the tour driven (None: all of it; env2's tour is ~280 poses 0.5 m apart).
+        columns: LiDAR columns per revolution (64 beams each).
+        predict_every: poses between prediction rounds.
+        rc_samples, fc_samples: samples per robot-centric / frontier-centric cube.
+        n_frontiers: frontier-centric cubes per round at most (the paper's n_max).
+        steps: diffusion steps per sample.
+        metrics_every: poses between evaluations against ground truth.
+        snapshots: Fig.-1-like snapshots taken during the run.
+        deadline_s: request budget, seconds.
+        drain_s: seconds to wait at the end for predictions in flight.
+    """
+
+    max_poses: int | None
+    columns: int
+    predict_every: int
+    rc_samples: int
+    fc_samples: int
+    n_frontiers: int
+    steps: int
+    metrics_every: int
+    snapshots: int
+    deadline_s: float
+    drain_s: float
+
+
+# One round = 1 RC cube x 3 samples + up to 2 FC cubes x 2 samples = 7 samples x 10 DDIM steps: about 5 s on
+# one core of this CPU with the cpu preset (~75 ms per sample-step); a round every 4 poses keeps the server busy
+# without a queue building up, and DDIM at 10 steps is the usual short schedule for a 1,000-step DDPM model.
+FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=2, n_frontiers=2, steps=10,
+                metrics_every=10, snapshots=4, deadline_s=30.0, drain_s=30.0)
+QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=2, fc_samples=2, n_frontiers=1, steps=3,
+                 metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0)
+
+SHIPPED_MODEL = Path("models") / "occdiff-cpu"
+
+
+def default_model_dir() -> Path:
+    """The shipped cpu model: ``models/occdiff-cpu`` under the working directory or the source checkout."""
+    from occdiff.shared.errors import ModelError
+
+    here = Path(__file__).resolve().parents[1]
+    candidates = [Path.cwd() / SHIPPED_MODEL, here / SHIPPED_MODEL]
+    for c in candidates:
+        if (c / "occdiff_model.json").is_file():
+            return c
+    raise ModelError("the shipped model is not there (looked in " + ", ".join(str(c) for c in candidates)
+                     + "); pass --model DIR (a model directory written by `occdiff train`)", field="model")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("demo-report"), help="report folder (default demo-report/)")
+    parser.add_argument("--model", type=Path, default=None, help="model dir (default: the shipped models/occdiff-cpu)")
+    parser.add_argument("--world", default="env2", help="env1, env2 or an int seed of a procedural building")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a short run ({QUICK.max_poses} poses, {QUICK.steps} steps): for tests and a first look")
+    parser.add_argument("--max-poses", type=int, default=None, help="drive at most this many poses")
+    parser.add_argument("--steps", type=int, default=None, help="diffusion steps per sample")
+    parser.add_argument("--merge", choices=("pmm", "osmm", "both"), default="both",
+                        help="merge method(s); both: PMM is the primary map, OSMM beside it (default)")
+    parser.add_argument("--threads", type=int, default=1, help="server CPU threads (default 1: the robot needs one)")
+    parser.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+class InProcessServer:
+    """``occdiff serve`` in a thread of this process: engine, batcher, HTTP (uvicorn) and a
+    Zenoh router-mode session, on 127.0.0.1 at free ports.
+
+    Use as a context manager; :attr:`http_url` and :attr:`zenoh_endpoint` say where it listens.
+    """
+
+    def __init__(self, model_dir: Path, *, threads: int | None = 1, max_batch_samples: int = 8,
+                 max_queue_samples: int = 64, server_id: str = "demo-server", log_level: str = "warning") -> None:
+        from occdiff.server.engine import Engine
+        from occdiff.server.settings import Settings
+        from occdiff.server.testing import free_port
+
+        self.engine = Engine.from_dir(model_dir, device="cpu", threads=threads, max_batch_samples=max_batch_samples)
+        self.settings = Settings(model=model_dir, device="cpu", http=("127.0.0.1", free_port()),
+                                 zenoh=f"tcp/127.0.0.1:{free_port()}", zenoh_mode="router", server_id=server_id,
+                                 max_batch_samples=max_batch_samples, max_queue_samples=max_queue_samples,
+                                 drain_timeout_s=10.0, threads=threads, log_level=log_level)
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def http_url(self) -> str:
+        url = self.settings.http_url
+        assert url is not None
+        return url
+
+    @property
+    def zenoh_endpoint(self) -> str:
+        assert self.settings.zenoh is not None
+        return self.settings.zenoh
+
+    def start(self, timeout_s: float = 120.0) -> InProcessServer:
+        from occdiff.server.serve import serve
+        from occdiff.shared.errors import TransportError
+
+        def main() -> None:
+            try:
+                serve(self.engine, self.settings, stop=self._stop, on_ready=lambda _w: self._ready.set())
+            except BaseException as exc:  # handed to the main thread
+                self._error = exc
+                self._ready.set()
+
+        self._thread = threading.Thread(target=main, name="occdiff-demo-server", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            self.stop()
+            raise TransportError(f"the in-process server was not ready within {timeout_s:g} s")
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=self.settings.drain_timeout_s + 15)
+
+    def __enter__(self) -> InProcessServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _plan(args: argparse.Namespace) -> DemoPlan:
+    plan = QUICK if args.quick else FULL
+    if args.max_poses is not None:
+        plan = dataclasses.replace(plan, max_poses=args.max_poses)
+    if args.steps is not None:
+        plan = dataclasses.replace(plan, steps=args.steps)
+    return plan
+
+
+def run(args: argparse.Namespace) -> int:
+    from occdiff.client.frontiers import FrontierConfig
+    from occdiff.client.report import write_report
+    from occdiff.client.robot import RobotConfig, RobotLoop
+    from occdiff.client.scans import LidarSettings
+    from occdiff.client.transports import ClientConfig, PredictionClient
+    from occdiff.shared.errors import ConfigError
+    from occdiff.sim.buildings import make_world
+
+    t_start = time.monotonic()
+    plan = _plan(args)
+    if args.max_poses is not None and args.max_poses < 1:
+        raise ConfigError(f"--max-poses must be >= 1, got {args.max_poses}", field="max_poses")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}", field="threads")
+    model_dir = args.model if args.model is not None else default_model_dir()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never reach for a model hub
+    # the engine thread holds the CPU: switch often so the front-ends and the robot loop still get the GIL
+    sys.setswitchinterval(0.0005)
+    merge = ("pmm", "osmm") if args.merge == "both" else (args.merge,)
+    print(f"occdiff demo: loading the model from {model_dir} and starting the server ...", flush=True)
+    world = make_world(args.world)
+    server = InProcessServer(model_dir, threads=args.threads, max_batch_samples=8)
+    card = server.engine.card
+    sampler = "ddim" if "ddim" in card.samplers else None
+    steps = min(plan.steps, card.max_steps)
+    cfg = RobotConfig(merge=merge, predict_every=plan.predict_every, rc_samples=plan.rc_samples,  # type: ignore[arg-type]
+                      fc_samples=plan.fc_samples, frontier=FrontierConfig(n_max=plan.n_frontiers), steps=steps,
+                      sampler=sampler, deadline_s=plan.deadline_s, metrics_every=plan.metrics_every,
+                      drain_s=plan.drain_s, snapshots=plan.snapshots, region_geometry=card.cube_geometry,
+                      lidar=LidarSettings(columns=plan.columns), max_poses=plan.max_poses)
+    with server:
+        t_ready = time.monotonic() - t_start
+        print(f"occdiff demo: server ready in {t_ready:.1f} s (HTTP {server.http_url}, Zenoh {server.zenoh_endpoint},"
+              f" model {card.model_id}); driving {world.name}", flush=True)
+        ccfg = ClientConfig(robot_id="demo-robot", zenoh=(server.zenoh_endpoint,), http=(server.http_url,),
+                            deadline_s=plan.deadline_s)
+        with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            t_loop = time.monotonic()
+            loop.run(progress=not args.no_progress, description=f"demo {world.name}")
+            loop_s = time.monotonic() - t_loop
+            stats = dict(client.stats)
+    notes = [f"server: in-process, HTTP {server.http_url} + Zenoh router {server.zenoh_endpoint}, model "
+             f"`{card.model_id}` ({card.preset}, {card.model_type}, {card.prediction_type}), CPU, "
+             f"{args.threads} thread(s); ready after {t_ready:.1f} s",
+             f"plan: {'quick' if args.quick else 'full'}: poses {plan.max_poses or 'whole tour'}, LiDAR 64 x "
+             f"{plan.columns}, a round every {plan.predict_every} poses = 1 RC cube x {plan.rc_samples} samples + "
+             f"up to {plan.n_frontiers} FC cubes x {plan.fc_samples} samples, {steps} {sampler or 'default'} steps",
+             f"robot loop: {loop_s:.1f} s; client transport counters: {stats}"]
+    files = write_report(loop, args.out, title=f"occdiff demo: {world.name}", notes=notes,
+                         pictures=not args.no_pictures, wall_s=time.monotonic() - t_start)
+    print(f"occdiff demo: report in {args.out}/ ({', '.join(p.name for p in files.values())}); "
+          f"total {time.monotonic() - t_start:.1f} s", flush=True)
+    return 0
+
