@@ -7,7 +7,9 @@ Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.serve
 - **grouping**: a batch holds jobs of one ``(sampler, steps)`` group, since one scheduler steps them all;
 - **size or wait**: it starts as soon as it holds ``max_batch_samples`` samples, or ``max_wait_s`` after
   its oldest request was queued, whichever comes first, or at once when every recently active robot
-  already has a request waiting (``early_start``: more waiting would only add latency);
+  already has a request waiting (``early_start``: more waiting would only add latency); while robots are
+  still expected, a batch also waits until ``wait_fraction`` of a batch's compute time has passed since the
+  engine became free, so robots just answered can rejoin (closed-loop robots stay in one batch);
 - **fairness**: requests queue per robot and a batch is filled round-robin, one request per robot per pass;
   the group is chosen by the robot whose turn it is, and served robots move to the back of the rotation;
 - **deadlines**: a request whose deadline passes while it waits is answered
@@ -56,6 +58,8 @@ class BatchPolicy:
         early_start: start at once, without waiting, when every robot seen within the last
             ``active_window_s`` (at least 3 batch durations) already has a request queued.
         active_window_s: seconds a robot counts as active after its last request.
+        wait_fraction: with early start, while active robots have nothing queued, a batch starts no
+            sooner than this fraction of the recent batch compute time after the engine became free.
     """
 
     max_batch_samples: int = 8
@@ -63,6 +67,7 @@ class BatchPolicy:
     max_queue_samples: int = 8
     early_start: bool = True
     active_window_s: float = 5.0
+    wait_fraction: float = 0.05
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
@@ -71,6 +76,8 @@ class BatchPolicy:
             raise ValueError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}")
         if not (isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1):
             raise ValueError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}")
+        if not (isinstance(self.wait_fraction, int | float) and 0 <= self.wait_fraction <= 1):
+            raise ValueError(f"wait_fraction must lie in [0, 1], got {self.wait_fraction!r}")
         if not (isinstance(self.active_window_s, int | float) and 0 <= self.active_window_s <= 3600):
             raise ValueError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}")
 
@@ -157,6 +164,7 @@ class Batcher:
         self._batch_started: float | None = None
         self._ema_batch_s: float | None = None
         self._last_seen: dict[str, float] = {}  # robot -> last submit (clock), for early start
+        self._last_batch_end: float | None = None
 
     # ----------------------------------------------------------------------------------------- public
 
@@ -306,7 +314,7 @@ class Batcher:
                         continue
                     group = head.group
                     oldest = min(t.queued_at for q in self._robots.values() for t in q if t.group == group)
-                    wait = oldest + self.policy.max_wait_s - self._clock()
+                    wait = self._start_at_locked(oldest, group) - self._clock()
                     full = self._group_samples_locked(group) >= self.policy.max_batch_samples
                     if full or wait <= 0 or self._closing or self._everyone_waiting_locked(group):
                         batch = self._take_batch_locked(group)
@@ -352,6 +360,7 @@ class Batcher:
                 _set_exception(t.future, err)
         with self._cond:
             self._batch_started = None
+            self._last_batch_end = self._clock()
             if not failed:
                 self._ema_batch_s = compute if self._ema_batch_s is None else 0.7 * self._ema_batch_s + 0.3 * compute
         self._observer.on_batch(BatchReport(requests=len(batch), samples=samples, compute_s=compute,
@@ -368,6 +377,17 @@ class Batcher:
             if q:
                 return q[0]
         return None
+
+    def _start_at_locked(self, oldest: float, group: Group) -> float:
+        """When a not-yet-full batch should start: ``max_wait_s`` after its oldest request, and with early
+        start, while some active robot has nothing queued, no sooner than ``wait_fraction`` of a batch's
+        compute time after the engine became free: robots answered by the last batch come straight back,
+        and waiting for them keeps closed-loop robots in one batch instead of splitting into cohorts."""
+        start = oldest + self.policy.max_wait_s
+        if (self.policy.early_start and self._ema_batch_s is not None and self._last_batch_end is not None
+                and not self._everyone_waiting_locked(group)):
+            start = max(start, self._last_batch_end + self.policy.wait_fraction * self._ema_batch_s)
+        return start
 
     def _everyone_waiting_locked(self, group: Group) -> bool:
         """Whether every recently active robot already has a request of ``group`` queued: waiting longer

@@ -49,6 +49,7 @@ class Settings:
     max_wait_ms: float = 10.0
     max_queue_samples: int | None = None  # None: = max_batch_samples
     early_start: bool = True
+    wait_fraction: float = 0.05
     max_body_bytes: int = MAX_MESSAGE_BYTES
     max_batch_items: int = 64
     drain_timeout_s: float = 30.0
@@ -77,6 +78,7 @@ class Settings:
                               field="server_id")
         _check_range("max_batch_samples", self.max_batch_samples, 1, 4096)
         _check_range("max_wait_ms", self.max_wait_ms, 0, 60_000)
+        _check_range("wait_fraction", self.wait_fraction, 0, 1)
         if self.max_queue_samples is not None:
             _check_range("max_queue_samples", self.max_queue_samples, 1, 1 << 20)
         _check_range("max_body_bytes", self.max_body_bytes, 1024, 1 << 30)
@@ -155,7 +157,7 @@ def _check_range(name: str, value: float, lo: float, hi: float) -> None:
 
 
 _INTS = ("max_batch_samples", "max_queue_samples", "max_body_bytes", "max_batch_items", "threads")
-_FLOATS = ("max_wait_ms", "drain_timeout_s", "switch_interval_s")
+_FLOATS = ("max_wait_ms", "wait_fraction", "drain_timeout_s", "switch_interval_s")
 
 
 def _parse(name: str, raw: str) -> Any:
@@ -211,6 +213,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--no-early-start", dest="early_start", action="store_const", const=False,
       help="always wait --max-wait-ms for a batch to fill, even when every active robot is already queued "
            "[OCCDIFF_EARLY_START=false]")
+    a("--wait-fraction", type=float,
+      help="while active robots have nothing queued, a batch waits this fraction of a batch's compute time "
+           "after the engine frees up for them (default 0.05) [OCCDIFF_WAIT_FRACTION]")
     a("--max-body-bytes", type=int, help=f"HTTP body / Zenoh payload limit (default {MAX_MESSAGE_BYTES}) "
                                          "[OCCDIFF_MAX_BODY_BYTES]")
     a("--max-batch-items", type=int, help="items per /v1/predict/batch (default 64) [OCCDIFF_MAX_BATCH_ITEMS]")

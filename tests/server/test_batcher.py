@@ -103,6 +103,31 @@ def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
         b.close()
 
 
+def test_closed_loop_robots_that_split_into_cohorts_merge_again():
+    engine = FakeEngine(compute_s=0.15)
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
+                                    wait_fraction=0.3)).start()
+
+    def robot(name: str, delay: float) -> None:
+        time.sleep(delay)
+        for i in range(6):
+            b.submit(name, make_job(i)).result(10)
+
+    try:
+        a = threading.Thread(target=robot, args=("a", 0.0))
+        c = threading.Thread(target=robot, args=("c", 0.05))  # arrives while a runs alone: two cohorts
+        a.start()
+        c.start()
+        a.join(20)
+        c.join(20)
+        sizes = [len(x) for x in engine.batches]
+        # a starts alone; c, queued meanwhile, waits for a's next request instead of running alone,
+        # so the two share every batch after (without that: twelve batches of one)
+        assert sizes == [1, 2, 2, 2, 2, 2, 1], sizes
+    finally:
+        b.close()
+
+
 def test_a_full_batch_does_not_wait(engine):
     b = make(engine, max_batch_samples=4, max_wait_s=5.0, max_queue_samples=64, early_start=False)
     try:
