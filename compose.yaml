@@ -55,8 +55,7 @@ x-robot: &robot
   restart: on-failure
 
 x-robot-environment: &robot-environment
-  OCCDIFF_ZENOH: tcp/router:7447
-  OCCDIFF_HTTP_URL: http://predictor:8000
+  # the HTTP fallback's bearer token (the robots' other settings are their command's flags)
   OCCDIFF_API_TOKEN: ${OCCDIFF_DEPLOY_API_TOKEN:-}
 
 services:
@@ -118,17 +117,21 @@ services:
 
   robot-1:
     <<: *robot
-    command: ["robot", "--world", "env2", "--out", "/reports/robot-1"]
+    # Zenoh through the router first; HTTP to any server replica (alias `predictor`) as the fallback
+    command: ["robot", "--robot-id", "robot-1", "--world", "env2",
+              "--server", "tcp/router:7447", "--server", "http://predictor:8000",
+              "--out", "/reports/robot-1", "--no-progress"]
     environment:
       <<: *robot-environment
-      OCCDIFF_ROBOT_ID: robot-1
 
   robot-2:
     <<: *robot
-    command: ["robot", "--world", "env2", "--out", "/reports/robot-2"]
+    # Zenoh through the router first; HTTP to any server replica (alias `predictor`) as the fallback
+    command: ["robot", "--robot-id", "robot-2", "--world", "env2",
+              "--server", "tcp/router:7447", "--server", "http://predictor:8000",
+              "--out", "/reports/robot-2", "--no-progress"]
     environment:
       <<: *robot-environment
-      OCCDIFF_ROBOT_ID: robot-2
 
   prometheus:
     profiles: [monitoring]

@@ -53,6 +53,24 @@ def test_the_schema_check_catches_broken_files(compose, validator, break_it):
     assert _errors(validator, doc), "the schema accepted a broken compose file"
 
 
+def _flag_values(command: list[str], flag: str) -> list[str]:
+    return [command[i + 1] for i, a in enumerate(command[:-1]) if a == flag]
+
+
+def test_robot_commands_parse_with_occdiff_robot(compose):
+    import argparse
+
+    from occdiff.client.robot_cli import add_arguments, parse_servers
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    for name in ("robot-1", "robot-2"):
+        command = interpolate(compose, {})["services"][name]["command"]
+        args = parser.parse_args(command[1:])
+        assert args.world == "env2" and args.robot_id == name and str(args.out) == f"/reports/{name}"
+        assert parse_servers(args.server) == (("tcp/router:7447",), ("http://predictor:8000",))
+
+
 def test_every_command_is_an_occdiff_subcommand(compose):
     for name, svc in compose["services"].items():
         if name == "prometheus":
@@ -73,7 +91,7 @@ def test_router_listens_on_all_interfaces_and_everyone_connects_to_it(compose):
         assert env["OCCDIFF_ZENOH"] == "tcp/router:7447" and env["OCCDIFF_ZENOH_MODE"] == "client", name
         assert "router" in services[name]["depends_on"]
     for name in ("robot-1", "robot-2"):
-        assert services[name]["environment"]["OCCDIFF_ZENOH"] == "tcp/router:7447", name
+        assert _flag_values(services[name]["command"], "--server") == ["tcp/router:7447", "http://predictor:8000"]
 
 
 def test_servers_gpu_reservation_cpu_profile_and_replicas(compose):
@@ -103,7 +121,7 @@ def test_two_robots_write_reports_to_a_named_volume(compose):
     services = compose["services"]
     robots = [n for n, s in services.items() if s["command"][:1] == ["robot"]]
     assert sorted(robots) == ["robot-1", "robot-2"]
-    ids = {services[r]["environment"]["OCCDIFF_ROBOT_ID"] for r in robots}
+    ids = {_flag_values(services[r]["command"], "--robot-id")[0] for r in robots}
     assert ids == {"robot-1", "robot-2"}
     for r in robots:
         assert "reports:/reports" in services[r]["volumes"]

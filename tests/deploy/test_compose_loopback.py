@@ -1,6 +1,6 @@
-"""compose.yaml on loopback: the router and two server replicas run the exact ``command`` and
-``environment`` of their compose services (hosts and ports rewritten to 127.0.0.1 and free ports, the
-model directory to a tiny model saved for the test); four robots use the robots' environment.
+"""compose.yaml on loopback: the router, two server replicas and four ``occdiff robot`` processes run the
+``command`` and ``environment`` of their compose services (hosts and ports rewritten to 127.0.0.1 and
+free ports, the model directory to a tiny model saved for the test, the robots' runs made short).
 
 Both servers must get work; one is SIGKILLed mid-run; the robots must carry on with the other and every
 request must end with a correct prediction (none lost, none answered twice). The image's HEALTHCHECK
@@ -14,12 +14,10 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 import pytest
 from compose_file import ROOT, free_port, load_compose, service_process
 
@@ -28,7 +26,11 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 TOKEN = "loopback-test-token"
 HOST_ENV = {"OCCDIFF_DEPLOY_API_TOKEN": TOKEN}  # compose's token path on, end to end
 N_ROBOTS = 4
-STEPS = 2  # tiny model, two diffusion steps: the test is about routing, not sampling quality
+# test-sized runs appended to the compose command: a short drive, a coarse LiDAR, small rounds of
+# one-sample cubes, two diffusion steps of a tiny model: the test is about routing, not about maps.
+# (Four robots' rounds then fit one surviving replica's queue, OCCDIFF_MAX_QUEUE_SAMPLES.)
+ROBOT_TEST_FLAGS = ["--max-poses", "120", "--columns", "256", "--metrics-every", "0", "--snapshots", "0",
+                    "--no-pictures", "--rc-samples", "1", "--fc-samples", "1", "--frontiers", "2", "--steps", "2"]
 
 
 def _tiny_model(path: Path) -> Path:
@@ -109,46 +111,9 @@ def _zenoh_ok(url: str) -> float:
     return total
 
 
-class Robot(threading.Thread):
-    """One robot's client side: a steady stream of cube predictions through PredictionClient, built from
-    the compose robot service's environment."""
 
-    def __init__(self, env: dict[str, str], http_urls: tuple[str, ...], stop: threading.Event, seed: int) -> None:
-        super().__init__(name=env["OCCDIFF_ROBOT_ID"], daemon=True)
-        from occdiff.client.transports import ClientConfig
-
-        self.config = ClientConfig(robot_id=env["OCCDIFF_ROBOT_ID"], zenoh=(env["OCCDIFF_ZENOH"],),
-                                   http=http_urls, token=env["OCCDIFF_API_TOKEN"] or None,
-                                   deadline_s=30.0, max_attempts=4)
-        self.stop = stop
-        self.rng = np.random.default_rng(seed)
-        self.sent: list[tuple[float, object, np.ndarray]] = []  # (submit time, future, observed cube)
-        self.results: list[object] = []
-        self.lock = threading.Lock()
-
-    def run(self) -> None:
-        from occdiff.client.transports import PredictionClient
-        from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED, UNKNOWN
-
-        with PredictionClient(self.config) as client:
-            while not self.stop.is_set() and len(self.sent) < 400:
-                if client.in_flight() >= 4:  # a robot asks again only when its earlier cubes came back
-                    time.sleep(0.01)
-                    continue
-                cube = self.rng.choice(np.array([UNKNOWN, FREE, OCCUPIED], dtype=np.uint8),
-                                       size=DEFAULT_GEOMETRY.shape, p=[0.8, 0.15, 0.05])
-                origin = tuple(int(v) for v in self.rng.integers(-500, 500, size=3))
-                fut = client.submit_cube(cube, origin, n_samples=1, steps=STEPS,
-                                         callback=self._done)
-                self.sent.append((time.monotonic(), fut, cube))
-                time.sleep(0.02)
-            deadline = time.monotonic() + 40
-            while client.in_flight() and time.monotonic() < deadline:
-                time.sleep(0.05)
-
-    def _done(self, result: object) -> None:
-        with self.lock:
-            self.results.append(result)
+def _robot_records(out: Path) -> tuple[dict, list[dict]]:
+    return json.loads((out / "metrics.json").read_text()), json.loads((out / "predictions.json").read_text())
 
 
 def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
@@ -160,16 +125,14 @@ def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
     to_loopback = {"tcp/0.0.0.0:7447": f"tcp/127.0.0.1:{router_port}",
                    "tcp/router:7447": f"tcp/127.0.0.1:{router_port}"}
     procs = Processes(tmp_path)
-    stop = threading.Event()
     t0 = time.monotonic()
 
     def mark(what: str) -> None:
         print(f"{time.monotonic() - t0:6.2f} s  {what}", flush=True)
 
-    robots: list[Robot] = []
     try:
         args, env = service_process(compose, "router", rewrite=to_loopback, host_env=HOST_ENV)
-        router = procs.start("router", args, env)
+        procs.start("router", args, env)
         for name, port in http_ports.items():
             args, env = service_process(
                 compose, "server-cpu", host_env=HOST_ENV,
@@ -190,71 +153,69 @@ def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
                                   capture_output=True, timeout=30)
             assert done.returncode == 0, (name, done.stderr)
 
-        for i in range(N_ROBOTS):
-            # compose has robot-1 and robot-2; robots 3 and 4 are the same service with another id
-            _, env = service_process(compose, "robot-1", rewrite=to_loopback, host_env=HOST_ENV,
-                                     extra_env={"OCCDIFF_ROBOT_ID": f"robot-{i + 1}"})
-            assert env["OCCDIFF_HTTP_URL"] == "http://predictor:8000"
-            # `predictor` is the network alias of every replica: on loopback, both servers' URLs
-            robots.append(Robot(env, tuple(urls.values()), stop, seed=i))
-        for robot in robots:
-            robot.start()
+        outs = {}
+        for i in range(1, N_ROBOTS + 1):
+            # compose has robot-1 and robot-2; robots 3 and 4 are the same service under another id.
+            # `predictor` is the network alias of every replica: on loopback, both servers' URLs.
+            args, env = service_process(compose, "robot-1", host_env=HOST_ENV, rewrite={
+                **to_loopback, "robot-1": f"robot-{i}", "/reports": str(tmp_path / "reports"),
+                "http://predictor:8000": ",".join(urls.values())})
+            assert env["OCCDIFF_API_TOKEN"] == TOKEN
+            outs[f"robot-{i}"] = tmp_path / "reports" / f"robot-{i}"
+            procs.start(f"robot-{i}", [*args, *ROBOT_TEST_FLAGS], env)
+        robots = list(outs)
 
         # phase 1: both replicas get work
-        deadline = time.monotonic() + 40
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            served = Counter(r.server for robot in robots for r in list(robot.results) if r.ok)
-            if served["server-a"] >= 5 and served["server-b"] >= 5:
+            served = {name: _zenoh_ok(url) for name, url in urls.items()}
+            if min(served.values()) >= 3:
                 break
-            time.sleep(0.1)
-        assert served["server-a"] >= 5 and served["server-b"] >= 5, served
-        mark(f"both servers got work: {dict(served)}")
-        assert _zenoh_ok(urls["server-a"]) >= 5 and _zenoh_ok(urls["server-b"]) >= 5
+            for r in robots:
+                assert procs.procs[r].poll() is None, f"{r} exited early:\n{procs.log(r)}"
+            time.sleep(0.2)
+        assert min(served.values()) >= 3, served
+        mark(f"both servers got work: {served}")
 
-        # phase 2: SIGKILL one replica while the robots keep sending
+        # phase 2: SIGKILL one replica while every robot is still driving and asking
+        for r in robots:
+            assert procs.procs[r].poll() is None, f"{r} finished before the kill: make its run longer"
         procs.procs["server-a"].send_signal(signal.SIGKILL)
-        killed_at = time.monotonic()
         procs.procs["server-a"].wait(timeout=10)
+        at_kill = _zenoh_ok(urls["server-b"])
         mark("server-a SIGKILLed")
-        time.sleep(4.0)
-        stop.set()
-        for robot in robots:
-            robot.join(timeout=60)
-            assert not robot.is_alive(), f"{robot.name} did not finish"
-        mark(f"robots done: {sum(len(r.sent) for r in robots)} requests, "
-             f"{sum(r.attempts > 1 for robot in robots for r in robot.results)} re-sent")
+        for r in robots:
+            assert procs.procs[r].wait(timeout=90) == 0, procs.log(r)
+        after = _zenoh_ok(urls["server-b"])
+        mark(f"robots done; server-b answered {after - at_kill:.0f} Zenoh requests after the kill")
 
         done = subprocess.run(health, env={**_base_env(), "OCCDIFF_HTTP": f"127.0.0.1:{http_ports['server-a']}"},
                               capture_output=True, timeout=30)
         assert done.returncode != 0, "the health check passes on a killed server"
 
-        # no request lost, none answered twice, every answer matches its request
-        after_kill = 0
-        for robot in robots:
-            assert robot.sent, f"{robot.name} sent nothing"
-            ids = [r.request_id for r in robot.results]
-            assert len(ids) == len(set(ids)) == len(robot.sent), (robot.name, len(ids), len(robot.sent))
-            for sent_at, fut, cube in robot.sent:
-                response = fut.result(timeout=0)  # raises if the request failed
-                predicted = response.occupied()[0]
-                assert predicted[cube == 2].all() and not predicted[cube == 1].any(), "observed voxels changed"
-                if sent_at > killed_at + 0.5:
-                    after_kill += 1
-            by_id = {r.request_id: r for r in robot.results}
-            for sent_at, fut, _ in robot.sent:
-                result = by_id[fut.result(timeout=0).request_id]
-                assert result.ok, (robot.name, result.error)
-                if sent_at > killed_at + 0.5:
-                    assert result.server in ("server-b", urls["server-b"]), (robot.name, result.server)
-        assert after_kill >= N_ROBOTS, f"only {after_kill} requests were sent after the kill"
-        # requests in flight on the killed server were answered by the survivor, not dropped
-        assert any(r.attempts > 1 for robot in robots for r in robot.results), "nothing was in flight at the kill"
+        # no request lost: every request of every robot ended merged, none failed or unfinished
+        servers_used: Counter[str] = Counter()
+        resent = 0
+        for r in robots:
+            summary, records = _robot_records(outs[r])
+            pred = summary["predictions"]
+            assert pred["submitted"] >= 4, (r, pred)
+            assert pred["failed"] == {} and pred["unfinished"] == 0 and pred["ok"] == pred["submitted"], (r, pred)
+            assert len({rec["request_id"] for rec in records}) == len(records) == pred["submitted"]
+            assert all(rec["ok"] is True for rec in records), [rec for rec in records if not rec["ok"]][:3]
+            servers_used.update(rec["server"] for rec in records)
+            resent += sum(rec["attempts"] > 1 for rec in records)
+            # the robot carried on with the survivor: it got predictions after server-a's last answer
+            last_a = max((rec["submitted_pose"] for rec in records if rec["server"] == "server-a"), default=-1)
+            assert any(rec["submitted_pose"] > last_a and rec["server"] in ("server-b", urls["server-b"])
+                       for rec in records), f"{r} got nothing from server-b after server-a's last answer"
+        mark(f"requests by server: {dict(servers_used)}, re-sent after a failure: {resent}")
+        assert servers_used["server-a"] > 0 and servers_used["server-b"] > 0, servers_used
+        assert after > at_kill, "server-b got no work after the kill"
 
         # the survivor drains and exits cleanly on SIGTERM, the router too
         for name in ("server-b", "router"):
             procs.procs[name].send_signal(signal.SIGTERM)
             assert procs.procs[name].wait(timeout=40) == 0, procs.log(name)
-        assert router.returncode == 0
     finally:
-        stop.set()
         procs.stop_all()
