@@ -55,8 +55,8 @@ class BatchPolicy:
         max_batch_samples: samples per engine batch (a single bigger request still runs, alone).
         max_wait_s: longest wait, seconds from the oldest queued request, for a batch to fill.
         max_queue_samples: queued (not yet running) samples before new work is shed.
-        early_start: start at once, without waiting, when every robot seen within the last
-            ``active_window_s`` (at least 3 batch durations) already has a request queued.
+        early_start: start at once, without waiting, when every active robot (one that sent at least two
+            requests, the last within ``active_window_s`` or 3 batch durations) has a request queued.
         active_window_s: seconds a robot counts as active after its last request.
         wait_fraction: with early start, while active robots have nothing queued, a batch starts no
             sooner than this fraction of the recent batch compute time after the engine became free.
@@ -163,7 +163,7 @@ class Batcher:
         self._stopped = False
         self._batch_started: float | None = None
         self._ema_batch_s: float | None = None
-        self._last_seen: dict[str, float] = {}  # robot -> last submit (clock), for early start
+        self._last_seen: dict[str, tuple[float, int]] = {}  # robot -> (last submit, count), for early start
         self._last_batch_end: float | None = None
 
     # ----------------------------------------------------------------------------------------- public
@@ -209,10 +209,10 @@ class Batcher:
                 for victim in evicted:
                     self._remove_locked(victim)
             self._robots.setdefault(robot_id, deque()).append(ticket)
-            self._last_seen[robot_id] = now
+            self._last_seen[robot_id] = (now, self._last_seen.get(robot_id, (now, 0))[1] + 1)
             if len(self._last_seen) > 4096:  # forget robots long gone
                 cutoff = now - 3600.0
-                self._last_seen = {r: t for r, t in self._last_seen.items() if t > cutoff}
+                self._last_seen = {r: v for r, v in self._last_seen.items() if v[0] > cutoff}
             self._samples += ticket.samples
             self._requests += 1
             depth = (self._requests, self._samples)
@@ -396,7 +396,9 @@ class Batcher:
             return False
         now = self._clock()
         window = max(self.policy.active_window_s, 3.0 * (self._ema_batch_s or 0.0))
-        active = {r for r, t in self._last_seen.items() if now - t <= window}
+        # a robot is expected back once it has come back before: one-off ids (a client that names every
+        # request anew) never make a batch wait
+        active = {r for r, (t, n) in self._last_seen.items() if n >= 2 and now - t <= window}
         waiting = {r for r, q in self._robots.items() if any(t.group == group for t in q)}
         return active <= waiting
 

@@ -85,18 +85,24 @@ def test_a_lone_request_waits_at_most_max_wait(engine):
 
 
 def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
-    b = make(engine, max_batch_samples=8, max_wait_s=0.6, max_queue_samples=64)
+    b = make(engine, max_batch_samples=8, max_wait_s=0.4, max_queue_samples=64)
     try:
         t0 = time.monotonic()
-        b.submit("solo", make_job(1)).result(5)
+        for m in (1, 2):
+            b.submit("solo", make_job(m)).result(5)
         assert time.monotonic() - t0 < 0.3  # the only robot around: no reason to wait
-        b.submit("other", make_job(2)).result(5)  # waits max_wait for "solo", who is active
-        # two robots active now: one's request waits for the other's, and they share a batch
-        first = b.submit("solo", make_job(3))
+        for m in (3, 4):
+            b.submit("once-" + str(m), make_job(m)).result(5)  # one-off ids never make others wait
+        t0 = time.monotonic()
+        b.submit("solo", make_job(5)).result(5)
+        assert time.monotonic() - t0 < 0.3
+        for m in (6, 7):  # a second robot comes back: it is active now (waits for "solo" meanwhile)
+            b.submit("other", make_job(m)).result(5)
+        first = b.submit("solo", make_job(8))
         time.sleep(0.2)
-        assert not first.done()
+        assert not first.done()  # waits for "other", who is expected back
         t1 = time.monotonic()
-        second = b.submit("other", make_job(4))
+        second = b.submit("other", make_job(9))
         assert first.result(5).batch_requests == 2 and second.result(5).batch_requests == 2
         assert time.monotonic() - t1 < 0.3
     finally:
@@ -121,9 +127,10 @@ def test_closed_loop_robots_that_split_into_cohorts_merge_again():
         a.join(20)
         c.join(20)
         sizes = [len(x) for x in engine.batches]
-        # a starts alone; c, queued meanwhile, waits for a's next request instead of running alone,
-        # so the two share every batch after (without that: twelve batches of one)
-        assert sizes == [1, 2, 2, 2, 2, 2, 1], sizes
+        # a starts alone and c follows alone (neither is a repeat customer yet); once both are, the one
+        # queued waits for the other's next request instead of running alone, so they share the batches
+        # after (without that: twelve batches of one)
+        assert sizes[:2] == [1, 1] and sizes[-4:-1] == [2, 2, 2] and len(sizes) <= 9, sizes
     finally:
         b.close()
 
