@@ -133,6 +133,8 @@ def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
     try:
         args, env = service_process(compose, "router", rewrite=to_loopback, host_env=HOST_ENV)
         procs.start("router", args, env)
+        router_health = compose["services"]["router"]["healthcheck"]["test"]
+        assert router_health[:2] == ["CMD", "python"]
         for name, port in http_ports.items():
             args, env = service_process(
                 compose, "server-cpu", host_env=HOST_ENV,
@@ -145,6 +147,9 @@ def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
         for name, url in urls.items():
             _wait_ready(procs, name, url)
         mark("router and both servers ready")
+        # the router service's compose health check passes on the live router
+        probe = [sys.executable, *(a.replace("7447", str(router_port)) for a in router_health[2:])]
+        assert subprocess.run(probe, capture_output=True, timeout=30).returncode == 0
 
         # the image's health check passes on a live server
         health = _healthcheck_command()

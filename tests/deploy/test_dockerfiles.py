@@ -113,6 +113,13 @@ def test_server_image_pins_torch_bakes_the_model_and_checks_healthz():
     assert "ARG VARIANT=cuda" in {f"{w} {a}" for w, a in rows}
 
 
+def test_the_baked_in_model_is_shipped():
+    rows = _instructions(DOCKERFILES["server"])
+    model = next(a.split("=", 1)[1] for w, a in rows if w == "ARG" and a.startswith("MODEL="))
+    card = ROOT / "models" / model / "occdiff_model.json"
+    assert card.is_file(), f"the server image serves models/{model} by default, which holds no model card"
+
+
 def test_client_image_has_no_torch():
     rows = _instructions(DOCKERFILES["client"])
     installs = [a for w, a in rows if w == "RUN" and "pip install" in a]
