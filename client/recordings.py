@@ -475,7 +475,6 @@ class BagRecording:
                 raise DataError(f"{self.path}: several PointCloud2 topics {topics}: choose one with cloud_topic",
                                 field="cloud_topic")
             self.cloud_topic = topics[0]
-            self._clouds = clouds
             odoms = [c for c in conns if c.msgtype in ODOM]
             if odom_topic:
                 odoms = [c for c in odoms if c.topic == odom_topic]
@@ -530,7 +529,9 @@ class BagRecording:
     def __iter__(self) -> Iterator[Frame]:
         self.skipped = 0
         with self._reader() as reader:
-            for i, (conn, _t, raw) in enumerate(reader.messages(connections=self._clouds)):
+            # connections belong to the reader that listed them: select this reader's own by topic
+            clouds = [c for c in reader.connections if c.topic == self.cloud_topic and c.msgtype in PC2]
+            for i, (conn, _t, raw) in enumerate(reader.messages(connections=clouds)):
                 msg = self._decode(reader, raw, conn)
                 stamp = _stamp(msg.header)
                 frame = _frame_id(msg.header.frame_id)

@@ -1,0 +1,246 @@
+"""The online robot loop: its pure parts (scores, regions, config), runs without a server, the
+report and ``occdiff robot``, and runs against a real ``occdiff serve`` on loopback (tiny model)
+that is SIGKILLed mid-run and restarted."""
+
+from __future__ import annotations
+
+import json
+import time
+from itertools import cycle
+
+import numpy as np
+import pytest
+
+from occdiff.cli import main as cli_main
+from occdiff.client.frontiers import FrontierConfig
+from occdiff.client.robot import RegionTracker, RobotConfig, RobotLoop, occupancy_scores
+from occdiff.client.robot_cli import parse_servers
+from occdiff.client.scans import Frame, LidarSettings, SimulatedSource
+from occdiff.shared.errors import ConfigError, GeometryError
+
+LIDAR = LidarSettings(columns=256)
+
+
+@pytest.fixture(scope="module")
+def world():
+    from occdiff.sim.buildings import make_world
+
+    return make_world("env2")
+
+
+# ------------------------------------------------------------------------------------ pure parts
+
+def test_occupancy_scores_counts_and_undefined_ratios():
+    pred = np.array([1, 1, 0, 0, 1], dtype=bool)
+    true = np.array([1, 0, 1, 0, 0], dtype=bool)
+    s = occupancy_scores(pred, true)
+    assert (s["tp"], s["predicted"], s["true"]) == (1, 3, 2)
+    assert s["iou"] == pytest.approx(1 / 4) and s["precision"] == pytest.approx(1 / 3) and s["recall"] == 0.5
+    assert s["f1"] == pytest.approx(2 * (1 / 3) * 0.5 / (1 / 3 + 0.5))
+    region = np.array([0, 0, 0, 1, 0], dtype=bool)
+    empty = occupancy_scores(pred, true, region)
+    assert empty["iou"] is None and empty["precision"] is None and empty["recall"] is None and empty["f1"] is None
+
+
+def test_region_tracker_is_the_union_of_its_boxes():
+    rng = np.random.default_rng(3)
+    tr = RegionTracker(margin=5, margin_z=1)
+    boxes = []
+    for _ in range(25):
+        o = tuple(int(v) for v in rng.integers(-60, 60, size=3))
+        shape = tuple(int(v) for v in rng.integers(1, 12, size=3))
+        tr.add(o, shape)
+        boxes.append((o, shape))
+    (lo, shape) = tr.box
+    ref = np.zeros(shape, dtype=bool)
+    for (ix, iy, iz), (nz, nx, ny) in boxes:
+        a = (iz - lo[2], ix - lo[0], iy - lo[1])
+        assert min(a) >= 0 and a[0] + nz <= shape[0] and a[1] + nx <= shape[1] and a[2] + ny <= shape[2]
+        ref[a[0]:a[0] + nz, a[1]:a[1] + nx, a[2]:a[2] + ny] = True
+    np.testing.assert_array_equal(tr.mask, ref)
+    assert tr.boxes == 25
+
+
+@pytest.mark.parametrize(("kw", "field"), [
+    ({"merge": ("pmm", "pmm")}, "merge"), ({"merge": ("bayes",)}, "merge"), ({"predict_every": -1}, "predict_every"),
+    ({"rc_samples": 0}, "rc_samples"), ({"steps": 0}, "steps"), ({"sampler": "euler"}, "sampler"),
+    ({"deadline_s": 0}, "deadline_s"), ({"max_rounds_in_flight": 0}, "max_rounds_in_flight"),
+    ({"drain_s": -1}, "drain_s"), ({"max_poses": 0}, "max_poses"), ({"frontier": {}}, "frontier"),
+])
+def test_robot_config_rejects_bad_values(kw, field):
+    with pytest.raises(ConfigError) as exc:
+        RobotConfig(**kw)
+    assert exc.value.field == field
+
+
+def test_bad_inputs_are_errors_of_the_tree():
+    with pytest.raises(ConfigError, match="World or a ScanSource"):
+        RobotLoop(object())
+    with pytest.raises(GeometryError):
+        Frame(0, 0.0, np.zeros((3, 2)), np.zeros(3), 0.0)
+    with pytest.raises(GeometryError):
+        Frame(0, 0.0, np.zeros((3, 3)), np.array([0.0, np.nan, 0.0]), 0.0)
+    with pytest.raises(ConfigError):
+        LidarSettings(columns=0)
+
+
+def test_parse_servers():
+    assert parse_servers(["tcp/127.0.0.1:7447,http://127.0.0.1:8000/"]) == (("tcp/127.0.0.1:7447",),
+                                                                           ("http://127.0.0.1:8000",))
+    assert parse_servers(["zenoh:tcp/10.0.0.1:7447", "https://x:1"]) == (("tcp/10.0.0.1:7447",), ("https://x:1",))
+    assert parse_servers(["none"]) == ((), ())
+    for bad in (None, ["ftp://x"], ["none,tcp/127.0.0.1:1"]):
+        with pytest.raises(ConfigError):
+            parse_servers(bad)
+
+
+# ------------------------------------------------------------------------------------ without a server
+
+def test_loop_without_a_server_maps_and_scores_the_sensor_map(world, tmp_path):
+    from occdiff.client.report import write_report
+
+    cfg = RobotConfig(merge=("pmm", "osmm"), metrics_every=2, snapshots=2, lidar=LIDAR, max_poses=6)
+    with RobotLoop(world, None, cfg) as loop:
+        summary = loop.run(progress=False)
+    assert loop.status == "disabled" and summary["poses"] == 6
+    assert all(m.scans == 6 for m in loop.maps.values())
+    final = summary["final"]["explored"]
+    assert final["bl"] == final["pmm"] == final["osmm"]  # no predictions: the merged maps are the sensor map
+    assert 0.2 < final["bl"]["iou"] <= 1 and final["bl"]["precision"] > 0.9
+    assert summary["final"]["explored_unobserved"]["bl"]["recall"] == 0.0  # the sensor adds nothing unseen
+    assert [h["pose"] for h in loop.history] == [0, 2, 4, 5]
+    assert summary["predictions"]["submitted"] == 0 and "frontier" not in summary["final"]
+    assert {"insert", "insert_pmm", "insert_osmm", "source", "metrics", "total"} <= set(summary["timings_ms"])
+    json.dumps(summary, allow_nan=False)
+    files = write_report(loop, tmp_path / "report", title="t")
+    for name in ("metrics", "timings", "predictions", "overview", "metrics_plot", "readme"):
+        assert files[name].is_file() and files[name].stat().st_size > 0
+    assert len(loop.snapshots) == 1  # only the end snapshot: no round ever merged
+    assert files["snapshot-00"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    readme = files["readme"].read_text()
+    assert "| explored | sensor only (BL) |" in readme and "snapshot-00.png" in readme
+    metrics = json.loads(files["metrics"].read_text())
+    assert metrics["config"]["merge"] == ["pmm", "osmm"] and metrics["final"]["explored"]["bl"]["tp"] > 0
+
+
+def test_occdiff_robot_on_a_recording_without_a_server(world, tmp_path, capsys):
+    from bag_writers import write_folder
+
+    frames = list(SimulatedSource(world, LIDAR, max_frames=3))
+    rec = write_folder(tmp_path / "rec", frames)
+    out = tmp_path / "out"
+    rc = cli_main(["robot", "--recording", str(rec), "--world", "env2", "--server", "none", "--out", str(out),
+                   "--no-pictures", "--no-progress", "--metrics-every", "0", "--save-map"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["poses"] == 3 and m["status"] == "disabled" and m["final"]["explored"]["bl"]["iou"] > 0.2
+    assert (out / "map.npz").is_file() and (out / "map.ply").is_file() and not (out / "overview.png").exists()
+    assert "occdiff robot: 3 poses" in capsys.readouterr().out
+
+
+def test_occdiff_robot_reports_bad_input(tmp_path, capsys):
+    assert cli_main(["robot", "--recording", str(tmp_path / "nope"), "--server", "none", "--out",
+                     str(tmp_path / "o")]) == 2
+    assert "no recording at" in capsys.readouterr().err
+    assert cli_main(["robot", "--server", "gopher://x", "--out", str(tmp_path / "o")]) == 2
+
+
+# ------------------------------------------------------------------------------------ with a real server
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    pytest.importorskip("torch")
+    import torch
+
+    from occdiff.server.model import build_unet, make_card, save_model
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("models") / "tiny"
+    save_model(path, build_unet("tiny"), make_card("tiny-robot", "tiny"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def server(tiny_model, tmp_path_factory):
+    from occdiff.server.testing import free_port, start_test_server
+
+    srv = start_test_server(tiny_model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
+                            server_id="robot-it", extra_args=["--max-queue-samples", "32"],
+                            log_dir=tmp_path_factory.mktemp("serve"))
+    box = {"srv": srv}
+    yield box
+    if box["srv"].alive():
+        box["srv"].kill()
+
+
+def _drive(loop: RobotLoop, frames, until, timeout_s: float) -> int:
+    """Process frames (pausing between them, like a robot moving) until ``until()`` or the timeout."""
+    end = time.monotonic() + timeout_s
+    n = 0
+    while not until():
+        assert time.monotonic() < end, f"timed out; status {loop.status}, events {loop.events[-4:]}"
+        loop.process(next(frames))
+        n += 1
+        time.sleep(0.1)
+    return n
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_occdiff_robot_against_the_real_server(server, tmp_path):
+    srv = server["srv"]
+    out = tmp_path / "out"
+    rc = cli_main(["robot", "--world", "env2", "--server", srv.zenoh_endpoint, "--server", srv.url,
+                   "--out", str(out), "--max-poses", "6", "--columns", "256", "--steps", "2", "--rc-samples", "2",
+                   "--fc-samples", "1", "--frontiers", "1", "--predict-every", "2", "--metrics-every", "3",
+                   "--snapshots", "1", "--merge", "both", "--robot-id", "cli-robot", "--no-progress"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    p = m["predictions"]
+    assert p["ok"] >= 2 and p["ok"] == p["submitted"] and p["by_kind"]["rc"]["ok"] >= 1
+    assert m["model_id"] == "tiny-robot" and m["status"] == "available"
+    assert m["map"]["pmm"]["predicted_voxels"] > 0 and m["map"]["osmm"]["predicted_voxels"] > 0
+    assert set(m["final"]["explored"]) == {"bl", "pmm", "osmm"} and "frontier" in m["final"]
+    assert (out / "snapshot-00.png").is_file() and (out / "overview.png").is_file()
+    preds = json.loads((out / "predictions.json").read_text())
+    assert all(r["ok"] and r["merged_voxels"]["pmm"] > 0 for r in preds)
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_server_killed_mid_run_then_restarted(world, server):
+    """Mapping never stops; predictions go unavailable when the server dies and resume when it is back."""
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    srv = server["srv"]
+    frames = cycle(list(SimulatedSource(world, LIDAR, max_frames=12)))
+    cfg = RobotConfig(predict_every=1, rc_samples=2, fc_samples=1, frontier=FrontierConfig(n_max=1), steps=2,
+                      deadline_s=3.0, metrics_every=0, snapshots=0, lidar=LIDAR)
+    ccfg = ClientConfig(robot_id="kill-robot", zenoh=(srv.zenoh_endpoint,), http=(srv.url,), deadline_s=3.0,
+                        suspend_s=0.5)
+    with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+        n = _drive(loop, frames, lambda: loop.status == "available", 60)
+        merged_before = [r for r in loop.predictions.values() if r.ok]
+        assert merged_before and merged_before[0].merged_voxels["pmm"] > 0
+
+        srv.kill()
+        kill_pose = loop._pose
+        n += _drive(loop, frames, lambda: loop.status == "unavailable", 30)
+        # keep mapping a while with the server gone
+        n += _drive(loop, frames, lambda: loop._pose >= kill_pose + 8 and loop.status == "unavailable", 30)
+        failed = [r for r in loop.predictions.values() if r.ok is False]
+        assert failed and {r.error for r in failed} <= {"no_server", "deadline_exceeded", "transport"}
+        assert loop.primary.scans == n  # every scan was mapped, server or not
+
+        server["srv"] = srv = srv.restart()
+        restart_pose = loop._pose
+        n += _drive(loop, frames, lambda: any(r.ok and r.submitted_pose > restart_pose
+                                              for r in loop.predictions.values()), 90)
+        assert loop.status == "available" and loop.primary.scans == n
+        statuses = [e["status"] for e in loop.events]
+        first_ok = statuses.index("available")
+        down = statuses.index("unavailable", first_ok)
+        assert "available" in statuses[down:]
+        summary = loop.summary()
+        assert summary["predictions"]["ok"] > len(merged_before) and sum(summary["predictions"]["failed"].values())
+        json.dumps(summary, allow_nan=False)
