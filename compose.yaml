@@ -8,7 +8,8 @@
 # Robots find servers through the router by their Zenoh liveliness tokens and spread requests over every
 # live replica; a replica that dies drops out within milliseconds and its requests go to the others.
 # Host-side settings are the OCCDIFF_DEPLOY_* variables below (shell or a .env file next to this file);
-# everything inside the containers is OCCDIFF_* environment. docs/deployment.md explains it all.
+# inside the containers the servers and the router read OCCDIFF_* environment, the robots their flags
+# (plus OCCDIFF_API_TOKEN). docs/deployment.md explains it all.
 name: occdiff
 
 x-server-environment: &server-environment
