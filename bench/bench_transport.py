@@ -80,6 +80,7 @@ def overhead_rounds(engine: Any, http: Any, zp: Any, geometry: Any, args: argpar
     job = Job(occupied=cube == OCCUPIED, free=cube == FREE, n_samples=1, steps=args.steps, sampler="ddpm", seed=7)
     times: dict[str, list[float]] = {"direct": [], "http": [], "zenoh": []}
     server_side: dict[str, list[float]] = {"http": [], "zenoh": []}
+    server_compute: dict[str, list[float]] = {"http": [], "zenoh": []}
     engine.run([job])  # warm this process's engine
     for r in range(args.rounds):
         t = time.perf_counter()
@@ -92,6 +93,7 @@ def overhead_rounds(engine: Any, http: Any, zp: Any, geometry: Any, args: argpar
             resp = pred.submit(req, timeout_s=600).result(600)
             times[name].append(time.perf_counter() - t)
             server_side[name].append(resp.timings.queued_s + resp.timings.compute_s)
+            server_compute[name].append(resp.timings.compute_s)
         print(f"  round {r + 1}/{args.rounds}: direct {times['direct'][-1]:.3f} s, http {times['http'][-1]:.3f} s, "
               f"zenoh {times['zenoh'][-1]:.3f} s", flush=True)
     # pure codec cost of one request and its response (both sides' encode + decode)
@@ -111,7 +113,14 @@ def overhead_rounds(engine: Any, http: Any, zp: Any, geometry: Any, args: argpar
                      "overhead_fraction": (e2e - d) / d,
                      "paired_overhead_fraction_median": statistics.median(paired) / d,
                      "outside_server_s_median": statistics.median(
-                         [t - s for t, s in zip(times[name], server_side[name], strict=True)])}
+                         [t - s for t, s in zip(times[name], server_side[name], strict=True)]),
+                     # everything but the engine's own compute of this very request (queue wait,
+                     # server decode/validate/encode, network, client encode/decode): robust to the
+                     # run-to-run noise of the engine on a shared CPU
+                     "non_compute_s_median": statistics.median(
+                         [t - c for t, c in zip(times[name], server_compute[name], strict=True)]),
+                     "server_compute_s": summary(server_compute[name])}
+        out[name]["non_compute_fraction"] = out[name]["non_compute_s_median"] / d
     return out
 
 
@@ -137,12 +146,20 @@ def engine_throughput(engine: Any, geometry: Any, args: argparse.Namespace) -> d
             "samples_per_s": args.batch / med}
 
 
+def save(report: dict[str, Any], path: Path) -> None:
+    """Write what is measured so far (a long run that is cut short still leaves its numbers)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default=None, help="model dir (default: models/occdiff-cpu if present)")
     p.add_argument("--preset", default="cpu", help="preset of the untrained stand-in when no model is shipped")
     p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads of the engine and the server (default 1: on a shared, busy CPU more "
+                        "threads spin in OpenMP barriers and run 10x slower)")
     p.add_argument("--rounds", type=int, default=5, help="overhead rounds (direct, HTTP, Zenoh each)")
     p.add_argument("--robots", type=int, default=8)
     p.add_argument("--batch", type=int, default=8, help="engine batch = server max batch samples")
@@ -152,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unloaded-fraction", type=float, default=0.5)
     p.add_argument("--overload", type=float, default=4.0)
     p.add_argument("--skip", default="", help="comma list of phases to skip: overhead,throughput,overload")
+    p.add_argument("--deadline", type=float, default=180.0, help="per-request deadline in the load runs, s")
     p.add_argument("--quick", action="store_true", help="short runs (for a smoke test)")
     p.add_argument("--json", type=Path, required=True)
     args = p.parse_args(argv)
@@ -191,17 +209,22 @@ def main(argv: list[str] | None = None) -> int:
                 print("overhead: one request at a time", flush=True)
                 report["overhead"] = ov = overhead_rounds(engine, http, zp, geometry, args)
                 for name in ("http", "zenoh"):
-                    print(f"  {name}: overhead {ov[name]['overhead_s_median'] * 1e3:.1f} ms = "
-                          f"{ov[name]['overhead_fraction'] * 100:.2f} % of {ov['direct_s']['median']:.3f} s", flush=True)
+                    print(f"  {name}: e2e - direct {ov[name]['overhead_s_median'] * 1e3:.1f} ms = "
+                          f"{ov[name]['overhead_fraction'] * 100:.2f} %; e2e - server compute "
+                          f"{ov[name]['non_compute_s_median'] * 1e3:.1f} ms = {ov[name]['non_compute_fraction'] * 100:.2f} % "
+                          f"of {ov['direct_s']['median']:.3f} s", flush=True)
             http.close()
             zp.close()
+            save(report, args.json)
             eng_tp = None
             if "throughput" not in skip or "overload" not in skip:
                 print(f"engine batched throughput at batch {args.batch}", flush=True)
                 report["engine_batched"] = eng_tp = engine_throughput(engine, geometry, args)
                 print(f"  {eng_tp['samples_per_s']:.3f} samples/s", flush=True)
             del engine  # free this process's weights; from here on only the server computes
-            base = dict(robots=args.robots, steps=args.steps, deadline_s=600.0, progress=True, server_pid=srv.pid)
+            save(report, args.json)
+            base = dict(robots=args.robots, steps=args.steps, deadline_s=args.deadline, progress=True,
+                        server_pid=srv.pid)
             capacity = None
             if "throughput" not in skip:
                 report["throughput"] = {}
@@ -212,10 +235,21 @@ def main(argv: list[str] | None = None) -> int:
                                                 robot_prefix=f"tp{name}"))
                     r.pop("timeline")
                     r["ratio_to_engine"] = r["samples_per_s"] / eng_tp["samples_per_s"]
+                    # the same engine inside the server, timed during this very run (same CPU contention)
+                    inside = r["compute_s_by_batch_size"].get(str(args.batch))
+                    if inside:
+                        r["engine_in_server_samples_per_s"] = inside["samples_per_s"]
+                        r["steady_ratio_to_engine_in_server"] = (r["steady_samples_per_s"] or r["samples_per_s"]) / \
+                            inside["samples_per_s"]
+                    if r["steady_samples_per_s"]:
+                        r["steady_ratio_to_engine"] = r["steady_samples_per_s"] / eng_tp["samples_per_s"]
                     report["throughput"][name] = r
-                    print(f"  {r['samples_per_s']:.3f} samples/s = {r['ratio_to_engine'] * 100:.1f} % of the engine; "
+                    save(report, args.json)
+                    print(f"  {r['samples_per_s']:.3f} samples/s = {r['ratio_to_engine'] * 100:.1f} % of the engine "
+                          f"(steady state {r.get('steady_ratio_to_engine', 0) * 100:.1f} %); "
                           f"batches {r['batch_sizes']}, lost {r['lost']}, mismatched {r['mismatched']}", flush=True)
-                capacity = report["throughput"]["zenoh"]["samples_per_s"]
+                zt = report["throughput"]["zenoh"]
+                capacity = zt["steady_samples_per_s"] or zt["samples_per_s"]
             if "overload" not in skip:
                 capacity = capacity or eng_tp["samples_per_s"]
                 report["overload"] = {"capacity_samples_per_s": capacity}
@@ -227,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
                                                 in_flight=64, robot_prefix=f"ol{label}"))
                     r["offered_rps"] = rate * args.robots
                     report["overload"][label] = r
+                    save(report, args.json)
                     lat = r["latency_s"]
                     print(f"  ok {r['ok']}, shed {r['shed']}, lost {r['lost']}, mismatched {r['mismatched']}, "
                           f"p50 {lat['p50']}, p99 {lat['p99']}, server RSS {r['rss_mb']['server'] and {k: round(v, 1) for k, v in r['rss_mb']['server'].items() if k != 'samples'}}",  # noqa: E501
@@ -238,8 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             srv.terminate(120)
             report["server_log_tail"] = srv.log()[-2000:]
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(report, indent=1))
+    save(report, args.json)
     print(f"wrote {args.json}")
     return 0
 

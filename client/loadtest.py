@@ -221,6 +221,7 @@ class _Tally:
     queued: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
     batch: Counter[int] = field(default_factory=Counter)
+    batch_compute: dict[int, list[float]] = field(default_factory=dict)
     done_at: list[tuple[float, int]] = field(default_factory=list)  # (completion time, samples)
     samples_ok: int = 0
     finished: int = 0
@@ -295,6 +296,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
                     tally.queued.append(tm.queued_s)
                     tally.compute.append(tm.compute_s)
                     tally.batch[tm.batch_size] += 1
+                    tally.batch_compute.setdefault(tm.batch_size, []).append(tm.compute_s)
                 else:
                     tally.errors[res.error.code] += 1
                     tally.timeline.append((t_sent, res.latency_s, res.error.code))
@@ -309,7 +311,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
             robot.sent += 1
             try:
                 robot.client.submit_cube(robot.cubes[k], robot.origins[k], geometry=geometry,
-                                         n_samples=cfg.n_samples, steps=cfg.steps, sampler=cfg.sampler,  # type: ignore[arg-type]
+                                         n_samples=cfg.n_samples, steps=cfg.steps, sampler=cfg.sampler,
                                          seed=int(rng.integers(0, 2**31)), callback=on_result,
                                          tag=(robot, time.monotonic() - t0))
             except OccdiffError as exc:  # bad input from this tool's own settings: count, carry on
@@ -411,6 +413,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
             "server_queued_s": latency_summary(tally.queued),
             "server_compute_s": latency_summary(tally.compute),
             "batch_sizes": {str(k): v for k, v in sorted(tally.batch.items())},
+            "compute_s_by_batch_size": _by_batch(tally.batch_compute),
             "transports_used": dict(tally.transports),
             "attempts": {str(k): v for k, v in sorted(tally.attempts.items())},
             "client_stats": dict(client_stats),
@@ -419,6 +422,16 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
         }
     report["setup_s"] = t0 - t_start
     return report
+
+
+def _by_batch(batch_compute: dict[int, list[float]]) -> dict[str, dict[str, float]]:
+    """Per batch size (samples): the server's median compute time and the engine rate it implies."""
+    out = {}
+    for b, xs in sorted(batch_compute.items()):
+        med = float(np.median(xs))
+        out[str(b)] = {"median_compute_s": med, "samples_per_s": b / med if med > 0 else float("nan"),
+                       "requests": len(xs)}
+    return out
 
 
 def _steady_rate(done_at: list[tuple[float, int]], group_s: float = 0.05) -> float | None:

@@ -155,7 +155,7 @@ class PredictionResult:
 
     @property
     def request_id(self) -> str:
-        return self.request.request_id
+        return str(self.request.request_id)
 
 
 def choose_server(candidates: Sequence[str], outstanding: dict[str, int], turn: int,
@@ -290,7 +290,8 @@ class PredictionClient:
         :class:`~occdiff.shared.errors.ProtocolError` here; everything after is in the future."""
         geo = geometry if geometry is not None else self.geometry
         req = PredictRequest.from_cube(cube, request_id=self.new_request_id(), robot_id=self.config.robot_id,
-                                       geometry=geo, origin=tuple(origin), n_samples=n_samples,  # type: ignore[arg-type]
+                                       geometry=geo, origin=(int(origin[0]), int(origin[1]), int(origin[2])),
+                                       n_samples=n_samples,
                                        steps=steps, sampler=sampler, seed=seed)
         return self.submit(req, deadline_s=deadline_s, callback=callback, tag=tag)
 
@@ -401,7 +402,7 @@ class PredictionClient:
             return
         transport, server, predictor = route
         if transport == "zenoh":
-            alternatives = bool(self._http) or len(self._zenoh.live_servers()) > 1
+            alternatives = bool(self._http) or len(predictor.live_servers()) > 1
         else:
             alternatives = len(self._http) > 1
         last = st.attempts + 1 >= self.config.max_attempts

@@ -265,12 +265,12 @@ class ZenohPredictor:
                     keys.SERVERS_WILDCARD, self._on_liveliness, history=True)
             except zenoh.ZError as exc:
                 log.warning("Zenoh liveliness subscription failed: %s", exc)
-                session.close()
+                session.close()  # type: ignore[no-untyped-call]
                 self._closed.wait(delay)
                 continue
             with self._lock:
                 if self._closed.is_set():
-                    session.close()
+                    session.close()  # type: ignore[no-untyped-call]
                     return
                 self._session = session
                 self._live_sub = live_sub
@@ -474,7 +474,7 @@ class ZenohPredictor:
                 t.join(timeout=5.0)
         if session is not None:
             try:
-                session.close()
+                session.close()  # type: ignore[no-untyped-call]
             except zenoh.ZError as exc:
                 log.debug("closing the Zenoh session: %s", exc)
 
