@@ -1,0 +1,186 @@
+"""Table II, the PMM-vs-OSMM verdict, the unknown shares and Fig. 7's pairwise IoU, from scored cubes.
+
+Input: the :class:`~occdiff.eval.paper_runs.CubeRecord` lists of the runs. Every function here is
+pure and deterministic (the kernel distance's subset draws are seeded), so a rerun over the same
+cubes gives the same numbers.
+
+Conventions (as :mod:`occdiff.eval.metrics`): IoU / precision / recall / F1 of occupied voxels are
+*pooled* over the cubes of a cell (counts summed, then the ratio); ``iou_mean`` is the mean of
+per-cube IoU; ``chamfer_m`` the mean per-cube symmetric Chamfer distance, metres; ``kd_x1000`` the
+KID-style kernel distance x 1000 between the set of evaluated cubes and the set of true cubes
+(cubic-kernel MMD on pooled occupancy features). "whole" counts every in-world voxel of the cube,
+"unobserved" only those the sensor had not observed (the only voxels a prediction can change).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from occdiff.eval.metrics import counts_to_metrics, occupancy_features, polynomial_mmd
+from occdiff.eval.paper_runs import METHODS, CubeRecord
+from occdiff.shared.cube import OCCUPIED, UNKNOWN
+
+__all__ = [
+    "HIGHER_IS_BETTER",
+    "LOWER_IS_BETTER",
+    "fid_cells",
+    "pairwise_iou",
+    "pmf",
+    "pmm_vs_osmm",
+    "table_ii",
+    "unknown_shares",
+]
+
+KINDS = ("rc", "fc")
+HIGHER_IS_BETTER = ("iou", "precision", "recall", "f1", "iou_unobserved", "f1_unobserved")
+LOWER_IS_BETTER = ("chamfer_m", "kd_x1000", "fid", "kid_x1000")
+
+
+def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]:
+    whole = np.zeros(3, dtype=np.int64)
+    unobs = np.zeros(3, dtype=np.int64)
+    ious, chamfer = [], []
+    feats_p, feats_t = [], []
+    for c in cubes:
+        s = c.scores[method]
+        whole += (s["whole"]["tp"], s["whole"]["fp"], s["whole"]["fn"])
+        unobs += (s["unobserved"]["tp"], s["unobserved"]["fp"], s["unobserved"]["fn"])
+        ious.append(counts_to_metrics(s["whole"]["tp"], s["whole"]["fp"], s["whole"]["fn"])["iou"])
+        chamfer.append(s["chamfer_m"])
+        inside = c.truth != UNKNOWN
+        feats_p.append(occupancy_features((c.pred(method) & inside)[None])[0])
+        feats_t.append(occupancy_features((c.truth == OCCUPIED)[None])[0])
+    w = counts_to_metrics(*(int(v) for v in whole))
+    u = counts_to_metrics(*(int(v) for v in unobs))
+    kd = 1000.0 * polynomial_mmd(np.stack(feats_p), np.stack(feats_t), seed=seed) if len(cubes) >= 2 else None
+    return {"n": len(cubes), "iou": w["iou"], "precision": w["precision"], "recall": w["recall"], "f1": w["f1"],
+            "iou_unobserved": u["iou"], "precision_unobserved": u["precision"], "recall_unobserved": u["recall"],
+            "f1_unobserved": u["f1"], "iou_mean": float(np.mean(ious)) if ious else None,
+            "chamfer_m": float(np.mean(chamfer)) if chamfer else None, "kd_x1000": kd,
+            "tp": int(whole[0]), "fp": int(whole[1]), "fn": int(whole[2])}
+
+
+def table_ii(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 0) -> dict[str, Any]:
+    """``{world | "all": {kind: {method: cell}}}`` over the scored cubes (see the module docstring)."""
+    allc = list(cubes)
+    out: dict[str, Any] = {}
+    for w in [*worlds, "all"]:
+        sel = [c for c in allc if w == "all" or c.world == w]
+        out[w] = {}
+        for kind in KINDS:
+            kc = [c for c in sel if c.kind == kind]
+            if kc:
+                out[w][kind] = {m: _cell(kc, m, seed) for m in METHODS}
+    return out
+
+
+def fid_cells(cubes: Iterable[CubeRecord], worlds: Sequence[str], inception: str | None, *,
+              seed: int = 0) -> dict[str, Any]:
+    """FID / KID x 1000 (clean-fid over height-slice images) per world, kind and method, or the skip note."""
+    from occdiff.eval.fid import SKIP_MESSAGE, slice_fid_kid
+
+    if inception is None:
+        return {"skipped": SKIP_MESSAGE}
+    allc = list(cubes)
+    out: dict[str, Any] = {}
+    for w in [*worlds, "all"]:
+        sel = [c for c in allc if w == "all" or c.world == w]
+        out[w] = {}
+        for kind in KINDS:
+            kc = [c for c in sel if c.kind == kind]
+            if len(kc) < 2:
+                continue
+            true = np.stack([c.truth == OCCUPIED for c in kc])
+            out[w][kind] = {}
+            for m in METHODS:
+                pred = np.stack([c.pred(m) & (c.truth != UNKNOWN) for c in kc])
+                out[w][kind][m] = slice_fid_kid(pred, true, inception=inception, seed=seed)
+    return out
+
+
+def _relative(metric: str, osmm: float | None, pmm: float | None) -> float | None:
+    """Relative gain of PMM over OSMM: increase for higher-is-better metrics, reduction for distances."""
+    if osmm is None or pmm is None or osmm == 0:
+        return None
+    if metric in LOWER_IS_BETTER:
+        return (osmm - pmm) / abs(osmm)
+    return (pmm - osmm) / abs(osmm)
+
+
+def pmm_vs_osmm(table: dict[str, Any], fid: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Per world and kind, for each metric: OSMM, PMM, the relative gain of PMM and whether PMM is better.
+
+    The gain is the paper's measure: the relative reduction of a distance (FID, Chamfer, kernel
+    distance), ``(OSMM - PMM) / OSMM``, or the relative increase of a score (IoU, F1, ...).
+    """
+    metrics = ("iou", "precision", "recall", "f1", "iou_unobserved", "f1_unobserved", "chamfer_m", "kd_x1000")
+    out: dict[str, Any] = {}
+    for w, kinds in table.items():
+        out[w] = {}
+        for kind, cells in kinds.items():
+            row = {}
+            for m in metrics:
+                o, p = cells["osmm"].get(m), cells["pmm"].get(m)
+                gain = _relative(m, o, p)
+                row[m] = {"osmm": o, "pmm": p, "gain": gain,
+                          "pmm_better": None if gain is None else bool(gain > 0)}
+            if fid and "skipped" not in fid and kind in fid.get(w, {}):
+                for m in ("fid", "kid_x1000"):
+                    o, p = fid[w][kind]["osmm"][m], fid[w][kind]["pmm"][m]
+                    gain = _relative(m, o, p)
+                    row[m] = {"osmm": o, "pmm": p, "gain": gain, "pmm_better": None if gain is None else bool(gain > 0)}
+            out[w][kind] = row
+    return out
+
+
+def unknown_shares(cubes: Iterable[CubeRecord], worlds: Sequence[str]) -> dict[str, Any]:
+    """Mean share of unknown (never observed) voxels in the in-world part of RC and FC cubes, per world."""
+    allc = list(cubes)
+    out: dict[str, Any] = {}
+    for w in [*worlds, "all"]:
+        sel = [c for c in allc if w == "all" or c.world == w]
+        out[w] = {}
+        for kind in KINDS:
+            v = [c.unknown_fraction for c in sel if c.kind == kind]
+            out[w][kind] = {"n": len(v), "mean": float(np.mean(v)) if v else None,
+                            "median": float(np.median(v)) if v else None, "values": [round(x, 5) for x in v]}
+    return out
+
+
+def _iou(a: npt.NDArray[np.bool_], b: npt.NDArray[np.bool_]) -> float:
+    union = int(np.count_nonzero(a | b))
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
+
+
+def pairwise_iou(cubes: Iterable[CubeRecord], world: str | None, kind: str) -> dict[str, list[float]]:
+    """IoU between predictions, two ways:
+
+    - ``across``: the paper's Fig. 7, every prediction (its first sample, occupied voxels of the
+      whole in-world cube) against every other prediction of the run, all pairs;
+    - ``within``: the samples of one request against each other, on that cube's unobserved voxels
+      (how much the model's samples for one pose disagree: what PMM has to negotiate).
+    """
+    sel = [c for c in cubes if (world is None or c.world == world) and c.kind == kind]
+    firsts = [c.sample_cubes()[0] & (c.truth != UNKNOWN) for c in sel]
+    across = [_iou(firsts[i], firsts[j]) for i in range(len(firsts)) for j in range(i + 1, len(firsts))]
+    within: list[float] = []
+    for c in sel:
+        s = c.sample_cubes()
+        region = (c.observed == UNKNOWN) & (c.truth != UNKNOWN)
+        for i in range(len(s)):
+            for j in range(i + 1, len(s)):
+                within.append(_iou(s[i] & region, s[j] & region))
+    return {"across": across, "within": within}
+
+
+def pmf(values: Sequence[float], edges: Sequence[float]) -> list[float]:
+    """Probability mass of ``values`` in the bins ``edges`` (values outside go to the end bins)."""
+    if not values:
+        return [0.0] * (len(edges) - 1)
+    v = np.clip(np.asarray(values, dtype=np.float64), edges[0], edges[-1])
+    counts, _ = np.histogram(v, bins=np.asarray(edges, dtype=np.float64))
+    return (counts / counts.sum()).tolist()
