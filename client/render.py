@@ -109,6 +109,14 @@ def _floor_layer(snap: MapSnapshot) -> int:
     return int(np.argmax(counts[:limit]))
 
 
+def _inside(snap: MapSnapshot, pts: F64) -> F64:
+    """``pts`` with the rows outside the box's x-y extent set to NaN (a line drawn through them breaks)."""
+    x0, x1, y0, y1 = snap.extent
+    out = np.array(pts, dtype=np.float64).reshape(-1, 3)
+    out[~((out[:, 0] >= x0) & (out[:, 0] <= x1) & (out[:, 1] >= y0) & (out[:, 1] <= y1))] = np.nan
+    return out
+
+
 def _masks(snap: MapSnapshot, predicted: bool) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
     """(observed occupied, predicted occupied) ``[z, x, y]``."""
     obs = snap.sensor == OCCUPIED
@@ -220,7 +228,9 @@ def draw_oblique(ax: Any, snap: MapSnapshot, *, predicted: bool = True, azimuth_
         shade = 0.55 + 0.45 * np.clip((z - k) / max(1, mask.shape[0] - k), 0, 1)
         pts.append(xyz)
         cols.append(np.clip(base[None, :] * shade[:, None] + (1 - shade[:, None]) * 0.05, 0, 1))
-    extra = [a for a in (snap.trajectory, snap.frontiers, snap.vertices) if len(a)]
+    traj, frontiers, vertices = (_inside(snap, a) for a in (snap.trajectory, snap.frontiers, snap.vertices))
+    extra = [a[np.isfinite(a[:, 0])] for a in (traj, frontiers, vertices)]
+    extra = [a for a in extra if len(a)]
     if not pts and not extra:
         ax.set_axis_off()
         return
@@ -236,16 +246,15 @@ def draw_oblique(ax: Any, snap: MapSnapshot, *, predicted: bool = True, azimuth_
     img = _splat(u - u0, v - v0, depth, col, (u1 - u0, v1 - v0), snap.resolution)
     ax.imshow(img, origin="lower", extent=(u0, u1, v0, v1), interpolation="nearest")
     floor_z = (snap.lo[2] + k + 1) * snap.resolution
-    if len(snap.trajectory):
-        tr = snap.trajectory.copy()
-        tr[:, 2] = floor_z + 0.05
-        tu, tv, _ = _project(tr, azimuth_deg, elevation_deg)
+    if len(traj):
+        traj[:, 2] = floor_z + 0.05
+        tu, tv, _ = _project(traj, azimuth_deg, elevation_deg)
         ax.plot(tu, tv, color=PURPLE, lw=1.5, zorder=4)
-    if len(snap.vertices):
-        vu, vv, _ = _project(snap.vertices, azimuth_deg, elevation_deg)
+    if len(vertices):
+        vu, vv, _ = _project(vertices, azimuth_deg, elevation_deg)
         ax.scatter(vu, vv, s=4, c=VERTEX_GRAY, lw=0, zorder=4)
-    if len(snap.frontiers):
-        fu, fv, _ = _project(snap.frontiers, azimuth_deg, elevation_deg)
+    if len(frontiers):
+        fu, fv, _ = _project(frontiers, azimuth_deg, elevation_deg)
         ax.scatter(fu, fv, s=70, c=YELLOW, edgecolors="black", lw=0.8, zorder=5)
     ax.set_xlim(u0, u1)
     ax.set_ylim(v0, v1)

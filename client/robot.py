@@ -97,6 +97,9 @@ class RobotConfig:
         sensor, prediction: the map's inverse sensor model and Eq. 2's prediction model.
         lidar: the simulated LiDAR and driving (only for a world source).
         max_poses: stop after this many poses (None: the whole source).
+        pace_s: least seconds per pose in :meth:`RobotLoop.run`, as a robot driving at ``spacing /
+            pace_s`` m/s would take (finished predictions are merged while it waits); None: as fast
+            as the loop goes.
         seed: seeds the diffusion requests (request ``k`` uses ``seed * 1_000_003 + k``).
     """
 
@@ -122,6 +125,7 @@ class RobotConfig:
     prediction: PredictionModel = field(default_factory=PredictionModel)
     lidar: LidarSettings = field(default_factory=LidarSettings)
     max_poses: int | None = None
+    pace_s: float | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -147,6 +151,8 @@ class RobotConfig:
             _positive("max_range", self.max_range)
         if self.max_poses is not None:
             _positive_int("max_poses", self.max_poses)
+        if self.pace_s is not None:
+            _positive("pace_s", self.pace_s)
         for name, cls in (("frontier", FrontierConfig), ("region_geometry", CubeGeometry), ("sensor", SensorModel),
                           ("prediction", PredictionModel), ("lidar", LidarSettings)):
             if not isinstance(getattr(self, name), cls):
@@ -551,7 +557,10 @@ class RobotLoop:
             if self._pose < self._next_snapshot_pose:
                 return
             self._next_snapshot_pose = self._pose + self._snapshot_every
-        self.snapshots.append(self.snapshot(rnd, title=f"pose {self._pose}" + (" (end)" if final else "")))
+        title = f"pose {self._pose}" + (" (end of the run)" if final else "")
+        if rnd is not None:
+            title += f": the round sent at pose {rnd.pose} merged ({rnd.ok} cube(s))"
+        self.snapshots.append(self.snapshot(rnd, title=title))
 
     def snapshot(self, rnd: Any = None, *, title: str = "") -> MapSnapshot:
         """The primary map around the robot now, with the frontiers and cubes of round ``rnd``."""
@@ -617,6 +626,15 @@ class RobotLoop:
                 return not self._rounds
             time.sleep(0.05)
 
+    def _wait_until(self, when: float) -> None:
+        """Sleep until ``when`` (monotonic seconds), merging predictions as they arrive."""
+        while True:
+            left = when - time.monotonic()
+            if left <= 0:
+                return
+            time.sleep(min(0.05, left))
+            self.poll()
+
     def frames(self) -> Iterable[Frame]:
         """The source's frames (cut to ``max_poses``)."""
         for i, f in enumerate(self.source):
@@ -638,7 +656,10 @@ class RobotLoop:
             t_src = time.perf_counter()
             for frame in self.frames():
                 self.timings["source"].append((time.perf_counter() - t_src) * 1e3)
+                t_pose = time.monotonic()
                 rec = self.process(frame)
+                if self.config.pace_s is not None:
+                    self._wait_until(t_pose + self.config.pace_s)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(self._postfix(rec), refresh=False)

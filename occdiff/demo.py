@@ -46,6 +46,7 @@ class DemoPlan:
         snapshots: Fig.-1-like snapshots taken during the run.
         deadline_s: request budget, seconds.
         drain_s: seconds to wait at the end for predictions in flight.
+        pace_s: least seconds per pose (the robot's speed: 0.5 m per pose / pace_s).
     """
 
     max_poses: int | None
@@ -59,15 +60,17 @@ class DemoPlan:
     snapshots: int
     deadline_s: float
     drain_s: float
+    pace_s: float | None
 
 
-# One round = 1 RC cube x 3 samples + up to 2 FC cubes x 2 samples = 7 samples x 10 DDIM steps: about 5 s on
-# one core of this CPU with the cpu preset (~75 ms per sample-step); a round every 4 poses keeps the server busy
-# without a queue building up, and DDIM at 10 steps is the usual short schedule for a 1,000-step DDPM model.
-FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=2, n_frontiers=2, steps=10,
-                metrics_every=10, snapshots=4, deadline_s=30.0, drain_s=30.0)
+# One round = 1 RC cube x 3 samples + up to 2 FC cubes x 2 samples = 7 samples, one engine batch, x 8 DDIM steps:
+# 4-8 s on one core of this (shared) CPU with the cpu preset (75-150 ms per sample-step). The robot drives at
+# 0.5 m per 0.3 s, so the tour takes 85-125 s and a new round goes out as soon as the last one is merged
+# (about every 15-25 poses); DDIM at 8 steps is a usual short schedule for a 1,000-step DDPM model.
+FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=2, n_frontiers=2, steps=8,
+                metrics_every=15, snapshots=4, deadline_s=30.0, drain_s=20.0, pace_s=0.3)
 QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=2, fc_samples=2, n_frontiers=1, steps=3,
-                 metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0)
+                 metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=None)
 
 SHIPPED_MODEL = Path("models") / "occdiff-cpu"
 
@@ -117,6 +120,8 @@ class InProcessServer:
         self.settings = Settings(model=model_dir, device="cpu", http=("127.0.0.1", free_port()),
                                  zenoh=f"tcp/127.0.0.1:{free_port()}", zenoh_mode="router", server_id=server_id,
                                  max_batch_samples=max_batch_samples, max_queue_samples=max_queue_samples,
+                                 # one robot sends a round of cubes at once: gather them into one batch
+                                 early_start=False, max_wait_ms=50.0,
                                  drain_timeout_s=10.0, threads=threads, log_level=log_level)
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -205,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
                       fc_samples=plan.fc_samples, frontier=FrontierConfig(n_max=plan.n_frontiers), steps=steps,
                       sampler=sampler, deadline_s=plan.deadline_s, metrics_every=plan.metrics_every,
                       drain_s=plan.drain_s, snapshots=plan.snapshots, region_geometry=card.cube_geometry,
-                      lidar=LidarSettings(columns=plan.columns), max_poses=plan.max_poses)
+                      lidar=LidarSettings(columns=plan.columns), max_poses=plan.max_poses, pace_s=plan.pace_s)
     with server:
         t_ready = time.monotonic() - t_start
         print(f"occdiff demo: server ready in {t_ready:.1f} s (HTTP {server.http_url}, Zenoh {server.zenoh_endpoint},"
@@ -222,7 +227,8 @@ def run(args: argparse.Namespace) -> int:
              f"{args.threads} thread(s); ready after {t_ready:.1f} s",
              f"plan: {'quick' if args.quick else 'full'}: poses {plan.max_poses or 'whole tour'}, LiDAR 64 x "
              f"{plan.columns}, a round every {plan.predict_every} poses = 1 RC cube x {plan.rc_samples} samples + "
-             f"up to {plan.n_frontiers} FC cubes x {plan.fc_samples} samples, {steps} {sampler or 'default'} steps",
+             f"up to {plan.n_frontiers} FC cubes x {plan.fc_samples} samples, {steps} {sampler or 'default'} steps"
+             + (f", at most one pose every {plan.pace_s} s" if plan.pace_s else ""),
              f"robot loop: {loop_s:.1f} s; client transport counters: {stats}"]
     files = write_report(loop, args.out, title=f"occdiff demo: {world.name}", notes=notes,
                          pictures=not args.no_pictures, wall_s=time.monotonic() - t_start)
