@@ -7,7 +7,8 @@ plain diffusers loop (``UNet2DModel`` + ``DDPMScheduler``, ``torch.inference_mod
 runs on a copy of the same weights: the baseline DESIGN.md measured (568 ms per step at batch 1 for
 ``paper`` on a 2-core CPU).
 
-Reported per batch size: median per-step latency, per-sample-step time, samples per second at the
+Engine precisions (``--precision fp32,bf16``) run side by side too. Reported per batch size: median
+per-step latency, per-sample-step time, samples per second at the
 model's default step count, and achieved GFLOP/s (GFLOP per one-cube forward counted with
 ``torch.utils.flop_counter``: multiply-adds count two). The JSON also records the machine (platform,
 CPU, thread count, library versions, load average before and after).
@@ -51,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's default)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the U-Net")
+    parser.add_argument("--precision", default="",
+                        help="comma-separated engine precisions to time side by side: fp32, bf16 "
+                             "(default: fp32 on CPU, bf16 autocast on CUDA)")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
 
 
@@ -112,11 +116,13 @@ def _engine_run(engine: Any, jobs: list[Any]) -> float:
 def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_type: str = "unconditional",
                  batches: list[int], steps: int, repeats: int = 3, sampler: str = "ddpm",
                  baseline_batches: list[int] | None = None, device: str = "auto",
-                 threads: int | None = None, compile: bool = False) -> dict[str, Any]:
+                 threads: int | None = None, compile: bool = False,
+                 precisions: list[str] | None = None) -> dict[str, Any]:
     """Time the engine (and the plain loop) for each preset or the model; returns the JSON-ready results.
 
-    Every case (preset x engine/plain x batch size) is warmed up once, then the repeats run round-robin
-    over all cases, so a burst of load from other processes on a shared machine hits every case alike.
+    Every case (preset x engine precision or plain loop x batch size) is warmed up once, then the
+    repeats run round-robin over all cases, so a burst of load from other processes on a shared
+    machine hits every case alike.
     """
     import copy
 
@@ -142,20 +148,24 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
                            make_card(f"bench-{preset}", preset, model_type=model_type)))
     base_batches = sorted(set([1, 8] if baseline_batches is None else baseline_batches) & set(batches))
     results: dict[str, Any] = {"presets": {}}
-    cases: list[tuple[str, str, int, Any, Any]] = []  # (preset, "engine" | "baseline", batch, timed run, warm-up)
+    precisions = precisions or ["fp32" if dev.type == "cpu" else "bf16"]
+    cases: list[tuple[str, str, int, Any, Any]] = []  # (preset, precision | "baseline", batch, timed run, warm-up)
     for preset, unet, card in models:
         geo = card.cube_geometry
         gflop = _gflop_per_forward(unet, geo.shape)
         results["presets"][preset] = {
             "model_id": card.model_id, "model_type": card.model_type, "parameters": count_parameters(unet),
-            "gflop_per_forward": round(gflop, 3), "geometry": geo.to_dict(), "batches": {}, "baseline": {},
+            "gflop_per_forward": round(gflop, 3), "geometry": geo.to_dict(),
+            "engine": {p: {} for p in precisions}, "baseline": {},
         }
         plain = copy.deepcopy(unet).eval().to(dev)
-        engine = Engine(unet, card, device=dev, threads=threads, compile=compile, max_batch_samples=max(batches))
-        for b in batches:
-            jobs, warm = _random_jobs(geo, b, steps, sampler, 1000 * b), _random_jobs(geo, b, 1, sampler, 7)
-            cases.append((preset, "engine", b, lambda e=engine, j=jobs: _engine_run(e, j),
-                          lambda e=engine, j=warm: _engine_run(e, j)))
+        for precision in precisions:
+            engine = Engine(copy.deepcopy(unet), card, device=dev, threads=threads, compile=compile,
+                            max_batch_samples=max(batches), precision=precision)  # type: ignore[arg-type]
+            for b in batches:
+                jobs, warm = _random_jobs(geo, b, steps, sampler, 1000 * b), _random_jobs(geo, b, 1, sampler, 7)
+                cases.append((preset, precision, b, lambda e=engine, j=jobs: _engine_run(e, j),
+                              lambda e=engine, j=warm: _engine_run(e, j)))
         for b in base_batches:
             cases.append((preset, "baseline", b, lambda u=plain, c=card, b=b: _plain_loop(u, c, b, steps, dev),
                           lambda u=plain, c=card, b=b: _plain_loop(u, c, b, 1, dev)))
@@ -173,11 +183,12 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
     for i, (preset, kind, b, _timed, _warm) in enumerate(cases):
         entry = results["presets"][preset]
         card = next(c for p, _, c in models if p == preset)
-        key = "batches" if kind == "engine" else "baseline"
-        entry[key][str(b)] = _summary(runs[i], b, steps, entry["gflop_per_forward"], card.default_steps)
+        table = entry["baseline"] if kind == "baseline" else entry["engine"][kind]
+        table[str(b)] = _summary(runs[i], b, steps, entry["gflop_per_forward"], card.default_steps)
     for entry in results["presets"].values():
         entry["ratios"] = _ratios(entry)
     results.update(steps=steps, repeats=repeats, sampler=sampler, batches=batches, compile=compile,
+                   precisions=precisions,
                    machine={**describe_machine(dev), "loadavg_before": [round(v, 2) for v in load_before],
                             "loadavg_after": [round(v, 2) for v in os.getloadavg()]})
     return results
@@ -197,18 +208,20 @@ def _summary(runs: list[float], batch: int, steps: int, gflop: float, default_st
 
 
 def _ratios(entry: dict[str, Any]) -> dict[str, float]:
-    """Per-sample throughput of each batch size over batch 1, and plain-loop time over engine time
-    (> 1: the engine is faster), from medians and (``_best``) from the fastest runs."""
+    """Per precision: per-sample throughput of each batch size over batch 1, and plain-loop time over
+    engine time (> 1: the engine is faster), from medians and (``_best``) from the fastest runs."""
     out: dict[str, float] = {}
-    b, base = entry["batches"], entry["baseline"]
-    for stat, suffix in (("step_ms", ""), ("step_ms_min", "_best")):
-        if "1" in b:
-            for k, v in b.items():
-                if k != "1":
-                    out[f"throughput_b{k}_over_b1{suffix}"] = round(b["1"][stat] * int(k) / v[stat], 3)
-        for k, v in base.items():
-            if k in b:
-                out[f"plain_over_engine_b{k}{suffix}"] = round(v[stat] / b[k][stat], 3)
+    base = entry["baseline"]
+    for precision, b in entry["engine"].items():
+        for stat, suffix in (("step_ms", ""), ("step_ms_min", "_best")):
+            if "1" in b:
+                for k, v in b.items():
+                    if k != "1":
+                        out[f"{precision}_throughput_b{k}_over_b1{suffix}"] = round(
+                            b["1"][stat] * int(k) / v[stat], 3)
+            for k, v in base.items():
+                if k in b:
+                    out[f"{precision}_plain_over_engine_b{k}{suffix}"] = round(v[stat] / b[k][stat], 3)
     return out
 
 
@@ -221,15 +234,16 @@ def run(args: argparse.Namespace) -> int:
     results = bench_engine(presets=presets, model_dir=args.model, model_type=args.model_type, batches=args.batch,
                            steps=args.steps, repeats=args.repeats, sampler=args.sampler,
                            baseline_batches=[] if args.no_baseline else args.baseline_batch, device=args.device,
-                           threads=args.threads, compile=args.compile)
+                           threads=args.threads, compile=args.compile,
+                           precisions=[p.strip() for p in args.precision.split(",") if p.strip()] or None)
     for preset, e in results["presets"].items():
         print(f"{preset}: {e['parameters']:,} parameters, {e['gflop_per_forward']:.1f} GFLOP per forward")
-        for b, s in e["batches"].items():
-            base = e["baseline"].get(b)
-            extra = f"   plain loop {base['step_ms']:8.1f} ms" if base else ""
-            print(f"  batch {b:>3}: {s['step_ms']:9.1f} ms/step  {s['sample_step_ms']:8.1f} ms/sample-step  "
-                  f"{s['samples_per_s']:8.3f} samples/s @{s['samples_per_s_steps']}  "
-                  f"{s['achieved_gflops']:8.1f} GFLOP/s{extra}")
+        tables = [(f"engine {p}", t) for p, t in e["engine"].items()] + [("plain loop", e["baseline"])]
+        for name, table in tables:
+            for b, s in table.items():
+                print(f"  {name:11s} batch {b:>3}: {s['step_ms']:9.1f} ms/step (min {s['step_ms_min']:.1f})  "
+                      f"{s['sample_step_ms']:8.1f} ms/sample-step  {s['samples_per_s']:8.3f} samples/s "
+                      f"@{s['samples_per_s_steps']} steps  {s['achieved_gflops']:8.1f} GFLOP/s")
         for k, v in e["ratios"].items():
             print(f"  {k}: {v}")
     if args.json is not None:

@@ -6,29 +6,31 @@
   runs every cube of a batch at the same timestep, so the rows are equal anyway; computing one row
   also keeps the small ``(B, C)`` matrix products out of BLAS, whose results depend on ``B`` (GEMV at
   one row, blocked GEMM at more).
-- CPU, float32: convolutions always go through oneDNN and see one memory layout, and the attention
-  projections run one row at a time. PyTorch otherwise picks its native convolution for small
-  single-row inputs, layouts flip between NCHW and NHWC with the batch size, and BLAS blocks a
-  ``(B * tokens, C)`` product by its size; each changes the bits of a row's result with what else
-  shares its batch.
-  With this, a row's result is bitwise independent of its batch companions (tests check it).
+- CPU (float32 or bfloat16 weights): convolutions always go through oneDNN and see one memory
+  layout, GroupNorm always sees NCHW, and the attention projections run one row at a time. PyTorch
+  otherwise picks its native convolution for small single-row inputs, layouts flip between NCHW and
+  NHWC with the batch size, the channels-last GroupNorm kernel and BLAS split their work by batch
+  size; each changes the bits of a row's result with what else shares its batch. With this, a row's
+  result is bitwise independent of its batch companions (tests check it). ``precision="bf16"``
+  runs bfloat16 weights channels-last (AMX where the CPU has it), 1.7-3x faster here.
 - CUDA: channels-last weights, optional ``torch.compile``; the sampler runs the U-Net under bf16
   autocast (:attr:`DeviceSettings.autocast_dtype`).
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import platform
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from occdiff.shared.errors import OccdiffError
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["DeviceSettings", "configure_threads", "describe_machine", "prepare_unet", "select_device"]
+__all__ = ["DeviceSettings", "Precision", "configure_threads", "describe_machine", "prepare_unet", "select_device"]
 
 
 def select_device(device: str | torch.device = "auto") -> torch.device:
@@ -62,30 +64,45 @@ def configure_threads(threads: int | None) -> int:
     return int(torch.get_num_threads())
 
 
+Precision = Literal["fp32", "bf16"]
+
+
 @dataclass(frozen=True)
 class DeviceSettings:
     """How the sampler runs the U-Net on :attr:`device`.
 
     Attributes:
         device: where weights, masks and noise live.
-        autocast_dtype: dtype of autocast around the U-Net call (``None``: run in the weights' dtype).
+        dtype: dtype of the U-Net's weights and inputs (the sampler's own arithmetic stays float32).
+        autocast_dtype: dtype of autocast around the U-Net call (``None``: no autocast).
         channels_last: feed the U-Net NHWC tensors.
     """
 
     device: torch.device
+    dtype: torch.dtype | None = None
     autocast_dtype: torch.dtype | None = None
     channels_last: bool = False
 
     @classmethod
-    def for_device(cls, device: torch.device, *, autocast: bool | None = None,
+    def for_device(cls, device: torch.device, *, precision: Precision | None = None,
                    channels_last: bool | None = None) -> DeviceSettings:
-        """Defaults: bf16 autocast and channels-last on CUDA, plain float32 NCHW on CPU."""
+        """Defaults: bf16 autocast and channels-last on CUDA; float32 NCHW on CPU.
+
+        ``precision="bf16"`` on CPU casts the weights to bfloat16 (oneDNN runs them on AMX/AVX-512-BF16
+        where the CPU has it; autocast would re-cast every weight on every call) and defaults to
+        channels-last, which oneDNN's bf16 convolutions prefer (float32 gained nothing from it here).
+        """
         import torch
 
         cuda = device.type == "cuda"
-        use_autocast = cuda if autocast is None else autocast
-        return cls(device=device, autocast_dtype=torch.bfloat16 if use_autocast else None,
-                   channels_last=cuda if channels_last is None else channels_last)
+        precision = precision or ("bf16" if cuda else "fp32")
+        if precision not in ("fp32", "bf16"):
+            raise OccdiffError(f"precision must be 'fp32' or 'bf16', got {precision!r}", field="precision")
+        bf16 = precision == "bf16"
+        return cls(device=device,
+                   dtype=torch.bfloat16 if bf16 and not cuda else torch.float32,
+                   autocast_dtype=torch.bfloat16 if bf16 and cuda else None,
+                   channels_last=(cuda or bf16) if channels_last is None else channels_last)
 
 
 def _shared_timestep_embedding(unet: torch.nn.Module) -> None:
@@ -116,17 +133,21 @@ def _batch_invariant_cpu_kernels(unet: torch.nn.Module, memory_format: torch.mem
         x = x.contiguous(memory_format=memory_format) if x.dim() == 4 else x.contiguous()
         return (x, *args[1:])
 
+    def nchw_input(_m: torch.nn.Module, args: tuple[Any, ...]) -> tuple[Any, ...] | None:
+        # GroupNorm's channels-last CPU kernel splits its reductions by batch size; the NCHW one does not
+        return None if torch.is_grad_enabled() else (args[0].contiguous(), *args[1:])
+
     for m in unet.modules():
         if isinstance(m, torch.nn.Conv2d) and m.padding_mode == "zeros" and not isinstance(m.padding, str):
             def forward(x: torch.Tensor, m: torch.nn.Conv2d = m, plain: Any = m.forward) -> torch.Tensor:
-                if torch.is_grad_enabled() or x.dtype != torch.float32:
+                if torch.is_grad_enabled() or x.dtype != m.weight.dtype or torch.is_autocast_enabled("cpu"):
                     return plain(x)
                 return torch.mkldnn_convolution(x, m.weight, m.bias, m.padding, m.stride, m.dilation, m.groups)
 
             m.forward = forward  # type: ignore[method-assign]
             m.register_forward_pre_hook(contiguous_input)
         elif isinstance(m, torch.nn.GroupNorm):
-            m.register_forward_pre_hook(contiguous_input)
+            m.register_forward_pre_hook(nchw_input)
         elif isinstance(m, torch.nn.Linear):
             # attention projections see (B, tokens, C): one product per row keeps BLAS's blocking
             # independent of B
@@ -143,19 +164,22 @@ def prepare_unet(unet: torch.nn.Module, settings: DeviceSettings, *, compile: bo
     """Move ``unet`` to the device in eval mode with the kernel choices above; returns the module to call
     (the compiled one when ``compile``).
 
-    Modifies ``unet`` in place: hooks that act only while autograd is off (the sampler runs under
+    Modifies ``unet`` in place (unless it must be cast to another dtype, then a copy): hooks that act only while autograd is off (the sampler runs under
     ``torch.inference_mode``) and assume one timestep for the whole batch, as the sampler does. A model
     still being trained may be passed: with grad enabled it computes exactly as before.
     """
     import torch
 
+    if settings.dtype is not None and next(unet.parameters()).dtype != settings.dtype:
+        unet = copy.deepcopy(unet)  # a cast copy: the caller's weights keep their dtype
+        # torch's own Module.to: diffusers' override logs a float32-modules warning this U-Net has no use for
+        torch.nn.Module.to(unet, dtype=settings.dtype)
     unet.eval()
     unet.to(settings.device)
     fmt = torch.channels_last if settings.channels_last else torch.contiguous_format
     unet.to(memory_format=fmt)
     _shared_timestep_embedding(unet)
-    dtype = next(unet.parameters()).dtype
-    if settings.device.type == "cpu" and dtype == torch.float32 and settings.autocast_dtype is None:
+    if settings.device.type == "cpu" and settings.autocast_dtype is None:
         _batch_invariant_cpu_kernels(unet, fmt)
     if compile:
         # default dynamic=None: the first batch size compiles static, the next one recompiles with a

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.server.devices import DeviceSettings, configure_threads, prepare_unet, select_device
+from occdiff.server.devices import DeviceSettings, Precision, configure_threads, prepare_unet, select_device
 from occdiff.server.jobs import Job
 from occdiff.server.model import ModelCard, load_model
 from occdiff.server.sampler import row_generators, sample_inpainting
@@ -42,19 +42,20 @@ class Engine:
         threads: CPU intra-op threads (``None``: torch's default).
         compile: wrap the U-Net in ``torch.compile`` (pays off on CUDA; first batches compile).
         max_batch_samples: most rows per U-Net call; larger batches run as several chunks.
-        autocast: bf16 autocast around the U-Net (``None``: on for CUDA, off for CPU).
-        channels_last: NHWC tensors (``None``: on for CUDA, off for CPU).
+        precision: ``"fp32"`` or ``"bf16"`` (``None``: bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU
+            casts a copy of the weights, see :meth:`DeviceSettings.for_device`).
+        channels_last: NHWC tensors (``None``: on for CUDA and CPU bf16, off for CPU float32).
     """
 
     def __init__(self, unet: Any, card: ModelCard, *, device: str | torch.device = "auto", threads: int | None = None,
-                 compile: bool = False, max_batch_samples: int = 16, autocast: bool | None = None,
+                 compile: bool = False, max_batch_samples: int = 16, precision: Precision | None = None,
                  channels_last: bool | None = None) -> None:
         if not isinstance(max_batch_samples, int) or max_batch_samples < 1:
             raise FieldValueError(f"max_batch_samples must be a positive int, got {max_batch_samples!r}",
                                   field="max_batch_samples")
         self.device = select_device(device)
         self.threads = configure_threads(threads) if self.device.type == "cpu" else None
-        self.settings = DeviceSettings.for_device(self.device, autocast=autocast, channels_last=channels_last)
+        self.settings = DeviceSettings.for_device(self.device, precision=precision, channels_last=channels_last)
         self.card = card
         self.model_id: str = card.model_id
         self.geometry: CubeGeometry = card.cube_geometry

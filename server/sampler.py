@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from occdiff.server.devices import DeviceSettings
-from occdiff.server.model import ModelCard, make_scheduler, model_input
+from occdiff.server.model import ModelCard, condition_channels, make_scheduler, model_input
 from occdiff.shared.errors import FieldValueError
 
 if TYPE_CHECKING:
@@ -100,6 +100,7 @@ def sample_inpainting(
     device = occupied.device
     settings = settings or DeviceSettings(device=device)
     fmt = torch.channels_last if settings.channels_last else torch.contiguous_format
+    model_dtype = settings.dtype or torch.float32
     shape = tuple(occupied.shape[1:])
 
     scheduler = make_scheduler(sampler, card)  # fresh per batch: set_timesteps mutates it
@@ -122,6 +123,8 @@ def sample_inpainting(
     observed = occupied | free
     clean_observed = torch.where(occupied, float(enc["occupied"]), float(enc["free"]))
     occ_f, free_f = occupied.to(torch.float32), free.to(torch.float32)
+    # the condition blocks depend on the masks only (a geometric prior costs ms per cube): once per batch
+    cond = condition_channels(occupied, free, card.model_type, card.condition)
     step_kwargs: dict[str, Any] = {"generator": list(generators)} if sampler == "ddpm" else {}
     autocast = (torch.autocast(device_type=device.type, dtype=settings.autocast_dtype)
                 if settings.autocast_dtype is not None else contextlib.nullcontext())
@@ -131,9 +134,9 @@ def sample_inpainting(
         for i, t in enumerate(timesteps_host):
             noise = _row_noise(generators, shape, device)
             x = torch.where(observed, level_signal[i] * clean_observed + level_noise[i] * noise, x)
-            inp = model_input(scheduler.scale_model_input(x, t), occ_f, free_f, card.model_type)
+            inp = model_input(scheduler.scale_model_input(x, t), occ_f, free_f, card.model_type, cond=cond)
             with autocast:
-                out = unet(inp.contiguous(memory_format=fmt), timesteps_dev[i]).sample
+                out = unet(inp.to(dtype=model_dtype).contiguous(memory_format=fmt), timesteps_dev[i]).sample
             x = scheduler.step(out.to(torch.float32), t, x, return_dict=False, **step_kwargs)[0]
             if on_step is not None:
                 on_step(i)

@@ -162,11 +162,12 @@ def test_bench_engine_cli(tmp_path: Path) -> None:
 
     out = tmp_path / "engine.json"
     rc = main(["bench", "engine", "--preset", "tiny", "--batch", "1,2", "--steps", "1", "--repeats", "1",
-               "--threads", "1", "--baseline-batch", "1", "--json", str(out)])
+               "--threads", "1", "--baseline-batch", "1", "--precision", "fp32,bf16", "--json", str(out)])
     assert rc == 0
     res = json.loads(out.read_text())
     entry = res["presets"]["tiny"]
     assert entry["parameters"] > 0 and entry["gflop_per_forward"] > 0
-    assert set(entry["batches"]) == {"1", "2"} and set(entry["baseline"]) == {"1"}
-    assert entry["batches"]["2"]["step_ms"] > 0 and "throughput_b2_over_b1" in entry["ratios"]
+    assert set(entry["engine"]) == {"fp32", "bf16"} and set(entry["baseline"]) == {"1"}
+    assert set(entry["engine"]["bf16"]) == {"1", "2"} and entry["engine"]["fp32"]["2"]["step_ms"] > 0
+    assert {"fp32_throughput_b2_over_b1", "bf16_plain_over_engine_b1_best"} <= set(entry["ratios"])
     assert {"platform", "cpu_count", "torch", "numpy", "loadavg_before"} <= set(res["machine"])

@@ -198,3 +198,23 @@ def test_argument_errors(unets: dict) -> None:
         sample_inpainting(unet, card, occ, free, gens(1, 2), steps=3, sampler="euler")
     with pytest.raises(FieldValueError, match="must both be"):
         sample_inpainting(unet, card, occ[0], free[0], gens(1), steps=3)
+
+
+def test_bf16_cpu_precision_is_batch_invariant_and_keeps_observations() -> None:
+    torch.manual_seed(0)
+    source = build_unet("tiny", geometry=GEO)
+    settings = DeviceSettings.for_device(CPU, precision="bf16")
+    assert settings.dtype == torch.bfloat16 and settings.channels_last and settings.autocast_dtype is None
+    unet = prepare_unet(source, settings)
+    assert next(source.parameters()).dtype == torch.float32  # the caller's weights are not cast
+    card = make_card("t", "tiny", geometry=GEO)
+    occ, free = random_masks(3, seed=4)
+    outs = []
+    for rows, seeds, at in (([0], (5,), 0), ([1, 2, 0], (6, 7, 5), 2)):
+        rec = Recorder(unet)
+        out = sample_inpainting(rec, card, occ[rows], free[rows], gens(*seeds), steps=3, settings=settings)
+        assert rec.outputs[0].dtype == torch.bfloat16
+        outs.append((out[at], [o[at] for o in rec.outputs]))
+    assert torch.equal(outs[0][0], outs[1][0])
+    assert all(torch.equal(a, b) for a, b in zip(outs[0][1], outs[1][1], strict=True))
+    assert bool(outs[0][0][occ[0]].all()) and not bool(outs[0][0][free[0]].any())
