@@ -23,6 +23,7 @@ whose truth is UNKNOWN lie outside the world and are never scored.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -101,6 +102,8 @@ class WorldRun:
     history: list[dict[str, Any]] = field(default_factory=list)
     snapshots: list[Any] = field(default_factory=list)  # occdiff.client.render.MapSnapshot
     failed: dict[str, int] = field(default_factory=dict)
+    osmm_checked: int = 0
+    osmm_mismatch: int = 0
     rounds: int = 0
     poses: int = 0
     wall_s: float = 0.0
@@ -109,7 +112,8 @@ class WorldRun:
     def summary(self) -> dict[str, Any]:
         return {"kind": self.kind, "name": self.name, "info": self.info, "poses": self.poses, "rounds": self.rounds,
                 "cubes": {k: sum(1 for c in self.cubes if c.kind == k) for k in ("rc", "fc")},
-                "failed": self.failed, "wall_s": round(self.wall_s, 2)}
+                "failed": self.failed, "osmm_layer_checks": self.osmm_checked,
+                "osmm_layer_mismatches": self.osmm_mismatch, "wall_s": round(self.wall_s, 2)}
 
 
 # ------------------------------------------------------------------------------------------ worlds
@@ -195,17 +199,31 @@ def score_cube(observed: U8, truth: U8, samples: B, pmm_cube: U8, *, geo: GeoPar
 
 class _CapturingClient:
     """A :class:`~occdiff.client.transports.client.PredictionClient` seen through: every result the
-    loop polls is also kept here (request and response), so the cubes can be scored afterwards."""
+    loop polls is also kept here (request and response), so the cubes can be scored afterwards.
+
+    Results are handed to the loop in the order the requests were submitted (a result waits until
+    every earlier one is in): Eq. 2 clamps after every sample, so the order of merges matters, and
+    the order replies arrive in is the network's, not the run's."""
 
     def __init__(self, inner: Any) -> None:
         self._inner = inner
-        self.results: dict[str, Any] = {}
+        self._order: deque[str] = deque()
+        self._arrived: dict[str, Any] = {}
+        self.results: dict[str, Any] = {}  # request id -> PredictionResult, in merge order
+
+    def submit(self, request: Any, **kwargs: Any) -> Any:
+        self._order.append(request.request_id)
+        return self._inner.submit(request, **kwargs)
 
     def poll(self, max_results: int | None = None) -> list[Any]:
-        out = self._inner.poll(max_results)
-        for r in out:
+        for r in self._inner.poll():
+            self._arrived[r.request_id] = r
+        out = []
+        while self._order and self._order[0] in self._arrived and (max_results is None or len(out) < max_results):
+            r = self._arrived.pop(self._order.popleft())
             self.results[r.request_id] = r
-        return list(out)
+            out.append(r)
+        return out
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
@@ -292,6 +310,7 @@ def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: Pa
 def _score_round(out: WorldRun, loop: Any, capture: _CapturingClient, records: list[Any], world: Any,
                  geometry: CubeGeometry, geo_params: GeoParams) -> None:
     pmm_map = loop.maps["pmm"]
+    last_ok = None
     for rec in records:
         res = capture.results.get(rec.request_id)
         if not rec.ok or res is None or res.response is None:
@@ -312,3 +331,10 @@ def _score_round(out: WorldRun, loop: Any, capture: _CapturingClient, records: l
             unknown_fraction=float(np.count_nonzero(inside & (observed == UNKNOWN)) / n_in) if n_in else 0.0,
             observed=observed, truth=truth, samples=np.packbits(samples.reshape(len(samples), -1), axis=1),
             preds={m: _pack(p) for m, p in preds.items()}, scores=scores))
+        last_ok = (rec, preds["osmm"])  # records are in submission order = merge order (_CapturingClient)
+    if last_ok is not None:
+        # the OSMM map holds the round's last prediction as its layer: it must equal the cube scored as OSMM
+        rec, osmm = last_ok
+        layer = loop.maps["osmm"].cut(rec.origin, geometry, "merged") == OCCUPIED
+        out.osmm_checked += 1
+        out.osmm_mismatch += int(not np.array_equal(layer, osmm))
