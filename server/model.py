@@ -7,6 +7,10 @@ layers as image channels and ``(nx, ny)`` as the image (paper, section IV). Two 
   occupancy inpainting in the sampler.
 - ``conditioned``: the same U-Net fed ``[x_t, observed_occupied, observed_free]`` (``3 * nz`` channels in,
   masks as 0/1 floats, ``nz`` out); inpainting still applies, so observations persist exactly.
+  The card's ``condition`` list names the extra input blocks (:data:`CONDITIONS`, ``nz`` channels each)
+  in order; ``None`` means the default ``["observed_occupied", "observed_free"]``. Adding
+  ``"geometric_prior"`` feeds :func:`occdiff.server.prior.geometric_prior` of the masks as 0/1 floats
+  (a learned residual over a hand-made completion).
 
 Value encoding in diffusion space: occupied = +1.0, free = -1.0 (:data:`OCCUPIED_VALUE`,
 :data:`FREE_VALUE`); a voxel is predicted occupied where the final clean sample exceeds
@@ -22,6 +26,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -37,6 +42,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CARD_FILE",
+    "CONDITIONS",
+    "DEFAULT_CONDITION",
     "DEFAULT_SCHEDULER",
     "FREE_VALUE",
     "MODEL_TYPES",
@@ -49,6 +56,7 @@ __all__ = [
     "ModelType",
     "PredictionType",
     "build_unet",
+    "condition_channels",
     "count_parameters",
     "encode_occupancy",
     "in_channels_for",
@@ -67,6 +75,9 @@ CARD_VERSION = 1
 ModelType = Literal["unconditional", "conditioned"]
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
 MODEL_TYPES: tuple[str, ...] = ("unconditional", "conditioned")
+# input blocks a conditioned U-Net may take after x_t, nz channels each
+CONDITIONS: tuple[str, ...] = ("observed_occupied", "observed_free", "geometric_prior")
+DEFAULT_CONDITION: tuple[str, ...] = ("observed_occupied", "observed_free")
 PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "v_prediction", "sample")
 
 OCCUPIED_VALUE = 1.0
@@ -102,17 +113,29 @@ DEFAULT_SCHEDULER: dict[str, Any] = {
 _DOWNSAMPLING = 8  # three stride-2 downsamplers in the four-level U-Net
 
 
-def in_channels_for(model_type: str, nz: int) -> int:
-    """U-Net input channels: ``nz`` (unconditional) or ``3 * nz`` (conditioned: x_t + two masks)."""
+def _condition(model_type: str, condition: Sequence[str] | None) -> tuple[str, ...]:
     if model_type == "unconditional":
-        return nz
-    if model_type == "conditioned":
-        return 3 * nz
-    raise ModelError(f"model_type must be one of {list(MODEL_TYPES)}, got {model_type!r}", field="model_type")
+        if condition:
+            raise ModelError(f"an unconditional model takes no condition, got {list(condition)}", field="condition")
+        return ()
+    if model_type != "conditioned":
+        raise ModelError(f"model_type must be one of {list(MODEL_TYPES)}, got {model_type!r}", field="model_type")
+    cond = DEFAULT_CONDITION if condition is None else tuple(condition)
+    bad = [c for c in cond if c not in CONDITIONS]
+    if bad or not cond or len(set(cond)) != len(cond):
+        raise ModelError(f"condition must be distinct entries of {list(CONDITIONS)}, got {list(cond)}",
+                         field="condition")
+    return cond
+
+
+def in_channels_for(model_type: str, nz: int, condition: Sequence[str] | None = None) -> int:
+    """U-Net input channels: ``nz`` (unconditional) or ``nz * (1 + len(condition))`` (conditioned;
+    ``3 * nz`` for the default condition: x_t + two masks)."""
+    return nz * (1 + len(_condition(model_type, condition)))
 
 
 def build_unet(preset: str, *, model_type: str = "unconditional", geometry: CubeGeometry = DEFAULT_GEOMETRY,
-               **overrides: Any) -> UNet2DModel:
+               condition: Sequence[str] | None = None, **overrides: Any) -> UNet2DModel:
     """A freshly initialised U-Net for ``preset`` over cubes of ``geometry``.
 
     ``overrides`` replace preset keywords (e.g. ``layers_per_block=2``). The image is ``(nx, ny)``, which
@@ -132,7 +155,7 @@ def build_unet(preset: str, *, model_type: str = "unconditional", geometry: Cube
     if any(c % groups for c in kwargs["block_out_channels"]):
         raise ModelError(f"block_out_channels {kwargs['block_out_channels']} must be divisible by "
                          f"norm_num_groups={groups}", field="block_out_channels")
-    return UNet2DModel(sample_size=(nx, ny), in_channels=in_channels_for(model_type, nz), out_channels=nz,
+    return UNet2DModel(sample_size=(nx, ny), in_channels=in_channels_for(model_type, nz, condition), out_channels=nz,
                        **kwargs)
 
 
@@ -148,19 +171,45 @@ def encode_occupancy(occupied: torch.Tensor) -> torch.Tensor:
     return torch.where(occupied, OCCUPIED_VALUE, FREE_VALUE).to(torch.float32)
 
 
-def model_input(x_t: torch.Tensor, occupied: torch.Tensor, free: torch.Tensor, model_type: str) -> torch.Tensor:
+def condition_channels(occupied: torch.Tensor, free: torch.Tensor, model_type: str,
+                       condition: Sequence[str] | None = None) -> torch.Tensor | None:
+    """The condition blocks of the U-Net input, ``(B, nz * len(condition), nx, ny)`` float32, or ``None``
+    for an unconditional model. They depend on the masks only: samplers compute them once per batch."""
+    import torch
+
+    cond = _condition(model_type, condition)
+    if not cond:
+        return None
+    blocks = []
+    for name in cond:
+        if name == "observed_occupied":
+            blocks.append(occupied.to(torch.float32))
+        elif name == "observed_free":
+            blocks.append(free.to(torch.float32))
+        else:
+            from occdiff.server.prior import geometric_prior
+
+            blocks.append(geometric_prior(occupied, free).to(torch.float32))
+    return torch.cat(blocks, dim=1)
+
+
+def model_input(x_t: torch.Tensor, occupied: torch.Tensor, free: torch.Tensor, model_type: str, *,
+                condition: Sequence[str] | None = None, cond: torch.Tensor | None = None) -> torch.Tensor:
     """The U-Net input for noisy cubes ``x_t`` ``(B, nz, nx, ny)``.
 
     ``occupied``/``free`` are the observed masks, ``(B, nz, nx, ny)`` 0/1 floats of ``x_t``'s dtype (or
-    bool). Unconditional: ``x_t`` itself. Conditioned: ``[x_t, occupied, free]`` along channels.
+    bool). Unconditional: ``x_t`` itself. Conditioned: ``[x_t, *condition blocks]`` along channels
+    (default ``[x_t, occupied, free]``); ``cond`` passes blocks already made by :func:`condition_channels`.
     """
     import torch
 
     if model_type == "unconditional":
+        _condition(model_type, condition)
         return x_t
-    if model_type == "conditioned":
-        return torch.cat([x_t, occupied.to(x_t.dtype), free.to(x_t.dtype)], dim=1)
-    raise ModelError(f"model_type must be one of {list(MODEL_TYPES)}, got {model_type!r}", field="model_type")
+    if cond is None:
+        cond = condition_channels(occupied, free, model_type, condition)
+    assert cond is not None
+    return torch.cat([x_t, cond.to(x_t.dtype)], dim=1)
 
 
 @dataclass
@@ -181,6 +230,8 @@ class ModelCard:
         scheduler: the DDPMScheduler config of the training noise schedule.
         training: how it was trained (command, data, steps, wall_time_s, hardware, ...).
         metrics: held-out evaluation results.
+        condition: a conditioned model's input blocks after x_t (:data:`CONDITIONS`); ``None``: the
+            default ``observed_occupied, observed_free``.
     """
 
     model_id: str
@@ -196,6 +247,7 @@ class ModelCard:
     scheduler: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_SCHEDULER))
     training: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
+    condition: tuple[str, ...] | None = None
     card_version: int = CARD_VERSION
 
     def __post_init__(self) -> None:
@@ -203,6 +255,11 @@ class ModelCard:
         if self.model_type not in MODEL_TYPES:
             raise ModelError(f"model card: model_type {self.model_type!r} is not one of {list(MODEL_TYPES)}",
                              field="model_type")
+        if self.condition is not None:
+            if not isinstance(self.condition, list | tuple):
+                raise ModelError(f"model card: condition must be a list, got {self.condition!r}", field="condition")
+            self.condition = tuple(self.condition)
+        _condition(self.model_type, self.condition)
         if self.prediction_type not in PREDICTION_TYPES:
             raise ModelError(f"model card: prediction_type {self.prediction_type!r} is not one of "
                              f"{list(PREDICTION_TYPES)}", field="prediction_type")
@@ -237,6 +294,8 @@ class ModelCard:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["samplers"] = list(self.samplers)
+        if self.condition is not None:
+            d["condition"] = list(self.condition)
         return d
 
     @classmethod
@@ -272,7 +331,7 @@ def _check_match(unet: UNet2DModel, card: ModelCard, where: str) -> None:
     """Raise :class:`ModelError` when the U-Net's shape does not fit the card's geometry and model type."""
     nz, nx, ny = card.cube_geometry.shape
     cfg = unet.config
-    want_in = in_channels_for(card.model_type, nz)
+    want_in = in_channels_for(card.model_type, nz, card.condition)
     if cfg.in_channels != want_in or cfg.out_channels != nz:
         raise ModelError(f"{where}: U-Net has {cfg.in_channels} input / {cfg.out_channels} output channels, the card "
                          f"({card.model_type}, {nz} height layers) needs {want_in} / {nz}", field="geometry")

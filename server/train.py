@@ -43,15 +43,25 @@ class TrainConfig:
     decay to ``lr_min`` at ``steps``. ``observed_weight`` is the loss weight of observed voxels
     (unobserved ones weigh 1). ``hide_prob``: chance per cube of forgetting its observation
     beyond a random plane. ``checkpoint`` defaults to ``runs/<out name>/checkpoint.pt``.
+    ``condition``: a conditioned model's input blocks (``occdiff.server.model.CONDITIONS``; None: the
+    two observed masks). ``crop``: train on random ``crop x crop`` windows in x-y of each cube (the U-Net
+    is convolutional; a 32 crop costs a quarter of a full cube), the condition computed on the whole
+    cube first. ``timestep_spacing``: the card's inference spacing ("trailing" starts at t = 999, so
+    even one step sees pure noise).
+    ``extra_data``: more dataset dirs whose train splits join ``data``'s (validation uses ``data``).
     """
 
     data: Path
     out: Path
+    extra_data: tuple[Path, ...] = ()
     preset: str = "cpu"
     model_type: str = "unconditional"
     prediction_type: str = "epsilon"
     layers_per_block: int | None = None
+    condition: tuple[str, ...] | None = None
     beta_schedule: str = "linear"
+    timestep_spacing: str = "leading"
+    crop: int | None = None
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -102,6 +112,10 @@ class TrainConfig:
             raise bad("hide_prob", f"must lie in [0, 1], got {self.hide_prob}")
         if not (self.observed_weight >= 0.0):
             raise bad("observed_weight", f"must be >= 0, got {self.observed_weight}")
+        if self.crop is not None and not (8 <= self.crop and self.crop % 8 == 0):
+            raise bad("crop", f"must be a multiple of 8, got {self.crop}")
+        if self.timestep_spacing not in ("leading", "trailing", "linspace"):
+            raise bad("timestep_spacing", f"must be leading, trailing or linspace, got {self.timestep_spacing!r}")
         if self.resume and self.init_from is not None:
             raise bad("init_from", "give either --resume (a checkpoint) or --init-from (a model dir), not both")
 
@@ -206,17 +220,24 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
     import copy
 
     import torch
+    from diffusers.utils import logging as dlogging
 
     from occdiff.server.model import ModelCard, save_model
 
     shipped = copy.deepcopy(unet).to("cpu")
     ema.copy_to(shipped)
-    shipped = shipped.to(torch.float16)
+    level = dlogging.get_verbosity()
+    dlogging.set_verbosity_error()  # its note on casting with to() concerns fp16 inference, not storage
+    try:
+        shipped = shipped.to(torch.float16)
+    finally:
+        dlogging.set_verbosity(level)
     losses = state["losses"]
     stride = max(1, len(losses) // 200)
     training = {
         "command": cfg.command,
-        "data": str(cfg.data),
+        "data": [str(cfg.data), *map(str, cfg.extra_data)],
+        "train_cubes": state.get("train_cubes"),
         "data_manifest": state.get("manifest_summary", {}),
         "steps": state["step"],
         "batch_size": cfg.batch_size,
@@ -225,6 +246,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         "hardware": hardware,
         "preset": cfg.preset,
         "layers_per_block": cfg.layers_per_block,
+        "crop": cfg.crop,
         "optimizer": {"name": "AdamW", "lr": cfg.lr, "lr_start": cfg.lr_start, "lr_min": cfg.lr_min,
                       "warmup_steps": cfg.warmup_steps, "schedule": "linear warm-up then cosine",
                       "schedule_steps": cfg.steps, "weight_decay": cfg.weight_decay, "grad_clip": cfg.grad_clip},
@@ -250,6 +272,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         scheduler=dict(scheduler.config),
         training=training,
         metrics=metrics,
+        condition=cfg.condition,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_model(cfg.out, shipped, card)
@@ -280,7 +303,13 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     from diffusers import DDPMScheduler
     from tqdm import tqdm
 
-    from occdiff.server.model import build_unet, load_model, model_input
+    from occdiff.server.model import (
+        DEFAULT_SCHEDULER,
+        build_unet,
+        condition_channels,
+        load_model,
+        model_input,
+    )
     from occdiff.server.train_data import augment_batch, hide_observations, load_cubes, read_manifest
     from occdiff.server.train_eval import ValidationSet, validate
     from occdiff.shared.cube import CubeGeometry
@@ -292,6 +321,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                           else ("cpu" if cfg.device == "auto" else cfg.device))
     manifest = read_manifest(cfg.data)
     data = load_cubes(cfg.data, "train", kinds=cfg.kinds, limit=cfg.limit)
+    for extra in cfg.extra_data:
+        data = data.concat(load_cubes(extra, "train", kinds=cfg.kinds, limit=cfg.limit))
     geometry = (CubeGeometry.from_dict(manifest["geometry"]) if "geometry" in manifest
                 else CubeGeometry(shape=data.shape))
     if geometry.shape != data.shape:
@@ -302,13 +333,16 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     overrides: dict[str, Any] = {}
     if cfg.layers_per_block is not None:
         overrides["layers_per_block"] = cfg.layers_per_block
-    unet = build_unet(cfg.preset, model_type=cfg.model_type, geometry=geometry, **overrides).to(device)
-    scheduler = DDPMScheduler(num_train_timesteps=NUM_TRAIN_TIMESTEPS, beta_schedule=cfg.beta_schedule,
-                              prediction_type=cfg.prediction_type, clip_sample=False)
+    unet = build_unet(cfg.preset, model_type=cfg.model_type, geometry=geometry, condition=cfg.condition,
+                      **overrides).to(device)
+    # the card's schedule (clip_sample applies at inference only; training never calls step())
+    scheduler = DDPMScheduler(**{**DEFAULT_SCHEDULER, "num_train_timesteps": NUM_TRAIN_TIMESTEPS,
+                                 "beta_schedule": cfg.beta_schedule, "prediction_type": cfg.prediction_type,
+                                 "timestep_spacing": cfg.timestep_spacing})
     opt = torch.optim.AdamW(unet.parameters(), lr=cfg.lr_start, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
-    state: dict[str, Any] = {"step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
+    state: dict[str, Any] = {"train_cubes": len(data), "step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
                              "manifest_summary": {k: manifest[k] for k in ("generator", "version", "counts")
                                                   if k in manifest}}
     ema: _EMA
@@ -327,9 +361,10 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         gen.set_state(blob["torch_rng"])
     elif cfg.init_from is not None:
         src, src_card = load_model(cfg.init_from)
-        if (src_card.model_type, src_card.preset) != (cfg.model_type, cfg.preset):
-            raise ModelError(f"{cfg.init_from}: is a {src_card.preset}/{src_card.model_type} model, "
-                             f"this run trains {cfg.preset}/{cfg.model_type}", field="init_from")
+        if (src_card.model_type, src_card.preset, src_card.condition) != (cfg.model_type, cfg.preset, cfg.condition):
+            raise ModelError(f"{cfg.init_from}: is a {src_card.preset}/{src_card.model_type} model with condition "
+                             f"{src_card.condition}, this run trains {cfg.preset}/{cfg.model_type} with "
+                             f"{cfg.condition}", field="init_from")
         try:
             unet.load_state_dict({k: v.float() for k, v in src.state_dict().items()})
         except RuntimeError as exc:
@@ -348,6 +383,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     else:
         ema = _EMA(unet, cfg.ema_decay)
     hardware = _hardware(device)
+    state["train_cubes"] = len(data)
     state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
 
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
@@ -371,7 +407,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
 
         probe = copy.deepcopy(unet)
         ema.copy_to(probe)
-        res = validate(probe, scheduler, cfg.model_type, val, steps=cfg.eval_steps, seed=cfg.seed)
+        res = validate(probe, scheduler, cfg.model_type, val, steps=cfg.eval_steps, seed=cfg.seed,
+                       condition=cfg.condition)
         res["step"] = state["step"]
         state["evals"].append(res)
         state["threshold"] = res["threshold"]
@@ -394,11 +431,17 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             x0 = torch.from_numpy(truth).to(device, torch.float32) * 2.0 - 1.0
             occ_t = torch.from_numpy(occ).to(device, torch.float32)
             free_t = torch.from_numpy(free).to(device, torch.float32)
+            cond = condition_channels(occ_t, free_t, cfg.model_type, cfg.condition)
+            if cfg.crop is not None and cfg.crop < min(x0.shape[2:]):
+                i0, j0 = (int(rng.integers(0, n - cfg.crop + 1)) for n in x0.shape[2:])
+                win = (slice(None), slice(None), slice(i0, i0 + cfg.crop), slice(j0, j0 + cfg.crop))
+                x0, occ_t, free_t = x0[win], occ_t[win], free_t[win]
+                cond = cond[win] if cond is not None else None
             noise = torch.randn(x0.shape, generator=gen).to(device)
             t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (cfg.batch_size,), generator=gen).to(device)
             x_t = scheduler.add_noise(x0, noise, t)
             with autocast:
-                out = unet(model_input(x_t, occ_t, free_t, cfg.model_type), t).sample
+                out = unet(model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond), t).sample
             target = _target(scheduler, x0, noise, t, cfg.prediction_type)
             weight = 1.0 + (cfg.observed_weight - 1.0) * (occ_t + free_t)
             loss = (weight * (out.float() - target) ** 2).sum() / weight.sum().clamp_min(1.0)
@@ -439,13 +482,19 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = TrainConfig(data=Path("."), out=Path("."))
     a = parser.add_argument
-    a("--data", type=Path, required=True, help="dataset dir (manifest.json, train/ val/ shards)")
+    a("--data", type=Path, required=True, action="append",
+      help="dataset dir (manifest.json, train/ val/ shards); repeat to pool train splits (val: the first)")
     a("--out", type=Path, required=True, help="model dir to write, e.g. models/occdiff-cpu")
     a("--preset", default=d.preset, help="U-Net size: paper, cpu or tiny (default %(default)s)")
     a("--model-type", default=d.model_type, help="unconditional or conditioned (default %(default)s)")
     a("--prediction-type", default=d.prediction_type, choices=PREDICTION_TYPES)
     a("--layers-per-block", type=int, default=None, help="override the preset's ResNet layers per block")
+    a("--condition", default=None,
+      help="conditioned inputs, comma-separated: observed_occupied,observed_free[,geometric_prior]")
     a("--beta-schedule", default=d.beta_schedule, help="DDPM beta schedule (default %(default)s)")
+    a("--timestep-spacing", default=d.timestep_spacing, choices=("leading", "trailing", "linspace"),
+      help="inference timestep spacing stored on the card (default %(default)s)")
+    a("--crop", type=int, default=None, help="train on random CROP x CROP x-y windows (multiple of 8)")
     a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
     a("--batch-size", type=int, default=d.batch_size)
     a("--lr", type=float, default=d.lr, help="peak learning rate (default %(default)s)")
@@ -478,9 +527,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) if args.kinds else None
     return TrainConfig(
-        data=args.data, out=args.out, preset=args.preset, model_type=args.model_type,
+        data=args.data[0], extra_data=tuple(args.data[1:]), out=args.out, preset=args.preset, model_type=args.model_type,
         prediction_type=args.prediction_type, layers_per_block=args.layers_per_block,
-        beta_schedule=args.beta_schedule, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        condition=tuple(c.strip() for c in args.condition.split(",") if c.strip()) if args.condition else None,
+        beta_schedule=args.beta_schedule, timestep_spacing=args.timestep_spacing, crop=args.crop, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
         hide_prob=args.hide_prob, kinds=kinds, limit=args.limit, seed=args.seed, device=args.device,

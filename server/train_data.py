@@ -73,6 +73,14 @@ class CubeSet:
         out[occ] = OCCUPIED
         return out
 
+    def concat(self, other: CubeSet) -> CubeSet:
+        """Both sets' cubes in one; :class:`DataError` when the cube shapes differ."""
+        if other.shape != self.shape:
+            raise DataError(f"cannot pool cubes of shape {self.shape} and {other.shape}", field="data")
+        return CubeSet(self.shape, *(np.concatenate([a, b]) for a, b in (
+            (self.truth_occupied, other.truth_occupied), (self.observed_occupied, other.observed_occupied),
+            (self.observed_free, other.observed_free), (self.kind, other.kind), (self.world, other.world))))
+
     def select(self, mask: npt.NDArray[np.bool_]) -> CubeSet:
         """The cubes where ``mask`` (``(N,)`` bool) is true."""
         return CubeSet(self.shape, self.truth_occupied[mask], self.observed_occupied[mask],

@@ -101,9 +101,11 @@ def test_augment_keeps_truth_and_observation_aligned() -> None:
 def test_two_step_tiny_run_writes_a_loadable_model_and_resumes(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "tiny-model"
     ckpt = tmp_path / "ckpt" / "checkpoint.pt"
+    cond = ("observed_occupied", "observed_free", "geometric_prior")
     cfg = TrainConfig(data=dataset, out=out, preset="tiny", model_type="conditioned", prediction_type="sample",
                       steps=2, batch_size=2, warmup_steps=1, checkpoint=ckpt, eval_every=2, eval_cubes=2,
-                      eval_steps=2, observed_weight=0.1, hide_prob=0.5, command="test")
+                      eval_steps=2, observed_weight=0.1, hide_prob=0.5, command="test", condition=cond, crop=8,
+                      timestep_spacing="trailing")
     summary = train(cfg, progress=False)
     assert summary["step"] == 2 and len(summary["evals"]) == 1
     unet, card = load_model(out)
@@ -113,6 +115,16 @@ def test_two_step_tiny_run_writes_a_loadable_model_and_resumes(dataset: Path, tm
     assert card.training["val_curve"][0]["step"] == 2
     assert (out / "loss_curve.png").stat().st_size > 1000 and ckpt.exists()
     assert next(unet.parameters()).dtype == torch.float32  # fp16 on disk, float32 when loaded
+    assert card.condition == cond and card.scheduler["timestep_spacing"] == "trailing"
+    assert card.training["crop"] == 8 and card.training["train_cubes"] == 6
+    # the server's engine runs what training wrote, keeping every observation
+    from occdiff.server.engine import Engine
+
+    with np.load(dataset / "val" / "shard-00000.npz") as z:
+        observed = z["observed"][0]
+    pred = Engine.from_dir(out, device="cpu", threads=1).predict_cube(observed, steps=2, sampler="ddim")
+    assert pred.shape == (1, *GEO.shape)
+    assert pred[0][observed == OCCUPIED].all() and not pred[0][observed == FREE].any()
     # resume from the checkpoint: one more step, same history
     more = train(TrainConfig(**{**vars(cfg), "steps": 3, "resume": True, "eval_every": 0}), progress=False)
     assert more["step"] == 3 and more["steps_this_run"] == 1
@@ -123,7 +135,8 @@ def test_two_step_tiny_run_writes_a_loadable_model_and_resumes(dataset: Path, tm
     card2 = json.loads((tmp_path / "m2" / CARD_FILE).read_text())
     assert len(card2["training"]["segments"]) == 3
     with pytest.raises(ModelError, match="conditioned"):
-        train(TrainConfig(**{**vars(cfg), "model_type": "unconditional", "init_from": out, "steps": 5,
+        train(TrainConfig(**{**vars(cfg), "model_type": "unconditional", "condition": None, "init_from": out,
+                             "steps": 5,
                              "out": tmp_path / "m3", "eval_every": 0}), progress=False)
 
 
