@@ -117,7 +117,7 @@ class PaperPlan:
 FULL = PaperPlan(
     name="full",
     worlds=("env1", "env2", "heldout", "file"),
-    max_poses={"env1": 64, "env2": 64, "heldout": 40, "file": 40},
+    max_poses={"env1": 40, "env2": 40, "heldout": 20, "file": 20},
     predict_every=4,
     rc_samples=3,
     fc_samples=3,
@@ -131,8 +131,8 @@ FULL = PaperPlan(
     timing_batch=8,
     e2e_requests=3,
     sweep_samplers=("ddpm", "ddim", "dpmsolver"),
-    sweep_steps=(5, 10, 20, 30, 50),
-    sweep_cubes=6,
+    sweep_steps=(5, 10, 20, 30),
+    sweep_cubes=1,
 )
 
 QUICK = PaperPlan(

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 from occdiff.eval.paper_reference import (
-    FIG7_PMF,
     PAPER_GPU,
     PROTOTYPE_TRANSPORT,
     TABLE_I,
@@ -122,7 +121,7 @@ def _verdict(r: dict[str, Any]) -> list[str]:
         "Per world, PMM's gain over OSMM here:",
         "",
     ]
-    metrics = ("iou", "f1", "precision", "recall", "iou_unobserved", "chamfer_m", "kd_x1000")
+    metrics: tuple[str, ...] = ("iou", "f1", "precision", "recall", "iou_unobserved", "chamfer_m", "kd_x1000")
     if "fid" in allfc:
         metrics += ("fid", "kid_x1000")
     rows = []
@@ -270,8 +269,14 @@ def _fig7(r: dict[str, Any]) -> list[str]:
     if rc is not None and fc is not None:
         same = "as in the paper" if rc > fc else "unlike the paper"
         lines += [f"RC predictions are {'more' if rc > fc else 'less'} alike than FC ones ({_f(rc)} vs {_f(fc)} mean "
-                  f"IoU across the run), {same} (paper: about {FIG7_PMF and _f(f['rc']['paper_mean'], 2)} vs "
-                  f"{_f(f['fc']['paper_mean'], 2)}).", ""]
+                  f"IoU across the run), {same} (paper, from its bars: about {_f(f['rc']['paper_mean'], 2)} vs "
+                  f"{_f(f['fc']['paper_mean'], 2)})."]
+        wrc, wfc = f["rc"]["within"]["mean"], f["fc"]["within"]["mean"]
+        if wrc is not None and wfc is not None:
+            lines += [f"Within one request, samples agree on {_f(wrc)} (RC) vs {_f(wfc)} (FC) of their unobserved "
+                      "occupied voxels (IoU): " + ("FC samples spread more, the paper's explanation for PMM's larger "
+                                                   "FC gain." if wfc < wrc else "FC samples do not spread more here.")]
+        lines += [""]
     lines += ["![Fig. 7](fig7_pairwise_iou.png)", ""]
     return lines
 
@@ -317,7 +322,8 @@ def _steps(r: dict[str, Any]) -> list[str]:
     best = _fastest_near_best(sw["rows"])
     if best is not None:
         ref, pick = best
-        lines += [f"Reference: the paper's setting, DDPM {ref['steps']} steps (unobserved-part F1 "
+        what = "the paper's setting, " if (ref["sampler"], ref["steps"]) == ("ddpm", 30) else ""
+        lines += [f"Reference: {what}{ref['sampler'].upper()} {ref['steps']} steps (unobserved-part F1 "
                   f"{_f(ref['all']['f1_unobserved'])}, {_s(ref['seconds_per_sample'])} per sample). The cheapest "
                   f"setting within 0.01 F1 of it: **{pick['sampler']} {pick['steps']} steps** (F1 "
                   f"{_f(pick['all']['f1_unobserved'])}, {_s(pick['seconds_per_sample'])} per sample, "
@@ -372,7 +378,10 @@ def _discussion(r: dict[str, Any]) -> list[str]:
             f"PMM {_f(rc['pmm']['iou'])}, GEO {_f(rc['geo']['iou'])}; FC BL {_f(fc['bl']['iou'])}, OSMM "
             f"{_f(fc['osmm']['iou'])}, PMM {_f(fc['pmm']['iou'])}, GEO {_f(fc['geo']['iou'])}. "
             + _bl_sentence(rc, fc))
-        lines.append("- **OSMM vs PMM.** " + _osmm_pmm_sentence(rc, fc))
+        plan = r["plan"]
+        samples = (str(plan["rc_samples"]) if plan["rc_samples"] == plan["fc_samples"]
+                   else f"{plan['rc_samples']} RC / {plan['fc_samples']} FC")
+        lines.append("- **OSMM vs PMM.** " + _osmm_pmm_sentence(rc, fc, samples))
         lines.append("- **GEO.** " + _geo_sentence(rc, fc))
     u = r["unknown_share"].get("all", {})
     if u.get("rc", {}).get("mean") is not None and u.get("fc", {}).get("mean") is not None:
@@ -382,18 +391,34 @@ def _discussion(r: dict[str, Any]) -> list[str]:
             + ("the same ordering, FC cubes hold more to predict." if u["fc"]["mean"] > u["rc"]["mean"] else
                "the ordering differs from the paper's.")
             + " The exact shares depend on the sensor's mounting height and range and on how far ahead frontiers lie.")
-    lines.append(
-        "- **Timing.** The paper's Table I ran on a GPU; no GPU was lent to this task, so only CPU numbers were "
-        "measured. The 101M-parameter network is about two orders of magnitude slower per step on this 2-core CPU; "
-        "the committed `cpu` preset model is ~16x smaller. The end-to-end row adds what the paper's does not show "
-        "(its end-to-end equals its inference): cutting, transport, queueing and merging, which together cost "
-        "milliseconds here against the prototype's ~0.45 s JSON encoding alone.")
+    lines.append("- **Timing.** " + _timing_sentence(r))
     lines.append(
         "- **Protocol.** The paper's robot ran predictions asynchronously while driving; here each round is merged "
         "before the next scan (lock-step) so that a rerun gives the same maps whatever the machine's speed, and "
         "rounds come every few poses with a few samples each, sized for the CPU (see below).")
     lines.append("")
     return lines
+
+
+def _timing_sentence(r: dict[str, Any]) -> str:
+    rows = {row["preset"]: row for row in r["table_i"]["rows"]}
+    paper_gpu = TABLE_I["unconditional (the paper's model)"]
+    s = ("The paper's Table I ran on a GPU; no GPU was lent to this task, so only CPU numbers were measured. ")
+    big, small = rows.get("paper"), next((v for k, v in rows.items() if k != "paper"), None)
+    if big and big.get("step_s"):
+        s += (f"The paper's 101M-parameter network takes {big['step_s'] / paper_gpu['step_s']:.0f}x the paper's GPU "
+              "time per step on this CPU")
+        if small and small.get("step_s"):
+            s += (f"; the committed `{small['preset']}` model has {big['params'] / small['params']:.0f}x fewer "
+                  f"parameters and steps {big['step_s'] / small['step_s']:.0f}x faster")
+        s += ". "
+    e2e = small.get("end_to_end", {}) if small else {}
+    if e2e.get("total_s"):
+        other = sum(e2e.get(k) or 0.0 for k in ("cut_s", "transport_s", "queued_s", "merge_s"))
+        s += (f"End to end adds what the paper's row does not show (its end-to-end equals its inference): cutting, "
+              f"transport, queueing and merging cost {_s(other)} together here (of {_s(e2e['total_s'])}), against "
+              "the prototype's ~0.45 s for JSON-encoding a request alone.")
+    return s
 
 
 def _training_line(r: dict[str, Any]) -> str:
@@ -413,21 +438,24 @@ def _bl_sentence(rc: dict[str, Any], fc: dict[str, Any]) -> str:
             "columns show how much of the cube each method gets right beyond what the sensor saw.")
 
 
-def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any]) -> str:
+def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any], samples: str) -> str:
     d_rc = rc["pmm"]["iou"] - rc["osmm"]["iou"]
     d_fc = fc["pmm"]["iou"] - fc["osmm"]["iou"]
     s = (f"PMM minus OSMM whole-cube IoU: RC {d_rc:+.3f}, FC {d_fc:+.3f}. The paper saw RC nearly equal and a large FC "
          "gain for PMM, and explains it by the wider spread of predictions where more of the cube is unknown "
          "(Fig. 7). ")
-    if d_fc > d_rc:
+    if d_fc > 0 and d_fc > d_rc:
         s += "Here, too, PMM gains more at the frontiers than around the robot."
+    elif d_fc > d_rc:
+        s += "Here PMM loses less to OSMM at the frontiers than around the robot, but it does not gain there."
     else:
-        s += "Here the gain at the frontiers is not larger than around the robot."
-    s += (" PMM's edge comes from voting over several samples (3 per cube here, majority under the symmetric "
-          "0.55 / 0.45 prediction model) and over overlapping cubes of later rounds; a sample's speckle that "
-          "OSMM pastes whole is voted out. The paper's 71% is a FID reduction, a distribution distance that "
-          "punishes OSMM's outliers much more than IoU does, so the size of the gain is not comparable across "
-          "metrics.")
+        s += "Here PMM's result relative to OSMM is not better at the frontiers than around the robot."
+    s += (f" PMM votes over several samples ({samples} per cube here; with the default prediction model, "
+          "p = 0.55 occupied / 0.45 free, a never-observed voxel ends occupied when most of its samples say so) "
+          "and over the overlapping cubes of later rounds, so a single sample's speckle that OSMM pastes whole is "
+          "voted out, and so are voxels only some samples fill. The paper's 71% is a FID reduction, a distribution "
+          "distance that punishes OSMM's outliers much more than IoU does, so the size of a gain is not comparable "
+          "across metrics.")
     return s
 
 

@@ -218,7 +218,7 @@ class _CapturingClient:
     def poll(self, max_results: int | None = None) -> list[Any]:
         for r in self._inner.poll():
             self._arrived[r.request_id] = r
-        out = []
+        out: list[Any] = []
         while self._order and self._order[0] in self._arrived and (max_results is None or len(out) < max_results):
             r = self._arrived.pop(self._order.popleft())
             self.results[r.request_id] = r

@@ -1,7 +1,7 @@
 """Quality against step count for DDPM, DDIM and DPM-Solver++ (to pick a faster default sampler).
 
-The cubes are RC and FC cubes the runs predicted (sensor cube sent, ground truth), the first
-``plan.sweep_cubes`` of each kind of each world (held out: the model never saw these worlds). For
+The cubes are RC and FC cubes the runs predicted (sensor cube sent, ground truth),
+``plan.sweep_cubes`` of each kind of each world spread over its run (held out: the model never saw these worlds). For
 every sampler and step count each cube gets one inpainting sample (the same seed for a cube across
 the grid), all cubes in one engine batch; scores are pooled IoU / F1 of occupied voxels over the
 whole in-world cube and over its unobserved part, per kind, and seconds per sample.
@@ -23,11 +23,15 @@ __all__ = ["pick_sweep_cubes", "step_sweep"]
 
 
 def pick_sweep_cubes(cubes: Sequence[CubeRecord], worlds: Sequence[str], per_kind: int) -> list[CubeRecord]:
-    """The first ``per_kind`` RC and FC cubes of each world, in run order."""
+    """``per_kind`` RC and FC cubes of each world, spread evenly over its run (middle ones first)."""
     out: list[CubeRecord] = []
     for w in worlds:
         for kind in ("rc", "fc"):
-            out += [c for c in cubes if c.world == w and c.kind == kind][:per_kind]
+            sel = [c for c in cubes if c.world == w and c.kind == kind]
+            if not sel:
+                continue
+            n = min(per_kind, len(sel))
+            out += [sel[int((2 * i + 1) * len(sel) // (2 * n))] for i in range(n)]
     return out
 
 

@@ -183,4 +183,5 @@ def pmf(values: Sequence[float], edges: Sequence[float]) -> list[float]:
         return [0.0] * (len(edges) - 1)
     v = np.clip(np.asarray(values, dtype=np.float64), edges[0], edges[-1])
     counts, _ = np.histogram(v, bins=np.asarray(edges, dtype=np.float64))
-    return (counts / counts.sum()).tolist()
+    probs: list[float] = (counts / counts.sum()).tolist()
+    return probs

@@ -85,7 +85,8 @@ def time_engine(engine: Any, *, steps: int, repeats: int, batch: int) -> dict[st
     r = rng.random(shape)
     occ, free = r < 0.05, (r >= 0.05) & (r < 0.40)  # ~60% unknown, like an RC cube
     engine.run([Job(occupied=occ, free=free, n_samples=1, steps=min(2, steps), sampler="ddpm", seed=0)])  # warm-up
-    totals, step_times = [], []
+    totals: list[float] = []
+    step_times: list[float] = []
     for k in range(repeats):
         marks = [time.perf_counter()]
         engine.run([Job(occupied=occ, free=free, n_samples=1, steps=steps, sampler="ddpm", seed=k + 1)],
@@ -105,12 +106,14 @@ def time_engine(engine: Any, *, steps: int, repeats: int, batch: int) -> dict[st
 
 
 def time_end_to_end(client: Any, occupancy_map: Any, centres: list[Any], geometry: Any, *, steps: int,
-                    requests: int, timeout_s: float = 900.0) -> dict[str, Any]:
-    """Cut -> request -> queue -> inference -> response -> merge, ``requests`` times (after one warm-up)."""
+                    requests: int, warmup: bool = True, timeout_s: float = 900.0) -> dict[str, Any]:
+    """Cut -> request -> queue -> inference -> response -> merge, ``requests`` times (after one warm-up
+    request unless ``warmup`` is False)."""
     parts: dict[str, list[float]] = {k: [] for k in ("cut_s", "roundtrip_s", "queued_s", "compute_s",
                                                      "transport_s", "merge_s", "total_s")}
     transports: list[str] = []
-    for i in range(requests + 1):
+    first = 0 if warmup else 1
+    for i in range(first, requests + 1):
         centre = centres[i % len(centres)]
         results: list[Any] = []
         t0 = time.perf_counter()
@@ -210,9 +213,11 @@ def time_table_i(plan: PaperPlan, model_dir: Path, *, threads: int, seed: int, s
                     ccfg = ClientConfig(robot_id="paper-timing", zenoh=(srv.zenoh_endpoint,), http=(srv.http_url,),
                                         deadline_s=900.0)
                     with PredictionClient(ccfg) as client:
+                        # the paper preset: one request (~45 s here); the server warmed its engine up at start
+                        big = card.preset == "paper"
                         row["end_to_end"] = time_end_to_end(client, m, origins, card_geo, steps=plan.timing_steps,
-                                                            requests=max(1, plan.e2e_requests - 2)
-                                                            if card.preset == "paper" else plan.e2e_requests)
+                                                            requests=1 if big else plan.e2e_requests,
+                                                            warmup=not big)
             row["wall_s"] = round(time.monotonic() - t_row, 1)
             rows.append(row)
     return {"rows": rows, "threads": threads, "wire": time_wire(card_geo, m, origins[-1])}
