@@ -105,7 +105,7 @@ class Transform:
 
     @property
     def yaw(self) -> float:
-        return yaw_of_quaternion(self.q)
+        return float(yaw_of_quaternion(self.q))
 
 
 def _qmul(a: F64, b: F64) -> F64:
@@ -146,9 +146,9 @@ def read_points(path: Path) -> F64:
         from occdiff.sim.loaders import read_pcd, read_ply
 
         if suffix == ".pcd":
-            return read_pcd(path)
+            return np.asarray(read_pcd(path), dtype=np.float64)
         if suffix == ".ply":
-            return read_ply(path)
+            return np.asarray(read_ply(path), dtype=np.float64)
     except OccdiffError:
         raise
     except (OSError, ValueError) as exc:

@@ -271,13 +271,17 @@ def _figure(ncols: int, width: float, height: float) -> tuple[Any, Any]:
     return fig, axes
 
 
+def _rgb(c: F64) -> tuple[float, float, float]:
+    return (float(c[0]), float(c[1]), float(c[2]))
+
+
 def _legend(fig: Any) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    handles = [Patch(color=GREEN, label="observed occupied"), Patch(color=RED, label="predicted occupied"),
-               Patch(color=LIGHT_GREEN, label="observed floor"), Patch(color=LIGHT_RED, label="predicted floor"),
-               Patch(color=FREE_GRAY, label="observed free"),
+    handles = [Patch(color=_rgb(GREEN), label="observed occupied"), Patch(color=_rgb(RED), label="predicted occupied"),
+               Patch(color=_rgb(LIGHT_GREEN), label="observed floor"), Patch(color=_rgb(LIGHT_RED), label="predicted floor"),
+               Patch(color=_rgb(FREE_GRAY), label="observed free"),
                Line2D([], [], color=PURPLE, label="trajectory"),
                Line2D([], [], ls="", marker="o", mfc=YELLOW, mec="black", label="frontier"),
                Line2D([], [], ls="", marker="o", mfc=VERTEX_GRAY, mec=VERTEX_GRAY, ms=3, label="graph vertex")]

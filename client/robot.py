@@ -466,7 +466,7 @@ class RobotLoop:
             try:
                 req = PredictRequest.from_cube(cube, request_id=client.new_request_id(),
                                                robot_id=client.config.robot_id, geometry=geo, origin=origin,
-                                               n_samples=n, steps=cfg.steps, sampler=cfg.sampler,  # type: ignore[arg-type]
+                                               n_samples=n, steps=cfg.steps, sampler=cfg.sampler,
                                                seed=seed)
                 client.submit(req, deadline_s=cfg.deadline_s, tag=("occdiff-robot", id(self), rnd.id))
             except OccdiffError as exc:  # the request itself is wrong (a bug or a bad model geometry)
@@ -515,7 +515,7 @@ class RobotLoop:
             try:
                 occupied = resp.occupied()
                 for name, m in self.maps.items():
-                    rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name)  # type: ignore[arg-type]
+                    rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name)
             except OccdiffError as exc:  # a reply that does not fit the map: count it, keep mapping
                 rec.ok, rec.error = False, exc.code
                 self.counts[f"failed_{exc.code}"] += 1

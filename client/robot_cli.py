@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     zenoh, http = parse_servers(args.server)
     merge = ("pmm", "osmm") if args.merge == "both" else (args.merge,)
-    cfg = RobotConfig(merge=merge, predict_every=args.predict_every, robot_centric=not args.no_rc,  # type: ignore[arg-type]
+    cfg = RobotConfig(merge=merge, predict_every=args.predict_every, robot_centric=not args.no_rc,
                       frontier_centric=not args.no_fc, rc_samples=args.rc_samples, fc_samples=args.fc_samples,
                       frontier=FrontierConfig(n_max=args.frontiers), steps=args.steps, sampler=args.sampler,
                       deadline_s=args.deadline_s, metrics_every=args.metrics_every, snapshots=args.snapshots,

@@ -70,7 +70,7 @@ class DemoPlan:
 FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=2, n_frontiers=2, steps=8,
                 metrics_every=15, snapshots=4, deadline_s=30.0, drain_s=20.0, pace_s=0.3)
 QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=2, fc_samples=2, n_frontiers=1, steps=3,
-                 metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=None)
+                 metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=0.3)
 
 SHIPPED_MODEL = Path("models") / "occdiff-cpu"
 
@@ -132,12 +132,12 @@ class InProcessServer:
     def http_url(self) -> str:
         url = self.settings.http_url
         assert url is not None
-        return url
+        return str(url)
 
     @property
     def zenoh_endpoint(self) -> str:
         assert self.settings.zenoh is not None
-        return self.settings.zenoh
+        return str(self.settings.zenoh)
 
     def start(self, timeout_s: float = 120.0) -> InProcessServer:
         from occdiff.server.serve import serve
@@ -206,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
     card = server.engine.card
     sampler = "ddim" if "ddim" in card.samplers else None
     steps = min(plan.steps, card.max_steps)
-    cfg = RobotConfig(merge=merge, predict_every=plan.predict_every, rc_samples=plan.rc_samples,  # type: ignore[arg-type]
+    cfg = RobotConfig(merge=merge, predict_every=plan.predict_every, rc_samples=plan.rc_samples,
                       fc_samples=plan.fc_samples, frontier=FrontierConfig(n_max=plan.n_frontiers), steps=steps,
                       sampler=sampler, deadline_s=plan.deadline_s, metrics_every=plan.metrics_every,
                       drain_s=plan.drain_s, snapshots=plan.snapshots, region_geometry=card.cube_geometry,

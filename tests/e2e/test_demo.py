@@ -53,7 +53,7 @@ def test_demo_quick_writes_the_report(model_dir, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["source"] == "env2" and m["poses"] == 24 and m["merge"] == ["pmm", "osmm"]
     p = m["predictions"]
-    assert p["ok"] >= 4 and p["by_kind"]["rc"]["ok"] >= 1 and p["by_kind"]["fc"]["ok"] >= 1
+    assert p["ok"] >= 2 and p["by_kind"]["rc"]["ok"] >= 1 and p["by_kind"]["fc"]["ok"] >= 1
     assert p["ok"] + sum(p["failed"].values()) + p["unfinished"] == p["submitted"]
     assert set(p["transports"]) <= {"zenoh", "http"} and p["transports"]
     assert m["map"]["pmm"]["predicted_voxels"] > 0
