@@ -86,7 +86,7 @@ def _random_jobs(geometry: Any, n: int, steps: int, sampler: str, seed: int) -> 
     return jobs
 
 
-def _plain_loop(unet: Any, card: Any, batch: int, steps: int, device: Any) -> float:
+def _plain_loop(unet: Any, card: Any, batch: int, steps: int, device: Any) -> tuple[float, float]:
     """Seconds for one run of the plain diffusers DDPM loop (what DESIGN.md measured): no inpainting."""
     import torch
     from diffusers import DDPMScheduler
@@ -96,7 +96,7 @@ def _plain_loop(unet: Any, card: Any, batch: int, steps: int, device: Any) -> fl
     sched = DDPMScheduler.from_config(card.scheduler)
     sched.set_timesteps(steps)
     x = torch.randn(batch, nz, nx, ny, device=device)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     with torch.inference_mode():
         for t in sched.timesteps:
             inp = torch.cat([x, torch.zeros(batch, extra, nx, ny, device=device)], 1) if extra else x
@@ -104,13 +104,14 @@ def _plain_loop(unet: Any, card: Any, batch: int, steps: int, device: Any) -> fl
             x = sched.step(out, t, x).prev_sample
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
-def _engine_run(engine: Any, jobs: list[Any]) -> float:
-    start = time.perf_counter()
+def _engine_run(engine: Any, jobs: list[Any]) -> tuple[float, float]:
+    """(wall, process CPU) seconds of one engine batch."""
+    start, cpu = time.perf_counter(), time.process_time()
     engine.run(jobs)  # returns host arrays: the device work is done
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_type: str = "unconditional",
@@ -169,7 +170,7 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
         for b in base_batches:
             cases.append((preset, "baseline", b, lambda u=plain, c=card, b=b: _plain_loop(u, c, b, steps, dev),
                           lambda u=plain, c=card, b=b: _plain_loop(u, c, b, 1, dev)))
-    runs: dict[int, list[float]] = {i: [] for i in range(len(cases))}
+    runs: dict[int, list[tuple[float, float]]] = {i: [] for i in range(len(cases))}
     with tqdm(total=len(cases) * (repeats + 1), desc="bench engine", unit="run") as bar:
         for preset, kind, b, _timed, warm in cases:
             bar.set_postfix_str(f"warm-up {preset} {kind} b={b}")
@@ -194,9 +195,13 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
     return results
 
 
-def _summary(runs: list[float], batch: int, steps: int, gflop: float, default_steps: int) -> dict[str, Any]:
+def _summary(timed: list[tuple[float, float]], batch: int, steps: int, gflop: float,
+             default_steps: int) -> dict[str, Any]:
+    runs = [w for w, _ in timed]
     step_s = statistics.median(runs) / steps
     return {
+        # process CPU time per step: on a shared machine, with one thread, the least disturbed figure
+        "cpu_step_ms": round(statistics.median(c for _, c in timed) / steps * 1000, 2),
         "step_ms": round(step_s * 1000, 2),
         "step_ms_min": round(min(runs) / steps * 1000, 2),
         "step_ms_runs": [round(r / steps * 1000, 2) for r in runs],
@@ -209,11 +214,12 @@ def _summary(runs: list[float], batch: int, steps: int, gflop: float, default_st
 
 def _ratios(entry: dict[str, Any]) -> dict[str, float]:
     """Per precision: per-sample throughput of each batch size over batch 1, and plain-loop time over
-    engine time (> 1: the engine is faster), from medians and (``_best``) from the fastest runs."""
+    engine time (> 1: the engine is faster), from median wall times, from the fastest runs (``_best``)
+    and from median process CPU times (``_cpu_time``)."""
     out: dict[str, float] = {}
     base = entry["baseline"]
     for precision, b in entry["engine"].items():
-        for stat, suffix in (("step_ms", ""), ("step_ms_min", "_best")):
+        for stat, suffix in (("step_ms", ""), ("step_ms_min", "_best"), ("cpu_step_ms", "_cpu_time")):
             if "1" in b:
                 for k, v in b.items():
                     if k != "1":
@@ -241,7 +247,8 @@ def run(args: argparse.Namespace) -> int:
         tables = [(f"engine {p}", t) for p, t in e["engine"].items()] + [("plain loop", e["baseline"])]
         for name, table in tables:
             for b, s in table.items():
-                print(f"  {name:11s} batch {b:>3}: {s['step_ms']:9.1f} ms/step (min {s['step_ms_min']:.1f})  "
+                print(f"  {name:11s} batch {b:>3}: {s['step_ms']:9.1f} ms/step (min {s['step_ms_min']:.1f}, "
+                      f"CPU {s['cpu_step_ms']:.1f})  "
                       f"{s['sample_step_ms']:8.1f} ms/sample-step  {s['samples_per_s']:8.3f} samples/s "
                       f"@{s['samples_per_s_steps']} steps  {s['achieved_gflops']:8.1f} GFLOP/s")
         for k, v in e["ratios"].items():
