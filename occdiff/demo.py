@@ -63,13 +63,14 @@ class DemoPlan:
     pace_s: float | None
 
 
-# One round = 1 RC cube x 3 samples + up to 2 FC cubes x 2 samples = 7 samples, one engine batch, x 8 DDIM steps:
-# 4-8 s on one core of this (shared) CPU with the cpu preset (75-150 ms per sample-step). The robot drives at
-# 0.5 m per 0.3 s, so the tour takes 85-125 s and a new round goes out as soon as the last one is merged
-# (about every 15-25 poses); DDIM at 8 steps is a usual short schedule for a 1,000-step DDPM model.
-FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=2, n_frontiers=2, steps=8,
-                metrics_every=15, snapshots=4, deadline_s=30.0, drain_s=20.0, pace_s=0.3)
-QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=2, fc_samples=2, n_frontiers=1, steps=3,
+# One round = 1 RC cube + up to 2 FC cubes, 3 samples each (odd: with PMM's symmetric +/- votes an even split
+# sums to log-odds 0, which OctoMap's ">= threshold" rule calls occupied), 9 samples in one engine batch x 8 DDIM
+# steps: 6-12 s on one core of this (shared) CPU with the cpu preset (75-150 ms per sample-step). The robot drives
+# 0.5 m per 0.3 s, so the tour takes 85-125 s and a new round goes out as soon as the last one is merged (every
+# 15-30 poses); DDIM at 8 steps is a usual short schedule for a 1,000-step DDPM model.
+FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=2, steps=8,
+                metrics_every=15, snapshots=4, deadline_s=40.0, drain_s=20.0, pace_s=0.3)
+QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=3,
                  metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=0.3)
 
 SHIPPED_MODEL = Path("models") / "occdiff-cpu"
@@ -202,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
     merge = ("pmm", "osmm") if args.merge == "both" else (args.merge,)
     print(f"occdiff demo: loading the model from {model_dir} and starting the server ...", flush=True)
     world = make_world(args.world)
-    server = InProcessServer(model_dir, threads=args.threads, max_batch_samples=8)
+    server = InProcessServer(model_dir, threads=args.threads, max_batch_samples=12)
     card = server.engine.card
     sampler = "ddim" if "ddim" in card.samplers else None
     steps = min(plan.steps, card.max_steps)

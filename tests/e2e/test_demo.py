@@ -66,3 +66,12 @@ def test_demo_quick_writes_the_report(model_dir, tmp_path):
     assert len(timings["poses"]) == 24 and timings["summary_ms"]["insert"]["median"] > 0
     readme = (out / "README.md").read_text()
     assert "| explored | merged (PMM) |" in readme and "![overview](overview.png)" in readme
+
+
+def test_demo_without_a_model_says_what_to_do(tmp_path, capsys):
+    from occdiff.cli import main
+
+    assert main(["demo", "--quick", "--model", str(tmp_path / "missing"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("occdiff demo: error:") and "missing" in err
+    assert not (tmp_path / "r").exists()
