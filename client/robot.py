@@ -263,7 +263,7 @@ class PoseRecord:
     origin: tuple[float, float, float]
     points: int
     status: str
-    in_flight: int
+    in_flight: int  # requests submitted and not finished after this pose
     timings_ms: dict[str, float]
 
 
@@ -433,7 +433,7 @@ class RobotLoop:
         for k, v in tm.items():
             self.timings[k].append(v)
         rec = PoseRecord(self._pose, float(frame.stamp), self.trajectory[-1], len(frame.points), self.status,
-                         len(self._rounds), {k: round(v, 3) for k, v in tm.items()})
+                         self.in_flight(), {k: round(v, 3) for k, v in tm.items()})
         self.poses.append(rec)
         return rec
 

@@ -123,14 +123,19 @@ def test_loop_without_a_server_maps_and_scores_the_sensor_map(world, tmp_path):
     assert metrics["config"]["merge"] == ["pmm", "osmm"] and metrics["final"]["explored"]["bl"]["tp"] > 0
 
 
-def test_occdiff_robot_on_a_recording_without_a_server(world, tmp_path, capsys):
-    from bag_writers import write_folder
+@pytest.mark.parametrize("kind", ["folder", "ros1"])
+def test_occdiff_robot_on_a_recording_without_a_server(world, tmp_path, capsys, kind):
+    from bag_writers import write_bag, write_folder
 
     frames = list(SimulatedSource(world, LIDAR, max_frames=3))
-    rec = write_folder(tmp_path / "rec", frames)
+    if kind == "folder":
+        rec, extra = write_folder(tmp_path / "rec", frames), []
+    else:
+        rec = write_bag(tmp_path / "run.bag", frames, ros1=True, poses="tf")
+        extra = ["--cloud-topic", "/points", "--map-frame", "odom"]
     out = tmp_path / "out"
     rc = cli_main(["robot", "--recording", str(rec), "--world", "env2", "--server", "none", "--out", str(out),
-                   "--no-pictures", "--no-progress", "--metrics-every", "0", "--save-map"])
+                   "--no-pictures", "--no-progress", "--metrics-every", "0", "--save-map", *extra])
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["poses"] == 3 and m["status"] == "disabled" and m["final"]["explored"]["bl"]["iou"] > 0.2
