@@ -139,9 +139,16 @@ def _batch_invariant_cpu_kernels(unet: torch.nn.Module, memory_format: torch.mem
 
     for m in unet.modules():
         if isinstance(m, torch.nn.Conv2d) and m.padding_mode == "zeros" and not isinstance(m.padding, str):
-            def forward(x: torch.Tensor, m: torch.nn.Conv2d = m, plain: Any = m.forward) -> torch.Tensor:
+            pointwise = (m.kernel_size == (1, 1) and m.stride == (1, 1) and m.padding == (0, 0)
+                         and m.dilation == (1, 1) and m.groups == 1)
+
+            def forward(x: torch.Tensor, m: torch.nn.Conv2d = m, plain: Any = m.forward,
+                        pointwise: bool = pointwise) -> torch.Tensor:
                 if torch.is_grad_enabled() or x.dtype != m.weight.dtype or torch.is_autocast_enabled("cpu"):
                     return plain(x)
+                if pointwise and x.dtype == torch.float32:
+                    # one GEMM per row (what PyTorch picks for 1x1 at small batches): invariant and cheaper
+                    return torch.ops.aten.thnn_conv2d(x.contiguous(), m.weight, [1, 1], m.bias, [1, 1], [0, 0])
                 return torch.mkldnn_convolution(x, m.weight, m.bias, m.padding, m.stride, m.dilation, m.groups)
 
             m.forward = forward  # type: ignore[method-assign]
