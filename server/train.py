@@ -85,6 +85,7 @@ class TrainConfig:
     eval_every: int = 0
     eval_cubes: int = 16
     eval_steps: int = 10
+    default_steps: int = 30
     max_minutes: float | None = None
     model_id: str | None = None
     command: str = ""
@@ -97,7 +98,7 @@ class TrainConfig:
 
         if self.prediction_type not in PREDICTION_TYPES:
             raise bad("prediction_type", f"must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
-        for name in ("steps", "batch_size", "eval_cubes", "eval_steps"):
+        for name in ("steps", "batch_size", "eval_cubes", "eval_steps", "default_steps"):
             if getattr(self, name) < 1:
                 raise bad(name, f"must be >= 1, got {getattr(self, name)}")
         if self.warmup_steps < 0 or self.eval_every < 0:
@@ -273,6 +274,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         training=training,
         metrics=metrics,
         condition=cfg.condition,
+        default_steps=cfg.default_steps,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_model(cfg.out, shipped, card)
@@ -465,6 +467,9 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                 _save_checkpoint(cfg, unet, ema, opt, state_now, rng, gen)
                 _save_dir(cfg, unet, ema, scheduler, geometry, state_now, hardware)
                 last_ckpt = time.monotonic()
+    except KeyboardInterrupt:
+        # Ctrl-C / SIGINT ends a run cleanly: what was trained is saved below
+        bar.write(f"interrupted at step {state['step']}: saving")
     finally:
         bar.close()
     if cfg.eval_every and (not state["evals"] or state["evals"][-1]["step"] != state["step"]):
@@ -519,6 +524,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--eval-every", type=int, default=d.eval_every, help="score validation cubes every N steps (0: never)")
     a("--eval-cubes", type=int, default=d.eval_cubes, help="validation cubes per kind (rc, fc)")
     a("--eval-steps", type=int, default=d.eval_steps, help="DDIM inpainting steps for validation")
+    a("--default-steps", type=int, default=d.default_steps,
+      help="inference steps the card asks for when a request names none (default %(default)s, the paper's)")
     a("--max-minutes", type=float, default=None, help="stop (and save) after this much wall time")
     a("--model-id", default=None, help="model id on the card (default: the out dir's name)")
     a("--no-progress", action="store_true", help="no progress bar")
@@ -536,7 +543,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         hide_prob=args.hide_prob, kinds=kinds, limit=args.limit, seed=args.seed, device=args.device,
         threads=args.threads, checkpoint=args.checkpoint, checkpoint_every_s=args.checkpoint_every,
         resume=args.resume, init_from=args.init_from, eval_every=args.eval_every, eval_cubes=args.eval_cubes,
-        eval_steps=args.eval_steps, max_minutes=args.max_minutes, model_id=args.model_id,
+        eval_steps=args.eval_steps, default_steps=args.default_steps, max_minutes=args.max_minutes, model_id=args.model_id,
         command="occdiff train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2
         else "occdiff train",
     )
