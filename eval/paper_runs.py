@@ -242,7 +242,7 @@ def _wait_for_model(loop: Any, timeout_s: float) -> None:
 
 def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: PaperPlan, *, seed: int,
               geometry: CubeGeometry, steps: int, sampler: str, snapshot_rounds: int = 3,
-              deadline_s: float = 1800.0, progress: bool = True) -> WorldRun:
+              deadline_s: float = 600.0, progress: bool = True) -> WorldRun:
     """Drive ``world`` in lock-step (see the module docstring) and score every predicted cube.
 
     Args:
@@ -252,7 +252,8 @@ def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: Pa
         geometry: the served model's cube geometry.
         steps, sampler: asked of the server for every prediction.
         snapshot_rounds: map snapshots (for Fig. 6) taken at rounds spread over the run.
-        deadline_s: the most one round may take, seconds.
+        deadline_s: the most one request or round may take, seconds; a failed request stops the run
+            (TransportError): the report holds only complete runs.
     """
     from occdiff.client.frontiers import FrontierConfig
     from occdiff.client.robot import RobotConfig, RobotLoop
@@ -287,6 +288,10 @@ def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: Pa
                     if not loop.drain(deadline_s):
                         raise TransportError(f"{kind}: a prediction round did not finish within {deadline_s:g} s")
                 new = [r for r in loop.predictions.values() if r.request_id not in scored]
+                bad = [r for r in new if not r.ok]
+                if bad:  # lock-step with generous deadlines: a failure means the server broke; stop, say why
+                    raise TransportError(f"{kind}: prediction {bad[0].request_id} failed at pose {frame.index}: "
+                                         f"{bad[0].error}")
                 if new:
                     _score_round(out, loop, capture, new, world, geometry, geo_params)
                     scored.update(r.request_id for r in new)
