@@ -79,26 +79,46 @@ def table_ii(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 
 
 
 def fid_cells(cubes: Iterable[CubeRecord], worlds: Sequence[str], inception: str | None, *,
-              seed: int = 0) -> dict[str, Any]:
-    """FID / KID x 1000 (clean-fid over height-slice images) per world, kind and method, or the skip note."""
-    from occdiff.eval.fid import SKIP_MESSAGE, slice_fid_kid
+              seed: int = 0, progress: bool = False) -> dict[str, Any]:
+    """FID / KID x 1000 per world, kind and method, or ``{"skipped": reason}`` without ``inception``.
+
+    As the paper (clean-fid): Inception-v3 pool features of every height-slice image of the evaluated
+    cubes against those of the true cubes (:mod:`occdiff.eval.fid`). The network is loaded once and each
+    cube set's features computed once ("all" pools the worlds' features).
+    """
+    from occdiff.eval.fid import SKIP_MESSAGE, frechet_distance, inception_features, load_inception
+    from occdiff.eval.metrics import height_slice_images
 
     if inception is None:
         return {"skipped": SKIP_MESSAGE}
+    model = load_inception(inception)
     allc = list(cubes)
+    feats: dict[tuple[str, str, str], npt.NDArray[np.float64]] = {}  # (world, kind, method | "truth")
+    for w in worlds:
+        for kind in KINDS:
+            kc = [c for c in allc if c.world == w and c.kind == kind]
+            if not kc:
+                continue
+            sets = {"truth": np.stack([c.truth == OCCUPIED for c in kc])}
+            sets.update({m: np.stack([c.pred(m) & (c.truth != UNKNOWN) for c in kc]) for m in METHODS})
+            for name, occ in sets.items():
+                feats[(w, kind, name)] = inception_features(height_slice_images(occ), model, progress=progress)
     out: dict[str, Any] = {}
     for w in [*worlds, "all"]:
-        sel = [c for c in allc if w == "all" or c.world == w]
         out[w] = {}
         for kind in KINDS:
-            kc = [c for c in sel if c.kind == kind]
-            if len(kc) < 2:
+            keys = [x for x in worlds if (x, kind, "truth") in feats and (w == "all" or x == w)]
+            if not keys:
                 continue
-            true = np.stack([c.truth == OCCUPIED for c in kc])
+            true = np.concatenate([feats[(x, kind, "truth")] for x in keys])
             out[w][kind] = {}
             for m in METHODS:
-                pred = np.stack([c.pred(m) & (c.truth != UNKNOWN) for c in kc])
-                out[w][kind][m] = slice_fid_kid(pred, true, inception=inception, seed=seed)
+                pred = np.concatenate([feats[(x, kind, m)] for x in keys])
+                if len(pred) < 2 or len(true) < 2:
+                    continue
+                out[w][kind][m] = {"fid": frechet_distance(pred, true),
+                                   "kid_x1000": 1000.0 * polynomial_mmd(pred, true, seed=seed),
+                                   "n_images_pred": len(pred), "n_images_true": len(true)}
     return out
 
 
@@ -128,7 +148,7 @@ def pmm_vs_osmm(table: dict[str, Any], fid: dict[str, Any] | None = None) -> dic
                 gain = _relative(m, o, p)
                 row[m] = {"osmm": o, "pmm": p, "gain": gain,
                           "pmm_better": None if gain is None else bool(gain > 0)}
-            if fid and "skipped" not in fid and kind in fid.get(w, {}):
+            if fid and "skipped" not in fid and {"osmm", "pmm"} <= set(fid.get(w, {}).get(kind, {})):
                 for m in ("fid", "kid_x1000"):
                     o, p = fid[w][kind]["osmm"][m], fid[w][kind]["pmm"][m]
                     gain = _relative(m, o, p)

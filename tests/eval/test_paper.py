@@ -11,13 +11,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from eval_cubes import corridor_observed, corridor_truth
+from test_fid import fake_inception  # noqa: F401  (fixture: a torchscript stand-in for Inception)
 
 from occdiff.eval.baselines import GeoParams
 from occdiff.eval.paper_plan import QUICK, PaperPlan
 from occdiff.eval.paper_reference import FIG7_PMF, fc_gain_pmm_over_osmm
 from occdiff.eval.paper_report import _fastest_near_best, render_readme
 from occdiff.eval.paper_runs import METHODS, CubeRecord, _CapturingClient, score_cube, write_world_octomap
-from occdiff.eval.paper_tables import pairwise_iou, pmf, pmm_vs_osmm, table_ii, unknown_shares
+from occdiff.eval.paper_tables import fid_cells, pairwise_iou, pmf, pmm_vs_osmm, table_ii, unknown_shares
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError
 
@@ -75,6 +76,17 @@ def test_table_ii_pooled_cells_and_kernel_distance(cubes):
     assert t["env1"]["fc"]["osmm"]["iou"] == pytest.approx(seen / total)  # one cube: KD undefined
     assert t["env1"]["fc"]["osmm"]["kd_x1000"] is None
     assert t["all"]["rc"]["pmm"]["iou"] == 1.0
+
+
+def test_fid_cells_skip_and_torchscript_path(cubes, fake_inception):  # noqa: F811
+    truth, observed, _, samples = cubes
+    recs = [_record("env2", "rc", observed, truth, samples, truth, f"r{i}") for i in range(2)]
+    assert "--inception PATH" in fid_cells(recs, ["env2"], None)["skipped"]
+    f = fid_cells(recs, ["env2"], str(fake_inception))
+    cell = f["env2"]["rc"]
+    assert cell["osmm"]["n_images_pred"] == cell["osmm"]["n_images_true"] == 2 * truth.shape[0]
+    assert cell["osmm"]["fid"] == pytest.approx(0.0, abs=1e-6)  # the perfect merge's images are the truth's
+    assert cell["bl"]["fid"] > 1e-3 and f["all"]["rc"]["bl"]["fid"] == pytest.approx(cell["bl"]["fid"])
 
 
 def test_pmm_vs_osmm_sign_conventions():
