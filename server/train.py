@@ -29,7 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "lr_at", "run", "train"]
+__all__ = ["PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "lr_at", "prior_identity_init",
+           "run", "train"]
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 NUM_TRAIN_TIMESTEPS = 1000
@@ -62,6 +63,7 @@ class TrainConfig:
     beta_schedule: str = "linear"
     timestep_spacing: str = "leading"
     crop: int | None = None
+    init: str = "default"
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -117,6 +119,8 @@ class TrainConfig:
             raise bad("crop", f"must be a multiple of 8, got {self.crop}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
             raise bad("timestep_spacing", f"must be leading, trailing or linspace, got {self.timestep_spacing!r}")
+        if self.init not in ("default", "prior-identity"):
+            raise bad("init", f"must be default or prior-identity, got {self.init!r}")
         if self.resume and self.init_from is not None:
             raise bad("init_from", "give either --resume (a checkpoint) or --init-from (a model dir), not both")
 
@@ -156,6 +160,52 @@ class _EMA:
         with torch.no_grad():
             for s, p in zip(self.shadow, module.parameters(), strict=True):
                 p.copy_(s.to(p.dtype))
+
+
+def prior_identity_init(unet: Any, nz: int, condition: tuple[str, ...], *, gain: float = 2.0,
+                        bias: float = -0.1) -> None:
+    """Set a fresh conditioned U-Net so that its output already follows the geometric prior.
+
+    The x0 estimate of each layer becomes ``gain * silu(norm(prior_z)) + bias``: positive where the prior
+    says occupied, negative elsewhere, whatever the noisy input (so sampling at init reproduces the
+    geometric completion at threshold 0). Training then learns a residual: the deep path enters through
+    the zero-initialised second convolution of the last ResNet (as in zero-init residual blocks).
+
+    How: ``conv_in`` copies prior layer ``z`` into feature ``z`` (centre tap 1); the last ResNet of the last
+    up block passes its conv_in skip through (shortcut = identity on the skip, zero on the up path;
+    ``conv2`` zero); ``conv_out`` reads feature ``z`` into layer ``z``. Needs the first level's GroupNorm
+    to normalise single channels (``block_out_channels[0] == norm_num_groups >= nz``), as in the ``cpu``
+    preset. Raises :class:`ModelError` otherwise.
+    """
+    import torch
+
+    from occdiff.shared.errors import ModelError
+
+    if "geometric_prior" not in condition:
+        raise ModelError("prior-identity init needs 'geometric_prior' in the condition", field="init")
+    ch = unet.config.block_out_channels[0]
+    if not (ch == unet.config.norm_num_groups and ch >= nz):
+        raise ModelError(f"prior-identity init needs block_out_channels[0] == norm_num_groups >= nz, got "
+                         f"{ch}, {unet.config.norm_num_groups}, {nz}", field="init")
+    first = nz * (1 + condition.index("geometric_prior"))  # x_t, then the condition blocks in order
+    last = unet.up_blocks[-1].resnets[-1]
+    with torch.no_grad():
+        unet.conv_in.weight[:nz].zero_()
+        unet.conv_in.bias[:nz].zero_()
+        for z in range(nz):
+            unet.conv_in.weight[z, first + z, 1, 1] = 1.0
+        w = last.conv_shortcut.weight  # (ch, up_ch + ch, 1, 1): input is cat([up path, conv_in skip])
+        w.zero_()
+        up_ch = w.shape[1] - ch
+        for c in range(ch):
+            w[c, up_ch + c, 0, 0] = 1.0
+        last.conv_shortcut.bias.zero_()
+        last.conv2.weight.zero_()
+        last.conv2.bias.zero_()
+        unet.conv_out.weight.zero_()
+        unet.conv_out.bias.fill_(bias)
+        for z in range(nz):
+            unet.conv_out.weight[z, z, 1, 1] = gain
 
 
 def _target(scheduler: Any, x0: Any, noise: Any, t: Any, prediction_type: str) -> Any:
@@ -248,6 +298,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         "preset": cfg.preset,
         "layers_per_block": cfg.layers_per_block,
         "crop": cfg.crop,
+        "init": cfg.init,
         "optimizer": {"name": "AdamW", "lr": cfg.lr, "lr_start": cfg.lr_start, "lr_min": cfg.lr_min,
                       "warmup_steps": cfg.warmup_steps, "schedule": "linear warm-up then cosine",
                       "schedule_steps": cfg.steps, "weight_decay": cfg.weight_decay, "grad_clip": cfg.grad_clip},
@@ -383,6 +434,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         rng = np.random.default_rng([cfg.seed, state["step"]])
         gen.manual_seed(cfg.seed * 1_000_003 + state["step"])
     else:
+        if cfg.init == "prior-identity":
+            prior_identity_init(unet, geometry.nz, tuple(cfg.condition or ()))
         ema = _EMA(unet, cfg.ema_decay)
     hardware = _hardware(device)
     state["train_cubes"] = len(data)
@@ -499,6 +552,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--beta-schedule", default=d.beta_schedule, help="DDPM beta schedule (default %(default)s)")
     a("--timestep-spacing", default=d.timestep_spacing, choices=("leading", "trailing", "linspace"),
       help="inference timestep spacing stored on the card (default %(default)s)")
+    a("--init", default="default", choices=("default", "prior-identity"),
+      help="prior-identity: a fresh conditioned model starts out reproducing its geometric_prior input")
     a("--crop", type=int, default=None, help="train on random CROP x CROP x-y windows (multiple of 8)")
     a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
     a("--batch-size", type=int, default=d.batch_size)
@@ -537,7 +592,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data=args.data[0], extra_data=tuple(args.data[1:]), out=args.out, preset=args.preset, model_type=args.model_type,
         prediction_type=args.prediction_type, layers_per_block=args.layers_per_block,
         condition=tuple(c.strip() for c in args.condition.split(",") if c.strip()) if args.condition else None,
-        beta_schedule=args.beta_schedule, timestep_spacing=args.timestep_spacing, crop=args.crop, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        beta_schedule=args.beta_schedule, timestep_spacing=args.timestep_spacing, crop=args.crop,
+        init=args.init, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
         hide_prob=args.hide_prob, kinds=kinds, limit=args.limit, seed=args.seed, device=args.device,

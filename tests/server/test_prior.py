@@ -74,3 +74,24 @@ def test_geometric_prior_condition_is_a_model_input() -> None:
         make_card("p", "tiny", model_type="conditioned", geometry=GEO, condition=("depth",))
     with pytest.raises(ModelError, match="unconditional"):
         make_card("p", "tiny", model_type="unconditional", geometry=GEO, condition=cond)
+
+
+def test_prior_identity_init_reproduces_the_prior_whatever_the_noise() -> None:
+    from occdiff.server.train import prior_identity_init
+
+    cond = ("observed_occupied", "observed_free", "geometric_prior")
+    unet = build_unet("cpu", model_type="conditioned", geometry=GEO, condition=cond)
+    prior_identity_init(unet, GEO.nz, cond)
+    rng = np.random.default_rng(5)
+    obs = np.stack([_scene(rng) for _ in range(3)])
+    occ, free = torch.from_numpy(obs == OCCUPIED), torch.from_numpy(obs == FREE)
+    c = condition_channels(occ, free, "conditioned", cond)
+    with torch.no_grad():
+        for t in (999, 500, 3):
+            x = torch.randn(3, *GEO.shape)
+            out = unet(model_input(x, occ, free, "conditioned", cond=c), torch.tensor([t] * 3)).sample
+            assert torch.equal(out > 0, geometric_prior(occ, free))
+    with pytest.raises(ModelError, match="geometric_prior"):
+        prior_identity_init(unet, GEO.nz, ("observed_occupied", "observed_free"))
+    with pytest.raises(ModelError, match="norm_num_groups"):
+        prior_identity_init(build_unet("tiny", model_type="conditioned", geometry=GEO, condition=cond), GEO.nz, cond)
