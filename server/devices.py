@@ -186,7 +186,9 @@ def prepare_unet(unet: torch.nn.Module, settings: DeviceSettings, *, compile: bo
     fmt = torch.channels_last if settings.channels_last else torch.contiguous_format
     unet.to(memory_format=fmt)
     _shared_timestep_embedding(unet)
-    if settings.device.type == "cpu" and settings.autocast_dtype is None:
+    if settings.device.type == "cpu" and settings.autocast_dtype is None and not compile:
+        # (torch.compile cannot trace mkldnn_convolution, and Inductor picks its own kernels anyway:
+        # a compiled CPU U-Net is not bitwise batch-invariant)
         _batch_invariant_cpu_kernels(unet, fmt)
     if compile:
         # default dynamic=None: the first batch size compiles static, the next one recompiles with a
