@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=5, help="overhead rounds (direct, HTTP, Zenoh each)")
     p.add_argument("--robots", type=int, default=8)
     p.add_argument("--batch", type=int, default=8, help="engine batch = server max batch samples")
-    p.add_argument("--batch-repeats", type=int, default=3)
+    p.add_argument("--batch-repeats", type=int, default=2)
     p.add_argument("--throughput-s", type=float, default=45.0, help="seconds of the 8-robot run per transport")
     p.add_argument("--load-s", type=float, default=45.0, help="seconds of each open-loop run")
     p.add_argument("--unloaded-fraction", type=float, default=0.5)
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from occdiff.client.loadtest import LoadConfig, run_loadtest
+    from occdiff.client.loadtest import LoadConfig, plot_report, run_loadtest
     from occdiff.client.transports import HttpPredictor
     from occdiff.client.transports.zenoh import ZenohPredictor
     from occdiff.server.engine import Engine
@@ -221,35 +221,45 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"engine batched throughput at batch {args.batch}", flush=True)
                 report["engine_batched"] = eng_tp = engine_throughput(engine, geometry, args)
                 print(f"  {eng_tp['samples_per_s']:.3f} samples/s", flush=True)
-            del engine  # free this process's weights; from here on only the server computes
             save(report, args.json)
             base = dict(robots=args.robots, steps=args.steps, deadline_s=args.deadline, progress=True,
                         server_pid=srv.pid)
             capacity = None
             if "throughput" not in skip:
+                # the CPU is shared and its speed drifts by tens of percent from minute to minute:
+                # time the engine right before and right after each run and compare with their mean
                 report["throughput"] = {}
+                before = eng_tp
                 for name, where in (("zenoh", {"zenoh": endpoint}), ("http", {"url": srv.url})):
                     print(f"throughput: {args.robots} robots closed loop over {name}, {args.throughput_s:g} s",
                           flush=True)
                     r = run_loadtest(LoadConfig(**where, **base, duration_s=args.throughput_s, rate=0,
                                                 robot_prefix=f"tp{name}"))
                     r.pop("timeline")
-                    r["ratio_to_engine"] = r["samples_per_s"] / eng_tp["samples_per_s"]
+                    after = engine_throughput(engine, geometry, args)
+                    ref = (before["samples_per_s"] + after["samples_per_s"]) / 2
+                    r["engine_before_after_samples_per_s"] = [before["samples_per_s"], after["samples_per_s"]]
+                    r["ratio_to_engine"] = r["samples_per_s"] / ref
+                    if r["steady_samples_per_s"]:
+                        r["steady_ratio_to_engine"] = r["steady_samples_per_s"] / ref
                     # the same engine inside the server, timed during this very run (same CPU contention)
                     inside = r["compute_s_by_batch_size"].get(str(args.batch))
                     if inside:
                         r["engine_in_server_samples_per_s"] = inside["samples_per_s"]
                         r["steady_ratio_to_engine_in_server"] = (r["steady_samples_per_s"] or r["samples_per_s"]) / \
                             inside["samples_per_s"]
-                    if r["steady_samples_per_s"]:
-                        r["steady_ratio_to_engine"] = r["steady_samples_per_s"] / eng_tp["samples_per_s"]
                     report["throughput"][name] = r
                     save(report, args.json)
-                    print(f"  {r['samples_per_s']:.3f} samples/s = {r['ratio_to_engine'] * 100:.1f} % of the engine "
-                          f"(steady state {r.get('steady_ratio_to_engine', 0) * 100:.1f} %); "
-                          f"batches {r['batch_sizes']}, lost {r['lost']}, mismatched {r['mismatched']}", flush=True)
+                    print(f"  steady {r['steady_samples_per_s'] or 0:.3f} samples/s = "
+                          f"{r.get('steady_ratio_to_engine', 0) * 100:.1f} % of the engine timed before/after "
+                          f"({before['samples_per_s']:.3f}, {after['samples_per_s']:.3f}), "
+                          f"{r.get('steady_ratio_to_engine_in_server', 0) * 100:.1f} % of the engine inside the "
+                          f"server; batches {r['batch_sizes']}, lost {r['lost']}, mismatched {r['mismatched']}",
+                          flush=True)
+                    before = after
                 zt = report["throughput"]["zenoh"]
                 capacity = zt["steady_samples_per_s"] or zt["samples_per_s"]
+            del engine  # from here on only the server computes
             if "overload" not in skip:
                 capacity = capacity or eng_tp["samples_per_s"]
                 report["overload"] = {"capacity_samples_per_s": capacity}
@@ -261,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
                                                 in_flight=64, robot_prefix=f"ol{label}"))
                     r["offered_rps"] = rate * args.robots
                     report["overload"][label] = r
+                    plot_report(r, args.json.with_name(f"{args.json.stem}-{label}.png"))
                     save(report, args.json)
                     lat = r["latency_s"]
                     print(f"  ok {r['ok']}, shed {r['shed']}, lost {r['lost']}, mismatched {r['mismatched']}, "
