@@ -70,6 +70,7 @@ def deterministic_part(results: dict[str, Any]) -> dict[str, Any]:
         "plan": results["plan"], "seed": results["seed"], "model": results["model"],
         "worlds": [{k: v for k, v in w.items() if k != "wall_s"} for w in results["worlds"]],
         "table_ii": results["table_ii"], "fid": results["fid"], "pmm_vs_osmm": results["pmm_vs_osmm"],
+        "paired": results["paired"],
         "unknown_share": results["unknown_share"], "fig7": results["fig7"],
         "map_metrics": {w: _strip_times(h) for w, h in results["map_metrics"].items()},
         "sweep": sweep,
@@ -110,7 +111,7 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     from occdiff.eval.paper_report import write_readme
     from occdiff.eval.paper_runs import build_world, run_world
     from occdiff.eval.paper_steps import pick_sweep_cubes, step_sweep
-    from occdiff.eval.paper_tables import fid_cells, pmm_vs_osmm, table_ii, unknown_shares
+    from occdiff.eval.paper_tables import fid_cells, paired_differences, pmm_vs_osmm, table_ii, unknown_shares
     from occdiff.eval.paper_timing import time_table_i
     from occdiff.server.devices import describe_machine
     from occdiff.server.engine import Engine
@@ -181,6 +182,7 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
         "machine": describe_machine(), "table_i": timing,
         "worlds": [r.summary() for r in runs],
         "table_ii": table, "fid": fid, "pmm_vs_osmm": pmm_vs_osmm(table, fid),
+        "paired": paired_differences(cubes, plan.worlds, seed=seed),
         "unknown_share": unknown_shares(cubes, plan.worlds),
         "fig7": _fig7(cubes, plan.pmf_world),
         "map_metrics": {r.kind: r.history for r in runs},

@@ -117,7 +117,7 @@ class PaperPlan:
 FULL = PaperPlan(
     name="full",
     worlds=("env1", "env2", "heldout", "file"),
-    max_poses={"env1": 40, "env2": 40, "heldout": 20, "file": 20},
+    max_poses={"env1": 56, "env2": 56, "heldout": 28, "file": 28},
     predict_every=4,
     rc_samples=3,
     fc_samples=3,

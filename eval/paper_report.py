@@ -101,11 +101,22 @@ def _verdict(r: dict[str, Any]) -> list[str]:
     better = [m for m, v in allfc.items() if v["pmm_better"]]
     worse = [m for m, v in allfc.items() if v["pmm_better"] is False]
     iou = allfc["iou"]
-    answer = "Yes" if iou["pmm_better"] and allfc["f1"]["pmm_better"] else "No"
-    if answer == "Yes" and worse:
-        answer = "Yes on IoU and F1, not on every metric"
+    pd = r["paired"]["all"]["fc"]["whole"]
+    lo, hi = pd["ci95"]
+    if lo > 0:
+        answer = "Yes"
+    elif hi < 0:
+        answer = "No: OSMM is better"
+    else:
+        answer = "No clear difference"
     lines += [
-        f"**{answer}.** Over the frontier-centric (FC) cubes of all worlds, PMM against OSMM: whole-cube IoU "
+        f"**{answer}.** Per FC cube (the same cube and the same samples merged both ways), PMM's whole-cube IoU minus "
+        f"OSMM's is {pd['mean']:+.4f} on average over {pd['n']} cubes, bootstrap 95% interval [{lo:+.4f}, {hi:+.4f}]; "
+        f"PMM is better on {pd['wins']} cubes, worse on {pd['losses']}, equal on {pd['ties']}. Pooled over the cubes:",
+        "",
+    ]
+    lines += [
+        "Over the frontier-centric (FC) cubes of all worlds, PMM against OSMM: whole-cube IoU "
         f"{_f(iou['pmm'])} vs {_f(iou['osmm'])} ({_pct(iou['gain'])}), F1 {_f(allfc['f1']['pmm'])} vs "
         f"{_f(allfc['f1']['osmm'])} ({_pct(allfc['f1']['gain'])}), IoU of the unobserved part "
         f"{_f(allfc['iou_unobserved']['pmm'])} vs {_f(allfc['iou_unobserved']['osmm'])} "
@@ -129,8 +140,11 @@ def _verdict(r: dict[str, Any]) -> list[str]:
         for kind in ("rc", "fc"):
             if kind not in kinds:
                 continue
-            rows.append([w, kind.upper()] + [_pct(kinds[kind][m]["gain"]) for m in metrics])
-    lines += _table(["world", "cubes"] + [m.replace("_x1000", " x1000").replace("_m", "") for m in metrics], rows)
+            p = r["paired"][w][kind]["whole"]
+            rows.append([w, kind.upper()] + [_pct(kinds[kind][m]["gain"]) for m in metrics]
+                        + [f"{p['mean']:+.4f} [{p['ci95'][0]:+.4f}, {p['ci95'][1]:+.4f}]", f"{p['wins']} / {p['losses']}"])
+    lines += _table(["world", "cubes"] + [m.replace("_x1000", " x1000").replace("_m", "") for m in metrics]
+                    + ["per-cube IoU diff. [95% CI]", "wins / losses"], rows)
     lines += ["Gains are relative: the increase of IoU / F1 / precision / recall, the reduction of Chamfer, "
               "kernel distance (and FID / KID), each of PMM over OSMM; positive = PMM better.", ""]
     return lines
@@ -204,7 +218,8 @@ def _table_ii(r: dict[str, Any]) -> list[str]:
              "recall and F1 of occupied voxels pooled over the cubes; \"unobs.\" = the same on the voxels the sensor had "
              "not observed; Chamfer = mean symmetric Chamfer distance per cube (m); KD = KID-style kernel distance "
              "x 1000 between the set of evaluated cubes and the set of true cubes (cubic-kernel MMD on pooled "
-             "occupancy features). Up arrows: higher is better.", ""]
+             "occupancy features; an unbiased estimate, so about 0, possibly slightly negative, when the sets match). "
+             "Up arrows: higher is better.", ""]
     if "skipped" in fid:
         lines += [f"FID / KID (clean-fid, Inception) were not computed: {fid['skipped']}", ""]
     else:
@@ -428,14 +443,26 @@ def _training_line(r: dict[str, Any]) -> str:
 
 
 def _bl_sentence(rc: dict[str, Any], fc: dict[str, Any]) -> str:
-    gains = []
+    parts = []
     for kind, cells in (("RC", rc), ("FC", fc)):
         best = max(("osmm", "pmm"), key=lambda m: cells[m]["iou"])
         d = cells[best]["iou"] - cells["bl"]["iou"]
-        gains.append(f"{kind}: the best merge ({best.upper()}) is {d:+.3f} IoU from BL")
-    return ("; ".join(gains) + ". The paper found SS better than BL everywhere on FID / KID; with a CPU-trained "
-            "model the learned predictions help here only where that difference is positive, and the unobserved-part "
-            "columns show how much of the cube each method gets right beyond what the sensor saw.")
+        verb = "above" if d > 0 else "below"
+        parts.append(f"{kind}: the better merge ({best.upper()}) is {abs(d):.3f} IoU {verb} BL, with precision "
+                     f"{_f(cells[best]['precision'])} against BL's {_f(cells['bl']['precision'])} and recall "
+                     f"{_f(cells[best]['recall'])} against {_f(cells['bl']['recall'])}")
+    s = "; ".join(parts) + ". "
+    if all(c[m]["iou"] <= c["bl"]["iou"] for c in (rc, fc) for m in ("osmm", "pmm")):
+        s += ("Unlike the paper, where SS improved on BL everywhere (on FID / KID), the merged cubes score below the "
+              "sensor-only cube on IoU here: the model fills unknown space with more wrong occupied voxels than right "
+              "ones (the unobserved-part columns: IoU "
+              f"{_f(rc['pmm']['iou_unobserved'])} RC / {_f(fc['pmm']['iou_unobserved'])} FC for PMM). Its predictions "
+              "do raise recall, so a planner that needs to know where walls may be gains from them, but as a "
+              "reconstruction the CPU-trained model is not yet better than leaving space unknown.")
+    else:
+        s += ("Where the difference is positive, the predictions add more right occupied voxels than wrong ones, as "
+              "the paper found (on FID / KID) for SS over BL.")
+    return s
 
 
 def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any], samples: str) -> str:

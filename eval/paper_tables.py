@@ -28,6 +28,7 @@ __all__ = [
     "HIGHER_IS_BETTER",
     "LOWER_IS_BETTER",
     "fid_cells",
+    "paired_differences",
     "pairwise_iou",
     "pmf",
     "pmm_vs_osmm",
@@ -154,6 +155,39 @@ def pmm_vs_osmm(table: dict[str, Any], fid: dict[str, Any] | None = None) -> dic
                     gain = _relative(m, o, p)
                     row[m] = {"osmm": o, "pmm": p, "gain": gain, "pmm_better": None if gain is None else bool(gain > 0)}
             out[w][kind] = row
+    return out
+
+
+def _cube_iou(c: CubeRecord, method: str, part: str) -> float:
+    s = c.scores[method][part]
+    return counts_to_metrics(s["tp"], s["fp"], s["fn"])["iou"]
+
+
+def paired_differences(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 0,
+                       n_boot: int = 2000) -> dict[str, Any]:
+    """PMM minus OSMM per cube (the same cube, the same samples), with a bootstrap 95% interval.
+
+    For each world (and "all"), kind and part (``whole``, ``unobserved``): the mean per-cube IoU
+    difference, its 2.5 / 97.5% bootstrap percentiles (cubes resampled with replacement, seeded), and
+    how many cubes PMM wins, loses and ties. The interval is what tells a real difference from noise.
+    """
+    allc = list(cubes)
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {}
+    for w in [*worlds, "all"]:
+        out[w] = {}
+        for kind in KINDS:
+            kc = [c for c in allc if (w == "all" or c.world == w) and c.kind == kind]
+            if not kc:
+                continue
+            out[w][kind] = {}
+            for part in ("whole", "unobserved"):
+                d = np.array([_cube_iou(c, "pmm", part) - _cube_iou(c, "osmm", part) for c in kc])
+                boots = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+                lo, hi = np.percentile(boots, [2.5, 97.5])
+                out[w][kind][part] = {"n": len(d), "mean": float(d.mean()), "ci95": [float(lo), float(hi)],
+                                      "wins": int((d > 0).sum()), "losses": int((d < 0).sum()),
+                                      "ties": int((d == 0).sum())}
     return out
 
 

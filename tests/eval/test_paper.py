@@ -18,7 +18,15 @@ from occdiff.eval.paper_plan import QUICK, PaperPlan
 from occdiff.eval.paper_reference import FIG7_PMF, fc_gain_pmm_over_osmm
 from occdiff.eval.paper_report import _fastest_near_best, render_readme
 from occdiff.eval.paper_runs import METHODS, CubeRecord, _CapturingClient, score_cube, write_world_octomap
-from occdiff.eval.paper_tables import fid_cells, pairwise_iou, pmf, pmm_vs_osmm, table_ii, unknown_shares
+from occdiff.eval.paper_tables import (
+    fid_cells,
+    paired_differences,
+    pairwise_iou,
+    pmf,
+    pmm_vs_osmm,
+    table_ii,
+    unknown_shares,
+)
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError
 
@@ -87,6 +95,21 @@ def test_fid_cells_skip_and_torchscript_path(cubes, fake_inception):  # noqa: F8
     assert cell["osmm"]["n_images_pred"] == cell["osmm"]["n_images_true"] == 2 * truth.shape[0]
     assert cell["osmm"]["fid"] == pytest.approx(0.0, abs=1e-6)  # the perfect merge's images are the truth's
     assert cell["bl"]["fid"] > 1e-3 and f["all"]["rc"]["bl"]["fid"] == pytest.approx(cell["bl"]["fid"])
+
+
+def test_paired_differences_bootstrap(cubes):
+    truth, observed, true, samples = cubes
+    # OSMM gets the empty newest sample (= BL), PMM the true cube: PMM wins on every cube
+    recs = [_record("env2", "fc", observed, truth, samples[::-1], truth, f"r{i}") for i in range(4)]
+    p = paired_differences(recs, ["env2"], seed=0)["all"]["fc"]
+    seen, total = int(np.count_nonzero(observed == OCCUPIED)), int(true.sum())
+    assert p["whole"]["mean"] == pytest.approx(1.0 - seen / total)
+    assert p["whole"]["ci95"][0] == pytest.approx(p["whole"]["mean"])  # identical cubes: no spread
+    assert (p["whole"]["wins"], p["whole"]["losses"], p["whole"]["ties"]) == (4, 0, 0)
+    assert p["unobserved"]["mean"] == pytest.approx(1.0)
+    same = paired_differences([_record("env2", "rc", observed, truth, samples, samples[-1].astype(np.uint8) * 2,
+                                       "s")], ["env2"])["env2"]["rc"]["whole"]
+    assert same["mean"] == 0.0 and same["ties"] == 1
 
 
 def test_pmm_vs_osmm_sign_conventions():
