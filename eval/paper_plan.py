@@ -131,7 +131,7 @@ FULL = PaperPlan(
     timing_batch=8,
     e2e_requests=3,
     sweep_samplers=("ddpm", "ddim", "dpmsolver"),
-    sweep_steps=(5, 10, 20, 30),
+    sweep_steps=(1, 2, 5, 10, 30),
     sweep_cubes=1,
 )
 

@@ -203,7 +203,9 @@ def _table_i(r: dict[str, Any]) -> list[str]:
         lines += [f"The committed model ({_f(mr['params'])} parameters) runs a step in {_s(mr['step_s'])} and "
                   f"{mr['steps']} steps in {_s(mr['inference_s'])} at batch 1"
                   + (f", {_s(mr.get('per_sample_batch_s'))} per sample in a batch of {mr.get('batch')}"
-                     if mr.get("per_sample_batch_s") else "") + ".", ""]
+                     if mr.get("per_sample_batch_s") else "")
+                  + (f"; at its card's default of {mr['default_steps']} steps one inference takes "
+                     f"{_s(mr['default_steps_inference_s'])}" if mr.get("default_steps_inference_s") else "") + ".", ""]
     return lines
 
 

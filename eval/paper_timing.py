@@ -95,6 +95,11 @@ def time_engine(engine: Any, *, steps: int, repeats: int, batch: int) -> dict[st
         step_times.extend(b - a for a, b in zip(marks, marks[1:], strict=False))
     out: dict[str, Any] = {"steps": steps, "repeats": repeats, "inference_s": _median(totals),
                            "inference_all_s": [round(t, 4) for t in totals], "step_s": _median(step_times)}
+    if engine.default_steps != steps:  # the model's own operating point, when it is not the paper's 30 steps
+        t = time.perf_counter()
+        engine.run([Job(occupied=occ, free=free, n_samples=1, steps=engine.default_steps, sampler="ddpm", seed=99)])
+        out["default_steps"] = engine.default_steps
+        out["default_steps_inference_s"] = time.perf_counter() - t
     if batch > 1:
         jobs = [Job(occupied=occ, free=free, n_samples=1, steps=steps, sampler="ddpm", seed=100 + i)
                 for i in range(batch)]
