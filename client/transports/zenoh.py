@@ -120,6 +120,7 @@ class ZenohPredictor:
         self._live_changed = threading.Condition(self._lock)
         self._closed = threading.Event()
         self._session: zenoh.Session | None = None
+        self._live_sub: Any = None
         self._live: set[str] = set()
         self._pending: dict[str, _Pending] = {}
         self._outstanding: Counter[str] = Counter()
@@ -259,21 +260,26 @@ class ZenohPredictor:
                 self._closed.wait(delay)
                 delay = min(delay * 2, self._reconnect[1])
                 continue
-            try:
-                # history=True: tokens already present are reported as PUTs right away
-                live_sub = session.liveliness().declare_subscriber(
-                    keys.SERVERS_WILDCARD, self._on_liveliness, history=True)
-            except zenoh.ZError as exc:
-                log.warning("Zenoh liveliness subscription failed: %s", exc)
-                session.close()  # type: ignore[no-untyped-call]
-                self._closed.wait(delay)
-                continue
             with self._lock:
                 if self._closed.is_set():
                     session.close()  # type: ignore[no-untyped-call]
                     return
+                # set before any server can be seen live: whoever sees one finds the session
                 self._session = session
-                self._live_sub = live_sub
+            try:
+                # history=True: tokens already present are reported as PUTs right away
+                self._live_sub = session.liveliness().declare_subscriber(
+                    keys.SERVERS_WILDCARD, self._on_liveliness, history=True)
+            except zenoh.ZError as exc:
+                log.warning("Zenoh liveliness subscription failed: %s", exc)
+                with self._lock:
+                    self._session = None
+                try:
+                    session.close()  # type: ignore[no-untyped-call]
+                except zenoh.ZError:
+                    pass  # close() got there first
+                self._closed.wait(delay)
+                continue
             log.info("Zenoh session open via %s", self.endpoints)
             return
 
