@@ -1,6 +1,6 @@
 # occdiff deployment: one Zenoh router, prediction server replicas, two simulated robots, optional Prometheus.
 #
-#   docker compose --profile gpu up -d --build          # servers on the NVIDIA GPU (default model: models/cpu)
+#   docker compose --profile gpu up -d --build          # servers on the NVIDIA GPU (default model: models/occdiff-cpu)
 #   docker compose --profile cpu up -d --build          # servers on CPU only
 #   docker compose --profile gpu --profile monitoring up -d   # + Prometheus on 127.0.0.1:9090
 #   docker compose --profile gpu up -d --scale server=4       # more replicas
@@ -13,7 +13,7 @@
 name: occdiff
 
 x-server-environment: &server-environment
-  OCCDIFF_MODEL: ${OCCDIFF_DEPLOY_MODEL:-/opt/occdiff/models/cpu}
+  OCCDIFF_MODEL: ${OCCDIFF_DEPLOY_MODEL:-/opt/occdiff/models/occdiff-cpu}
   OCCDIFF_HTTP: 0.0.0.0:8000
   OCCDIFF_ZENOH: tcp/router:7447
   OCCDIFF_ZENOH_MODE: client

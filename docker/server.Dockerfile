@@ -57,7 +57,7 @@ RUN pip install --no-cache-dir "./[server]" && occdiff --version
 
 # --- runtime: the venv, the model, a non-root user ---
 FROM base AS runtime
-ARG MODEL=cpu
+ARG MODEL=occdiff-cpu
 RUN groupadd --system occdiff \
     && useradd --system --gid occdiff --uid 10001 --create-home --home-dir /home/occdiff occdiff \
     && mkdir -p /data /models \

@@ -64,7 +64,7 @@ class ServerMetrics(BatchObserver):
                                         "Samples per second over recent batches (moving average)", registry=r)
         self.dropped = Counter("occdiff_dropped", "Requests answered without computing", ["reason"], registry=r)
         self._lock = threading.Lock()
-        self._window: list[tuple[float, int]] = []  # (start time, samples) of recent batches
+        self._window: list[tuple[float, float, int]] = []  # (start, end, samples) of recent batches
 
     # ------------------------------------------------------------------ front-ends
 
@@ -93,10 +93,12 @@ class ServerMetrics(BatchObserver):
         self.samples.inc(report.samples)
         now = time.monotonic()
         with self._lock:
-            self._window.append((now - report.compute_s, report.samples))
-            self._window = [(t, n) for t, n in self._window if now - t <= 30.0][-64:]
-            span = now - self._window[0][0]
-            total = sum(n for _, n in self._window)
+            # entries are (batch start, batch end, samples); keep batches that *ended* in the last 30 s so
+            # the batch just finished is always in the window, however long it ran
+            self._window.append((now - report.compute_s, now, report.samples))
+            self._window = [w for w in self._window if now - w[1] <= 30.0][-64:]
+            span = now - min(w[0] for w in self._window)
+            total = sum(w[2] for w in self._window)
         if span > 0:
             self.samples_per_second.set(total / span)
 

@@ -138,7 +138,7 @@ def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
         for name, port in http_ports.items():
             args, env = service_process(
                 compose, "server-cpu", host_env=HOST_ENV,
-                rewrite={**to_loopback, "0.0.0.0:8000": f"127.0.0.1:{port}", "/opt/occdiff/models/cpu": str(model)},
+                rewrite={**to_loopback, "0.0.0.0:8000": f"127.0.0.1:{port}", "/opt/occdiff/models/occdiff-cpu": str(model)},
                 # in compose each replica's id is its container host name; here two share one host.
                 # One torch thread each: two servers and four robots share this machine's 2 cores.
                 extra_env={"OCCDIFF_SERVER_ID": name, "OCCDIFF_THREADS": "1"})
