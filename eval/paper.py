@@ -151,11 +151,12 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
                 timing = time_table_i(plan, model_dir, threads=threads, seed=seed, shared_server=srv,
                                       shared_client=client, progress=progress)
                 wall["table_i_s"] = time.monotonic() - t
+                poses = plan.poses_for(run_steps)
                 for i, kind in enumerate(plan.worlds):
                     t = time.monotonic()
                     world, info = build_world(kind, seed, Path(tmp))
                     runs.append(run_world(kind, world, info, client, plan, seed=seed * 1000 + i, geometry=geometry,
-                                          steps=run_steps, sampler=run_sampler,
+                                          steps=run_steps, sampler=run_sampler, max_poses=poses[kind],
                                           snapshot_rounds=3 if kind in ("env1", "env2") else 1, progress=progress))
                     wall[f"run_{kind}_s"] = time.monotonic() - t
                 transport_stats = dict(client.stats)
@@ -174,7 +175,7 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     fid = fid_cells(cubes, plan.worlds, str(inception) if inception is not None else None, seed=seed)
     results: dict[str, Any] = {
         "command": command,
-        "plan": plan.to_dict(), "seed": seed, "threads": threads,
+        "plan": {**plan.to_dict(), "poses": plan.poses_for(run_steps)}, "seed": seed, "threads": threads,
         "model": {"dir": str(model_dir), "model_id": card.model_id, "preset": card.preset,
                   "model_type": card.model_type, "prediction_type": card.prediction_type,
                   "weights_sha256": _sha256(model_dir / WEIGHTS_FILE), "training": card.training,

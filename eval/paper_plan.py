@@ -43,7 +43,11 @@ class PaperPlan:
     Attributes:
         name: ``"full"`` or ``"quick"``.
         worlds: world kinds driven (see the module docstring), in order.
-        max_poses: poses driven per world kind (0.5 m apart along the world's tour).
+        max_poses: at most this many poses per world kind (0.5 m apart along the world's tour; more than
+            the tour has: the whole tour).
+        sample_step_budget: diffusion sample-steps (samples x steps) the runs may spend in all; each
+            world gets a share in proportion to its ``max_poses`` and drives fewer poses when its share
+            runs out first (:meth:`poses_for`). It keeps the run time of a many-step model bounded.
         predict_every: poses between prediction rounds.
         rc_samples, fc_samples: samples per robot- / frontier-centric cube (the paper: 3-5 per pose).
         n_frontiers: frontier cubes per round at most (the paper's n_max).
@@ -64,6 +68,7 @@ class PaperPlan:
     name: str
     worlds: tuple[str, ...]
     max_poses: dict[str, int]
+    sample_step_budget: int
     predict_every: int
     rc_samples: int
     fc_samples: int
@@ -106,6 +111,16 @@ class PaperPlan:
         if any(s < 1 for s in self.sweep_steps) or self.sweep_cubes < 1 or self.timing_batch < 0:
             raise ConfigError("sweep_steps must be >= 1, sweep_cubes >= 1 and timing_batch >= 0", field="sweep_steps")
 
+    def poses_for(self, steps: int) -> dict[str, int]:
+        """Poses per world for a model sampled with ``steps`` steps (see :attr:`sample_step_budget`)."""
+        per_round = (self.rc_samples + self.n_frontiers * self.fc_samples) * max(1, steps)
+        total = sum(self.max_poses[w] for w in self.worlds)
+        out = {}
+        for w in self.worlds:
+            rounds = int(self.sample_step_budget * self.max_poses[w] / total // per_round)
+            out[w] = max(2, min(self.max_poses[w], rounds * self.predict_every))
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["worlds"], d["timing_presets"] = list(self.worlds), list(self.timing_presets)
@@ -117,7 +132,9 @@ class PaperPlan:
 FULL = PaperPlan(
     name="full",
     worlds=("env1", "env2", "heldout", "file"),
-    max_poses={"env1": 56, "env2": 56, "heldout": 28, "file": 28},
+    # whole tours of env1 (355 poses) and env2 (281) for a few-step model; a 30-step one gets ~70 / 56 / 24 / 24
+    max_poses={"env1": 360, "env2": 290, "heldout": 120, "file": 120},
+    sample_step_budget=12_000,
     predict_every=4,
     rc_samples=3,
     fc_samples=3,
@@ -139,6 +156,7 @@ QUICK = PaperPlan(
     name="quick",
     worlds=("env2", "file"),
     max_poses={"env2": 5, "file": 3},
+    sample_step_budget=1_000,
     predict_every=4,
     rc_samples=2,
     fc_samples=2,

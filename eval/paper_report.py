@@ -504,7 +504,8 @@ def _sizes(r: dict[str, Any]) -> list[str]:
     worlds = r["worlds"]
     lines = ["## Sizes and run time", "",
              f"Plan `{plan['name']}` (`occdiff.eval.paper_plan`): per world the first poses of its tour "
-             f"(0.5 m apart), a prediction round every {plan['predict_every']} poses = 1 RC cube x {plan['rc_samples']} "
+             f"(0.5 m apart; at most {plan['max_poses']}, within a budget of {plan['sample_step_budget']:,} diffusion "
+             f"sample-steps for all runs), a prediction round every {plan['predict_every']} poses = 1 RC cube x {plan['rc_samples']} "
              f"samples + up to {plan['n_frontiers']} FC cubes x {plan['fc_samples']} samples, "
              f"{r['model']['run_steps']} {r['model']['run_sampler'].upper()} steps; LiDAR 64 x {plan['lidar_columns']}; "
              f"sweep {len(plan['sweep_samplers'])} samplers x steps {plan['sweep_steps']} on {plan['sweep_cubes']} RC + "

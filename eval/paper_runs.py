@@ -1,6 +1,7 @@
 """The robot runs behind Table II, Fig. 6, Fig. 7 and the map metrics: the online loop driven in lock-step.
 
-Per world the simulated robot drives the first ``plan.max_poses[kind]`` poses of the world's tour
+Per world the simulated robot drives the first ``max_poses`` poses of the world's tour
+(:meth:`occdiff.eval.paper_plan.PaperPlan.poses_for`)
 through :class:`occdiff.client.robot.RobotLoop` with two maps fed the same scans and the same
 predictions: PMM (Eq. 2, the primary map) and OSMM. Predictions come from a real prediction server
 over loopback (Zenoh, HTTP as the fallback). The loop never waits on the network; here, to make
@@ -241,7 +242,7 @@ def _wait_for_model(loop: Any, timeout_s: float) -> None:
 
 
 def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: PaperPlan, *, seed: int,
-              geometry: CubeGeometry, steps: int, sampler: str, snapshot_rounds: int = 3,
+              geometry: CubeGeometry, steps: int, sampler: str, max_poses: int, snapshot_rounds: int = 3,
               deadline_s: float = 600.0, progress: bool = True) -> WorldRun:
     """Drive ``world`` in lock-step (see the module docstring) and score every predicted cube.
 
@@ -251,6 +252,7 @@ def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: Pa
         seed: seeds the LiDAR noise, the tour's tie-breaks, the frontier sampling and the diffusion.
         geometry: the served model's cube geometry.
         steps, sampler: asked of the server for every prediction.
+        max_poses: poses of the tour driven (fewer when the tour is shorter).
         snapshot_rounds: map snapshots (for Fig. 6) taken at rounds spread over the run.
         deadline_s: the most one request or round may take, seconds; a failed request stops the run
             (TransportError): the report holds only complete runs.
@@ -265,22 +267,24 @@ def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: Pa
                       fc_samples=plan.fc_samples, frontier=FrontierConfig(n_max=plan.n_frontiers, seed=seed),
                       steps=steps, sampler=sampler, deadline_s=deadline_s, max_rounds_in_flight=1,
                       metrics_every=0, drain_s=0.0, snapshots=0, region_geometry=geometry,
-                      lidar=LidarSettings(columns=plan.lidar_columns, seed=seed), max_poses=plan.max_poses[kind],
-                      seed=seed)
+                      lidar=LidarSettings(columns=plan.lidar_columns, seed=seed), max_poses=max_poses, seed=seed)
     capture = _CapturingClient(client)
     out = WorldRun(kind=kind, name=world.name, info=info)
-    n_poses = plan.max_poses[kind]
-    rounds_expected = max(1, -(-n_poses // plan.predict_every))
-    snap_at = sorted({int(round(i * (rounds_expected - 1) / max(1, snapshot_rounds - 1)))
-                      for i in range(snapshot_rounds)}) if snapshot_rounds else []
     bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_poses, desc=f"paper: {kind}", unit="pose")
     scored: set[str] = set()
     try:
         with RobotLoop(world, capture, cfg) as loop:
+            n_poses = len(loop.source)  # the tour, cut to max_poses
+            rounds_expected = max(1, -(-n_poses // plan.predict_every))
+            if snapshot_rounds == 1:
+                snap_at = [(rounds_expected - 1) // 2]  # one picture: mid-run, with predictions accumulated
+            else:
+                snap_at = sorted({int(round(i * (rounds_expected - 1) / max(1, snapshot_rounds - 1)))
+                                  for i in range(snapshot_rounds)})
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=n_poses, desc=f"paper: {kind}", unit="pose")
             _wait_for_model(loop, 120.0)
             for frame in loop.frames():
                 loop.process(frame)
