@@ -1,8 +1,10 @@
 """How much ``occdiff eval paper`` does: the sizes that decide its run time on a 2-core CPU.
 
-:data:`FULL` is the committed report (about 25 minutes on the 2-core machine this project is built
-on, see the report's "Sizes and run time"), :data:`QUICK` the end-to-end smoke run of the tests
-(well under a minute with a tiny model). Every size is stated in the report it produces.
+:data:`FULL` is the committed report: with the shipped model (2 diffusion steps by its card) about
+10-12 minutes on the 2-core machine this project is built on, shared with other work; a 30-step
+model is held to about 20-25 minutes by the sample-step budget (see the report's "Sizes and run
+time"). :data:`QUICK` is the end-to-end smoke run of the tests (well under a minute with a tiny
+model). Every size is stated in the report it produces.
 
 Worlds (:attr:`PaperPlan.worlds`):
 
@@ -29,6 +31,9 @@ WORLD_KINDS = ("env1", "env2", "heldout", "file")
 # `occdiff data generate` run of this project uses (data/v1: seed 0, data/train-s1: seed 1).
 _HELDOUT_DATASET_SEED = 990
 
+# shares of the sample-step budget: the paper's two environments count double
+_BUDGET_WEIGHT = {"env1": 2, "env2": 2, "heldout": 1, "file": 1}
+
 
 def heldout_world_seed(kind: str, seed: int) -> int:
     """The procedural building seed of world kind ``"heldout"`` / ``"file"`` for run seed ``seed``."""
@@ -48,6 +53,7 @@ class PaperPlan:
         sample_step_budget: diffusion sample-steps (samples x steps) the runs may spend in all; each
             world gets a share in proportion to its ``max_poses`` and drives fewer poses when its share
             runs out first (:meth:`poses_for`). It keeps the run time of a many-step model bounded.
+            Shares: env1 and env2 (the paper's environments) twice the held-out buildings'.
         predict_every: poses between prediction rounds.
         rc_samples, fc_samples: samples per robot- / frontier-centric cube (the paper: 3-5 per pose).
         n_frontiers: frontier cubes per round at most (the paper's n_max).
@@ -114,10 +120,10 @@ class PaperPlan:
     def poses_for(self, steps: int) -> dict[str, int]:
         """Poses per world for a model sampled with ``steps`` steps (see :attr:`sample_step_budget`)."""
         per_round = (self.rc_samples + self.n_frontiers * self.fc_samples) * max(1, steps)
-        total = sum(self.max_poses[w] for w in self.worlds)
+        total = sum(_BUDGET_WEIGHT[w] for w in self.worlds)
         out = {}
         for w in self.worlds:
-            rounds = int(self.sample_step_budget * self.max_poses[w] / total // per_round)
+            rounds = int(self.sample_step_budget * _BUDGET_WEIGHT[w] / total // per_round)
             out[w] = max(2, min(self.max_poses[w], rounds * self.predict_every))
         return out
 
@@ -132,8 +138,9 @@ class PaperPlan:
 FULL = PaperPlan(
     name="full",
     worlds=("env1", "env2", "heldout", "file"),
-    # whole tours of env1 (355 poses) and env2 (281) for a few-step model; a 30-step one gets ~70 / 56 / 24 / 24
-    max_poses={"env1": 360, "env2": 290, "heldout": 120, "file": 120},
+    # whole tours (env1 355 poses, env2 281, the two held-out buildings ~475) for a few-step model; a 30-step
+    # model's budget shares give it 56 / 56 / 28 / 28 poses
+    max_poses={"env1": 360, "env2": 290, "heldout": 480, "file": 480},
     sample_step_budget=12_000,
     predict_every=4,
     rc_samples=3,
@@ -149,7 +156,7 @@ FULL = PaperPlan(
     e2e_requests=3,
     sweep_samplers=("ddpm", "ddim", "dpmsolver"),
     sweep_steps=(1, 2, 5, 10, 30),
-    sweep_cubes=1,
+    sweep_cubes=2,
 )
 
 QUICK = PaperPlan(
