@@ -129,6 +129,8 @@ def fig_steps(sweep: dict[str, Any], path: Path) -> Path:
     for j, kind in enumerate(("rc", "fc")):
         ax[0][j].set_title(f"{kind.upper()}: IoU of occupied voxels, unobserved part", fontsize=9)
         ax[0][j].set_ylabel("IoU")
+        top = max((r[kind]["iou_unobserved"] for r in sweep["rows"] if kind in r), default=0.0)
+        ax[0][j].set_ylim(0.0, max(0.05, 1.25 * top))  # from 0: differences of 0.005 must not look large
     ax[0][2].set_title("seconds per sample (batched, this CPU)", fontsize=9)
     for a in ax[0]:
         a.set_xlabel("diffusion steps")

@@ -398,7 +398,7 @@ def _discussion(r: dict[str, Any]) -> list[str]:
         plan = r["plan"]
         samples = (str(plan["rc_samples"]) if plan["rc_samples"] == plan["fc_samples"]
                    else f"{plan['rc_samples']} RC / {plan['fc_samples']} FC")
-        lines.append("- **OSMM vs PMM.** " + _osmm_pmm_sentence(rc, fc, samples))
+        lines.append("- **OSMM vs PMM.** " + _osmm_pmm_sentence(rc, fc, samples, r["fig7"]))
         lines.append("- **GEO.** " + _geo_sentence(rc, fc))
     u = r["unknown_share"].get("all", {})
     if u.get("rc", {}).get("mean") is not None and u.get("fc", {}).get("mean") is not None:
@@ -467,7 +467,7 @@ def _bl_sentence(rc: dict[str, Any], fc: dict[str, Any]) -> str:
     return s
 
 
-def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any], samples: str) -> str:
+def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any], samples: str, within: dict[str, Any]) -> str:
     d_rc = rc["pmm"]["iou"] - rc["osmm"]["iou"]
     d_fc = fc["pmm"]["iou"] - fc["osmm"]["iou"]
     s = (f"PMM minus OSMM whole-cube IoU: RC {d_rc:+.3f}, FC {d_fc:+.3f}. The paper saw RC nearly equal and a large FC "
@@ -479,12 +479,25 @@ def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any], samples: str) -> 
         s += "Here PMM loses less to OSMM at the frontiers than around the robot, but it does not gain there."
     else:
         s += "Here PMM's result relative to OSMM is not better at the frontiers than around the robot."
+    rcp = rc["pmm"]
+    if rcp["fp"]:
+        s += (f" Around the robot PMM also carries its history: {rcp['fp_on_observed_free'] / rcp['fp']:.0%} of its "
+              f"false occupied voxels in RC cubes ({_f(rcp['fp_on_observed_free'])} of {_f(rcp['fp'])}) lie where the "
+              "sensor's map now says free, earlier predictions that Eq. 2 keeps until enough misses outweigh them; "
+              "OSMM shows only the newest prediction, made from the newest map.")
     s += (f" PMM votes over several samples ({samples} per cube here; with the default prediction model, "
           "p = 0.55 occupied / 0.45 free, a never-observed voxel ends occupied when most of its samples say so) "
           "and over the overlapping cubes of later rounds, so a single sample's speckle that OSMM pastes whole is "
           "voted out, and so are voxels only some samples fill. The paper's 71% is a FID reduction, a distribution "
           "distance that punishes OSMM's outliers much more than IoU does, so the size of a gain is not comparable "
           "across metrics.")
+    wrc, wfc = within["rc"]["within"]["mean"], within["fc"]["within"]["mean"]
+    if wrc is not None and wfc is not None:
+        s += (f" The vote has little to work on when samples agree: the samples of one request overlap with IoU "
+              f"{_f(wrc)} (RC) and {_f(wfc)} (FC) on their unobserved voxels ({within['world']}), "
+              + ("nearly identical, so PMM and OSMM see almost the same prediction. The paper's own argument: "
+                 "where predictions are all similar, PMM matters less." if min(wrc, wfc) > 0.8 else
+                 "enough spread for the vote to change voxels."))
     return s
 
 

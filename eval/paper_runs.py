@@ -36,7 +36,7 @@ import numpy.typing as npt
 from occdiff.eval.baselines import GeoParams, geometric_completion
 from occdiff.eval.metrics import chamfer_distance, occupancy_counts
 from occdiff.eval.paper_plan import PaperPlan, heldout_world_seed
-from occdiff.shared.cube import OCCUPIED, UNKNOWN, CubeGeometry
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError, TransportError
 
 __all__ = ["METHODS", "CubeRecord", "WorldRun", "build_world", "run_world", "write_world_octomap"]
@@ -168,6 +168,9 @@ def _score(pred: B, truth: U8, observed: U8, voxel_size: float) -> dict[str, Any
         "whole": occupancy_counts(pred, true_occ, region=inside),
         "unobserved": occupancy_counts(pred, true_occ, region=inside & (observed == UNKNOWN)),
         "chamfer_m": chamfer_distance(pred, true_occ, voxel_size=voxel_size, region=inside),
+        # occupied where the sensor's map now says free: only a merged map can do that (PMM: an earlier
+        # prediction's belief not yet outweighed by the misses since)
+        "occupied_on_observed_free": int(np.count_nonzero(pred & inside & (observed == FREE))),
     }
 
 

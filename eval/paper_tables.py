@@ -45,6 +45,7 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
     whole = np.zeros(3, dtype=np.int64)
     unobs = np.zeros(3, dtype=np.int64)
     ious, chamfer = [], []
+    on_free = 0
     feats_p, feats_t = [], []
     for c in cubes:
         s = c.scores[method]
@@ -52,6 +53,7 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
         unobs += (s["unobserved"]["tp"], s["unobserved"]["fp"], s["unobserved"]["fn"])
         ious.append(counts_to_metrics(s["whole"]["tp"], s["whole"]["fp"], s["whole"]["fn"])["iou"])
         chamfer.append(s["chamfer_m"])
+        on_free += s.get("occupied_on_observed_free", 0)
         inside = c.truth != UNKNOWN
         feats_p.append(occupancy_features((c.pred(method) & inside)[None])[0])
         feats_t.append(occupancy_features((c.truth == OCCUPIED)[None])[0])
@@ -62,7 +64,8 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
             "iou_unobserved": u["iou"], "precision_unobserved": u["precision"], "recall_unobserved": u["recall"],
             "f1_unobserved": u["f1"], "iou_mean": float(np.mean(ious)) if ious else None,
             "chamfer_m": float(np.mean(chamfer)) if chamfer else None, "kd_x1000": kd,
-            "tp": int(whole[0]), "fp": int(whole[1]), "fn": int(whole[2])}
+            "tp": int(whole[0]), "fp": int(whole[1]), "fn": int(whole[2]),
+            "fp_on_observed_free": int(on_free)}
 
 
 def table_ii(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 0) -> dict[str, Any]:
@@ -160,7 +163,7 @@ def pmm_vs_osmm(table: dict[str, Any], fid: dict[str, Any] | None = None) -> dic
 
 def _cube_iou(c: CubeRecord, method: str, part: str) -> float:
     s = c.scores[method][part]
-    return counts_to_metrics(s["tp"], s["fp"], s["fn"])["iou"]
+    return float(counts_to_metrics(s["tp"], s["fp"], s["fn"])["iou"])
 
 
 def paired_differences(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 0,
