@@ -291,8 +291,9 @@ def _fig7(r: dict[str, Any]) -> list[str]:
         wrc, wfc = f["rc"]["within"]["mean"], f["fc"]["within"]["mean"]
         if wrc is not None and wfc is not None:
             lines += [f"Within one request, samples agree on {_f(wrc)} (RC) vs {_f(wfc)} (FC) of their unobserved "
-                      "occupied voxels (IoU): " + ("FC samples spread more, the paper's explanation for PMM's larger "
-                                                   "FC gain." if wfc < wrc else "FC samples do not spread more here.")]
+                      "occupied voxels (IoU): " + (("FC samples spread more" + (" (slightly)" if wrc - wfc < 0.05 else "")
+                                                    + ", the paper's explanation for PMM's larger FC gain.")
+                                                   if wfc < wrc else "FC samples do not spread more here.")]
         lines += [""]
     lines += ["![Fig. 7](fig7_pairwise_iou.png)", ""]
     return lines
@@ -398,7 +399,7 @@ def _discussion(r: dict[str, Any]) -> list[str]:
         plan = r["plan"]
         samples = (str(plan["rc_samples"]) if plan["rc_samples"] == plan["fc_samples"]
                    else f"{plan['rc_samples']} RC / {plan['fc_samples']} FC")
-        lines.append("- **OSMM vs PMM.** " + _osmm_pmm_sentence(rc, fc, samples, r["fig7"]))
+        lines.append("- **OSMM vs PMM.** " + _osmm_pmm_sentence(r, rc, fc, samples))
         lines.append("- **GEO.** " + _geo_sentence(rc, fc))
     u = r["unknown_share"].get("all", {})
     if u.get("rc", {}).get("mean") is not None and u.get("fc", {}).get("mean") is not None:
@@ -456,47 +457,59 @@ def _bl_sentence(rc: dict[str, Any], fc: dict[str, Any]) -> str:
     s = "; ".join(parts) + ". "
     if all(c[m]["iou"] <= c["bl"]["iou"] for c in (rc, fc) for m in ("osmm", "pmm")):
         s += ("Unlike the paper, where SS improved on BL everywhere (on FID / KID), the merged cubes score below the "
-              "sensor-only cube on IoU here: the model fills unknown space with more wrong occupied voxels than right "
-              "ones (the unobserved-part columns: IoU "
-              f"{_f(rc['pmm']['iou_unobserved'])} RC / {_f(fc['pmm']['iou_unobserved'])} FC for PMM). Its predictions "
-              "do raise recall, so a planner that needs to know where walls may be gains from them, but as a "
-              "reconstruction the CPU-trained model is not yet better than leaving space unknown.")
+              "sensor-only cube on IoU here: the occupied voxels the model adds in unknown space are right "
+              f"{_f(rc['pmm']['precision_unobserved'])} (RC) / {_f(fc['pmm']['precision_unobserved'])} (FC) of the "
+              "time (PMM's unobserved-part precision), too seldom to lift IoU above the sensor's, which is almost "
+              "always right where it claims occupancy. The predictions do raise recall, so a planner that needs to "
+              "know where walls may be gains from them, but as a reconstruction the CPU-trained model is not yet "
+              "better than leaving space unknown.")
     else:
         s += ("Where the difference is positive, the predictions add more right occupied voxels than wrong ones, as "
               "the paper found (on FID / KID) for SS over BL.")
     return s
 
 
-def _osmm_pmm_sentence(rc: dict[str, Any], fc: dict[str, Any], samples: str, within: dict[str, Any]) -> str:
-    d_rc = rc["pmm"]["iou"] - rc["osmm"]["iou"]
-    d_fc = fc["pmm"]["iou"] - fc["osmm"]["iou"]
-    s = (f"PMM minus OSMM whole-cube IoU: RC {d_rc:+.3f}, FC {d_fc:+.3f}. The paper saw RC nearly equal and a large FC "
-         "gain for PMM, and explains it by the wider spread of predictions where more of the cube is unknown "
-         "(Fig. 7). ")
-    if d_fc > 0 and d_fc > d_rc:
-        s += "Here, too, PMM gains more at the frontiers than around the robot."
-    elif d_fc > d_rc:
-        s += "Here PMM loses less to OSMM at the frontiers than around the robot, but it does not gain there."
+def _paired_phrase(p: dict[str, Any]) -> str:
+    lo, hi = p["ci95"]
+    if lo > 0:
+        verdict = "PMM better"
+    elif hi < 0:
+        verdict = "OSMM better"
     else:
-        s += "Here PMM's result relative to OSMM is not better at the frontiers than around the robot."
+        verdict = "no significant difference"
+    return f"{p['mean']:+.4f} per cube, 95% interval [{lo:+.4f}, {hi:+.4f}]: {verdict}"
+
+
+def _osmm_pmm_sentence(r: dict[str, Any], rc: dict[str, Any], fc: dict[str, Any], samples: str) -> str:
+    paired = r["paired"]["all"]
+    s = (f"PMM minus OSMM whole-cube IoU, all worlds: RC {_paired_phrase(paired['rc']['whole'])}; FC "
+         f"{_paired_phrase(paired['fc']['whole'])}. The paper saw RC nearly equal and a large FC gain for PMM, and "
+         "explains it by the wider spread of predictions where more of the cube is unknown (Fig. 7). ")
+    d_rc, d_fc = paired["rc"]["whole"]["mean"], paired["fc"]["whole"]["mean"]
+    s += ("Here, too, PMM does better relative to OSMM at the frontiers than around the robot"
+          if d_fc > d_rc else "Here PMM does not do better relative to OSMM at the frontiers than around the robot")
+    s += f" ({d_fc - d_rc:+.4f} IoU between the two differences). "
     rcp = rc["pmm"]
-    if rcp["fp"]:
-        s += (f" Around the robot PMM also carries its history: {rcp['fp_on_observed_free'] / rcp['fp']:.0%} of its "
-              f"false occupied voxels in RC cubes ({_f(rcp['fp_on_observed_free'])} of {_f(rcp['fp'])}) lie where the "
-              "sensor's map now says free, earlier predictions that Eq. 2 keeps until enough misses outweigh them; "
-              "OSMM shows only the newest prediction, made from the newest map.")
-    s += (f" PMM votes over several samples ({samples} per cube here; with the default prediction model, "
-          "p = 0.55 occupied / 0.45 free, a never-observed voxel ends occupied when most of its samples say so) "
-          "and over the overlapping cubes of later rounds, so a single sample's speckle that OSMM pastes whole is "
-          "voted out, and so are voxels only some samples fill. The paper's 71% is a FID reduction, a distribution "
-          "distance that punishes OSMM's outliers much more than IoU does, so the size of a gain is not comparable "
-          "across metrics.")
-    wrc, wfc = within["rc"]["within"]["mean"], within["fc"]["within"]["mean"]
+    if rcp["fp"] and rcp.get("fp_not_in_newest") is not None:
+        s += (f"Around the robot PMM carries its history: {rcp['fp_not_in_newest'] / rcp['fp']:.0%} of its false "
+              "occupied voxels in RC cubes are not in the newest prediction (OSMM's cube) but were voted in by earlier "
+              "rounds, made from a sparser map, and not yet voted out")
+        if rcp["fp_on_observed_free"]:
+            s += (f"; {rcp['fp_on_observed_free'] / rcp['fp']:.0%} lie where the sensor's map now says free (Eq. 2 "
+                  "lets a predicted belief persist until enough misses outweigh it)")
+        s += ". "
+    s += (f"PMM votes over several samples ({samples} per cube here; with the default prediction model, "
+          "p = 0.55 occupied / 0.45 free, a never-observed voxel ends occupied when at least half of its votes say "
+          "so) and over the overlapping cubes of later rounds, so a sample's speckle that OSMM pastes whole is voted "
+          "out. The paper's 71% is a FID reduction, a distribution distance that punishes OSMM's outliers much more "
+          "than IoU does, so the size of a gain is not comparable across metrics.")
+    f7 = r["fig7"]
+    wrc, wfc = f7["rc"]["within"]["mean"], f7["fc"]["within"]["mean"]
     if wrc is not None and wfc is not None:
         s += (f" The vote has little to work on when samples agree: the samples of one request overlap with IoU "
-              f"{_f(wrc)} (RC) and {_f(wfc)} (FC) on their unobserved voxels ({within['world']}), "
-              + ("nearly identical, so PMM and OSMM see almost the same prediction. The paper's own argument: "
-                 "where predictions are all similar, PMM matters less." if min(wrc, wfc) > 0.8 else
+              f"{_f(wrc)} (RC) and {_f(wfc)} (FC) on their unobserved voxels ({f7['world']}), "
+              + ("nearly identical, so PMM and OSMM merge almost the same prediction; the paper's own argument is "
+                 "that where predictions are all similar, PMM matters less." if min(wrc, wfc) > 0.8 else
                  "enough spread for the vote to change voxels."))
     return s
 

@@ -196,7 +196,11 @@ def score_cube(observed: U8, truth: U8, samples: B, pmm_cube: U8, *, geo: GeoPar
         "osmm": bl | (unknown & samples[-1]),  # OSMM keeps the newest sample (client.merge.osmm_layer)
         "pmm": pmm_cube == OCCUPIED,
     }
-    return preds, {m: _score(p, truth, observed, voxel_size) for m, p in preds.items()}
+    scores = {m: _score(p, truth, observed, voxel_size) for m, p in preds.items()}
+    # PMM's history: false occupied voxels that the newest prediction (OSMM's cube) does not have
+    wrong = preds["pmm"] & (truth == FREE)
+    scores["pmm"]["fp_not_in_newest"] = int(np.count_nonzero(wrong & ~preds["osmm"]))
+    return preds, scores
 
 
 # ------------------------------------------------------------------------------------------ the run

@@ -45,7 +45,7 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
     whole = np.zeros(3, dtype=np.int64)
     unobs = np.zeros(3, dtype=np.int64)
     ious, chamfer = [], []
-    on_free = 0
+    on_free = not_newest = 0
     feats_p, feats_t = [], []
     for c in cubes:
         s = c.scores[method]
@@ -54,6 +54,7 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
         ious.append(counts_to_metrics(s["whole"]["tp"], s["whole"]["fp"], s["whole"]["fn"])["iou"])
         chamfer.append(s["chamfer_m"])
         on_free += s.get("occupied_on_observed_free", 0)
+        not_newest += s.get("fp_not_in_newest", 0)
         inside = c.truth != UNKNOWN
         feats_p.append(occupancy_features((c.pred(method) & inside)[None])[0])
         feats_t.append(occupancy_features((c.truth == OCCUPIED)[None])[0])
@@ -65,7 +66,8 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
             "f1_unobserved": u["f1"], "iou_mean": float(np.mean(ious)) if ious else None,
             "chamfer_m": float(np.mean(chamfer)) if chamfer else None, "kd_x1000": kd,
             "tp": int(whole[0]), "fp": int(whole[1]), "fn": int(whole[2]),
-            "fp_on_observed_free": int(on_free)}
+            "fp_on_observed_free": int(on_free),
+            "fp_not_in_newest": int(not_newest) if method == "pmm" else None}
 
 
 def table_ii(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 0) -> dict[str, Any]:
