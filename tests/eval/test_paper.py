@@ -27,7 +27,7 @@ from occdiff.eval.paper_tables import (
     table_ii,
     unknown_shares,
 )
-from occdiff.shared.cube import OCCUPIED, UNKNOWN
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError
 
 
@@ -66,6 +66,15 @@ def test_score_cube_known_answers(cubes):
     assert np.array_equal(p2["osmm"], observed == OCCUPIED)
     # GEO never drops an observation
     assert np.all(preds["geo"][observed == OCCUPIED])
+    # PMM's history: a wrong voxel in the merged map that the newest sample does not have, one on observed free space
+    pmm_cube = truth.copy()
+    free_seen = np.argwhere((observed == FREE) & (truth == FREE))[0]
+    free_unseen = np.argwhere((observed == UNKNOWN) & (truth == FREE))[0]
+    pmm_cube[tuple(free_seen)] = OCCUPIED
+    pmm_cube[tuple(free_unseen)] = OCCUPIED
+    _, s3 = score_cube(observed, truth, samples, pmm_cube, geo=GeoParams(), voxel_size=0.1)
+    assert s3["pmm"]["whole"]["fp"] == 2 and s3["pmm"]["fp_not_in_newest"] == 2
+    assert s3["pmm"]["occupied_on_observed_free"] == 1 and s3["osmm"]["occupied_on_observed_free"] == 0
 
 
 def test_table_ii_pooled_cells_and_kernel_distance(cubes):
