@@ -126,6 +126,10 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
         plan = dataclasses.replace(plan, steps=steps if steps is not None else plan.steps,
                                    sampler=sampler if sampler is not None else plan.sampler)
     card = read_card(model_dir)
+    if inception is not None:  # fail now, not after the runs
+        from occdiff.eval.fid import load_inception
+
+        load_inception(inception)
     run_steps = min(plan.steps if plan.steps is not None else card.default_steps, card.max_steps)
     run_sampler = plan.sampler or ("ddpm" if "ddpm" in card.samplers else card.samplers[0])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
