@@ -173,10 +173,13 @@ def _table_i(r: dict[str, Any]) -> list[str]:
     lines += ["End-to-end breakdown (medians):", ""]
     brow = []
     for row in t["rows"]:
-        e = row.get("end_to_end", {})
-        brow.append([f"`{row['preset']}`", _s(e.get("cut_s")), _s(e.get("transport_s")), _s(e.get("queued_s")),
-                     _s(e.get("compute_s")), _s(e.get("merge_s")), _s(e.get("total_s")),
-                     ", ".join(e.get("transports", [])), str(e.get("requests", "–"))])
+        for key, steps in (("end_to_end", row["steps"]), ("end_to_end_default", None)):
+            e = row.get(key)
+            if not e:
+                continue
+            brow.append([f"`{row['preset']}`, {e.get('steps', steps)} steps", _s(e.get("cut_s")), _s(e.get("transport_s")),
+                         _s(e.get("queued_s")), _s(e.get("compute_s")), _s(e.get("merge_s")), _s(e.get("total_s")),
+                         ", ".join(e.get("transports", [])), str(e.get("requests", "–"))])
     lines += _table(["row", "cut", "transport + decode", "queue", "inference", "merge", "total", "transport", "requests"],
                     brow)
     w = t["wire"]

@@ -13,7 +13,8 @@ Per row (a preset with random-init weights, or the model given):
   (in-process ``occdiff serve``: engine, batcher, uvicorn HTTP and a Zenoh router session): cutting
   the cube out of a real map (:meth:`OccupancyMap.extract_cube`), the request over Zenoh (HTTP if
   Zenoh fails), the server's queue and inference, decoding, and the PMM merge into the map; each
-  part's median, ``transport_s`` being the round trip less the server's queued and compute time.
+  part's median, ``transport_s`` being the round trip less the server's queued and compute time
+  (``end_to_end_default``: the same at the model card's default step count, when that differs).
 
 The wire section times occdiff's msgpack request (bit-planes) against a re-creation of the
 prototype's format (numpy ``array2string`` inside JSON), on the same cube.
@@ -212,6 +213,10 @@ def time_table_i(plan: PaperPlan, model_dir: Path, *, threads: int, seed: int, s
             if path == model_dir:
                 row["end_to_end"] = time_end_to_end(shared_client, m, origins, card_geo, steps=plan.timing_steps,
                                                     requests=plan.e2e_requests)
+                if card.default_steps != plan.timing_steps:  # and at the model's own operating point
+                    row["end_to_end_default"] = time_end_to_end(shared_client, m, origins, card_geo,
+                                                                steps=card.default_steps, requests=plan.e2e_requests)
+                    row["end_to_end_default"]["steps"] = card.default_steps
             else:
                 with InProcessServer(path, threads=threads, max_batch_samples=1, max_queue_samples=8,
                                      server_id=f"paper-timing-{entry}") as srv:

@@ -237,7 +237,8 @@ def tiny_model(tmp_path_factory):
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("model") / "tiny"
     save_model(path, build_unet("tiny", model_type="conditioned"),
-               make_card("tiny-paper-test", "tiny", model_type="conditioned", prediction_type="sample"))
+               make_card("tiny-paper-test", "tiny", model_type="conditioned", prediction_type="sample",
+                         default_steps=1))
     return path
 
 
@@ -271,6 +272,7 @@ def test_quick_report_end_to_end_and_rerun_gives_the_same_tables(tiny_model, tmp
     assert res["pmm_vs_osmm"]["all"]["fc"]["iou"]["gain"] is not None
     rows = res["table_i"]["rows"]
     assert rows[0]["params"] > 0 and rows[0]["inference_s"] > 0 and rows[0]["end_to_end"]["total_s"] > 0
+    assert rows[0]["end_to_end_default"]["steps"] == 1 and rows[0]["default_steps_inference_s"] > 0
     assert res["table_i"]["wire"]["msgpack_bytes"] < res["table_i"]["wire"]["prototype_style_bytes"]
     assert {r["sampler"] for r in res["sweep"]["rows"]} == set(QUICK.sweep_samplers)
     # a rerun (in-process this time) gives the same tables
