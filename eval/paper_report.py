@@ -371,6 +371,9 @@ def _examples(r: dict[str, Any]) -> list[str]:
             "Left: the sensor-only map (observed occupied voxels green); middle: merged with predictions (PMM; "
             "predicted occupied voxels red); right: from above with the trajectory (purple), the frontier graph "
             "(gray), the selected frontiers (yellow) and the round's RC (blue) / FC (orange) cubes.", "",
+            "The paper's Fig. 6 pairs photos of three real scenes (a hallway corner whose floor the LiDAR cannot see, "
+            "a glass railing above stairs, a four-way intersection predicted from a frontier) with the vision-only and "
+            "the merged map; the scenes here are simulated, so only the layout of the figure carries over.", "",
             "![examples](fig6_examples.png)", ""]
 
 
