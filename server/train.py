@@ -64,6 +64,7 @@ class TrainConfig:
     timestep_spacing: str = "leading"
     crop: int | None = None
     init: str = "default"
+    loss: str = "mse"  # mse | clipped (squared hinge) | hinge
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -119,6 +120,10 @@ class TrainConfig:
             raise bad("crop", f"must be a multiple of 8, got {self.crop}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
             raise bad("timestep_spacing", f"must be leading, trailing or linspace, got {self.timestep_spacing!r}")
+        if self.loss not in ("mse", "clipped", "hinge"):
+            raise bad("loss", f"must be mse, clipped or hinge, got {self.loss!r}")
+        if self.loss != "mse" and self.prediction_type != "sample":
+            raise bad("loss", "the clipped loss is for --prediction-type sample (targets are exactly +-1)")
         if self.init not in ("default", "prior-identity"):
             raise bad("init", f"must be default or prior-identity, got {self.init!r}")
         if self.resume and self.init_from is not None:
@@ -162,13 +167,15 @@ class _EMA:
                 p.copy_(s.to(p.dtype))
 
 
-def prior_identity_init(unet: Any, nz: int, condition: tuple[str, ...], *, gain: float = 2.0,
-                        bias: float = -0.1) -> None:
+def prior_identity_init(unet: Any, nz: int, condition: tuple[str, ...], *, norm_gain: float = 10.0,
+                        gain: float = 2.74, bias: float = -1.0) -> None:
     """Set a fresh conditioned U-Net so that its output already follows the geometric prior.
 
-    The x0 estimate of each layer becomes ``gain * silu(norm(prior_z)) + bias``: positive where the prior
-    says occupied, negative elsewhere, whatever the noisy input (so sampling at init reproduces the
-    geometric completion at threshold 0). Training then learns a residual: the deep path enters through
+    The x0 estimate of each layer becomes ``gain * silu(norm_gain * norm(prior_z)) + bias``, ``norm`` the
+    output GroupNorm's per-sample standardisation: at most -1 where the prior says free and at least +1
+    where it says occupied (for layers up to ~99% occupied), whatever the noisy input, so sampling at init
+    reproduces the geometric completion and a hinge loss on the +-1 target is zero wherever the prior is
+    right. Training then learns a residual: the deep path enters through
     the zero-initialised second convolution of the last ResNet (as in zero-init residual blocks).
 
     How: ``conv_in`` copies prior layer ``z`` into feature ``z`` (centre tap 1); the last ResNet of the last
@@ -202,6 +209,8 @@ def prior_identity_init(unet: Any, nz: int, condition: tuple[str, ...], *, gain:
         last.conv_shortcut.bias.zero_()
         last.conv2.weight.zero_()
         last.conv2.bias.zero_()
+        unet.conv_norm_out.weight[:nz] = norm_gain
+        unet.conv_norm_out.bias[:nz] = 0.0
         unet.conv_out.weight.zero_()
         unet.conv_out.bias.fill_(bias)
         for z in range(nz):
@@ -303,7 +312,10 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
                       "warmup_steps": cfg.warmup_steps, "schedule": "linear warm-up then cosine",
                       "schedule_steps": cfg.steps, "weight_decay": cfg.weight_decay, "grad_clip": cfg.grad_clip},
         "ema_decay": cfg.ema_decay,
-        "loss": {"kind": "weighted MSE on the prediction target", "observed_weight": cfg.observed_weight},
+        "loss": {"kind": {"mse": "weighted MSE on the prediction target",
+                          "clipped": "weighted squared hinge relu(1 - x0 * out)^2 (x0 = +-1)",
+                          "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)"}[cfg.loss],
+                 "observed_weight": cfg.observed_weight},
         "augmentation": {"rot90_xy": True, "flip": True, "hide_prob": cfg.hide_prob},
         "seed": cfg.seed,
         "segments": state["segments"],
@@ -499,7 +511,15 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                 out = unet(model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond), t).sample
             target = _target(scheduler, x0, noise, t, cfg.prediction_type)
             weight = 1.0 + (cfg.observed_weight - 1.0) * (occ_t + free_t)
-            loss = (weight * (out.float() - target) ** 2).sum() / weight.sum().clamp_min(1.0)
+            if cfg.loss == "mse":
+                err = (out.float() - target) ** 2
+            else:
+                # samplers clip the x0 estimate to [-1, 1] (clip_sample), so overshooting the right sign
+                # costs nothing: a hinge on the +-1 target (squared for "clipped"); the plain hinge's
+                # gradient does not grow with how wrong a voxel is
+                err = torch.relu(1.0 - target * out.float())
+                err = err ** 2 if cfg.loss == "clipped" else err
+            loss = (weight * err).sum() / weight.sum().clamp_min(1.0)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -554,6 +574,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="inference timestep spacing stored on the card (default %(default)s)")
     a("--init", default="default", choices=("default", "prior-identity"),
       help="prior-identity: a fresh conditioned model starts out reproducing its geometric_prior input")
+    a("--loss", default="mse", choices=("mse", "clipped", "hinge"),
+      help="clipped / hinge: (squared) hinge on the +-1 target, for --prediction-type sample (default %(default)s)")
     a("--crop", type=int, default=None, help="train on random CROP x CROP x-y windows (multiple of 8)")
     a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
     a("--batch-size", type=int, default=d.batch_size)
@@ -593,7 +615,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         prediction_type=args.prediction_type, layers_per_block=args.layers_per_block,
         condition=tuple(c.strip() for c in args.condition.split(",") if c.strip()) if args.condition else None,
         beta_schedule=args.beta_schedule, timestep_spacing=args.timestep_spacing, crop=args.crop,
-        init=args.init, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        init=args.init, loss=args.loss, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
         hide_prob=args.hide_prob, kinds=kinds, limit=args.limit, seed=args.seed, device=args.device,

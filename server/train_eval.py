@@ -100,7 +100,7 @@ def validate(unet: Any, scheduler: Any, model_type: str, val: ValidationSet, *, 
     by_t: dict[str, list[float]] = {}
     for th in THRESHOLDS:
         by_t[f"{th:+.1f}"] = [round(iou(samples[k] > th, val.cubes[k][0]), 4) for k in ("rc", "fc")]
-    best = max(by_t, key=lambda k: sum(by_t[k]))
+    best = max(by_t, key=lambda k: (sum(by_t[k]), -abs(float(k))))  # ties: the threshold nearest 0
     return {"rc": by_t[best][0], "fc": by_t[best][1], "threshold": float(best),
             "sensor_rc": round(iou(val.cubes["rc"][1], val.cubes["rc"][0]), 4),
             "sensor_fc": round(iou(val.cubes["fc"][1], val.cubes["fc"][0]), 4),

@@ -65,6 +65,8 @@ def test_config_rejects_bad_values() -> None:
         TrainConfig(data=Path("."), out=Path("m"), prediction_type="x0")
     with pytest.raises(FieldValueError, match="batch_size"):
         TrainConfig(data=Path("."), out=Path("m"), batch_size=0)
+    with pytest.raises(FieldValueError, match="clipped"):
+        TrainConfig(data=Path("."), out=Path("m"), loss="clipped", prediction_type="epsilon")
     with pytest.raises(FieldValueError, match="init_from"):
         TrainConfig(data=Path("."), out=Path("m"), resume=True, init_from=Path("x"))
 
@@ -105,7 +107,7 @@ def test_two_step_tiny_run_writes_a_loadable_model_and_resumes(dataset: Path, tm
     cfg = TrainConfig(data=dataset, out=out, preset="tiny", model_type="conditioned", prediction_type="sample",
                       steps=2, batch_size=2, warmup_steps=1, checkpoint=ckpt, eval_every=2, eval_cubes=2,
                       eval_steps=2, observed_weight=0.1, hide_prob=0.5, command="test", condition=cond, crop=8,
-                      timestep_spacing="trailing")
+                      timestep_spacing="trailing", loss="clipped")
     summary = train(cfg, progress=False)
     assert summary["step"] == 2 and len(summary["evals"]) == 1
     unet, card = load_model(out)
