@@ -21,8 +21,9 @@ from occdiff.eval.paper_reference import (
     fc_gain_pmm_over_osmm,
 )
 
-__all__ = ["render_readme", "write_readme"]
+__all__ = ["PRACTICAL_IOU", "render_readme", "write_readme"]
 
+PRACTICAL_IOU = 0.01  # a per-cube IoU difference below this is called negligible in the verdict
 METHOD_ROWS = (("bl", "BL"), ("geo", "GEO"), ("osmm", "SS-{k}-OSMM"), ("pmm", "SS-{k}-PMM"))
 WORLD_TITLES = {"env1": "env1 (long hallway, classroom cut-outs, one right turn)",
                 "env2": "env2 (square of four hallways)",
@@ -103,16 +104,18 @@ def _verdict(r: dict[str, Any]) -> list[str]:
     iou = allfc["iou"]
     pd = r["paired"]["all"]["fc"]["whole"]
     lo, hi = pd["ci95"]
+    small = abs(pd["mean"]) < PRACTICAL_IOU
     if lo > 0:
-        answer = "Yes"
+        answer = "Only marginally: PMM is ahead, by a practically negligible amount" if small else "Yes"
     elif hi < 0:
-        answer = "No: OSMM is better"
+        answer = "No: the two are practically equal, OSMM marginally ahead" if small else "No: OSMM is better"
     else:
-        answer = "No clear difference"
+        answer = "No: no significant difference"
     lines += [
         f"**{answer}.** Per FC cube (the same cube and the same samples merged both ways), PMM's whole-cube IoU minus "
         f"OSMM's is {pd['mean']:+.4f} on average over {pd['n']} cubes, bootstrap 95% interval [{lo:+.4f}, {hi:+.4f}]; "
-        f"PMM is better on {pd['wins']} cubes, worse on {pd['losses']}, equal on {pd['ties']}. Pooled over the cubes:",
+        f"PMM is better on {pd['wins']} cubes, worse on {pd['losses']}, equal on {pd['ties']} (differences under "
+        f"{PRACTICAL_IOU} IoU count as practically negligible here). Pooled over the cubes:",
         "",
     ]
     lines += [
@@ -307,7 +310,11 @@ def _map_metrics(r: dict[str, Any]) -> list[str]:
              "The online loop's own evaluation (`occdiff.client.robot.RobotLoop.evaluate`) after every round: IoU, "
              "precision and recall of occupied voxels of the sensor-only map (BL), the OSMM map and the PMM map against "
              "ground truth, in the explored region (the union of the RC cubes of every pose) and the frontier region "
-             "(the union of the FC cubes asked for). OSMM only ever holds the newest prediction.", ""]
+             "(the union of the FC cubes asked for). OSMM only ever holds the newest prediction, so its map stays close "
+             "to BL; PMM's holds every prediction ever merged that later scans have not overruled, so at the end of a "
+             "run it is better than BL where those predictions are right more often than not and worse where they "
+             "are not. The paper's Table II scores each cube when its prediction arrives (Table II above); this is "
+             "the whole map's view.", ""]
     rows = []
     for w, hist in r["map_metrics"].items():
         if not hist:
@@ -461,7 +468,18 @@ def _bl_sentence(rc: dict[str, Any], fc: dict[str, Any]) -> str:
                      f"{_f(cells[best]['precision'])} against BL's {_f(cells['bl']['precision'])} and recall "
                      f"{_f(cells[best]['recall'])} against {_f(cells['bl']['recall'])}")
     s = "; ".join(parts) + ". "
-    if all(c[m]["iou"] <= c["bl"]["iou"] for c in (rc, fc) for m in ("osmm", "pmm")):
+    above = {k: max(c["osmm"]["iou"], c["pmm"]["iou"]) > c["bl"]["iou"] for k, c in (("RC", rc), ("FC", fc))}
+    # Adding voxels of precision p to a cube of IoU J raises IoU iff p / (1 - p) > J, i.e. p > J / (1 + J).
+    bar = {k: c["bl"]["iou"] / (1 + c["bl"]["iou"]) for k, c in (("RC", rc), ("FC", fc))}
+    prec = {"RC": rc["pmm"]["precision_unobserved"], "FC": fc["pmm"]["precision_unobserved"]}
+    s += ("Adding occupied voxels of precision p to a cube of IoU J raises its IoU only when p > J / (1 + J): "
+          f"the bar is {bar['RC']:.2f} for RC cubes (BL IoU {_f(rc['bl']['iou'])}) and {bar['FC']:.2f} for FC cubes "
+          f"({_f(fc['bl']['iou'])}); the voxels PMM adds in unknown space have precision {_f(prec['RC'])} (RC) and "
+          f"{_f(prec['FC'])} (FC). ")
+    if above["FC"] and not above["RC"]:
+        s += ("So the predictions pay off where most of the cube is unknown and BL's IoU is low (FC), and cost IoU "
+              "where most of it is observed (RC). The paper found SS better than BL for both kinds (on FID / KID).")
+    elif all(c[m]["iou"] <= c["bl"]["iou"] for c in (rc, fc) for m in ("osmm", "pmm")):
         s += ("Unlike the paper, where SS improved on BL everywhere (on FID / KID), the merged cubes score below the "
               "sensor-only cube on IoU here: the occupied voxels the model adds in unknown space are right "
               f"{_f(rc['pmm']['precision_unobserved'])} (RC) / {_f(fc['pmm']['precision_unobserved'])} (FC) of the "
@@ -483,6 +501,8 @@ def _paired_phrase(p: dict[str, Any]) -> str:
         verdict = "OSMM better"
     else:
         verdict = "no significant difference"
+    if verdict != "no significant difference" and abs(p["mean"]) < PRACTICAL_IOU:
+        verdict += " by a negligible margin"
     return f"{p['mean']:+.4f} per cube, 95% interval [{lo:+.4f}, {hi:+.4f}]: {verdict}"
 
 
@@ -492,14 +512,19 @@ def _osmm_pmm_sentence(r: dict[str, Any], rc: dict[str, Any], fc: dict[str, Any]
          f"{_paired_phrase(paired['fc']['whole'])}. The paper saw RC nearly equal and a large FC gain for PMM, and "
          "explains it by the wider spread of predictions where more of the cube is unknown (Fig. 7). ")
     d_rc, d_fc = paired["rc"]["whole"]["mean"], paired["fc"]["whole"]["mean"]
-    s += ("Here, too, PMM does better relative to OSMM at the frontiers than around the robot"
-          if d_fc > d_rc else "Here PMM does not do better relative to OSMM at the frontiers than around the robot")
+    if abs(d_fc - d_rc) < PRACTICAL_IOU / 2:
+        s += "Here PMM's standing against OSMM is about the same at the frontiers and around the robot"
+    elif d_fc > d_rc:
+        s += "Here, too, PMM does better relative to OSMM at the frontiers than around the robot"
+    else:
+        s += "Here PMM does not do better relative to OSMM at the frontiers than around the robot"
     s += f" ({d_fc - d_rc:+.4f} IoU between the two differences). "
     rcp = rc["pmm"]
     if rcp["fp"] and rcp.get("fp_not_in_newest") is not None:
-        s += (f"Around the robot PMM carries its history: {rcp['fp_not_in_newest'] / rcp['fp']:.0%} of its false "
-              "occupied voxels in RC cubes are not in the newest prediction (OSMM's cube) but were voted in by earlier "
-              "rounds, made from a sparser map, and not yet voted out")
+        share = rcp["fp_not_in_newest"] / rcp["fp"]
+        s += ("PMM's history (false occupied voxels in RC cubes that the newest prediction does not have, voted in by "
+              f"earlier rounds from a sparser map and not yet voted out) is {share:.0%} of its false voxels"
+              + (", a small part: PMM and OSMM mostly make the same mistakes" if share < 0.1 else ""))
         if rcp["fp_on_observed_free"]:
             s += (f"; {rcp['fp_on_observed_free'] / rcp['fp']:.0%} lie where the sensor's map now says free (Eq. 2 "
                   "lets a predicted belief persist until enough misses outweigh it)")
@@ -536,7 +561,8 @@ def _sizes(r: dict[str, Any]) -> list[str]:
     worlds = r["worlds"]
     lines = ["## Sizes and run time", "",
              f"Plan `{plan['name']}` (`occdiff.eval.paper_plan`): per world the first poses of its tour "
-             f"(0.5 m apart; at most {plan['max_poses']}, within a budget of {plan['sample_step_budget']:,} diffusion "
+             f"(0.5 m apart; at most {', '.join(f'{k} {v}' for k, v in plan['max_poses'].items())}, within a budget "
+             f"of {plan['sample_step_budget']:,} diffusion "
              f"sample-steps for all runs), a prediction round every {plan['predict_every']} poses = 1 RC cube x {plan['rc_samples']} "
              f"samples + up to {plan['n_frontiers']} FC cubes x {plan['fc_samples']} samples, "
              f"{r['model']['run_steps']} {r['model']['run_sampler'].upper()} steps; LiDAR 64 x {plan['lidar_columns']}; "
