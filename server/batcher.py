@@ -338,6 +338,8 @@ class Batcher:
         start = self._clock()
         queued = tuple(start - t.received_s for t in batch)
         failed = False
+        results: list[tuple[_Ticket, BatchResult]] = []
+        err: ServerInternal | None = None
         try:
             outputs = self.engine.run([t.job for t in batch])
             if len(outputs) != len(batch):
@@ -348,23 +350,33 @@ class Batcher:
                 want = (t.samples, *t.job.occupied.shape)
                 if arr.shape != want:
                     raise RuntimeError(f"engine returned shape {arr.shape} for a job of shape {want}")
-                t.future.set_result(BatchResult(occupied=arr, queued_s=max(0.0, q), compute_s=compute,
-                                                batch_samples=samples, batch_requests=len(batch),
-                                                steps=steps, sampler=sampler))
+                results.append((t, BatchResult(occupied=arr, queued_s=max(0.0, q), compute_s=compute,
+                                               batch_samples=samples, batch_requests=len(batch),
+                                               steps=steps, sampler=sampler)))
         except Exception as exc:  # an engine bug must fail its batch, never the worker
             failed = True
             compute = self._clock() - start
             log.exception("engine failed on a batch of %d jobs", len(batch))
             err = ServerInternal(f"the engine failed on this batch: {type(exc).__name__}: {exc}")
-            for t in batch:
-                _set_exception(t.future, err)
         with self._cond:
             self._batch_started = None
             self._last_batch_end = self._clock()
             if not failed:
                 self._ema_batch_s = compute if self._ema_batch_s is None else 0.7 * self._ema_batch_s + 0.3 * compute
+        # metrics first, answers second: whoever reads /metrics after its answer sees its batch counted
         self._observer.on_batch(BatchReport(requests=len(batch), samples=samples, compute_s=compute,
                                             queued_s=queued, sampler=sampler, steps=steps, failed=failed))
+        if err is not None:
+            for t in batch:
+                _set_exception(t.future, err)
+            return
+        for t, result in results:
+            if t.future.done():
+                continue
+            try:
+                t.future.set_result(result)
+            except Exception:  # InvalidStateError: lost a race with cancel()
+                pass
 
     # ----------------------------------------------------------------------------------------- queue (locked)
 
