@@ -141,11 +141,10 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     runs = []
     with tempfile.TemporaryDirectory(prefix="occdiff-paper-") as tmp:
         t = time.monotonic()
-        # max_batch_samples 3 = one request per batch: a batch computing for more than 30 s stops the batcher
-        # (server/metrics.py's throughput window empties; reported), and the engine's results do not depend
-        # on how requests are batched, so this costs only a little per-sample speed
-        with InProcessServer(model_dir, threads=threads, max_batch_samples=max(plan.rc_samples, plan.fc_samples),
-                             max_queue_samples=256, server_id="paper-eval") as srv:
+        # a round's requests (up to 9 samples) fit one batch; the engine's results do not depend on how requests
+        # are batched, so batching changes only speed
+        with InProcessServer(model_dir, threads=threads, max_batch_samples=16, max_queue_samples=256,
+                             server_id="paper-eval") as srv:
             wall["server_start_s"] = time.monotonic() - t
             geometry = srv.engine.geometry
             ccfg = ClientConfig(robot_id="paper-eval", zenoh=(srv.zenoh_endpoint,), http=(srv.http_url,),
