@@ -78,7 +78,8 @@ def _header(r: dict[str, Any]) -> list[str]:
         "",
         f"- command: `{r.get('command') or 'occdiff eval paper'}`",
         f"- model: `{m['model_id']}` (preset `{m['preset']}`, {m['model_type']}, {m['prediction_type']} prediction), "
-        f"weights sha256 `{m['weights_sha256'][:16]}…`; runs use {m['run_steps']} {m['run_sampler'].upper()} steps",
+        f"weights sha256 `{m['weights_sha256'][:16]}…`; runs use {m['run_steps']} {m['run_sampler'].upper()} step(s)"
+        + (" (the model card's default)" if plan.get("steps") is None else ""),
         f"- plan: `{plan['name']}`, seed {r['seed']}, torch deterministic, {r['threads']} CPU thread(s)",
         f"- machine: {mach.get('cpu')}, {mach.get('cpu_count')} cores, {mach.get('platform')}, torch {mach.get('torch')}, "
         f"no GPU (none was lent to this task: the GPU column of Table I is the paper's only)",
@@ -565,7 +566,7 @@ def _sizes(r: dict[str, Any]) -> list[str]:
              f"of {plan['sample_step_budget']:,} diffusion "
              f"sample-steps for all runs), a prediction round every {plan['predict_every']} poses = 1 RC cube x {plan['rc_samples']} "
              f"samples + up to {plan['n_frontiers']} FC cubes x {plan['fc_samples']} samples, "
-             f"{r['model']['run_steps']} {r['model']['run_sampler'].upper()} steps; LiDAR 64 x {plan['lidar_columns']}; "
+             f"{r['model']['run_steps']} {r['model']['run_sampler'].upper()} step(s); LiDAR 64 x {plan['lidar_columns']}; "
              f"sweep {len(plan['sweep_samplers'])} samplers x steps {plan['sweep_steps']} on {plan['sweep_cubes']} RC + "
              f"{plan['sweep_cubes']} FC cubes per world; Table I {plan['timing_repeats']} timed repeat(s) "
              f"(1 for the `paper` preset), {plan['e2e_requests']} end-to-end request(s).", ""]
