@@ -41,7 +41,8 @@ class DemoPlan:
         predict_every: poses between prediction rounds.
         rc_samples, fc_samples: samples per robot-centric / frontier-centric cube.
         n_frontiers: frontier-centric cubes per round at most (the paper's n_max).
-        steps: diffusion steps per sample.
+        steps: diffusion steps per sample; None = the model card's default steps and sampler (the
+            settings its card was tuned with); a number = that many DDIM steps.
         metrics_every: poses between evaluations against ground truth.
         snapshots: Fig.-1-like snapshots taken during the run.
         deadline_s: request budget, seconds.
@@ -55,7 +56,7 @@ class DemoPlan:
     rc_samples: int
     fc_samples: int
     n_frontiers: int
-    steps: int
+    steps: int | None
     metrics_every: int
     snapshots: int
     deadline_s: float
@@ -65,12 +66,13 @@ class DemoPlan:
 
 # One round = 1 RC cube + up to 2 FC cubes, 3 samples each (odd: with PMM's symmetric +/- votes an even split
 # sums to log-odds 0, which OctoMap's ">= threshold" rule calls occupied), 9 samples in one engine batch x 8 DDIM
-# steps: 6-12 s on one core of this (shared) CPU with the cpu preset (75-150 ms per sample-step). The robot drives
+# steps (when asked for): 6-12 s on one core of this (shared) CPU with the cpu preset (75-150 ms per sample-step). The robot drives
 # 0.5 m per 0.3 s, so the tour takes 85-125 s and a new round goes out as soon as the last one is merged (every
-# 15-30 poses); DDIM at 8 steps is a usual short schedule for a 1,000-step DDPM model.
-FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=2, steps=8,
+# 15-30 poses). By default the card's own steps and sampler are used: the shipped model was tuned at 1 DDPM
+# step and gets worse with more DDIM steps (reports/paper, quality against steps).
+FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=2, steps=None,
                 metrics_every=15, snapshots=4, deadline_s=40.0, drain_s=20.0, pace_s=0.3)
-QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=3,
+QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=None,
                  metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=0.3)
 
 SHIPPED_MODEL = Path("models") / "occdiff-cpu"
@@ -94,9 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None, help="model dir (default: the shipped models/occdiff-cpu)")
     parser.add_argument("--world", default="env2", help="env1, env2 or an int seed of a procedural building")
     parser.add_argument("--quick", action="store_true",
-                        help=f"a short run ({QUICK.max_poses} poses, {QUICK.steps} steps): for tests and a first look")
+                        help=f"a short run ({QUICK.max_poses} poses): for tests and a first look")
     parser.add_argument("--max-poses", type=int, default=None, help="drive at most this many poses")
-    parser.add_argument("--steps", type=int, default=None, help="diffusion steps per sample")
+    parser.add_argument("--steps", type=int, default=None, help="DDIM steps per sample (default: the model card's steps and sampler)")
     parser.add_argument("--merge", choices=("pmm", "osmm", "both"), default="both",
                         help="merge method(s); both: PMM is the primary map, OSMM beside it (default)")
     parser.add_argument("--threads", type=int, default=1, help="server CPU threads (default 1: the robot needs one)")
@@ -205,8 +207,11 @@ def run(args: argparse.Namespace) -> int:
     world = make_world(args.world)
     server = InProcessServer(model_dir, threads=args.threads, max_batch_samples=12)
     card = server.engine.card
-    sampler = "ddim" if "ddim" in card.samplers else None
-    steps = min(plan.steps, card.max_steps)
+    if plan.steps is None:
+        sampler, steps = None, card.default_steps  # None: the server's default sampler
+    else:
+        sampler = "ddim" if "ddim" in card.samplers else None
+        steps = min(plan.steps, card.max_steps)
     cfg = RobotConfig(merge=merge, predict_every=plan.predict_every, rc_samples=plan.rc_samples,
                       fc_samples=plan.fc_samples, frontier=FrontierConfig(n_max=plan.n_frontiers), steps=steps,
                       sampler=sampler, deadline_s=plan.deadline_s, metrics_every=plan.metrics_every,
