@@ -30,12 +30,13 @@ from occdiff.shared.errors import DataError
 if TYPE_CHECKING:
     from occdiff.client.robot import RobotLoop
 
-__all__ = ["format_summary", "write_report"]
+__all__ = ["format_summary", "json_default", "write_report"]
 
 REGIONS = ("explored", "explored_unobserved", "frontier", "frontier_unobserved")
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy scalars and arrays, paths and sets."""
     if isinstance(o, np.integer):
         return int(o)
     if isinstance(o, np.floating):
@@ -50,7 +51,7 @@ def _json_default(o: Any) -> Any:
 
 
 def _dump(path: Path, obj: Any) -> Path:
-    path.write_text(json.dumps(obj, indent=2, default=_json_default, allow_nan=False) + "\n")
+    path.write_text(json.dumps(obj, indent=2, default=json_default, allow_nan=False) + "\n")
     return path
 
 

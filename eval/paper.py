@@ -208,8 +208,10 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     wall["tables_figures_s"] = time.monotonic() - t
     wall["total_s"] = time.monotonic() - t_start
     results["wall_s"] = {k: round(v, 1) for k, v in wall.items()}
-    (out / "results.json").write_text(json.dumps(results, indent=1, default=_json_default) + "\n")
-    (out / "tables.json").write_text(json.dumps(deterministic_part(results), indent=1, default=_json_default) + "\n")
+    from occdiff.client.report import json_default
+
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=json_default) + "\n")
+    (out / "tables.json").write_text(json.dumps(deterministic_part(results), indent=1, default=json_default) + "\n")
     write_readme(results, out / "README.md")
     return results
 
@@ -231,18 +233,6 @@ def _pick_examples(runs: list[Any], n: int) -> list[Any]:
     return picked
 
 
-def _json_default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
 def run(args: argparse.Namespace) -> int:
