@@ -168,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--load-s", type=float, default=45.0, help="seconds of each open-loop run")
     p.add_argument("--unloaded-fraction", type=float, default=0.5)
     p.add_argument("--overload", type=float, default=4.0)
+    p.add_argument("--latency-budget-s", type=float, default=None,
+                   help="the server's --latency-budget-s (default: off, queue bound alone)")
     p.add_argument("--skip", default="", help="comma list of phases to skip: overhead,throughput,overload")
     p.add_argument("--deadline", type=float, default=180.0, help="per-request deadline in the load runs, s")
     p.add_argument("--quick", action="store_true", help="short runs (for a smoke test)")
@@ -199,7 +201,9 @@ def main(argv: list[str] | None = None) -> int:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         srv = start_test_server(mdir, http_port=free_port(), zenoh_endpoint=endpoint, server_id="bench",
                                 threads=args.threads, ready_timeout_s=600, log_dir=tmp / "serve",
-                                extra_args=["--max-batch-samples", str(args.batch)])
+                                extra_args=["--max-batch-samples", str(args.batch)] + (
+                                    ["--latency-budget-s", str(args.latency_budget_s)]
+                                    if args.latency_budget_s else []))
         try:
             http = HttpPredictor(srv.url, timeout_s=600)
             zp = ZenohPredictor([endpoint], timeout_s=600)

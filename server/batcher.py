@@ -18,6 +18,12 @@ Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.serve
   queue); past that, :meth:`submit` raises :class:`~occdiff.shared.errors.Overloaded` at once with a
   ``retry_after_s`` estimate, unless the submitting robot holds less of the queue than the biggest holder,
   whose newest request is then evicted (answered ``Overloaded``) to make room;
+- **latency budget** (optional, ``latency_budget_s``): a request is admitted only if the batcher expects to
+  answer it, and every request already queued, within the budget of its arrival. The expectation comes from
+  a cost model fitted online to the batches computed so far (seconds per step at each batch size, ``a + b
+  m`` between sizes seen): the time left in the running batch plus the next batch with this request in it.
+  Under overload this sheds at once what would have waited too long and keeps batches at the size whose
+  wait + compute fits, instead of holding every admitted request for a full batch and then another;
 - **drain**: :meth:`close` refuses new work (:class:`~occdiff.shared.errors.ShuttingDown`), finishes what
   is queued and running, then stops the worker.
 
@@ -40,7 +46,7 @@ import numpy.typing as npt
 from occdiff.server.jobs import EngineProtocol, Job
 from occdiff.shared.errors import DeadlineExceeded, Overloaded, ServerInternal, ShuttingDown
 
-__all__ = ["BatchObserver", "BatchPolicy", "BatchReport", "BatchResult", "Batcher"]
+__all__ = ["BatchCostModel", "BatchObserver", "BatchPolicy", "BatchReport", "BatchResult", "Batcher"]
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +66,9 @@ class BatchPolicy:
         active_window_s: seconds a robot counts as active after its last request.
         wait_fraction: with early start, while active robots have nothing queued, a batch starts no
             sooner than this fraction of the recent batch compute time after the engine became free.
+        latency_budget_s: if set, shed (:class:`Overloaded`) a request that the cost model expects could
+            not be answered within this many seconds of its arrival, or whose admission would push an
+            already queued request past its own budget. None: admit by ``max_queue_samples`` alone.
     """
 
     max_batch_samples: int = 8
@@ -68,6 +77,7 @@ class BatchPolicy:
     early_start: bool = True
     active_window_s: float = 5.0
     wait_fraction: float = 0.05
+    latency_budget_s: float | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
@@ -80,6 +90,67 @@ class BatchPolicy:
             raise ValueError(f"wait_fraction must lie in [0, 1], got {self.wait_fraction!r}")
         if not (isinstance(self.active_window_s, int | float) and 0 <= self.active_window_s <= 3600):
             raise ValueError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}")
+        if self.latency_budget_s is not None and not (
+                isinstance(self.latency_budget_s, int | float) and 0 < self.latency_budget_s <= 3600):
+            raise ValueError(f"latency_budget_s must lie in (0, 3600] s, got {self.latency_budget_s!r}")
+
+
+class BatchCostModel:
+    """Seconds an engine batch takes, learned from the batches computed so far.
+
+    Keeps an exponential moving average of seconds per diffusion step for each batch size (samples)
+    seen. :meth:`estimate` interpolates linearly between the sizes seen, holds the smallest size's time
+    below it and scales the largest size's time in proportion above it (an upper bound: batching never
+    makes a sample dearer), then multiplies by the steps. Not thread-safe; the batcher calls it under
+    its lock.
+    """
+
+    def __init__(self, smoothing: float = 0.3) -> None:
+        if not 0 < smoothing <= 1:
+            raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
+        self._alpha = smoothing
+        self._per_step: dict[int, float] = {}
+
+    def observe(self, samples: int, steps: int, compute_s: float) -> None:
+        """Record one batch of ``samples`` samples and ``steps`` steps that took ``compute_s`` seconds."""
+        if samples < 1 or steps < 1 or not (compute_s >= 0 and compute_s < float("inf")):
+            return
+        per = compute_s / steps
+        old = self._per_step.get(samples)
+        self._per_step[samples] = per if old is None else (1 - self._alpha) * old + self._alpha * per
+
+    @property
+    def ready(self) -> bool:
+        return bool(self._per_step)
+
+    def estimate(self, samples: int, steps: int) -> float | None:
+        """Expected seconds for a batch of ``samples`` samples at ``steps`` steps; None before any batch."""
+        if not self._per_step or samples < 1:
+            return None
+        sizes = sorted(self._per_step)
+        if samples in self._per_step:
+            per = self._per_step[samples]
+        elif samples < sizes[0]:
+            per = self._per_step[sizes[0]]
+        elif samples > sizes[-1]:
+            per = self._per_step[sizes[-1]] * samples / sizes[-1]
+        else:
+            hi = next(m for m in sizes if m > samples)
+            lo = max(m for m in sizes if m < samples)
+            w = (samples - lo) / (hi - lo)
+            per = (1 - w) * self._per_step[lo] + w * self._per_step[hi]
+        return per * steps
+
+    def batches_s(self, samples: int, steps: int, cap: int) -> float | None:
+        """Expected seconds to compute ``samples`` queued samples of one group in batches of ``cap``."""
+        if samples <= 0:
+            return 0.0
+        full, rest = divmod(samples, cap)
+        t_full = self.estimate(cap, steps) if full else 0.0
+        t_rest = self.estimate(rest, steps) if rest else 0.0
+        if t_full is None or t_rest is None:
+            return None
+        return full * t_full + t_rest
 
 
 @dataclass(frozen=True)
@@ -165,6 +236,9 @@ class Batcher:
         self._ema_batch_s: float | None = None
         self._last_seen: dict[str, tuple[float, int]] = {}  # robot -> (last submit, count), for early start
         self._last_batch_end: float | None = None
+        self._cost = BatchCostModel()
+        self._shed_over_budget = 0
+        self._running: tuple[int, int] | None = None  # (samples, steps) of the batch in the engine
 
     # ----------------------------------------------------------------------------------------- public
 
@@ -199,6 +273,12 @@ class Batcher:
                 raise DeadlineExceeded(f"the deadline of {deadline_s:g} s had passed before the request was queued",
                                        field="deadline_s")
             expired = self._expire_locked(now)
+            late = self._over_budget_locked(ticket, now)
+            if late is not None:
+                self._shed_over_budget += 1
+                raise Overloaded(f"the server expects to answer this request in {late[0]:.2f} s, past its latency "
+                                 f"budget of {self.policy.latency_budget_s:g} s; retry after {late[1]:.2f} s",
+                                 retry_after_s=late[1])
             if self._samples > 0 and self._samples + ticket.samples > self.policy.max_queue_samples:
                 plan = self._plan_eviction_locked(robot_id, ticket.samples)
                 if plan is None:
@@ -335,6 +415,8 @@ class Batcher:
         sampler, steps = batch[0].group
         samples = sum(t.samples for t in batch)
         self._observer.on_batch_start(len(batch), samples)
+        with self._cond:
+            self._running = (samples, steps)
         start = self._clock()
         queued = tuple(start - t.received_s for t in batch)
         failed = False
@@ -360,8 +442,10 @@ class Batcher:
             err = ServerInternal(f"the engine failed on this batch: {type(exc).__name__}: {exc}")
         with self._cond:
             self._batch_started = None
+            self._running = None
             self._last_batch_end = self._clock()
             if not failed:
+                self._cost.observe(samples, steps, compute)
                 self._ema_batch_s = compute if self._ema_batch_s is None else 0.7 * self._ema_batch_s + 0.3 * compute
         # metrics first, answers second: whoever reads /metrics after its answer sees its batch counted
         self._observer.on_batch(BatchReport(requests=len(batch), samples=samples, compute_s=compute,
@@ -495,6 +579,44 @@ class Batcher:
             counts[holder] -= victim.samples
             total -= victim.samples
         return victims
+
+    def _over_budget_locked(self, ticket: _Ticket, now: float) -> tuple[float, float] | None:
+        """With a latency budget: ``(expected seconds from the ticket's arrival to its answer, retry-after)``
+        when admitting it would answer it, or any queued request, past the budget; else None.
+
+        Pessimistic on purpose: the estimate is the time left in the running batch plus every queued
+        group's batches with the ticket added, so whatever the round-robin order, everyone queued is
+        expected to be answered by then. Before the first batch there is no cost model and no budget check.
+        """
+        budget = self.policy.latency_budget_s
+        if budget is None or not self._cost.ready:
+            return None
+        left = 0.0
+        if self._running is not None and self._batch_started is not None:
+            run_s = self._cost.estimate(*self._running)
+            left = max(0.0, (run_s or 0.0) - (now - self._batch_started))
+        per_group: dict[Group, int] = {ticket.group: ticket.samples}
+        for q in self._robots.values():
+            for t in q:
+                per_group[t.group] = per_group.get(t.group, 0) + t.samples
+        queue_s = 0.0
+        for (_, steps), samples in per_group.items():
+            est = self._cost.batches_s(samples, steps, self.policy.max_batch_samples)
+            if est is None:
+                return None
+            queue_s += est
+        done_at = now + left + queue_s
+        promised = min([ticket.received_s + budget] + [t.received_s + budget for q in self._robots.values()
+                                                         for t in q])
+        if done_at <= promised:
+            return None
+        return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3)
+
+    @property
+    def shed_over_budget(self) -> int:
+        """Requests refused so far because they would have overrun the latency budget."""
+        with self._cond:
+            return self._shed_over_budget
 
     def _retry_after_locked(self, now: float) -> float:
         batch_s = self._ema_batch_s if self._ema_batch_s is not None else 1.0

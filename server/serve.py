@@ -66,7 +66,7 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
     metrics = ServerMetrics()
     policy = BatchPolicy(max_batch_samples=cfg.max_batch_samples, max_wait_s=cfg.max_wait_ms / 1000.0,
                          max_queue_samples=cfg.queue_samples, early_start=cfg.early_start,
-                         wait_fraction=cfg.wait_fraction)
+                         wait_fraction=cfg.wait_fraction, latency_budget_s=cfg.latency_budget_s)
     batcher = Batcher(engine, policy, observer=metrics)
     service = PredictionService(engine, batcher, metrics=metrics, server_id=cfg.server_id,
                                 max_message_bytes=cfg.max_body_bytes)

@@ -121,6 +121,7 @@ class PredictionService:
             "max_batch_samples": policy.max_batch_samples,
             "max_queue_samples": policy.max_queue_samples,
             "max_wait_ms": policy.max_wait_s * 1000.0,
+            "latency_budget_s": policy.latency_budget_s,
             "max_message_bytes": self.max_message_bytes,
             "protocol_version": PROTOCOL_VERSION,
             "content_type": CONTENT_TYPE,

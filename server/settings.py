@@ -50,6 +50,7 @@ class Settings:
     max_queue_samples: int | None = None  # None: = max_batch_samples
     early_start: bool = True
     wait_fraction: float = 0.05
+    latency_budget_s: float | None = None  # None: admit by queue length alone
     max_body_bytes: int = MAX_MESSAGE_BYTES
     max_batch_items: int = 64
     drain_timeout_s: float = 30.0
@@ -81,6 +82,8 @@ class Settings:
         _check_range("wait_fraction", self.wait_fraction, 0, 1)
         if self.max_queue_samples is not None:
             _check_range("max_queue_samples", self.max_queue_samples, 1, 1 << 20)
+        if self.latency_budget_s is not None:
+            _check_range("latency_budget_s", self.latency_budget_s, 1e-3, 3600)
         _check_range("max_body_bytes", self.max_body_bytes, 1024, 1 << 30)
         _check_range("max_batch_items", self.max_batch_items, 1, MAX_BATCH_ITEMS)
         _check_range("drain_timeout_s", self.drain_timeout_s, 0, 3600)
@@ -157,7 +160,7 @@ def _check_range(name: str, value: float, lo: float, hi: float) -> None:
 
 
 _INTS = ("max_batch_samples", "max_queue_samples", "max_body_bytes", "max_batch_items", "threads")
-_FLOATS = ("max_wait_ms", "wait_fraction", "drain_timeout_s", "switch_interval_s")
+_FLOATS = ("max_wait_ms", "wait_fraction", "latency_budget_s", "drain_timeout_s", "switch_interval_s")
 
 
 def _parse(name: str, raw: str) -> Any:
@@ -216,6 +219,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--wait-fraction", type=float,
       help="while active robots have nothing queued, a batch waits this fraction of a batch's compute time "
            "after the engine frees up for them (default 0.05) [OCCDIFF_WAIT_FRACTION]")
+    a("--latency-budget-s", type=float,
+      help="shed a request at once when the server expects to answer it (or one already queued) later than "
+           "this many seconds after arrival; learned from the batches run so far (default: off) "
+           "[OCCDIFF_LATENCY_BUDGET_S]")
     a("--max-body-bytes", type=int, help=f"HTTP body / Zenoh payload limit (default {MAX_MESSAGE_BYTES}) "
                                          "[OCCDIFF_MAX_BODY_BYTES]")
     a("--max-batch-items", type=int, help="items per /v1/predict/batch (default 64) [OCCDIFF_MAX_BATCH_ITEMS]")

@@ -50,6 +50,10 @@ class TrainConfig:
     cube first. ``timestep_spacing``: the card's inference spacing ("trailing" starts at t = 999, so
     even one step sees pure noise).
     ``extra_data``: more dataset dirs whose train splits join ``data``'s (validation uses ``data``).
+    ``t_min``: training timesteps are drawn from ``[t_min, 1000)``; a model sampled with one or two
+    trailing DDIM steps only ever sees t = 999 (and 499), so its capacity need not go to small t.
+    ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (AMX: about 2-3x faster);
+    CUDA always uses bf16 autocast.
     """
 
     data: Path
@@ -75,6 +79,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema_decay: float = 0.999
     observed_weight: float = 1.0
+    t_min: int = 0
+    precision: str = "fp32"
     hide_prob: float = 0.0
     kinds: tuple[str, ...] | None = None
     limit: int | None = None
@@ -116,6 +122,10 @@ class TrainConfig:
             raise bad("hide_prob", f"must lie in [0, 1], got {self.hide_prob}")
         if not (self.observed_weight >= 0.0):
             raise bad("observed_weight", f"must be >= 0, got {self.observed_weight}")
+        if not (0 <= self.t_min < NUM_TRAIN_TIMESTEPS):
+            raise bad("t_min", f"must lie in [0, {NUM_TRAIN_TIMESTEPS}), got {self.t_min}")
+        if self.precision not in ("fp32", "bf16"):
+            raise bad("precision", f"must be fp32 or bf16, got {self.precision!r}")
         if self.crop is not None and not (8 <= self.crop and self.crop % 8 == 0):
             raise bad("crop", f"must be a multiple of 8, got {self.crop}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
@@ -315,7 +325,8 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         "loss": {"kind": {"mse": "weighted MSE on the prediction target",
                           "clipped": "weighted squared hinge relu(1 - x0 * out)^2 (x0 = +-1)",
                           "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)"}[cfg.loss],
-                 "observed_weight": cfg.observed_weight},
+                 "observed_weight": cfg.observed_weight, "t_min": cfg.t_min},
+        "precision": "bf16 autocast" if cfg.precision == "bf16" or "CUDA" in hardware else "fp32",
         "augmentation": {"rot90_xy": True, "flip": True, "hide_prob": cfg.hide_prob},
         "seed": cfg.seed,
         "segments": state["segments"],
@@ -454,7 +465,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
 
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
-                else torch.autocast("cpu", enabled=False))
+                else torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"))
     alphas = scheduler.alphas_cumprod.to(device)
     scheduler.alphas_cumprod = alphas
     t_start = time.monotonic()
@@ -505,7 +516,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                 x0, occ_t, free_t = x0[win], occ_t[win], free_t[win]
                 cond = cond[win] if cond is not None else None
             noise = torch.randn(x0.shape, generator=gen).to(device)
-            t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (cfg.batch_size,), generator=gen).to(device)
+            t = torch.randint(cfg.t_min, NUM_TRAIN_TIMESTEPS, (cfg.batch_size,), generator=gen).to(device)
             x_t = scheduler.add_noise(x0, noise, t)
             with autocast:
                 out = unet(model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond), t).sample
@@ -587,6 +598,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--ema-decay", type=float, default=d.ema_decay)
     a("--observed-weight", type=float, default=d.observed_weight,
       help="loss weight of observed voxels; unobserved weigh 1 (default %(default)s)")
+    a("--t-min", type=int, default=d.t_min,
+      help="draw training timesteps from [T_MIN, 1000) (default %(default)s); for models sampled in 1-2 steps")
+    a("--precision", default=d.precision, choices=("fp32", "bf16"),
+      help="CPU training precision: bf16 autocast uses AMX where present (default %(default)s; CUDA: bf16)")
     a("--hide-prob", type=float, default=d.hide_prob,
       help="chance per cube of forgetting observations beyond a random plane (default %(default)s)")
     a("--kinds", default=None, help="comma-separated cube kinds to train on: rc,fc,random (default all)")
@@ -618,7 +633,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         init=args.init, loss=args.loss, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
-        hide_prob=args.hide_prob, kinds=kinds, limit=args.limit, seed=args.seed, device=args.device,
+        t_min=args.t_min, precision=args.precision, hide_prob=args.hide_prob, kinds=kinds, limit=args.limit,
+        seed=args.seed, device=args.device,
         threads=args.threads, checkpoint=args.checkpoint, checkpoint_every_s=args.checkpoint_every,
         resume=args.resume, init_from=args.init_from, eval_every=args.eval_every, eval_cubes=args.eval_cubes,
         eval_steps=args.eval_steps, default_steps=args.default_steps, max_minutes=args.max_minutes, model_id=args.model_id,

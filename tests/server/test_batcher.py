@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from server_fakes import FakeEngine, make_job
 
-from occdiff.server.batcher import Batcher, BatchObserver, BatchPolicy, BatchReport
+from occdiff.server.batcher import BatchCostModel, Batcher, BatchObserver, BatchPolicy, BatchReport
 from occdiff.shared.errors import DeadlineExceeded, Overloaded, ServerInternal, ShuttingDown
 
 
@@ -375,7 +375,99 @@ def test_the_observer_hears_batches_and_queue_depth(engine):
     assert (1, 3) in rec.depths and rec.depths[-1] == (0, 0)
 
 
-@pytest.mark.parametrize("kw", [{"max_batch_samples": 0}, {"max_wait_s": -1}, {"max_queue_samples": 0}])
+@pytest.mark.parametrize("kw", [{"max_batch_samples": 0}, {"max_wait_s": -1}, {"max_queue_samples": 0},
+                                {"latency_budget_s": 0}, {"latency_budget_s": float("nan")}])
 def test_policy_validates(kw):
     with pytest.raises(ValueError):
         BatchPolicy(**kw)
+
+
+def test_cost_model_interpolates_and_bounds_its_estimates():
+    cost = BatchCostModel(smoothing=0.5)
+    assert not cost.ready and cost.estimate(1, 30) is None and cost.batches_s(3, 30, 8) is None
+    cost.observe(2, 10, 2.0)  # 0.2 s per step at 2 samples
+    assert cost.estimate(2, 30) == pytest.approx(6.0)
+    assert cost.estimate(1, 10) == pytest.approx(2.0)  # below the smallest size seen: held
+    assert cost.estimate(4, 10) == pytest.approx(4.0)  # above the largest: in proportion (an upper bound)
+    cost.observe(8, 10, 5.0)
+    assert cost.estimate(5, 10) == pytest.approx(2.0 + 0.5 * 3.0)  # linear between 2 and 8
+    cost.observe(8, 10, 7.0)  # smoothed: 0.5 * 5 + 0.5 * 7
+    assert cost.estimate(8, 10) == pytest.approx(6.0)
+    assert cost.batches_s(19, 10, 8) == pytest.approx(2 * 6.0 + cost.estimate(3, 10))
+    cost.observe(0, 10, 1.0)  # nonsense is ignored
+    cost.observe(3, 10, float("nan"))
+    assert cost.estimate(3, 10) == pytest.approx(2.0 + (6.0 - 2.0) / 6)
+
+
+class ManualClock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+        self._lock = threading.Lock()
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self.now
+
+    def advance(self, s: float) -> None:
+        with self._lock:
+            self.now += s
+
+
+def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):
+    """Run one 1-sample batch that takes 4 s of ``clock``; the cost model learns from it."""
+    engine.hold()
+    first = b.submit("r1", make_job(1))
+    wait_started(engine)
+    clock.advance(4.0)
+    engine.release()
+    res = first.result(5)
+    engine.started.clear()
+    return res
+
+
+def test_a_latency_budget_sheds_what_would_be_answered_late(engine):
+    clock = ManualClock()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
+                                    early_start=False, latency_budget_s=10.0), clock=clock).start()
+    try:
+        # no cost model yet: admitted by the queue bound alone; its batch "takes" 4 s of the clock
+        assert first_batch_takes_4s(b, engine, clock).compute_s == pytest.approx(4.0)
+        # a 1-sample batch runs; one more fits (4 s left + 4 s = 8 s <= 10 s)
+        engine.hold()
+        running = b.submit("r1", make_job(2))
+        wait_started(engine)
+        queued = b.submit("r2", make_job(3))
+        # a second queued sample makes the next batch 2 samples (8 s, an upper bound): 12 s > 10 s
+        with pytest.raises(Overloaded, match=r"expects to answer this request in 12.00 s, past its latency "
+                                             r"budget of 10 s; retry after 2.00 s") as shed:
+            b.submit("r3", make_job(4))
+        assert shed.value.retry_after_s == pytest.approx(2.0)
+        # 3 s later its own budget would allow it (1 + 8 = 9 s), but the queued request's would not
+        clock.advance(3.0)
+        with pytest.raises(Overloaded, match="past its latency budget"):
+            b.submit("r3", make_job(4))
+        assert b.queue_depth == (1, 1) and b.shed_over_budget == 2
+        clock.advance(1.0)
+        engine.release()
+        assert running.result(5).occupied.shape[0] == 1 and queued.result(5).occupied.shape[0] == 1
+    finally:
+        engine.release()
+        b.close()
+    assert [markers(batch) for batch in engine.batches] == [[1], [2], [3]]
+
+
+def test_without_a_budget_the_queue_bound_alone_decides(engine):
+    clock = ManualClock()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
+                                    early_start=False), clock=clock).start()
+    try:
+        first_batch_takes_4s(b, engine, clock)
+        engine.hold()
+        futs = [b.submit("r1", make_job(2))]
+        wait_started(engine)
+        futs += [b.submit(f"r{k}", make_job(k)) for k in range(3, 6)]  # would be 4 + 12 s: no budget, admitted
+        engine.release()
+        assert all(f.result(5) is not None for f in futs)
+    finally:
+        engine.release()
+        b.close()
