@@ -212,6 +212,26 @@ def model_input(x_t: torch.Tensor, occupied: torch.Tensor, free: torch.Tensor, m
     return torch.cat([x_t, cond.to(x_t.dtype)], dim=1)
 
 
+def prior_skip_term(cond: torch.Tensor | None, model_type: str, condition: Sequence[str] | None,
+                    gain: float) -> torch.Tensor | None:
+    """``gain * (2 * prior - 1)`` from the condition blocks made by :func:`condition_channels`, or None
+    when ``gain`` is 0 (see :attr:`ModelCard.prior_skip`)."""
+    if not gain:
+        return None
+    blocks = _condition(model_type, condition) or ()
+    if cond is None or "geometric_prior" not in blocks:
+        raise ModelError("prior_skip needs a conditioned model with a 'geometric_prior' block", field="prior_skip")
+    nz = cond.shape[1] // len(blocks)
+    k = list(blocks).index("geometric_prior")
+    return cond[:, k * nz:(k + 1) * nz].float() * (2.0 * gain) - gain
+
+
+def denoise(unet: Any, inp: torch.Tensor, t: Any, skip: torch.Tensor | None) -> torch.Tensor:
+    """The model's prediction in float32: the U-Net's output, plus the prior skip term when there is one."""
+    out = unet(inp, t).sample.float()
+    return out if skip is None else out + skip
+
+
 @dataclass
 class ModelCard:
     """What a model is and how to use it; stored as ``occdiff_model.json`` beside the weights.
@@ -232,6 +252,10 @@ class ModelCard:
         metrics: held-out evaluation results.
         condition: a conditioned model's input blocks after x_t (:data:`CONDITIONS`); ``None``: the
             default ``observed_occupied, observed_free``.
+        prior_skip: for a ``sample``-predicting model conditioned on ``geometric_prior``: the x0 estimate
+            is the U-Net's output plus ``prior_skip * (2 * prior - 1)``, so the network learns a
+            correction to the geometric completion rather than carrying it through every layer
+            (:func:`denoise`). 0: the output alone.
     """
 
     model_id: str
@@ -248,6 +272,7 @@ class ModelCard:
     training: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     condition: tuple[str, ...] | None = None
+    prior_skip: float = 0.0
     card_version: int = CARD_VERSION
 
     def __post_init__(self) -> None:
@@ -282,6 +307,13 @@ class ModelCard:
         if not (isinstance(self.default_steps, int) and 1 <= self.default_steps <= self.max_steps):
             raise ModelError(f"model card: default_steps must be in [1, max_steps={self.max_steps}], got "
                              f"{self.default_steps!r}", field="default_steps")
+        if not (isinstance(self.prior_skip, int | float) and math.isfinite(self.prior_skip) and self.prior_skip >= 0):
+            raise ModelError(f"model card: prior_skip must be a finite number >= 0, got {self.prior_skip!r}",
+                             field="prior_skip")
+        if self.prior_skip and (self.prediction_type != "sample"
+                                or "geometric_prior" not in (_condition(self.model_type, self.condition) or ())):
+            raise ModelError("model card: prior_skip needs prediction_type 'sample' and a 'geometric_prior' "
+                             "condition block", field="prior_skip")
         unknown = [s for s in self.samplers if s not in SAMPLERS]
         if unknown or not self.samplers:
             raise ModelError(f"model card: samplers must be a non-empty subset of {list(SAMPLERS)}, got "

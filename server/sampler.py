@@ -24,7 +24,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from occdiff.server.devices import DeviceSettings
-from occdiff.server.model import ModelCard, condition_channels, make_scheduler, model_input
+from occdiff.server.model import (
+    ModelCard,
+    condition_channels,
+    denoise,
+    make_scheduler,
+    model_input,
+    prior_skip_term,
+)
 from occdiff.shared.errors import FieldValueError
 
 if TYPE_CHECKING:
@@ -125,6 +132,7 @@ def sample_inpainting(
     occ_f, free_f = occupied.to(torch.float32), free.to(torch.float32)
     # the condition blocks depend on the masks only (a geometric prior costs ms per cube): once per batch
     cond = condition_channels(occupied, free, card.model_type, card.condition)
+    skip = prior_skip_term(cond, card.model_type, card.condition, card.prior_skip)
     step_kwargs: dict[str, Any] = {"generator": list(generators)} if sampler == "ddpm" else {}
     autocast = (torch.autocast(device_type=device.type, dtype=settings.autocast_dtype)
                 if settings.autocast_dtype is not None else contextlib.nullcontext())
@@ -136,8 +144,8 @@ def sample_inpainting(
             x = torch.where(observed, level_signal[i] * clean_observed + level_noise[i] * noise, x)
             inp = model_input(scheduler.scale_model_input(x, t), occ_f, free_f, card.model_type, cond=cond)
             with autocast:
-                out = unet(inp.to(dtype=model_dtype).contiguous(memory_format=fmt), timesteps_dev[i]).sample
-            x = scheduler.step(out.to(torch.float32), t, x, return_dict=False, **step_kwargs)[0]
+                out = denoise(unet, inp.to(dtype=model_dtype).contiguous(memory_format=fmt), timesteps_dev[i], skip)
+            x = scheduler.step(out, t, x, return_dict=False, **step_kwargs)[0]
             if on_step is not None:
                 on_step(i)
         return torch.where(observed, occupied, x > float(card.threshold))

@@ -52,6 +52,8 @@ class TrainConfig:
     ``extra_data``: more dataset dirs whose train splits join ``data``'s (validation uses ``data``).
     ``t_min``: training timesteps are drawn from ``[t_min, 1000)``; a model sampled with one or two
     trailing DDIM steps only ever sees t = 999 (and 499), so its capacity need not go to small t.
+    ``prior_skip``: the card's :attr:`~occdiff.server.model.ModelCard.prior_skip`; a fresh model then starts
+    with a zeroed output convolution, i.e. exactly at its prior skip term.
     ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (AMX: about 2-3x faster);
     CUDA always uses bf16 autocast.
     """
@@ -80,6 +82,7 @@ class TrainConfig:
     ema_decay: float = 0.999
     observed_weight: float = 1.0
     t_min: int = 0
+    prior_skip: float = 0.0
     precision: str = "fp32"
     hide_prob: float = 0.0
     kinds: tuple[str, ...] | None = None
@@ -124,6 +127,10 @@ class TrainConfig:
             raise bad("observed_weight", f"must be >= 0, got {self.observed_weight}")
         if not (0 <= self.t_min < NUM_TRAIN_TIMESTEPS):
             raise bad("t_min", f"must lie in [0, {NUM_TRAIN_TIMESTEPS}), got {self.t_min}")
+        if not (math.isfinite(self.prior_skip) and self.prior_skip >= 0):
+            raise bad("prior_skip", f"must be a finite number >= 0, got {self.prior_skip}")
+        if self.prior_skip and (self.prediction_type != "sample" or "geometric_prior" not in (self.condition or ())):
+            raise bad("prior_skip", "needs --prediction-type sample and a geometric_prior --condition block")
         if self.precision not in ("fp32", "bf16"):
             raise bad("precision", f"must be fp32 or bf16, got {self.precision!r}")
         if self.crop is not None and not (8 <= self.crop and self.crop % 8 == 0):
@@ -348,6 +355,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         training=training,
         metrics=metrics,
         condition=cfg.condition,
+        prior_skip=cfg.prior_skip,
         default_steps=cfg.default_steps,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -383,8 +391,10 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         DEFAULT_SCHEDULER,
         build_unet,
         condition_channels,
+        denoise,
         load_model,
         model_input,
+        prior_skip_term,
     )
     from occdiff.server.train_data import augment_batch, hide_observations, load_cubes, read_manifest
     from occdiff.server.train_eval import ValidationSet, validate
@@ -441,6 +451,9 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             raise ModelError(f"{cfg.init_from}: is a {src_card.preset}/{src_card.model_type} model with condition "
                              f"{src_card.condition}, this run trains {cfg.preset}/{cfg.model_type} with "
                              f"{cfg.condition}", field="init_from")
+        if float(src_card.prior_skip) != cfg.prior_skip:
+            raise ModelError(f"{cfg.init_from}: has prior_skip {src_card.prior_skip:g}, this run trains with "
+                             f"--prior-skip {cfg.prior_skip:g}", field="init_from")
         try:
             unet.load_state_dict({k: v.float() for k, v in src.state_dict().items()})
         except RuntimeError as exc:
@@ -459,6 +472,10 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     else:
         if cfg.init == "prior-identity":
             prior_identity_init(unet, geometry.nz, tuple(cfg.condition or ()))
+        if cfg.prior_skip:
+            with torch.no_grad():  # start exactly at the prior skip term
+                unet.conv_out.weight.zero_()
+                unet.conv_out.bias.zero_()
         ema = _EMA(unet, cfg.ema_decay)
     hardware = _hardware(device)
     state["train_cubes"] = len(data)
@@ -486,7 +503,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         probe = copy.deepcopy(unet)
         ema.copy_to(probe)
         res = validate(probe, scheduler, cfg.model_type, val, steps=cfg.eval_steps, seed=cfg.seed,
-                       condition=cfg.condition)
+                       condition=cfg.condition, prior_skip=cfg.prior_skip)
         res["step"] = state["step"]
         state["evals"].append(res)
         state["threshold"] = res["threshold"]
@@ -518,8 +535,9 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             noise = torch.randn(x0.shape, generator=gen).to(device)
             t = torch.randint(cfg.t_min, NUM_TRAIN_TIMESTEPS, (cfg.batch_size,), generator=gen).to(device)
             x_t = scheduler.add_noise(x0, noise, t)
+            skip = prior_skip_term(cond, cfg.model_type, cfg.condition, cfg.prior_skip)
             with autocast:
-                out = unet(model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond), t).sample
+                out = denoise(unet, model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond), t, skip)
             target = _target(scheduler, x0, noise, t, cfg.prediction_type)
             weight = 1.0 + (cfg.observed_weight - 1.0) * (occ_t + free_t)
             if cfg.loss == "mse":
@@ -600,6 +618,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="loss weight of observed voxels; unobserved weigh 1 (default %(default)s)")
     a("--t-min", type=int, default=d.t_min,
       help="draw training timesteps from [T_MIN, 1000) (default %(default)s); for models sampled in 1-2 steps")
+    a("--prior-skip", type=float, default=d.prior_skip,
+      help="x0 = U-Net output + PRIOR_SKIP * (2 prior - 1): learn a correction to the geometric prior "
+           "(needs --prediction-type sample and a geometric_prior block; default %(default)s)")
     a("--precision", default=d.precision, choices=("fp32", "bf16"),
       help="CPU training precision: bf16 autocast uses AMX where present (default %(default)s; CUDA: bf16)")
     a("--hide-prob", type=float, default=d.hide_prob,
@@ -633,7 +654,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         init=args.init, loss=args.loss, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
-        t_min=args.t_min, precision=args.precision, hide_prob=args.hide_prob, kinds=kinds, limit=args.limit,
+        t_min=args.t_min, prior_skip=args.prior_skip, precision=args.precision, hide_prob=args.hide_prob, kinds=kinds, limit=args.limit,
         seed=args.seed, device=args.device,
         threads=args.threads, checkpoint=args.checkpoint, checkpoint_every_s=args.checkpoint_every,
         resume=args.resume, init_from=args.init_from, eval_every=args.eval_every, eval_cubes=args.eval_cubes,

@@ -84,6 +84,14 @@ def test_card_validation() -> None:
         ModelCard.from_dict({**card.to_dict(), "model_id": ""})
     with pytest.raises(ModelError, match="geometry"):
         ModelCard.from_dict({**card.to_dict(), "geometry": {"shape": [0, 1, 1]}})
+    with pytest.raises(ModelError, match="prior_skip needs") as exc:
+        make_card("m", "tiny", prediction_type="sample", model_type="conditioned", prior_skip=0.5)  # no prior block
+    assert exc.value.field == "prior_skip"
+    with pytest.raises(ModelError, match="prior_skip must be"):
+        make_card("m", "tiny", prior_skip=float("nan"))
+    ok = make_card("m", "tiny", prediction_type="sample", model_type="conditioned", prior_skip=0.5,
+                   condition=("observed_occupied", "observed_free", "geometric_prior"))
+    assert ModelCard.from_dict(json.loads(json.dumps(ok.to_dict()))).prior_skip == 0.5
 
 
 @pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])

@@ -218,3 +218,40 @@ def test_bf16_cpu_precision_is_batch_invariant_and_keeps_observations() -> None:
     assert torch.equal(outs[0][0], outs[1][0])
     assert all(torch.equal(a, b) for a, b in zip(outs[0][1], outs[1][1], strict=True))
     assert bool(outs[0][0][occ[0]].all()) and not bool(outs[0][0][free[0]].any())
+
+
+def test_prior_skip_adds_the_geometric_prior_to_the_output() -> None:
+    """A U-Net whose output is zero, with prior_skip, predicts exactly the geometric prior in unknown space."""
+    from occdiff.server.model import condition_channels, prior_skip_term
+    from occdiff.server.prior import geometric_prior
+
+    blocks = ("observed_occupied", "observed_free", "geometric_prior")
+    geo = CubeGeometry(shape=(12, 16, 16), voxel_size=0.1, z_below=0.3)
+    torch.manual_seed(0)
+    unet = build_unet("tiny", model_type="conditioned", geometry=geo, condition=blocks)
+    with torch.no_grad():
+        unet.conv_out.weight.zero_()
+        unet.conv_out.bias.zero_()
+    # a floor at layer 2 seen in the middle of the cube, a wall column seen high up: the prior grows both
+    occ = torch.zeros((2, *geo.shape), dtype=torch.bool)
+    free = torch.zeros_like(occ)
+    occ[:, 2, 4:12, 4:12] = True
+    free[:, 3:, 4:12, 4:12] = True
+    occ[1, 3:10, 14, 8] = True
+    free[1, 3:10, 14, 8] = False
+    prior = geometric_prior(occ, free)
+    assert (prior & ~(occ | free)).any()
+    cond = condition_channels(occ, free, "conditioned", blocks)
+    term = prior_skip_term(cond, "conditioned", blocks, 0.5)
+    assert torch.equal(term, torch.where(prior, 0.5, -0.5))
+    assert prior_skip_term(cond, "conditioned", blocks, 0.0) is None
+    card = make_card("t", "tiny", model_type="conditioned", prediction_type="sample", geometry=geo,
+                     condition=blocks, prior_skip=0.5, threshold=0.0,
+                     scheduler={**make_card("t", "tiny").scheduler, "timestep_spacing": "trailing"})
+    out = sample_inpainting(unet, card, occ, free, gens(1, 2), steps=1, sampler="ddim", settings=SETTINGS)
+    assert torch.equal(out, prior)
+    # without the skip the same zero output predicts nothing beyond the observations
+    plain = make_card("t", "tiny", model_type="conditioned", prediction_type="sample", geometry=geo,
+                      condition=blocks, threshold=0.0)
+    assert torch.equal(sample_inpainting(unet, plain, occ, free, gens(1, 2), steps=1, sampler="ddim",
+                                         settings=SETTINGS), occ)

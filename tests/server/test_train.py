@@ -69,6 +69,14 @@ def test_config_rejects_bad_values() -> None:
         TrainConfig(data=Path("."), out=Path("m"), loss="clipped", prediction_type="epsilon")
     with pytest.raises(FieldValueError, match="init_from"):
         TrainConfig(data=Path("."), out=Path("m"), resume=True, init_from=Path("x"))
+    with pytest.raises(FieldValueError, match="geometric_prior") as exc:
+        TrainConfig(data=Path("."), out=Path("m"), prior_skip=0.5, prediction_type="sample",
+                    model_type="conditioned")
+    assert exc.value.field == "prior_skip"
+    with pytest.raises(FieldValueError, match="t_min"):
+        TrainConfig(data=Path("."), out=Path("m"), t_min=1000)
+    with pytest.raises(FieldValueError, match="precision"):
+        TrainConfig(data=Path("."), out=Path("m"), precision="fp8")
 
 
 def test_load_cubes_roundtrips_and_filters(dataset: Path) -> None:
@@ -152,3 +160,25 @@ def test_cli_trains_unconditional_epsilon(dataset: Path, tmp_path: Path) -> None
     assert card.model_type == "unconditional" and card.prediction_type == "epsilon"
     assert card.training["optimizer"]["lr_start"] == 1e-6 and card.training["optimizer"]["warmup_steps"] == 500
     assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out), "--preset", "tiny"]) == 2
+
+
+@pytest.mark.slow
+def test_cli_trains_a_prior_skip_model_in_bf16_at_high_t(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "skip-model"
+    rc = main(["train", "--data", str(dataset), "--out", str(out), "--preset", "tiny", "--steps", "2",
+               "--batch-size", "2", "--model-type", "conditioned", "--prediction-type", "sample",
+               "--condition", "observed_occupied,observed_free,geometric_prior", "--prior-skip", "0.5",
+               "--t-min", "900", "--precision", "bf16", "--checkpoint", str(tmp_path / "ck.pt"),
+               "--no-progress", "--threads", "1"])
+    assert rc == 0
+    unet, card = load_model(out)
+    assert card.prior_skip == 0.5 and card.training["loss"]["t_min"] == 900
+    assert card.training["precision"] == "bf16 autocast"
+    # the output convolution started at zero and moved by two small steps only
+    assert float(unet.conv_out.weight.detach().float().abs().max()) < 0.05
+    # continuing needs the same skip
+    rc = main(["train", "--data", str(dataset), "--out", str(tmp_path / "m2"), "--preset", "tiny", "--steps", "3",
+               "--batch-size", "2", "--model-type", "conditioned", "--prediction-type", "sample",
+               "--condition", "observed_occupied,observed_free,geometric_prior", "--init-from", str(out),
+               "--checkpoint", str(tmp_path / "ck2.pt"), "--no-progress", "--threads", "1"])
+    assert rc == 2
