@@ -205,6 +205,7 @@ class _Ticket:
     budget_s: float | None
     future: Future[BatchResult] = field(default_factory=Future)
     waited_s: float = 0.0  # set when it expires
+    expected_done: float | None = None  # the cost model's answer time at admission (latency budget), no slack
 
     @property
     def group(self) -> Group:
@@ -238,6 +239,7 @@ class Batcher:
         self._last_batch_end: float | None = None
         self._cost = BatchCostModel()
         self._shed_over_budget = 0
+        self._slack_s = 0.0  # how late answers came against the cost model's expectation (moving, >= 0)
         self._running: tuple[int, int] | None = None  # (samples, steps) of the batch in the engine
 
     # ----------------------------------------------------------------------------------------- public
@@ -446,6 +448,9 @@ class Batcher:
             self._last_batch_end = self._clock()
             if not failed:
                 self._cost.observe(samples, steps, compute)
+                late = [self._last_batch_end - t.expected_done for t in batch if t.expected_done is not None]
+                if late:
+                    self._slack_s = 0.7 * self._slack_s + 0.3 * max(0.0, max(late))
                 self._ema_batch_s = compute if self._ema_batch_s is None else 0.7 * self._ema_batch_s + 0.3 * compute
         # metrics first, answers second: whoever reads /metrics after its answer sees its batch counted
         self._observer.on_batch(BatchReport(requests=len(batch), samples=samples, compute_s=compute,
@@ -586,7 +591,9 @@ class Batcher:
 
         Pessimistic on purpose: the estimate is the time left in the running batch plus every queued
         group's batches with the ticket added, so whatever the round-robin order, everyone queued is
-        expected to be answered by then. Before the first batch there is no cost model and no budget check.
+        expected to be answered by then; plus a slack learned from how late answers came against such
+        estimates. Before the first batch there is no cost model and no budget check. An admitted
+        ticket keeps its estimate (``expected_done``) for that slack.
         """
         budget = self.policy.latency_budget_s
         if budget is None or not self._cost.ready:
@@ -605,10 +612,13 @@ class Batcher:
             if est is None:
                 return None
             queue_s += est
-        done_at = now + left + queue_s
+        expected = now + left + queue_s
+        # plus how late answers have come against such estimates (batch start delays, answer time)
+        done_at = expected + self._slack_s
         promised = min([ticket.received_s + budget] + [t.received_s + budget for q in self._robots.values()
                                                          for t in q])
         if done_at <= promised:
+            ticket.expected_done = expected
             return None
         return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3)
 

@@ -471,3 +471,29 @@ def test_without_a_budget_the_queue_bound_alone_decides(engine):
     finally:
         engine.release()
         b.close()
+
+
+def test_answers_later_than_expected_make_the_budget_check_stricter(engine):
+    clock = ManualClock()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
+                                    early_start=False, latency_budget_s=10.0), clock=clock).start()
+    try:
+        first_batch_takes_4s(b, engine, clock)
+        # admitted at t0 expecting its answer at t0 + 4 s; the batch takes 6 s: 2 s late
+        engine.hold()
+        late = b.submit("r1", make_job(2))
+        wait_started(engine)
+        clock.advance(6.0)
+        engine.release()
+        late.result(5)
+        engine.started.clear()
+        # cost of a 1-sample batch now 0.7 * 4 + 0.3 * 6 = 4.6 s, slack 0.3 * 2 = 0.6 s
+        engine.hold()
+        b.submit("r1", make_job(3))
+        wait_started(engine)
+        b.submit("r2", make_job(4))  # 4.6 + 4.6 + 0.6 = 9.8 s: fits
+        with pytest.raises(Overloaded, match=r"answer this request in 14.40 s"):  # 4.6 + 9.2 + 0.6
+            b.submit("r3", make_job(5))
+    finally:
+        engine.release()
+        b.close()
