@@ -191,7 +191,8 @@ def test_subprocess_survives_sigkill_restart_and_drains_on_sigterm(model_dir, tm
 
         def send(i: int) -> None:
             with httpx.Client(base_url=srv.url, timeout=60) as c:
-                r = c.post("/v1/predict", content=encode(request(f"t{i}", f"r{i}", steps=8)), headers=MSGPACK)
+                # 40 tiny-model steps take ~0.6 s: long enough for the metrics poll below to see all three inside
+                r = c.post("/v1/predict", content=encode(request(f"t{i}", f"r{i}", steps=40)), headers=MSGPACK)
                 results[f"t{i}"] = (r.status_code, decode(r.content))
 
         senders = [threading.Thread(target=send, args=(i,)) for i in range(3)]
