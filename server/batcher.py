@@ -310,6 +310,12 @@ class Batcher:
         self._observer.on_queue(*depth)
         return ticket.future
 
+    def seed_cost(self, samples: int, steps: int, compute_s: float) -> None:
+        """Tell the cost model one timed batch (e.g. from :meth:`Engine.profile` at start-up), so the latency
+        budget knows the sizes that real traffic has not formed yet."""
+        with self._cond:
+            self._cost.observe(samples, steps, compute_s)
+
     def retry_after_s(self) -> float:
         """A guess, seconds, of when the queue will next have room."""
         with self._cond:

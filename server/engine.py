@@ -143,6 +143,21 @@ class Engine:
         with tqdm(total=job.steps * chunks, desc="diffusion", unit="step") as bar:
             return self.run([job], on_step=lambda _i: bar.update(1))[0]
 
+    def profile(self, batch_sizes: Sequence[int], *, steps: int = 2) -> list[tuple[int, int, float]]:
+        """Time one batch of each size (after :meth:`warmup`): ``[(samples, steps, seconds), ...]``, what the
+        batcher's cost model (latency budget) starts from before real batches have been seen."""
+        import time
+
+        empty = np.zeros(self.geometry.shape, dtype=bool)
+        sampler = "ddpm" if "ddpm" in self.samplers else self.samplers[0]
+        steps = min(steps, self.max_steps)
+        out = []
+        for n in batch_sizes:
+            t0 = time.perf_counter()
+            self.run([Job(occupied=empty, free=empty, n_samples=n, steps=steps, sampler=sampler, seed=0)])
+            out.append((int(n), steps, time.perf_counter() - t0))
+        return out
+
     def warmup(self, *, steps: int = 2, batch_sizes: Sequence[int] | None = None) -> None:
         """Run throwaway batches so first requests pay no kernel selection or compile time.
 

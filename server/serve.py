@@ -89,6 +89,13 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
         log.info("warming the model up")
         engine.warmup()
         log.info("warm-up took %.2f s", time.monotonic() - t0)
+        profile = getattr(engine, "profile", None)
+        if cfg.latency_budget_s is not None and profile is not None:
+            # the latency budget's cost model starts from timed batches of each size, not from guesses
+            sizes = sorted({1, cfg.max_batch_samples} | {2 ** k for k in range(1, 12) if 2 ** k < cfg.max_batch_samples})
+            for samples, steps, seconds in profile(sizes, steps=4):
+                batcher.seed_cost(samples, steps, seconds)
+                log.info("cost model: %d samples x %d steps took %.3f s", samples, steps, seconds)
         batcher.start()
         service.mark_ready()
         if zenoh_svc is not None:

@@ -497,3 +497,23 @@ def test_answers_later_than_expected_make_the_budget_check_stricter(engine):
     finally:
         engine.release()
         b.close()
+
+
+def test_seeded_costs_let_the_budget_admit_a_batch_size_not_yet_seen(engine):
+    clock = ManualClock()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
+                                    early_start=False, latency_budget_s=10.0), clock=clock).start()
+    try:
+        b.seed_cost(1, 30, 4.0)  # what the server's start-up profile tells it
+        b.seed_cost(2, 30, 5.0)
+        engine.hold()
+        b.submit("r1", make_job(1))
+        wait_started(engine)
+        b.submit("r2", make_job(2))  # 4 s left + 4 s
+        b.submit("r3", make_job(3))  # 4 s left + a 2-sample batch, 5 s (in proportion it would be 8 s: shed)
+        with pytest.raises(Overloaded, match="past its latency budget"):
+            b.submit("r4", make_job(4))  # 3 samples, above the largest size seen: 7.5 s in proportion
+        assert b.queue_depth == (2, 2)
+    finally:
+        engine.release()
+        b.close()

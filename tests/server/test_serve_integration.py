@@ -87,7 +87,7 @@ def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     cfg = Settings(model=model_dir, http=("127.0.0.1", port), zenoh=endpoint, server_id="real-1",
-                   max_batch_samples=4, max_queue_samples=16)
+                   max_batch_samples=4, max_queue_samples=16, latency_budget_s=120.0)
     stop, ready = threading.Event(), threading.Event()
     th = threading.Thread(target=serve, args=(engine, cfg), kwargs={"stop": stop, "on_ready": lambda _: ready.set()})
     th.start()
@@ -97,6 +97,7 @@ def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
         url = f"http://127.0.0.1:{port}"
         info = httpx.get(url + "/v1/model", timeout=10).json()
         assert info["model_id"] == "tiny-test" and info["geometry"] == DEFAULT_GEOMETRY.to_dict()
+        assert info["latency_budget_s"] == 120.0
         req = request("same-1", "rz", n_samples=2, steps=3)
         r = httpx.post(url + "/v1/predict", content=encode(req), headers=MSGPACK, timeout=60)
         assert r.status_code == 200, r.content[:300]
