@@ -604,6 +604,9 @@ class Batcher:
         budget = self.policy.latency_budget_s
         if budget is None or not self._cost.ready:
             return None
+        # an idle engine and an empty queue: it cannot be answered sooner by anyone; refusing it would
+        # also freeze the slack, which only batches update, and lock the server out for good
+        idle = self._running is None and self._batch_started is None and self._requests == 0
         left = 0.0
         if self._running is not None and self._batch_started is not None:
             run_s = self._cost.estimate(*self._running)
@@ -623,7 +626,7 @@ class Batcher:
         done_at = expected + self._slack_s
         promised = min([ticket.received_s + budget] + [t.received_s + budget for q in self._robots.values()
                                                          for t in q])
-        if done_at <= promised:
+        if idle or done_at <= promised:
             ticket.expected_done = expected
             return None
         return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3)

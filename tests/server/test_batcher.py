@@ -517,3 +517,24 @@ def test_seeded_costs_let_the_budget_admit_a_batch_size_not_yet_seen(engine):
     finally:
         engine.release()
         b.close()
+
+
+def test_an_idle_server_admits_a_request_whatever_its_estimate(engine):
+    clock = ManualClock()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
+                                    early_start=False, latency_budget_s=1.0), clock=clock).start()
+    try:
+        b.seed_cost(1, 30, 4.0)  # one sample takes 4 s: always over the 1 s budget
+        engine.hold()
+        first = b.submit("r1", make_job(1))  # idle and empty: admitted, or the server would never run again
+        wait_started(engine)
+        with pytest.raises(Overloaded, match="past its latency budget"):
+            b.submit("r2", make_job(2))  # while it runs, the budget sheds
+        clock.advance(4.0)
+        engine.release()
+        first.result(5)
+        engine.started.clear()
+        assert b.submit("r2", make_job(2)).result(5) is not None  # idle again: admitted
+    finally:
+        engine.release()
+        b.close()
