@@ -268,37 +268,42 @@ class Batcher:
         ticket = _Ticket(robot_id=robot_id, job=job, received_s=received, queued_at=now,
                          deadline_at=deadline_at, budget_s=deadline_s)
         evicted: list[_Ticket] = []
-        with self._cond:
-            if self._closing:
-                raise ShuttingDown("the server is shutting down and takes no new work; retry on another server")
-            if deadline_at is not None and deadline_at <= now:
-                raise DeadlineExceeded(f"the deadline of {deadline_s:g} s had passed before the request was queued",
-                                       field="deadline_s")
-            expired = self._expire_locked(now)
-            late = self._over_budget_locked(ticket, now)
-            if late is not None:
-                self._shed_over_budget += 1
-                raise Overloaded(f"the server expects to answer this request in {late[0]:.2f} s, past its latency "
-                                 f"budget of {self.policy.latency_budget_s:g} s; retry after {late[1]:.2f} s",
-                                 retry_after_s=late[1])
-            if self._samples > 0 and self._samples + ticket.samples > self.policy.max_queue_samples:
-                plan = self._plan_eviction_locked(robot_id, ticket.samples)
-                if plan is None:
-                    retry = self._retry_after_locked(now)
-                    raise Overloaded(f"the queue is full ({self._samples} of {self.policy.max_queue_samples} "
-                                     f"samples waiting); retry after {retry:.2f} s", retry_after_s=retry)
-                evicted = plan
-                for victim in evicted:
-                    self._remove_locked(victim)
-            self._robots.setdefault(robot_id, deque()).append(ticket)
-            self._last_seen[robot_id] = (now, self._last_seen.get(robot_id, (now, 0))[1] + 1)
-            if len(self._last_seen) > 4096:  # forget robots long gone
-                cutoff = now - 3600.0
-                self._last_seen = {r: v for r, v in self._last_seen.items() if v[0] > cutoff}
-            self._samples += ticket.samples
-            self._requests += 1
-            depth = (self._requests, self._samples)
-            self._cond.notify_all()
+        expired: list[_Ticket] = []
+        try:
+            with self._cond:
+                if self._closing:
+                    raise ShuttingDown("the server is shutting down and takes no new work; retry on another server")
+                if deadline_at is not None and deadline_at <= now:
+                    raise DeadlineExceeded(f"the deadline of {deadline_s:g} s had passed before the request was queued",
+                                           field="deadline_s")
+                expired = self._expire_locked(now)
+                late = self._over_budget_locked(ticket, now)
+                if late is not None:
+                    self._shed_over_budget += 1
+                    raise Overloaded(f"the server expects to answer this request in {late[0]:.2f} s, past its latency "
+                                     f"budget of {self.policy.latency_budget_s:g} s; retry after {late[1]:.2f} s",
+                                     retry_after_s=late[1])
+                if self._samples > 0 and self._samples + ticket.samples > self.policy.max_queue_samples:
+                    plan = self._plan_eviction_locked(robot_id, ticket.samples)
+                    if plan is None:
+                        retry = self._retry_after_locked(now)
+                        raise Overloaded(f"the queue is full ({self._samples} of {self.policy.max_queue_samples} "
+                                         f"samples waiting); retry after {retry:.2f} s", retry_after_s=retry)
+                    evicted = plan
+                    for victim in evicted:
+                        self._remove_locked(victim)
+                self._robots.setdefault(robot_id, deque()).append(ticket)
+                self._last_seen[robot_id] = (now, self._last_seen.get(robot_id, (now, 0))[1] + 1)
+                if len(self._last_seen) > 4096:  # forget robots long gone
+                    cutoff = now - 3600.0
+                    self._last_seen = {r: v for r, v in self._last_seen.items() if v[0] > cutoff}
+                self._samples += ticket.samples
+                self._requests += 1
+                depth = (self._requests, self._samples)
+                self._cond.notify_all()
+        except Overloaded:
+            self._fail(expired, "deadline_exceeded")  # taken off the queue above: answer them too
+            raise
         self._fail(expired, "deadline_exceeded")
         if evicted:
             retry = self.retry_after_s()

@@ -538,3 +538,23 @@ def test_an_idle_server_admits_a_request_whatever_its_estimate(engine):
     finally:
         engine.release()
         b.close()
+
+
+def test_requests_expired_by_a_shed_submit_are_still_answered(engine):
+    clock = ManualClock()
+    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=2,
+                                    early_start=False), clock=clock).start()
+    try:
+        engine.hold()
+        b.submit("rA", make_job(1))
+        wait_started(engine)
+        doomed = b.submit("rB", make_job(2), deadline_s=1.0)
+        b.submit("rD", make_job(3))
+        clock.advance(2.0)
+        with pytest.raises(Overloaded, match="queue is full"):
+            b.submit("rD", make_job(4, n_samples=2))  # takes rB's expired request off the queue, then is shed
+        with pytest.raises(DeadlineExceeded):
+            doomed.result(2)  # answered, not lost
+    finally:
+        engine.release()
+        b.close()
