@@ -148,15 +148,20 @@ class Engine:
         batcher's cost model (latency budget) starts from before real batches have been seen."""
         import time
 
-        empty = np.zeros(self.geometry.shape, dtype=bool)
-        sampler = "ddpm" if "ddpm" in self.samplers else self.samplers[0]
         steps = min(steps, self.max_steps)
         out = []
         for n in batch_sizes:
             t0 = time.perf_counter()
-            self.run([Job(occupied=empty, free=empty, n_samples=n, steps=steps, sampler=sampler, seed=0)])
+            self.run([self._blank_job(n, steps)])
             out.append((int(n), steps, time.perf_counter() - t0))
         return out
+
+    def _blank_job(self, n_samples: int, steps: int) -> Job:
+        """A job on an empty observation (warm-up and timing only)."""
+        empty = np.zeros(self.geometry.shape, dtype=bool)
+        sampler = "ddpm" if "ddpm" in self.samplers else self.samplers[0]
+        return Job(occupied=empty, free=empty, n_samples=n_samples, steps=min(steps, self.max_steps),
+                   sampler=sampler, seed=0)
 
     def warmup(self, *, steps: int = 2, batch_sizes: Sequence[int] | None = None) -> None:
         """Run throwaway batches so first requests pay no kernel selection or compile time.
@@ -165,8 +170,5 @@ class Engine:
         shape is where torch.compile switches to a dynamic batch dimension)."""
         if batch_sizes is None:
             batch_sizes = sorted({1, 2, self.max_batch_samples} if self.compiled else {1, self.max_batch_samples})
-        empty = np.zeros(self.geometry.shape, dtype=bool)
         for n in batch_sizes:
-            sampler = "ddpm" if "ddpm" in self.samplers else self.samplers[0]
-            self.run([Job(occupied=empty, free=empty, n_samples=n, steps=min(steps, self.max_steps),
-                          sampler=sampler, seed=0)])
+            self.run([self._blank_job(n, steps)])

@@ -413,6 +413,12 @@ class ManualClock:
             self.now += s
 
 
+def clocked(engine: FakeEngine, clock: ManualClock, **policy) -> Batcher:
+    """A started batcher on ``clock``: batches of up to 4, no wait, no early start, queue 16 unless given."""
+    policy = {"max_batch_samples": 4, "max_wait_s": 0.0, "max_queue_samples": 16, "early_start": False, **policy}
+    return Batcher(engine, BatchPolicy(**policy), clock=clock).start()
+
+
 def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):
     """Run one 1-sample batch that takes 4 s of ``clock``; the cost model learns from it."""
     engine.hold()
@@ -427,8 +433,7 @@ def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):
 
 def test_a_latency_budget_sheds_what_would_be_answered_late(engine):
     clock = ManualClock()
-    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
-                                    early_start=False, latency_budget_s=10.0), clock=clock).start()
+    b = clocked(engine, clock, latency_budget_s=10.0)
     try:
         # no cost model yet: admitted by the queue bound alone; its batch "takes" 4 s of the clock
         assert first_batch_takes_4s(b, engine, clock).compute_s == pytest.approx(4.0)
@@ -458,8 +463,7 @@ def test_a_latency_budget_sheds_what_would_be_answered_late(engine):
 
 def test_without_a_budget_the_queue_bound_alone_decides(engine):
     clock = ManualClock()
-    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
-                                    early_start=False), clock=clock).start()
+    b = clocked(engine, clock)
     try:
         first_batch_takes_4s(b, engine, clock)
         engine.hold()
@@ -475,8 +479,7 @@ def test_without_a_budget_the_queue_bound_alone_decides(engine):
 
 def test_answers_later_than_expected_make_the_budget_check_stricter(engine):
     clock = ManualClock()
-    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
-                                    early_start=False, latency_budget_s=10.0), clock=clock).start()
+    b = clocked(engine, clock, latency_budget_s=10.0)
     try:
         first_batch_takes_4s(b, engine, clock)
         # admitted at t0 expecting its answer at t0 + 4 s; the batch takes 6 s: 2 s late
@@ -501,8 +504,7 @@ def test_answers_later_than_expected_make_the_budget_check_stricter(engine):
 
 def test_seeded_costs_let_the_budget_admit_a_batch_size_not_yet_seen(engine):
     clock = ManualClock()
-    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
-                                    early_start=False, latency_budget_s=10.0), clock=clock).start()
+    b = clocked(engine, clock, latency_budget_s=10.0)
     try:
         b.seed_cost(1, 30, 4.0)  # what the server's start-up profile tells it
         b.seed_cost(2, 30, 5.0)
@@ -521,8 +523,7 @@ def test_seeded_costs_let_the_budget_admit_a_batch_size_not_yet_seen(engine):
 
 def test_an_idle_server_admits_a_request_whatever_its_estimate(engine):
     clock = ManualClock()
-    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
-                                    early_start=False, latency_budget_s=1.0), clock=clock).start()
+    b = clocked(engine, clock, latency_budget_s=1.0)
     try:
         b.seed_cost(1, 30, 4.0)  # one sample takes 4 s: always over the 1 s budget
         engine.hold()
@@ -542,8 +543,7 @@ def test_an_idle_server_admits_a_request_whatever_its_estimate(engine):
 
 def test_requests_expired_by_a_shed_submit_are_still_answered(engine):
     clock = ManualClock()
-    b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=2,
-                                    early_start=False), clock=clock).start()
+    b = clocked(engine, clock, max_queue_samples=2)
     try:
         engine.hold()
         b.submit("rA", make_job(1))

@@ -175,7 +175,7 @@ def test_cli_trains_a_prior_skip_model_in_bf16_at_high_t(dataset: Path, tmp_path
     assert card.prior_skip == 0.5 and card.training["loss"]["t_min"] == 900
     assert card.training["precision"] == "bf16 autocast"
     # the output convolution started at zero and moved by two small steps only
-    assert float(unet.conv_out.weight.detach().float().abs().max()) < 0.05
+    assert float(unet.conv_out.weight.detach().float().abs().max()) < 1e-3  # random init: ~0.12
     # continuing needs the same skip
     rc = main(["train", "--data", str(dataset), "--out", str(tmp_path / "m2"), "--preset", "tiny", "--steps", "3",
                "--batch-size", "2", "--model-type", "conditioned", "--prediction-type", "sample",
