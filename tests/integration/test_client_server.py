@@ -128,8 +128,9 @@ def test_prediction_client_prefers_zenoh_and_reads_the_geometry(server):
 
 
 def test_overload_sheds_and_loses_nothing(server):
-    # 4 robots x 4 in flight against a queue of 8 samples: the excess is shed at once
-    report = run_loadtest(LoadConfig(zenoh=server.zenoh_endpoint, robots=4, duration_s=2.0, rate=0, in_flight=4,
+    # 4 robots x 8 in flight against a running batch of 8 plus a queue of 8 samples: at least 16 always over,
+    # shed at once (4 x 4 fit exactly, so on a fast machine nothing was shed)
+    report = run_loadtest(LoadConfig(zenoh=server.zenoh_endpoint, robots=4, duration_s=2.0, rate=0, in_flight=8,
                                      steps=STEPS, deadline_s=20, progress=False, robot_prefix="ovl"))
     assert report["lost"] == 0 and report["mismatched"] == 0
     assert report["ok"] > 0 and report["shed"] > 0
