@@ -258,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
                           f"{r.get('steady_ratio_to_engine', 0) * 100:.1f} % of the engine timed before/after "
                           f"({before['samples_per_s']:.3f}, {after['samples_per_s']:.3f}), "
                           f"{r.get('steady_ratio_to_engine_in_server', 0) * 100:.1f} % of the engine inside the "
-                          f"server; batches {r['batch_sizes']}, lost {r['lost']}, mismatched {r['mismatched']}",
+                          f"server; batches {r['batch_sizes']}, shed {r['shed']} (waited out {r['backoffs']}), lost {r['lost']}, "
+                          f"mismatched {r['mismatched']}",
                           flush=True)
                     before = after
                 zt = report["throughput"]["zenoh"]

@@ -5,7 +5,9 @@ session or HTTP connection pool) and sends cubes cut from simple synthetic rooms
 metre below the sensor, walls with a door, a few boxes, observed from the cube's centre by a 2-D
 line-of-sight test within a random range. Offered load is open loop (``--rate R`` requests per
 second per robot, evenly spaced with jitter) or closed loop (``--rate 0``: each robot keeps
-``--in-flight`` requests outstanding).
+``--in-flight`` requests outstanding). A closed-loop robot whose request was shed waits the server's
+``Retry-After`` before it sends again, as a well-behaved client does (``--ignore-retry-after`` resends
+at once, to see what a storm of impatient clients does to a server).
 
 Every response is checked against its request: request id, robot id, geometry, origin, sample
 count, and every observed voxel preserved (observed occupied predicted occupied, observed free
@@ -164,6 +166,8 @@ class LoadConfig:
         n_samples, steps, sampler: what each request asks for (None: the server's default).
         deadline_s: per-request deadline given to the client.
         max_attempts: the client's bounded retries (1: no retry, so shed requests show).
+        honour_retry_after: closed loop: after a shed request, wait its ``retry_after_s`` (at most
+            ``max_backoff_s``) before the next send; False: send again at once.
         cubes: distinct synthetic cubes per robot (cycled).
         server_pid: also sample this process's RSS (the server on this machine).
         progress: show a tqdm bar.
@@ -180,6 +184,8 @@ class LoadConfig:
     sampler: str | None = None
     deadline_s: float = 30.0
     max_attempts: int = 1
+    honour_retry_after: bool = True
+    max_backoff_s: float = 10.0
     token: str | None = None
     seed: int = 0
     cubes: int = 16
@@ -194,7 +200,8 @@ class LoadConfig:
         checks = [("robots", self.robots >= 1), ("duration_s", self.duration_s > 0), ("rate", self.rate >= 0),
                   ("in_flight", self.in_flight >= 1), ("n_samples", self.n_samples >= 1),
                   ("deadline_s", self.deadline_s > 0), ("max_attempts", self.max_attempts >= 1),
-                  ("cubes", self.cubes >= 1), ("rss_every_s", self.rss_every_s > 0)]
+                  ("cubes", self.cubes >= 1), ("rss_every_s", self.rss_every_s > 0),
+                  ("max_backoff_s", self.max_backoff_s >= 0)]
         for name, ok in checks:
             if not ok:
                 raise ConfigError(f"{name} = {getattr(self, name)!r} is out of range", field=name)
@@ -224,6 +231,8 @@ class _Tally:
     batch_compute: dict[int, list[float]] = field(default_factory=dict)
     done_at: list[tuple[float, int]] = field(default_factory=list)  # (completion time, samples)
     samples_ok: int = 0
+    backoffs: int = 0  # closed loop: sends put off by a shed reply's Retry-After
+    backoff_s: float = 0.0
     finished: int = 0
     mismatched: int = 0
 
@@ -300,7 +309,9 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
                 else:
                     tally.errors[res.error.code] += 1
                     tally.timeline.append((t_sent, res.latency_s, res.error.code))
-            done.put(robot)
+            retry = getattr(res.error, "retry_after_s", None) if res.error is not None else None
+            pause = min(float(retry), cfg.max_backoff_s) if retry and cfg.honour_retry_after else 0.0
+            done.put((robot, pause))
 
         def send(robot: _Robot) -> bool:
             with lock:
@@ -332,7 +343,8 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
         end = t0 + cfg.duration_s
         skipped = 0
         submitted = 0
-        timers: list[tuple[float, int]] = []
+        timers: list[tuple[float, int]] = []  # open loop: each robot's next send
+        backoff: list[tuple[float, int]] = []  # closed loop: robots waiting out a Retry-After
         interval = 1.0 / cfg.rate if cfg.rate > 0 else 0.0
         if cfg.rate > 0:
             for r in robots:  # spread the robots' phases over one interval
@@ -349,14 +361,22 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
             if bar is not None and int(now - t0) > shown:
                 bar.update(int(now - t0) - shown)
                 shown = int(now - t0)
-            wait = min(end - now, 0.25, (timers[0][0] - now) if timers else 0.25)
+            wait = min(end - now, 0.25, (timers[0][0] - now) if timers else 0.25,
+                       (backoff[0][0] - now) if backoff else 0.25)
             try:
-                robot = done.get(timeout=max(0.0, wait))
+                robot, pause = done.get(timeout=max(0.0, wait))
             except queue.Empty:
-                robot = None
+                robot, pause = None, 0.0
             if robot is not None and cfg.rate == 0 and time.monotonic() < end:
-                submitted += send(robot)
+                if pause > 0:
+                    tally.backoffs += 1
+                    tally.backoff_s += pause
+                    heapq.heappush(backoff, (time.monotonic() + pause, robot.index))
+                else:
+                    submitted += send(robot)
             now = time.monotonic()
+            while backoff and backoff[0][0] <= now and now < end:
+                submitted += send(robots[heapq.heappop(backoff)[1]])
             while timers and timers[0][0] <= now and now < end:
                 when, idx = heapq.heappop(timers)
                 if send(robots[idx]):
@@ -399,6 +419,8 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
             "wall_s": wall_s,
             "submitted": submitted,
             "skipped_client_side": skipped,
+            "backoffs": tally.backoffs,
+            "backoff_s": tally.backoff_s,
             "finished": tally.finished,
             "ok": ok,
             "lost": submitted - tally.finished,
@@ -516,6 +538,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deadline", type=float, default=30.0, help="per-request deadline, s (default 30)")
     parser.add_argument("--retries", type=int, default=0,
                         help="re-sends allowed per request (default 0, so shed requests show as shed)")
+    parser.add_argument("--ignore-retry-after", action="store_true",
+                        help="closed loop: send again at once after a shed reply instead of waiting its "
+                             "Retry-After (a storm of impatient clients)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--server-pid", type=int, default=None, help="also sample this process's memory")
     parser.add_argument("--json", required=True, type=Path, help="write the report here")
@@ -527,6 +552,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = LoadConfig(url=args.url, zenoh=args.zenoh, robots=args.robots, duration_s=args.duration, rate=args.rate,
                      in_flight=args.in_flight, n_samples=args.samples, steps=args.steps, sampler=args.sampler,
                      deadline_s=args.deadline, max_attempts=args.retries + 1, seed=args.seed,
+                     honour_retry_after=not args.ignore_retry_after,
                      token=os.environ.get("OCCDIFF_API_TOKEN") or None, server_pid=args.server_pid,
                      progress=not args.no_progress)
     report = run_loadtest(cfg)

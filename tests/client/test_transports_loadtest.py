@@ -15,6 +15,7 @@ from occdiff.cli import main
 from occdiff.client.loadtest import LoadConfig, latency_summary, room_cube, run_loadtest, verify_response
 from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED, UNKNOWN, pack_mask
 from occdiff.shared.errors import ConfigError
+from occdiff.shared.protocol import ErrorReply
 
 
 @pytest.mark.parametrize("geometry", [DEFAULT_GEOMETRY, GEOMETRY])
@@ -88,3 +89,32 @@ def test_short_run_over_zenoh_checks_every_response(tmp_path):
     assert report["latency_s"]["p99"] < 0.5 and report["model"]["model_id"] == "echo"
     assert report["rss_mb"]["client"]["max"] > 10
     assert closed["lost"] == 0 and closed["mismatched"] == 0 and closed["ok"] >= 5, closed["errors"]
+
+
+@pytest.mark.integration
+def test_closed_loop_robots_wait_out_retry_after():
+    """A server that sheds every request but each robot's first: robots that honour Retry-After (0.4 s)
+    send a few times a second; robots that ignore it resend at once, as fast as the answers come."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    model = {"model_id": "echo", "geometry": GEOMETRY.to_dict()}
+    seen: set[str] = set()
+
+    def shed_after_first(req):
+        if req.robot_id in seen:
+            return ErrorReply("overloaded", "queue full", request_id=req.request_id, robot_id=req.robot_id,
+                              retry_after_s=0.4)
+        seen.add(req.robot_id)
+        return echo_response(req)
+
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", model=model, behavior=shed_after_first):
+        polite = run_loadtest(LoadConfig(zenoh=endpoint, robots=2, duration_s=2.0, rate=0, progress=False,
+                                         robot_prefix="polite"))
+        storm = run_loadtest(LoadConfig(zenoh=endpoint, robots=2, duration_s=2.0, rate=0, progress=False,
+                                        robot_prefix="storm", honour_retry_after=False))
+    for r in (polite, storm):
+        assert r["ok"] == 2 and r["lost"] == 0 and r["shed"] == r["submitted"] - 2
+    # 2 robots x 2 s / 0.4 s: about 10 sends each way, and every shed reply was waited out
+    assert 6 <= polite["submitted"] <= 14 and polite["backoffs"] == polite["shed"]
+    assert polite["backoff_s"] == pytest.approx(0.4 * polite["backoffs"])
+    assert storm["backoffs"] == 0 and storm["submitted"] > 5 * polite["submitted"]
