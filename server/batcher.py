@@ -632,7 +632,14 @@ class Batcher:
         promised = min([ticket.received_s + budget] + [t.received_s + budget for q in self._robots.values()
                                                          for t in q])
         if idle or done_at <= promised:
+            # the estimate covers everyone queued: a request queued earlier now shares its batch with
+            # this one (or waits behind it), so its own older, shorter expectation no longer holds and
+            # would count as lateness (inflating the slack) when the batch grows as admitted
             ticket.expected_done = expected
+            for q in self._robots.values():
+                for t in q:
+                    if t.expected_done is not None and t.expected_done < expected:
+                        t.expected_done = expected
             return None
         return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3)
 

@@ -558,3 +558,40 @@ def test_requests_expired_by_a_shed_submit_are_still_answered(engine):
     finally:
         engine.release()
         b.close()
+
+
+class CostedEngine(FakeEngine):
+    """A fake engine whose batches take ``cost[samples]`` seconds of a manual clock."""
+
+    def __init__(self, clock: ManualClock, cost: dict[int, float]) -> None:
+        super().__init__()
+        self.clock, self.cost = clock, cost
+
+    def run(self, jobs):
+        out = super().run(jobs)
+        self.clock.advance(self.cost[sum(j.n_samples for j in jobs)])
+        return out
+
+
+def test_a_batch_that_grows_as_admitted_does_not_count_as_late():
+    clock = ManualClock()
+    cost = {1: 2.0, 2: 3.0, 3: 4.0}
+    engine = CostedEngine(clock, cost)
+    b = clocked(engine, clock, latency_budget_s=10.0)
+    try:
+        for n, s in cost.items():
+            b.seed_cost(n, 30, s)
+        engine.hold()
+        first = b.submit("r0", make_job(0))
+        wait_started(engine)
+        # behind the running 2 s batch: r1 alone expects 2 + 2 s; r2 and r3 join its batch, which then
+        # takes 4 s, as the cost model said when it admitted r3. Nobody came late against that estimate
+        futs = [b.submit(f"r{k}", make_job(k)) for k in (1, 2, 3)]
+        engine.release()
+        assert first.result(5).compute_s == pytest.approx(2.0)
+        assert [f.result(5).batch_samples for f in futs] == [3, 3, 3]
+        assert futs[0].result(5).compute_s == pytest.approx(4.0)
+        assert b._slack_s == pytest.approx(0.0)  # r1's first expectation (4 s) would make it 0.3 * 2 s
+    finally:
+        engine.release()
+        b.close()
