@@ -13,7 +13,8 @@ One pose of :meth:`RobotLoop.process`:
    ``max_rounds_in_flight`` rounds are unanswered: cut the RC cube around the sensor, select
    frontiers (GBPlanner-style, :func:`~occdiff.client.frontiers.select_frontiers`) and cut an FC
    cube around each; submit them all (``rc_samples`` / ``fc_samples`` samples each) without
-   blocking. A due round that finds the server busy goes out at the first pose with room.
+   blocking. A due round that finds the server busy goes out at the first pose with room; after a
+   shed request (``overloaded``) no round goes out until its ``Retry-After`` has passed.
 4. **Evaluate** every ``metrics_every`` poses: IoU / precision / recall of occupied voxels against
    the ground truth, for the sensor-only map (BL) and each merged map, in the *explored region*
    (the union of the RC cube boxes at every pose so far) and the *frontier region* (the union of
@@ -46,7 +47,7 @@ from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
 from occdiff.client.render import MapSnapshot, take_snapshot
 from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
 from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
-from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError
+from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError, Overloaded
 from occdiff.shared.protocol import PredictRequest
 
 if TYPE_CHECKING:
@@ -55,6 +56,8 @@ if TYPE_CHECKING:
 __all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "occupancy_scores"]
 
 log = logging.getLogger(__name__)
+
+MAX_HOLD_S = 30.0  # the longest a Retry-After holds the next round back
 
 MergeMethod = Literal["pmm", "osmm"]
 Status = Literal["disabled", "waiting", "available", "unavailable"]
@@ -337,6 +340,7 @@ class RobotLoop:
         self._round_ids = 0
         self._request_seq = 0
         self._next_round_pose = 0
+        self._hold_until = 0.0  # monotonic time before which no round goes out (a server's Retry-After)
         self._pose = -1
         self._t0 = time.monotonic()
         self._last_frontiers: FrontierResult | None = None
@@ -420,7 +424,9 @@ class RobotLoop:
         self.poll()
         tm["merge"] = (time.perf_counter() - t) * 1e3
         if cfg.predict_every and self._pose >= self._next_round_pose and self.geometry is not None:
-            if len(self._rounds) < cfg.max_rounds_in_flight:
+            if time.monotonic() < self._hold_until:  # shed: the server asked us to wait
+                self.counts["rounds_deferred_overloaded"] += 1
+            elif len(self._rounds) < cfg.max_rounds_in_flight:
                 self._submit_round(frame, tm)
                 self._next_round_pose = self._pose + cfg.predict_every
             else:
@@ -531,6 +537,9 @@ class RobotLoop:
             err = res.error
             rec.ok, rec.error = False, err.code if err is not None else "unknown"
             self.counts[f"failed_{rec.error}"] += 1
+            retry = getattr(err, "retry_after_s", None)
+            if isinstance(err, Overloaded) and retry:  # honour Retry-After: the next round waits it out
+                self._hold_until = max(self._hold_until, time.monotonic() + min(float(retry), MAX_HOLD_S))
             self._set_status("unavailable", f"{rec.error}: {err.message if err is not None else ''}")
         rec.merged_pose = self._pose
         if rnd is not None:

@@ -249,3 +249,35 @@ def test_server_killed_mid_run_then_restarted(world, server):
         summary = loop.summary()
         assert summary["predictions"]["ok"] > len(merged_before) and sum(summary["predictions"]["failed"].values())
         json.dumps(summary, allow_nan=False)
+
+
+@pytest.mark.integration
+def test_a_shed_round_holds_the_next_one_for_retry_after(world):
+    """Against a server (Zenoh echo fake) that sheds everything with Retry-After 1.5 s, the loop keeps
+    mapping and sends no round until the wait is over."""
+    import zenoh
+    from transport_fakes import GEOMETRY, EchoServer, free_port, router_config
+
+    from occdiff.client.transports import ClientConfig, PredictionClient
+    from occdiff.shared.protocol import ErrorReply
+
+    def shed(req):
+        return ErrorReply("overloaded", "queue full", request_id=req.request_id, robot_id=req.robot_id,
+                          retry_after_s=1.5)
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    frames = cycle(list(SimulatedSource(world, LIDAR, max_frames=6)))
+    cfg = RobotConfig(predict_every=1, frontier_centric=False, rc_samples=1, metrics_every=0, snapshots=0,
+                      lidar=LIDAR)
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", behavior=shed,
+                                                      model={"model_id": "echo", "geometry": GEOMETRY.to_dict()}):
+        ccfg = ClientConfig(robot_id="held-robot", zenoh=(endpoint,), deadline_s=5.0, max_attempts=1)
+        with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            _drive(loop, frames, lambda: loop.counts["failed_overloaded"] >= 1, 30)
+            shed_at = time.monotonic()
+            _drive(loop, frames, lambda: time.monotonic() - shed_at > 1.0, 30)
+            assert loop.counts["rounds"] == 1 and loop.counts["rounds_deferred_overloaded"] >= 5
+            _drive(loop, frames, lambda: loop.counts["rounds"] == 2, 30)  # sent again once the wait is over
+            assert time.monotonic() - shed_at >= 1.3
+    assert loop.primary.scans > 10  # mapping never paused
