@@ -124,14 +124,15 @@ def overhead_rounds(engine: Any, http: Any, zp: Any, geometry: Any, args: argpar
     return out
 
 
-def engine_throughput(engine: Any, geometry: Any, args: argparse.Namespace) -> dict[str, Any]:
+def engine_throughput(engine: Any, geometry: Any, args: argparse.Namespace, batch: int | None = None) -> dict[str, Any]:
     from occdiff.client.loadtest import room_cube
     from occdiff.server.jobs import Job
     from occdiff.shared.cube import FREE, OCCUPIED
 
+    batch = args.batch if batch is None else batch
     rng = np.random.default_rng(2)
     jobs = []
-    for i in range(args.batch):
+    for i in range(batch):
         c = room_cube(rng, geometry)
         jobs.append(Job(occupied=c == OCCUPIED, free=c == FREE, n_samples=1, steps=args.steps, sampler="ddpm",
                         seed=i))
@@ -142,8 +143,8 @@ def engine_throughput(engine: Any, geometry: Any, args: argparse.Namespace) -> d
         engine.run(jobs)
         times.append(time.perf_counter() - t)
     med = statistics.median(times)
-    return {"batch_samples": args.batch, "steps": args.steps, "batch_s": summary(times),
-            "samples_per_s": args.batch / med}
+    return {"batch_samples": batch, "steps": args.steps, "batch_s": summary(times),
+            "samples_per_s": batch / med}
 
 
 def save(report: dict[str, Any], path: Path) -> None:
@@ -164,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=8)
     p.add_argument("--batch", type=int, default=8, help="engine batch = server max batch samples")
     p.add_argument("--batch-repeats", type=int, default=2)
+    p.add_argument("--engine-batches", default="1,2,3,4,8",
+                   help="comma list of batch sizes to time the engine at besides --batch, so the server's "
+                        "throughput can also be read against the engine's best batch size (empty: none)")
     p.add_argument("--throughput-s", type=float, default=45.0, help="seconds of the 8-robot run per transport")
     p.add_argument("--load-s", type=float, default=45.0, help="seconds of each open-loop run")
     p.add_argument("--unloaded-fraction", type=float, default=0.5)
@@ -225,6 +229,17 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"engine batched throughput at batch {args.batch}", flush=True)
                 report["engine_batched"] = eng_tp = engine_throughput(engine, geometry, args)
                 print(f"  {eng_tp['samples_per_s']:.3f} samples/s", flush=True)
+                sizes = sorted({int(v) for v in args.engine_batches.split(",") if v.strip()} - {args.batch})
+                if sizes:
+                    print(f"engine at batch sizes {sizes} (samples/s)", flush=True)
+                    by = {str(args.batch): eng_tp}
+                    for n in sizes:
+                        by[str(n)] = engine_throughput(engine, geometry, args, n)
+                        print(f"  batch {n}: {by[str(n)]['samples_per_s']:.3f}", flush=True)
+                    report["engine_by_batch"] = dict(sorted(by.items(), key=lambda kv: int(kv[0])))
+                    best = max(by.values(), key=lambda r: r["samples_per_s"])
+                    report["engine_best"] = {"batch_samples": best["batch_samples"],
+                                             "samples_per_s": best["samples_per_s"]}
             save(report, args.json)
             base = dict(robots=args.robots, steps=args.steps, deadline_s=args.deadline, progress=True,
                         server_pid=srv.pid)
@@ -246,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
                     r["ratio_to_engine"] = r["samples_per_s"] / ref
                     if r["steady_samples_per_s"]:
                         r["steady_ratio_to_engine"] = r["steady_samples_per_s"] / ref
+                        if "engine_best" in report:  # timed at the start, unlike ref: a rough second view
+                            r["steady_ratio_to_engine_best"] = (r["steady_samples_per_s"]
+                                                                / report["engine_best"]["samples_per_s"])
                     # the same engine inside the server, timed during this very run (same CPU contention)
                     inside = r["compute_s_by_batch_size"].get(str(args.batch))
                     if inside:
