@@ -9,7 +9,8 @@ Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.serve
   its oldest request was queued, whichever comes first, or at once when every recently active robot
   already has a request waiting (``early_start``: more waiting would only add latency); while robots are
   still expected, a batch also waits until ``wait_fraction`` of a batch's compute time has passed since the
-  engine became free, so robots just answered can rejoin (closed-loop robots stay in one batch);
+  engine became free, so robots just answered can rejoin (closed-loop robots stay in one batch), unless
+  the latency budget has no room for one more sample in it;
 - **fairness**: requests queue per robot and a batch is filled round-robin, one request per robot per pass;
   the group is chosen by the robot whose turn it is, and served robots move to the back of the rotation;
 - **deadlines**: a request whose deadline passes while it waits is answered
@@ -38,7 +39,7 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -408,7 +409,8 @@ class Batcher:
                     group = head.group
                     oldest = min(t.queued_at for q in self._robots.values() for t in q if t.group == group)
                     wait = self._start_at_locked(oldest, group) - self._clock()
-                    full = self._group_samples_locked(group) >= self.policy.max_batch_samples
+                    full = (self._group_samples_locked(group) >= self.policy.max_batch_samples
+                            or self._budget_full_locked(head, self._clock()))
                     if full or wait <= 0 or self._closing or self._everyone_waiting_locked(group):
                         batch = self._take_batch_locked(group)
                         self._batch_started = self._clock()
@@ -596,7 +598,7 @@ class Batcher:
             total -= victim.samples
         return victims
 
-    def _over_budget_locked(self, ticket: _Ticket, now: float) -> tuple[float, float] | None:
+    def _over_budget_locked(self, ticket: _Ticket, now: float, *, commit: bool = True) -> tuple[float, float] | None:
         """With a latency budget: ``(expected seconds from the ticket's arrival to its answer, retry-after)``
         when admitting it would answer it, or any queued request, past the budget; else None.
 
@@ -604,7 +606,7 @@ class Batcher:
         group's batches with the ticket added, so whatever the round-robin order, everyone queued is
         expected to be answered by then; plus a slack learned from how late answers came against such
         estimates. Before the first batch there is no cost model and no budget check. An admitted
-        ticket keeps its estimate (``expected_done``) for that slack.
+        ticket keeps its estimate (``expected_done``) for that slack; ``commit=False`` only asks.
         """
         budget = self.policy.latency_budget_s
         if budget is None or not self._cost.ready:
@@ -632,6 +634,8 @@ class Batcher:
         promised = min([ticket.received_s + budget] + [t.received_s + budget for q in self._robots.values()
                                                          for t in q])
         if idle or done_at <= promised:
+            if not commit:
+                return None
             # the estimate covers everyone queued: a request queued earlier now shares its batch with
             # this one (or waits behind it), so its own older, shorter expectation no longer holds and
             # would count as lateness (inflating the slack) when the batch grows as admitted
@@ -642,6 +646,15 @@ class Batcher:
                         t.expected_done = expected
             return None
         return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3)
+
+    def _budget_full_locked(self, head: _Ticket, now: float) -> bool:
+        """With a latency budget: whether one more 1-sample request of ``head``'s group arriving now would be
+        shed, so waiting for robots to rejoin the next batch can only add latency."""
+        if self.policy.latency_budget_s is None or not self._cost.ready:
+            return False
+        probe = _Ticket(robot_id="", job=replace(head.job, n_samples=1), received_s=now, queued_at=now,
+                        deadline_at=None, budget_s=None)
+        return self._over_budget_locked(probe, now, commit=False) is not None
 
     @property
     def shed_over_budget(self) -> int:

@@ -595,3 +595,26 @@ def test_a_batch_that_grows_as_admitted_does_not_count_as_late():
     finally:
         engine.release()
         b.close()
+
+
+@pytest.mark.parametrize(("budget", "starts_at_once"), [(6.0, True), (10.0, False)])
+def test_a_batch_waits_for_rejoining_robots_only_while_the_budget_has_room(budget, starts_at_once):
+    """Early start waits ``wait_fraction`` of a batch time after the engine frees up, for robots just
+    answered to rejoin; under a latency budget that no second sample fits, the wait gains nothing."""
+    clock = ManualClock()
+    engine = CostedEngine(clock, {1: 4.0, 2: 7.0})
+    b = clocked(engine, clock, early_start=True, wait_fraction=1.0, latency_budget_s=budget)
+    try:
+        b.seed_cost(2, 30, 7.0)
+        for k in range(4):  # r1 and r2 become active robots (two requests each); batches of 1 take 4 s
+            clock.advance(4.0)  # each comes after the rejoin wait, so it starts at once
+            b.submit(f"r{1 + k % 2}", make_job(k)).result(5)
+        engine.started.clear()
+        fut = b.submit("r1", make_job(9))  # r2 has nothing queued: it may be about to rejoin
+        # a 2-sample batch would be answered 7 s after now: within a 10 s budget, past a 6 s one
+        assert engine.started.wait(0.5) is starts_at_once
+        if not starts_at_once:
+            clock.advance(4.0)  # the wait (1.0 x the 4 s batch time) passes
+        assert fut.result(5).batch_samples == 1
+    finally:
+        b.close()
