@@ -27,6 +27,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from occdiff.server.service import PredictionService, Reply
 from occdiff.shared.cube import packed_length
 from occdiff.shared.errors import (
+    BodyTimeout,
     FieldTypeError,
     FieldValueError,
     MalformedMessage,
@@ -85,8 +86,10 @@ def _error_response(path: str, exc: OccdiffError) -> Response:
 
 
 def create_app(service: PredictionService, *, max_body_bytes: int = MAX_MESSAGE_BYTES,
-               max_batch_items: int = 64, api_token: str | None = None) -> FastAPI:
-    """The FastAPI app of one server. ``api_token``: bearer token required on ``/v1/*`` (None: open)."""
+               max_batch_items: int = 64, api_token: str | None = None, body_timeout_s: float = 30.0) -> FastAPI:
+    """The FastAPI app of one server. ``api_token``: bearer token required on ``/v1/*`` (None: open);
+    ``body_timeout_s``: a request body that has not fully arrived after this long is answered 408
+    (a slow or stalled client does not hold a request open for ever)."""
     if max_batch_items > MAX_BATCH_ITEMS:
         raise ValueError(f"max_batch_items must be at most {MAX_BATCH_ITEMS}, got {max_batch_items}")
     app = FastAPI(title="occdiff prediction server", version=str(PROTOCOL_VERSION),
@@ -114,11 +117,16 @@ def create_app(service: PredictionService, *, max_body_bytes: int = MAX_MESSAGE_
             raise MalformedMessage(f"Content-Type must be {want}, got {ctype!r}")
         chunks: list[bytes] = []
         total = 0
-        async for chunk in request.stream():
-            total += len(chunk)
-            if total > max_body_bytes:  # chunked or lying Content-Length: stop reading at the limit
-                raise MessageTooLarge(f"body exceeds the limit of {max_body_bytes} bytes")
-            chunks.append(chunk)
+        try:
+            async with asyncio.timeout(body_timeout_s):
+                async for chunk in request.stream():
+                    total += len(chunk)
+                    if total > max_body_bytes:  # chunked or lying Content-Length: stop reading at the limit
+                        raise MessageTooLarge(f"body exceeds the limit of {max_body_bytes} bytes")
+                    chunks.append(chunk)
+        except TimeoutError:
+            raise BodyTimeout(f"the request body did not arrive within {body_timeout_s:g} s ({total} bytes "
+                              f"read{f' of {length}' if length is not None else ''})") from None
         return b"".join(chunks)
 
     async def answer(fut: Any) -> Reply:
@@ -297,7 +305,7 @@ _DESCRIPTION = """\
 Diffusion-based 3D occupancy prediction. Prediction bodies are **msgpack** (`application/x-msgpack`), the
 wire protocol v1 of `occdiff.shared.protocol`: the same bytes travel over Zenoh. Schemas below describe the
 msgpack maps (`format: binary` fields are msgpack bin). Errors: 400 malformed request (precise message from
-the error tree), 401 bearer token, 413 body too large, 503 shed (`Retry-After`) or draining, 504 deadline.
+the error tree), 401 bearer token, 408 body too slow to arrive, 413 body too large, 503 shed (`Retry-After`) or draining, 504 deadline.
 """
 
 _BIN = {"type": "string", "format": "binary"}
@@ -387,6 +395,7 @@ def _msgpack_responses(ok_schema: str) -> dict[int | str, dict[str, Any]]:
         200: {"description": "the answer", "content": {CONTENT_TYPE: {"schema": _ref(ok_schema)}}},
         400: {"description": "malformed request (precise message, field)", **err},
         401: {"description": "missing or wrong bearer token", **err},
+        408: {"description": "the body did not arrive within the server's body timeout", **err},
         413: {"description": "body too large", **err},
         503: {"description": "overloaded (Retry-After) or shutting down", **err},
         504: {"description": "deadline passed before the request was computed", **err},
@@ -405,5 +414,6 @@ def _json_route() -> dict[str, Any]:
 def _json_error_responses() -> dict[int | str, dict[str, Any]]:
     err = {"content": {"application/json": {"schema": _ref("JsonError")}}}
     return {400: {"description": "malformed request", **err}, 401: {"description": "bearer token", **err},
-            413: {"description": "body too large", **err}, 503: {"description": "overloaded or draining", **err},
+            408: {"description": "body too slow", **err}, 413: {"description": "body too large", **err},
+            503: {"description": "overloaded or draining", **err},
             504: {"description": "deadline passed", **err}}

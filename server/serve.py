@@ -77,7 +77,7 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
             from occdiff.server.http_app import create_app
 
             app = create_app(service, max_body_bytes=cfg.max_body_bytes, max_batch_items=cfg.max_batch_items,
-                             api_token=cfg.api_token)
+                             api_token=cfg.api_token, body_timeout_s=cfg.body_timeout_s)
             http = _HttpThread(app, cfg.http[0], cfg.http[1], cfg.log_level, cfg.drain_timeout_s)
             http.start()
         if cfg.zenoh is not None:

@@ -52,6 +52,7 @@ class Settings:
     wait_fraction: float = 0.05
     latency_budget_s: float | None = None  # None: admit by queue length alone
     max_body_bytes: int = MAX_MESSAGE_BYTES
+    body_timeout_s: float = 30.0
     max_batch_items: int = 64
     drain_timeout_s: float = 30.0
     threads: int | None = None
@@ -85,6 +86,7 @@ class Settings:
         if self.latency_budget_s is not None:
             _check_range("latency_budget_s", self.latency_budget_s, 1e-3, 3600)
         _check_range("max_body_bytes", self.max_body_bytes, 1024, 1 << 30)
+        _check_range("body_timeout_s", self.body_timeout_s, 1e-3, 3600)
         _check_range("max_batch_items", self.max_batch_items, 1, MAX_BATCH_ITEMS)
         _check_range("drain_timeout_s", self.drain_timeout_s, 0, 3600)
         if self.threads is not None:
@@ -160,7 +162,8 @@ def _check_range(name: str, value: float, lo: float, hi: float) -> None:
 
 
 _INTS = ("max_batch_samples", "max_queue_samples", "max_body_bytes", "max_batch_items", "threads")
-_FLOATS = ("max_wait_ms", "wait_fraction", "latency_budget_s", "drain_timeout_s", "switch_interval_s")
+_FLOATS = ("max_wait_ms", "wait_fraction", "latency_budget_s", "body_timeout_s", "drain_timeout_s",
+           "switch_interval_s")
 
 
 def _parse(name: str, raw: str) -> Any:
@@ -225,6 +228,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "[OCCDIFF_LATENCY_BUDGET_S]")
     a("--max-body-bytes", type=int, help=f"HTTP body / Zenoh payload limit (default {MAX_MESSAGE_BYTES}) "
                                          "[OCCDIFF_MAX_BODY_BYTES]")
+    a("--body-timeout-s", type=float,
+      help="longest an HTTP request body may take to arrive, s; slower bodies get 408 body_timeout "
+           "(default 30) [OCCDIFF_BODY_TIMEOUT_S]")
     a("--max-batch-items", type=int, help="items per /v1/predict/batch (default 64) [OCCDIFF_MAX_BATCH_ITEMS]")
     a("--drain-timeout-s", type=float, help="longest drain on SIGTERM, s (default 30) [OCCDIFF_DRAIN_TIMEOUT_S]")
     a("--threads", type=int, help="torch intra-op threads (default: torch's) [OCCDIFF_THREADS]")

@@ -8,6 +8,7 @@ or a Zenoh :class:`~occdiff.shared.protocol.ErrorReply` only at the edge::
     ├── GeometryError              a cube geometry or origin that cannot be
     ├── ProtocolError              a message that cannot be decoded (HTTP 400/413)
     │   ├── MessageTooLarge        the encoded message is over the size limit (413)
+    │   ├── BodyTimeout            an HTTP body that did not arrive in time (408)
     │   ├── MalformedMessage       not msgpack, not a map, or an unknown message type
     │   ├── VersionMismatch        the message speaks another protocol version
     │   └── FieldError             one field is wrong; ``.field`` names it
@@ -35,6 +36,7 @@ Each error carries a stable machine-readable ``code`` used on the wire.
 from __future__ import annotations
 
 __all__ = [
+    "BodyTimeout",
     "ConfigError",
     "ConflictingVoxels",
     "DataError",
@@ -88,6 +90,11 @@ class ProtocolError(OccdiffError):
 class MessageTooLarge(ProtocolError):
     code = "too_large"
     http_status = 413
+
+
+class BodyTimeout(ProtocolError):
+    code = "body_timeout"
+    http_status = 408
 
 
 class MalformedMessage(ProtocolError):

@@ -166,9 +166,17 @@ def test_overload_sheds_with_503_and_retry_after():
         app = create_app(service)
         engine.hold()
         threading.Timer(0.5, engine.release).start()
-        reqs = [("POST", "/v1/predict", {"content": encode(make_request(f"q{i}", "r1")), "headers": MSGPACK})
-                for i in range(6)]
-        resps = call_many(app, reqs)
+
+        async def go():
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as c:
+                def post(i):
+                    return c.post("/v1/predict", content=encode(make_request(f"q{i}", "r1")), headers=MSGPACK)
+                first = asyncio.ensure_future(post(0))
+                # the first one in the engine before the rest arrive (else the queue holds it and one fewer)
+                assert await asyncio.get_running_loop().run_in_executor(None, engine.started.wait, 5)
+                return [*await asyncio.gather(*(post(i) for i in range(1, 6))), await first]
+
+        resps = asyncio.run(go())
         codes = sorted(r.status_code for r in resps)
         assert codes.count(200) == 3 and codes.count(503) == 3, codes  # 1 running + 2 queued, 3 shed
         for r in resps:
@@ -313,3 +321,50 @@ def free_port() -> int:
     from occdiff.server.testing import free_port as pick
 
     return pick()
+
+
+def test_a_body_that_stalls_is_408_not_a_hung_request(stack):
+    app = create_app(stack[2], body_timeout_s=0.3)
+    body = encode(make_request())
+
+    async def stalls():
+        yield body[:100]
+        await asyncio.sleep(30)  # the rest never comes
+        yield body[100:]
+
+    t = time.monotonic()
+    resp = call(app, "POST", "/v1/predict", content=stalls(), headers=MSGPACK)
+    assert resp.status_code == 408 and time.monotonic() - t < 5
+    err = error_of(resp)
+    assert err.code == "body_timeout" and "did not arrive within 0.3 s (100 bytes read)" in err.message
+    # a body that arrives in time is served as before
+    assert call(app, "POST", "/v1/predict", content=body, headers=MSGPACK).status_code == 200
+
+
+@pytest.mark.integration
+def test_real_uvicorn_answers_a_stalled_body_with_408(free_port):
+    import socket
+
+    from occdiff.server.serve import serve
+    from occdiff.server.settings import Settings
+
+    cfg = Settings(model="unused", http=("127.0.0.1", free_port), zenoh=None, server_id="t2", body_timeout_s=0.5)
+    stop, ready = threading.Event(), threading.Event()
+    th = threading.Thread(target=lambda: serve(FakeEngine(), cfg, stop=stop, on_ready=lambda _: ready.set()))
+    th.start()
+    try:
+        assert ready.wait(20)
+        body = encode(make_request("slow"))
+        with socket.create_connection(("127.0.0.1", free_port), timeout=10) as s:
+            s.sendall(b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: " + CONTENT_TYPE.encode()
+                      + f"\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:50])
+            t = time.monotonic()
+            head = s.recv(65536).decode("latin-1")  # nothing more is sent: the server must answer by itself
+            waited = time.monotonic() - t
+        assert head.startswith("HTTP/1.1 408"), head[:200]
+        assert 0.3 < waited < 5 and "body_timeout" in head
+        with httpx.Client(base_url=f"http://127.0.0.1:{free_port}", timeout=10) as c:  # still serving
+            assert c.post("/v1/predict", content=body, headers=MSGPACK).status_code == 200
+    finally:
+        stop.set()
+        th.join(20)

@@ -27,12 +27,15 @@ def test_defaults_bind_loopback():
 def test_flags_win_over_environment_over_defaults():
     env = {"OCCDIFF_MODEL": "from-env", "OCCDIFF_MAX_BATCH_SAMPLES": "4", "OCCDIFF_MAX_WAIT_MS": "2.5",
            "OCCDIFF_ZENOH_MODE": "client", "OCCDIFF_HTTP": "0.0.0.0:9000", "OCCDIFF_API_TOKEN": "tok",
-           "OCCDIFF_COMPILE": "true", "OCCDIFF_SERVER_ID": "gpu-1", "OCCDIFF_LATENCY_BUDGET_S": "12.5"}
+           "OCCDIFF_COMPILE": "true", "OCCDIFF_SERVER_ID": "gpu-1", "OCCDIFF_LATENCY_BUDGET_S": "12.5",
+           "OCCDIFF_BODY_TIMEOUT_S": "7"}
     s = parse(["--max-batch-samples", "16"], env)
     assert str(s.model) == "from-env" and s.max_batch_samples == 16 and s.max_wait_ms == 2.5
     assert s.zenoh_mode == "client" and s.http == ("0.0.0.0", 9000) and s.compile and s.server_id == "gpu-1"
     assert s.api_token == "tok" and s.describe()["api_token"] == "set" and s.latency_budget_s == 12.5
     assert parse(["--model", "m"]).latency_budget_s is None
+    assert s.body_timeout_s == 7.0 and parse(["--model", "m"]).body_timeout_s == 30.0
+    assert parse(["--model", "m", "--body-timeout-s", "2"], env).body_timeout_s == 2.0
     assert parse(["--model", "flag"], env).model.name == "flag"
 
 
@@ -55,6 +58,7 @@ def test_off_turns_a_front_end_off():
     (["--model", "m", "--server-id", "a/b"], {}, "--server-id"),
     (["--model", "m", "--log-level", "loud"], {}, "--log-level"),
     (["--model", "m", "--latency-budget-s", "0"], {}, "--latency-budget-s must lie in"),
+    (["--model", "m"], {"OCCDIFF_BODY_TIMEOUT_S": "0"}, "--body-timeout-s must lie in"),
 ])
 def test_bad_values_are_precise_config_errors(argv, env, words):
     with pytest.raises(ConfigError, match=words):
