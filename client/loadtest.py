@@ -186,6 +186,7 @@ class LoadConfig:
     max_attempts: int = 1
     honour_retry_after: bool = True
     max_backoff_s: float = 10.0
+    zenoh_config: str | None = None
     token: str | None = None
     seed: int = 0
     cubes: int = 16
@@ -257,7 +258,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
         for i in range(cfg.robots):
             ccfg = ClientConfig(robot_id=f"{cfg.robot_prefix}{i}", zenoh=(cfg.zenoh,) if cfg.zenoh else (),
                                 http=(cfg.url,) if cfg.url else (), token=cfg.token, deadline_s=cfg.deadline_s,
-                                max_attempts=cfg.max_attempts, max_results=0,
+                                max_attempts=cfg.max_attempts, max_results=0, zenoh_config=cfg.zenoh_config,
                                 http_max_in_flight=max(1, cfg.in_flight))
             robots.append(_Robot(i, PredictionClient(ccfg), [], []))
         if cfg.zenoh:
@@ -538,6 +539,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deadline", type=float, default=30.0, help="per-request deadline, s (default 30)")
     parser.add_argument("--retries", type=int, default=0,
                         help="re-sends allowed per request (default 0, so shed requests show as shed)")
+    parser.add_argument("--zenoh-config", default=None, metavar="FILE",
+                        help="Zenoh JSON5 file for tls/ endpoints (default: $OCCDIFF_ZENOH_CONFIG)")
     parser.add_argument("--ignore-retry-after", action="store_true",
                         help="closed loop: send again at once after a shed reply instead of waiting its "
                              "Retry-After (a storm of impatient clients)")
@@ -553,6 +556,7 @@ def run(args: argparse.Namespace) -> int:
                      in_flight=args.in_flight, n_samples=args.samples, steps=args.steps, sampler=args.sampler,
                      deadline_s=args.deadline, max_attempts=args.retries + 1, seed=args.seed,
                      honour_retry_after=not args.ignore_retry_after,
+                     zenoh_config=args.zenoh_config or os.environ.get("OCCDIFF_ZENOH_CONFIG") or None,
                      token=os.environ.get("OCCDIFF_API_TOKEN") or None, server_pid=args.server_pid,
                      progress=not args.no_progress)
     report = run_loadtest(cfg)

@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           "predictions (required)")
     srv.add_argument("--robot-id", default="robot", help="this robot's id (default robot)")
     srv.add_argument("--token", default=None, help="HTTP bearer token (default: $OCCDIFF_API_TOKEN)")
+    srv.add_argument("--zenoh-config", default=None, metavar="FILE",
+                     help="Zenoh JSON5 file for tls/ endpoints (CA, client certificate; docs/deployment.md) "
+                          "(default: $OCCDIFF_ZENOH_CONFIG)")
     srv.add_argument("--deadline-s", type=float, default=15.0, help="budget of one request, seconds")
     pred = parser.add_argument_group("predictions")
     pred.add_argument("--merge", choices=("pmm", "osmm", "both"), default="pmm",
@@ -138,8 +141,9 @@ def run(args: argparse.Namespace) -> int:
         from occdiff.client.transports import ClientConfig, PredictionClient
 
         token = args.token if args.token is not None else os.environ.get("OCCDIFF_API_TOKEN") or None
+        zcfg = args.zenoh_config if args.zenoh_config is not None else os.environ.get("OCCDIFF_ZENOH_CONFIG") or None
         client = PredictionClient(ClientConfig(robot_id=args.robot_id, zenoh=zenoh, http=http, token=token,
-                                               deadline_s=args.deadline_s))
+                                               deadline_s=args.deadline_s, zenoh_config=zcfg))
     try:
         with RobotLoop(source, client, cfg, truth=truth) as loop:
             loop.run(progress=not args.no_progress)

@@ -81,6 +81,8 @@ class ClientConfig:
         backoff_s: ``(first, max)`` wait between looks for a server while none is available.
         max_results: finished results kept for :meth:`PredictionClient.poll` (oldest dropped).
         http_max_in_flight: HTTP requests sent at once per server.
+        zenoh_config: a Zenoh JSON5 file loaded under the endpoints (TLS certificates for
+            ``tls/`` endpoints, see docs/deployment.md); None: plain defaults.
     """
 
     robot_id: str
@@ -95,6 +97,7 @@ class ClientConfig:
     backoff_s: tuple[float, float] = (0.05, 0.5)
     max_results: int = 1024
     http_max_in_flight: int = 8
+    zenoh_config: str | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -207,9 +210,10 @@ class PredictionClient:
                  http: Sequence[Predictor] | None = None) -> None:
         self.config = config
         if zenoh is None and config.zenoh:
-            from .zenoh import ZenohPredictor  # only robots that use Zenoh load it
+            from .zenoh import ZenohPredictor, zenoh_config  # only robots that use Zenoh load it
 
-            zenoh = ZenohPredictor(list(config.zenoh), timeout_s=config.deadline_s)
+            zenoh = ZenohPredictor(list(config.zenoh), timeout_s=config.deadline_s,
+                                   config=zenoh_config(list(config.zenoh), config_file=config.zenoh_config))
         self._zenoh = zenoh
         if http is None:
             from .http import HttpPredictor

@@ -62,15 +62,22 @@ def model_key(server_id: str) -> str:
     return f"{keys.server_token_key(server_id)}/{MODEL_SUFFIX}"
 
 
-def zenoh_config(endpoints: Sequence[str], *, mode: str = "client") -> zenoh.Config:
+def zenoh_config(endpoints: Sequence[str], *, mode: str = "client", config_file: str | None = None) -> zenoh.Config:
     """A Zenoh config that connects to ``endpoints`` (e.g. ``["tcp/127.0.0.1:7447"]``) and nothing
-    else: multicast and gossip scouting off, no listening socket in client mode."""
+    else: multicast and gossip scouting off, no listening socket in client mode.
+
+    ``config_file`` (JSON5, e.g. the TLS settings for ``tls/`` endpoints: ``root_ca_certificate``,
+    with mTLS ``connect_certificate`` / ``connect_private_key``) is loaded first; mode, endpoints and
+    scouting are then set from the arguments (docs/deployment.md, "Zenoh TLS")."""
     eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
     if not eps or not all(isinstance(e, str) and "/" in e for e in eps):
         raise ConfigError(f"endpoints must be Zenoh locators like 'tcp/127.0.0.1:7447', got {endpoints!r}")
     if mode not in ("client", "peer"):
         raise ConfigError(f"mode must be 'client' or 'peer', got {mode!r}")
-    cfg = zenoh.Config()
+    try:
+        cfg = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
+        raise ConfigError(f"cannot load the Zenoh config {config_file}: {exc}", field="zenoh_config") from None
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("connect/endpoints", json.dumps(eps))
     cfg.insert_json5("listen/endpoints", "[]")
