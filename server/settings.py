@@ -145,6 +145,8 @@ class Settings:
             kw["http"] = None
         if kw.get("zenoh") is _NONE:
             kw["zenoh"] = None
+        if kw.get("latency_budget_s") is _NONE:
+            kw["latency_budget_s"] = None
         if kw.get("zenoh_config") is not None:
             kw["zenoh_config"] = Path(kw["zenoh_config"])
         kw.setdefault("server_id", default_server_id())
@@ -180,6 +182,8 @@ def _parse(name: str, raw: str) -> Any:
         return (host, int(port))
     if name == "zenoh":
         return _NONE if text.lower() in _OFF else text
+    if name == "latency_budget_s" and text.lower() in _OFF:
+        return _NONE  # explicitly off (e.g. compose's empty default)
     if name in _INTS:
         try:
             return int(text)

@@ -34,6 +34,8 @@ def test_flags_win_over_environment_over_defaults():
     assert s.zenoh_mode == "client" and s.http == ("0.0.0.0", 9000) and s.compile and s.server_id == "gpu-1"
     assert s.api_token == "tok" and s.describe()["api_token"] == "set" and s.latency_budget_s == 12.5
     assert parse(["--model", "m"]).latency_budget_s is None
+    assert parse(["--model", "m"], {"OCCDIFF_LATENCY_BUDGET_S": "off"}).latency_budget_s is None
+    assert parse(["--model", "m"], {"OCCDIFF_LATENCY_BUDGET_S": ""}).latency_budget_s is None
     assert s.body_timeout_s == 7.0 and parse(["--model", "m"]).body_timeout_s == 30.0
     assert parse(["--model", "m", "--body-timeout-s", "2"], env).body_timeout_s == 2.0
     assert parse(["--model", "flag"], env).model.name == "flag"
