@@ -359,10 +359,19 @@ def test_real_uvicorn_answers_a_stalled_body_with_408(free_port):
             s.sendall(b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: " + CONTENT_TYPE.encode()
                       + f"\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:50])
             t = time.monotonic()
-            head = s.recv(65536).decode("latin-1")  # nothing more is sent: the server must answer by itself
+            got = s.recv(65536)  # nothing more is sent: the server must answer by itself
             waited = time.monotonic() - t
-        assert head.startswith("HTTP/1.1 408"), head[:200]
-        assert 0.3 < waited < 5 and "body_timeout" in head
+            head, _, rest = got.partition(b"\r\n\r\n")
+            length = int(next(line.split(b":")[1] for line in head.split(b"\r\n")
+                              if line.lower().startswith(b"content-length")))
+            while len(rest) < length:  # the reply's body may come in a later segment
+                chunk = s.recv(65536)
+                assert chunk, "connection closed before the reply's body"
+                rest += chunk
+        assert head.startswith(b"HTTP/1.1 408"), head[:200]
+        assert 0.3 < waited < 5
+        err = decode(rest)
+        assert isinstance(err, ErrorReply) and err.code == "body_timeout" and "within 0.5 s" in err.message
         with httpx.Client(base_url=f"http://127.0.0.1:{free_port}", timeout=10) as c:  # still serving
             assert c.post("/v1/predict", content=body, headers=MSGPACK).status_code == 200
     finally:
