@@ -22,7 +22,7 @@ x-server-environment: &server-environment
   # room for every robot's outstanding samples: when a replica dies, the survivors take its queue
   # instead of shedding it (raise with the number of robots; beyond this the server sheds, by design)
   OCCDIFF_MAX_QUEUE_SAMPLES: ${OCCDIFF_DEPLOY_MAX_QUEUE_SAMPLES:-32}
-  # off by default; on a CPU-only workstation e.g. 4 with max batch 2 (docs/server.md, --latency-budget-s)
+  # off by default; on a CPU-only workstation e.g. 4.5 with max batch 2 (docs/server.md, --latency-budget-s)
   OCCDIFF_LATENCY_BUDGET_S: ${OCCDIFF_DEPLOY_LATENCY_BUDGET_S:-off}
   OCCDIFF_DRAIN_TIMEOUT_S: "30"
   OCCDIFF_LOG_LEVEL: ${OCCDIFF_DEPLOY_LOG_LEVEL:-info}
