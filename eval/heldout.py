@@ -272,8 +272,9 @@ def evaluate_predictor(predict_fn: PredictFn, data_dir: str | Path, split: str =
 
 
 def model_predictor(model_dir: str | Path, *, steps: int | None = None, sampler: str = "ddpm", seed: int = 0,
-                    device: str = "auto", threads: int | None = None) -> PredictFn:
-    """A predictor running the diffusion model of ``model_dir`` (one inpainting sample per cube).
+                    device: str = "auto", threads: int | None = None, precision: str | None = None) -> PredictFn:
+    """A predictor running the diffusion model of ``model_dir`` (one inpainting sample per cube);
+    ``precision`` ``"fp32"`` / ``"bf16"`` (None: the engine's default for the device).
 
     Cube ``i`` of the run (counted across calls) gets seed ``seed + i``, so a rerun over the same cubes
     gives the same predictions. Imports ``occdiff.server.engine`` (torch) when called.
@@ -282,7 +283,7 @@ def model_predictor(model_dir: str | Path, *, steps: int | None = None, sampler:
     from occdiff.server.jobs import Job
     from occdiff.shared.cube import FREE
 
-    engine = Engine.from_dir(model_dir, device=device, threads=threads)
+    engine = Engine.from_dir(model_dir, device=device, threads=threads, precision=precision)
     n_steps = steps if steps is not None else engine.default_steps
     counter = [0]
 

@@ -44,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
 
     log.info("settings: %s", cfg.describe())
     engine = Engine.from_dir(cfg.model, device=cfg.device, threads=cfg.threads, compile=cfg.compile,
-                             max_batch_samples=cfg.max_batch_samples)
+                             max_batch_samples=cfg.max_batch_samples,
+                             precision=None if cfg.precision == "auto" else cfg.precision)
     return serve(engine, cfg)
 
 

@@ -122,6 +122,7 @@ class PredictionService:
             "max_queue_samples": policy.max_queue_samples,
             "max_wait_ms": policy.max_wait_s * 1000.0,
             "latency_budget_s": policy.latency_budget_s,
+            "precision": _precision(self.engine),
             "max_message_bytes": self.max_message_bytes,
             "protocol_version": PROTOCOL_VERSION,
             "content_type": CONTENT_TYPE,
@@ -228,3 +229,11 @@ class PredictionService:
         if out.set_running_or_notify_cancel():
             out.set_result(reply)
 
+
+def _precision(engine: Any) -> str | None:
+    """``"fp32"`` or ``"bf16"``: how the engine runs its U-Net (None for an engine that does not say)."""
+    settings = getattr(engine, "settings", None)
+    if settings is None:
+        return None
+    bf16 = any("bfloat16" in str(d) for d in (settings.dtype, settings.autocast_dtype))
+    return "bf16" if bf16 else "fp32"

@@ -97,7 +97,7 @@ def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
         url = f"http://127.0.0.1:{port}"
         info = httpx.get(url + "/v1/model", timeout=10).json()
         assert info["model_id"] == "tiny-test" and info["geometry"] == DEFAULT_GEOMETRY.to_dict()
-        assert info["latency_budget_s"] == 120.0
+        assert info["latency_budget_s"] == 120.0 and info["precision"] == "fp32"  # auto on CPU
         req = request("same-1", "rz", n_samples=2, steps=3)
         r = httpx.post(url + "/v1/predict", content=encode(req), headers=MSGPACK, timeout=60)
         assert r.status_code == 200, r.content[:300]
@@ -129,8 +129,10 @@ def test_subprocess_survives_sigkill_restart_and_drains_on_sigterm(model_dir, tm
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     srv = start_test_server(model_dir, http_port=port, zenoh_endpoint=endpoint, server_id="sub-1",
-                            extra_args=["--max-batch-samples", "2", "--max-queue-samples", "8"], log_dir=tmp_path)
+                            extra_args=["--max-batch-samples", "2", "--max-queue-samples", "8", "--precision", "bf16"],
+                            log_dir=tmp_path)
     try:
+        assert httpx.get(srv.url + "/v1/model", timeout=10).json()["precision"] == "bf16"
         # 1. SIGKILL while a client keeps sending; after the restart it is served again, never mismatched
         session = robot_session(endpoint)
         inbox: queue.Queue = queue.Queue()

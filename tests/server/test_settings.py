@@ -38,6 +38,9 @@ def test_flags_win_over_environment_over_defaults():
     assert parse(["--model", "m"], {"OCCDIFF_LATENCY_BUDGET_S": ""}).latency_budget_s is None
     assert s.body_timeout_s == 7.0 and parse(["--model", "m"]).body_timeout_s == 30.0
     assert parse(["--model", "m", "--body-timeout-s", "2"], env).body_timeout_s == 2.0
+    assert parse(["--model", "m"]).precision == "auto"
+    assert parse(["--model", "m"], {"OCCDIFF_PRECISION": "bf16"}).precision == "bf16"
+    assert parse(["--model", "m", "--precision", "fp32"], {"OCCDIFF_PRECISION": "bf16"}).precision == "fp32"
     assert parse(["--model", "flag"], env).model.name == "flag"
 
 
@@ -61,6 +64,7 @@ def test_off_turns_a_front_end_off():
     (["--model", "m", "--log-level", "loud"], {}, "--log-level"),
     (["--model", "m", "--latency-budget-s", "0"], {}, "--latency-budget-s must lie in"),
     (["--model", "m"], {"OCCDIFF_BODY_TIMEOUT_S": "0"}, "--body-timeout-s must lie in"),
+    (["--model", "m"], {"OCCDIFF_PRECISION": "fp16"}, "--precision must be auto, fp32 or bf16"),
 ])
 def test_bad_values_are_precise_config_errors(argv, env, words):
     with pytest.raises(ConfigError, match=words):
