@@ -24,6 +24,8 @@ x-server-environment: &server-environment
   OCCDIFF_MAX_QUEUE_SAMPLES: ${OCCDIFF_DEPLOY_MAX_QUEUE_SAMPLES:-32}
   # off by default; on a CPU-only workstation e.g. 4.5 with max batch 2 (docs/server.md, --latency-budget-s)
   OCCDIFF_LATENCY_BUDGET_S: ${OCCDIFF_DEPLOY_LATENCY_BUDGET_S:-off}
+  # auto: bf16 on CUDA, float32 on CPU; bf16 on a CPU with AMX ran the shipped model 1.35-1.7x faster
+  OCCDIFF_PRECISION: ${OCCDIFF_DEPLOY_PRECISION:-auto}
   OCCDIFF_DRAIN_TIMEOUT_S: "30"
   OCCDIFF_LOG_LEVEL: ${OCCDIFF_DEPLOY_LOG_LEVEL:-info}
   # empty: no token; set one before exposing HTTP beyond this host (docs/deployment.md)

@@ -187,7 +187,7 @@ def test_server_environment_is_what_occdiff_serve_reads(compose, service):
     with_token = _settings_env(interpolate(compose, {"OCCDIFF_DEPLOY_API_TOKEN": "t0k"})["services"][service]
                                ["environment"])
     assert Settings.from_args(parser.parse_args([]), with_token).api_token == "t0k"
-    assert settings.latency_budget_s is None  # compose's default 'off'
+    assert settings.latency_budget_s is None and settings.precision == "auto"  # compose's defaults
     budget = _settings_env(interpolate(compose, {"OCCDIFF_DEPLOY_LATENCY_BUDGET_S": "4"})["services"][service]
                            ["environment"])
     assert Settings.from_args(parser.parse_args([]), budget).latency_budget_s == 4.0
