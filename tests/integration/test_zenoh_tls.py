@@ -94,3 +94,15 @@ def test_a_missing_zenoh_config_file_is_a_precise_error(tmp_path):
     with pytest.raises(ConfigError, match="cannot load the Zenoh config") as exc:
         zenoh_config(["tls/localhost:7447"], config_file=str(tmp_path / "nope.json5"))
     assert exc.value.field == "zenoh_config"
+
+
+def test_occdiff_loadtest_over_tls_with_zenoh_config(tls_dir, tls_server, tmp_path):
+    from occdiff.cli import main
+
+    _, port = tls_server
+    out = tmp_path / "tls-load.json"
+    rc = main(["loadtest", "--zenoh", f"tls/localhost:{port}", "--zenoh-config", str(tls_dir / "robot.json5"),
+               "--robots", "2", "--duration", "2", "--rate", "1", "--steps", "2", "--json", str(out), "--no-progress"])
+    report = json.loads(out.read_text())
+    assert rc == 0 and report["ok"] >= 2 and report["lost"] == 0 and report["mismatched"] == 0
+    assert report["transports_used"] == {"zenoh": report["ok"]}
