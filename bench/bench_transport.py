@@ -174,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overload", type=float, default=4.0)
     p.add_argument("--latency-budget-s", type=float, default=None,
                    help="the server's --latency-budget-s (default: off, queue bound alone)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="U-Net precision of the engine baseline and the server (default fp32, the CPU default)")
     p.add_argument("--skip", default="", help="comma list of phases to skip: overhead,throughput,overload")
     p.add_argument("--deadline", type=float, default=180.0, help="per-request deadline in the load runs, s")
     p.add_argument("--quick", action="store_true", help="short runs (for a smoke test)")
@@ -199,13 +201,14 @@ def main(argv: list[str] | None = None) -> int:
         mdir, origin = model_dir(args, tmp)
         report["model"] = {"dir": str(mdir), "origin": origin}
         print(f"model: {origin}", flush=True)
-        engine = Engine.from_dir(mdir, device="cpu", threads=args.threads, max_batch_samples=args.batch)
+        engine = Engine.from_dir(mdir, device="cpu", threads=args.threads, max_batch_samples=args.batch,
+                                 precision=args.precision)
         report["model"]["model_id"] = engine.model_id
         geometry = engine.geometry
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         srv = start_test_server(mdir, http_port=free_port(), zenoh_endpoint=endpoint, server_id="bench",
                                 threads=args.threads, ready_timeout_s=600, log_dir=tmp / "serve",
-                                extra_args=["--max-batch-samples", str(args.batch)] + (
+                                extra_args=["--max-batch-samples", str(args.batch), "--precision", args.precision] + (
                                     ["--latency-budget-s", str(args.latency_budget_s)]
                                     if args.latency_budget_s else []))
         try:
