@@ -310,7 +310,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
                 else:
                     tally.errors[res.error.code] += 1
                     tally.timeline.append((t_sent, res.latency_s, res.error.code))
-            retry = getattr(res.error, "retry_after_s", None) if res.error is not None else None
+            retry = getattr(res.error, "retry_after_s", None)  # only shed replies carry one
             pause = min(float(retry), cfg.max_backoff_s) if retry and cfg.honour_retry_after else 0.0
             done.put((robot, pause))
 

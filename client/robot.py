@@ -537,9 +537,8 @@ class RobotLoop:
             err = res.error
             rec.ok, rec.error = False, err.code if err is not None else "unknown"
             self.counts[f"failed_{rec.error}"] += 1
-            retry = getattr(err, "retry_after_s", None)
-            if isinstance(err, Overloaded) and retry:  # honour Retry-After: the next round waits it out
-                self._hold_until = max(self._hold_until, time.monotonic() + min(float(retry), MAX_HOLD_S))
+            if isinstance(err, Overloaded) and err.retry_after_s:  # honour Retry-After: the next round waits
+                self._hold_until = max(self._hold_until, time.monotonic() + min(err.retry_after_s, MAX_HOLD_S))
             self._set_status("unavailable", f"{rec.error}: {err.message if err is not None else ''}")
         rec.merged_pose = self._pose
         if rnd is not None:

@@ -83,6 +83,13 @@ class DeviceSettings:
     autocast_dtype: torch.dtype | None = None
     channels_last: bool = False
 
+    @property
+    def precision(self) -> Precision:
+        """``"bf16"`` when the U-Net runs in bfloat16 (cast weights or autocast), else ``"fp32"``."""
+        import torch
+
+        return "bf16" if torch.bfloat16 in (self.dtype, self.autocast_dtype) else "fp32"
+
     @classmethod
     def for_device(cls, device: torch.device, *, precision: Precision | None = None,
                    channels_last: bool | None = None) -> DeviceSettings:

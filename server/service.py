@@ -122,7 +122,8 @@ class PredictionService:
             "max_queue_samples": policy.max_queue_samples,
             "max_wait_ms": policy.max_wait_s * 1000.0,
             "latency_budget_s": policy.latency_budget_s,
-            "precision": _precision(self.engine),
+            # how the engine runs its U-Net; None for an engine that does not say (test fakes)
+            "precision": getattr(getattr(self.engine, "settings", None), "precision", None),
             "max_message_bytes": self.max_message_bytes,
             "protocol_version": PROTOCOL_VERSION,
             "content_type": CONTENT_TYPE,
@@ -228,12 +229,3 @@ class PredictionService:
         self.metrics.observe_request(transport, reply.error, self._clock() - received)
         if out.set_running_or_notify_cancel():
             out.set_result(reply)
-
-
-def _precision(engine: Any) -> str | None:
-    """``"fp32"`` or ``"bf16"``: how the engine runs its U-Net (None for an engine that does not say)."""
-    settings = getattr(engine, "settings", None)
-    if settings is None:
-        return None
-    bf16 = any("bfloat16" in str(d) for d in (settings.dtype, settings.autocast_dtype))
-    return "bf16" if bf16 else "fp32"
