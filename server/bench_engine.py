@@ -130,7 +130,7 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
     import torch
     from tqdm import tqdm
 
-    from occdiff.server.devices import configure_threads, describe_machine, select_device
+    from occdiff.server.devices import configure_threads, describe_machine, resolve_precision, select_device
     from occdiff.server.engine import Engine
     from occdiff.server.model import build_unet, count_parameters, load_model, make_card
 
@@ -149,7 +149,7 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
                            make_card(f"bench-{preset}", preset, model_type=model_type)))
     base_batches = sorted(set([1, 8] if baseline_batches is None else baseline_batches) & set(batches))
     results: dict[str, Any] = {"presets": {}}
-    precisions = precisions or ["fp32" if dev.type == "cpu" else "bf16"]
+    precisions = [resolve_precision(dev, p) for p in precisions] if precisions else [resolve_precision(dev, "auto")]
     cases: list[tuple[str, str, int, Any, Any]] = []  # (preset, precision | "baseline", batch, timed run, warm-up)
     for preset, unet, card in models:
         geo = card.cube_geometry

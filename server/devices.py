@@ -12,7 +12,8 @@
   NHWC with the batch size, the channels-last GroupNorm kernel and BLAS split their work by batch
   size; each changes the bits of a row's result with what else shares its batch. With this, a row's
   result is bitwise independent of its batch companions (tests check it). ``precision="bf16"``
-  runs bfloat16 weights channels-last (AMX where the CPU has it), 1.7-3x faster here.
+  runs bfloat16 weights channels-last (AMX / AVX-512-BF16 where the CPU has it; see
+  ``bench/results/`` for what it gains). Not every CPU can: :func:`bf16_support` probes it.
 - CUDA: channels-last weights, optional ``torch.compile``; the sampler runs the U-Net under bf16
   autocast (:attr:`DeviceSettings.autocast_dtype`).
 """
@@ -22,15 +23,21 @@ from __future__ import annotations
 import copy
 import os
 import platform
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
-from occdiff.shared.errors import OccdiffError
+from occdiff.shared.errors import ConfigError, OccdiffError
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["DeviceSettings", "Precision", "configure_threads", "describe_machine", "prepare_unet", "select_device"]
+__all__ = ["BF16_ENV", "DeviceSettings", "Precision", "bf16_support", "configure_threads", "describe_machine",
+           "prepare_unet", "resolve_precision", "select_device"]
+
+BF16_ENV = "OCCDIFF_CPU_BF16"
+"""``OCCDIFF_CPU_BF16=0`` makes :func:`bf16_support` report no bf16 on the CPU whatever the probe finds (to
+exercise the fp32-only path on any machine); ``1`` skips the probe and claims support."""
 
 
 def select_device(device: str | torch.device = "auto") -> torch.device:
@@ -66,6 +73,68 @@ def configure_threads(threads: int | None) -> int:
 
 Precision = Literal["fp32", "bf16"]
 
+_BF16_PROBE: dict[str, tuple[bool, str]] = {}
+
+
+def bf16_support(device: torch.device, environ: Mapping[str, str] | None = None) -> tuple[bool, str]:
+    """Whether the U-Net can run in bfloat16 on ``device``, and why not when it cannot.
+
+    CUDA asks the driver. On a CPU the answer is a probe, never the CPU's name: one tiny bfloat16
+    convolution through oneDNN (the kernel the bf16 U-Net uses), a linear layer and a GroupNorm. oneDNN
+    refuses bf16 convolutions on CPUs without AVX-512 (BW/VL/DQ) or AVX-NE-CONVERT with a
+    ``RuntimeError``; the probe turns that into ``(False, reason)``. The result is cached per device type;
+    :data:`BF16_ENV` overrides it.
+    """
+    import torch
+
+    env = os.environ if environ is None else environ
+    if device.type == "cuda":
+        ok = bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+        return ok, "" if ok else "this CUDA device has no bfloat16 support"
+    forced = env.get(BF16_ENV, "").strip().lower()
+    if forced in ("0", "no", "off", "false"):
+        return False, f"bfloat16 on the CPU is switched off ({BF16_ENV}={env.get(BF16_ENV)})"
+    if forced in ("1", "yes", "on", "true"):
+        return True, ""
+    if "cpu" not in _BF16_PROBE:
+        _BF16_PROBE["cpu"] = _probe_cpu_bf16()
+    return _BF16_PROBE["cpu"]
+
+
+def _probe_cpu_bf16() -> tuple[bool, str]:
+    import torch
+
+    if not torch.backends.mkldnn.is_available():
+        return False, "this torch build has no oneDNN (mkldnn), which the bf16 CPU path needs"
+    try:
+        with torch.inference_mode():
+            x = torch.ones(1, 4, 6, 6, dtype=torch.bfloat16).contiguous(memory_format=torch.channels_last)
+            w = torch.ones(4, 4, 3, 3, dtype=torch.bfloat16).contiguous(memory_format=torch.channels_last)
+            y = torch.mkldnn_convolution(x, w, None, [1, 1], [1, 1], [1, 1], 1)
+            y = torch.nn.functional.group_norm(y, 2)
+            y = torch.nn.functional.linear(y.flatten(1)[:, :8], torch.ones(3, 8, dtype=torch.bfloat16))
+            ok = bool(torch.isfinite(y.float()).all())
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        return False, f"this CPU cannot run bfloat16 convolutions ({first})"
+    return (True, "") if ok else (False, "a bfloat16 probe convolution gave non-finite values on this CPU")
+
+
+def resolve_precision(device: torch.device, precision: str | None) -> Precision:
+    """The precision to run: ``None`` / ``"auto"`` picks bf16 on a CUDA device that supports it, else fp32
+    (never what the device cannot run); ``"bf16"`` where the device cannot run it raises
+    :class:`~occdiff.shared.errors.ConfigError` with the reason."""
+    if precision in (None, "auto"):
+        return "bf16" if device.type == "cuda" and bf16_support(device)[0] else "fp32"
+    if precision not in ("fp32", "bf16"):
+        raise ConfigError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}", field="precision")
+    if precision == "bf16":
+        ok, why = bf16_support(device)
+        if not ok:
+            raise ConfigError(f"--precision bf16 cannot run on {device}: {why}; use --precision fp32 (or auto)",
+                              field="precision")
+    return precision  # type: ignore[return-value]
+
 
 @dataclass(frozen=True)
 class DeviceSettings:
@@ -93,19 +162,17 @@ class DeviceSettings:
     @classmethod
     def for_device(cls, device: torch.device, *, precision: Precision | None = None,
                    channels_last: bool | None = None) -> DeviceSettings:
-        """Defaults: bf16 autocast and channels-last on CUDA; float32 NCHW on CPU.
+        """Defaults: bf16 autocast and channels-last on CUDA (where supported); float32 NCHW on CPU.
 
         ``precision="bf16"`` on CPU casts the weights to bfloat16 (oneDNN runs them on AMX/AVX-512-BF16
         where the CPU has it; autocast would re-cast every weight on every call) and defaults to
-        channels-last, which oneDNN's bf16 convolutions prefer (float32 gained nothing from it here).
+        channels-last, which oneDNN's bf16 convolutions prefer (float32 gains nothing from it). A precision
+        the device cannot run raises :class:`~occdiff.shared.errors.ConfigError` (:func:`resolve_precision`).
         """
         import torch
 
         cuda = device.type == "cuda"
-        precision = precision or ("bf16" if cuda else "fp32")
-        if precision not in ("fp32", "bf16"):
-            raise OccdiffError(f"precision must be 'fp32' or 'bf16', got {precision!r}", field="precision")
-        bf16 = precision == "bf16"
+        bf16 = resolve_precision(device, precision) == "bf16"
         return cls(device=device,
                    dtype=torch.bfloat16 if bf16 and not cuda else torch.float32,
                    autocast_dtype=torch.bfloat16 if bf16 and cuda else None,

@@ -40,12 +40,14 @@ def run(args: argparse.Namespace) -> int:
     # the engine thread holds the CPU: switch often so the front-ends' threads still answer in ms (DESIGN.md)
     sys.setswitchinterval(cfg.switch_interval_s)
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from occdiff.server.devices import resolve_precision, select_device
     from occdiff.server.engine import Engine  # torch: only now
 
     log.info("settings: %s", cfg.describe())
+    # before the weights load: a precision the device cannot run is refused in one line (exit 2)
+    precision = resolve_precision(select_device(cfg.device), cfg.precision)
     engine = Engine.from_dir(cfg.model, device=cfg.device, threads=cfg.threads, compile=cfg.compile,
-                             max_batch_samples=cfg.max_batch_samples,
-                             precision=None if cfg.precision == "auto" else cfg.precision)
+                             max_batch_samples=cfg.max_batch_samples, precision=precision)
     return serve(engine, cfg)
 
 

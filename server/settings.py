@@ -243,9 +243,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--threads", type=int, help="torch intra-op threads (default: torch's) [OCCDIFF_THREADS]")
     a("--compile", action="store_const", const=True, help="torch.compile the U-Net [OCCDIFF_COMPILE]")
     a("--precision", choices=("auto", "fp32", "bf16"),
-      help="U-Net precision: auto = bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU with AMX / "
-           "AVX-512-BF16 ran the shipped model 1.4-1.9x faster with the same held-out IoU (default auto) "
-           "[OCCDIFF_PRECISION]")
+      help="U-Net precision: auto = bf16 autocast on a CUDA device that supports it, else float32; bf16 on a "
+           "CPU needs bfloat16 convolutions (AVX-512 or AMX; probed at start, refused with exit 2 where "
+           "missing) (default auto) [OCCDIFF_PRECISION]")
     a("--log-level", help="debug, info, warning, error (default info) [OCCDIFF_LOG_LEVEL]")
     a("--switch-interval-s", type=float,
       help="sys.setswitchinterval for the server process (default 0.0005) [OCCDIFF_SWITCH_INTERVAL_S]")

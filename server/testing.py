@@ -146,6 +146,7 @@ def _launch(args: list[str], env: dict[str, str], http_port: int | None, zenoh_e
     deadline = time.monotonic() + ready_timeout_s
     while True:
         if proc.poll() is not None:
+            log.close()  # the child is gone: nothing writes to it any more
             raise RuntimeError(f"occdiff serve exited with status {proc.returncode} before it was ready; "
                                f"log:\n{srv.log()[-4000:]}")
         if READY_LINE in srv.log() and (http_port is None or _ready(srv.url)):

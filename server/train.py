@@ -405,6 +405,10 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
     device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if cfg.device == "auto" else cfg.device))
+    if cfg.precision == "bf16" and device.type == "cpu":
+        from occdiff.server.devices import resolve_precision
+
+        resolve_precision(device, "bf16")  # refuses a CPU without bfloat16 convolutions (ConfigError)
     manifest = read_manifest(cfg.data)
     data = load_cubes(cfg.data, "train", kinds=cfg.kinds, limit=cfg.limit)
     for extra in cfg.extra_data:

@@ -155,19 +155,42 @@ def test_bad_max_batch_samples(model_dir: Path) -> None:
         Engine.from_dir(model_dir, device="cpu", max_batch_samples=0)
 
 
+def _bench_engine(out: Path, precisions: str) -> int:
+    from occdiff.cli import main
+
+    return main(["bench", "engine", "--preset", "tiny", "--batch", "1,2", "--steps", "1", "--repeats", "1",
+                 "--threads", "1", "--baseline-batch", "1", "--precision", precisions, "--json", str(out)])
+
+
 def test_bench_engine_cli(tmp_path: Path) -> None:
     import json
 
-    from occdiff.cli import main
-
     out = tmp_path / "engine.json"
-    rc = main(["bench", "engine", "--preset", "tiny", "--batch", "1,2", "--steps", "1", "--repeats", "1",
-               "--threads", "1", "--baseline-batch", "1", "--precision", "fp32,bf16", "--json", str(out)])
-    assert rc == 0
+    assert _bench_engine(out, "fp32") == 0
     res = json.loads(out.read_text())
     entry = res["presets"]["tiny"]
     assert entry["parameters"] > 0 and entry["gflop_per_forward"] > 0
-    assert set(entry["engine"]) == {"fp32", "bf16"} and set(entry["baseline"]) == {"1"}
-    assert set(entry["engine"]["bf16"]) == {"1", "2"} and entry["engine"]["fp32"]["2"]["step_ms"] > 0
-    assert {"fp32_throughput_b2_over_b1", "bf16_plain_over_engine_b1_best"} <= set(entry["ratios"])
+    assert set(entry["engine"]) == {"fp32"} and set(entry["baseline"]) == {"1"}
+    assert set(entry["engine"]["fp32"]) == {"1", "2"} and entry["engine"]["fp32"]["2"]["step_ms"] > 0
+    assert {"fp32_throughput_b2_over_b1", "fp32_plain_over_engine_b1_best"} <= set(entry["ratios"])
     assert {"platform", "cpu_count", "torch", "numpy", "loadavg_before"} <= set(res["machine"])
+
+
+def test_bench_engine_cli_times_bf16_beside_fp32(tmp_path: Path, requires_cpu_bf16: None) -> None:
+    import json
+
+    out = tmp_path / "engine.json"
+    assert _bench_engine(out, "fp32,bf16") == 0
+    entry = json.loads(out.read_text())["presets"]["tiny"]
+    assert set(entry["engine"]) == {"fp32", "bf16"} and set(entry["engine"]["bf16"]) == {"1", "2"}
+    assert "bf16_plain_over_engine_b1_best" in entry["ratios"]
+
+
+def test_bench_engine_cli_refuses_bf16_on_a_cpu_without_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("OCCDIFF_CPU_BF16", "0")
+    out = tmp_path / "engine.json"
+    assert _bench_engine(out, "fp32,bf16") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--precision bf16 cannot run on cpu" in err[0] and "OCCDIFF_CPU_BF16" in err[0]
+    assert not out.exists()

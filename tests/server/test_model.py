@@ -136,7 +136,10 @@ def test_save_load_roundtrip(tmp_path: Path, model_type: str) -> None:
     assert all(torch.equal(sd1[k], sd2[k]) for k in sd1)
     x = torch.randn(1, loaded.config.in_channels, 16, 16)
     with torch.inference_mode():
-        assert torch.equal(unet.eval()(x, 5).sample, loaded(x, 5).sample)
+        # The weights are bitwise equal (above); the outputs are compared with a tolerance because the
+        # same weights in other buffers need not give the same bits on every CPU: oneDNN's AVX2 kernels
+        # pick their blocking by buffer alignment (bitwise equal on AVX-512 machines, not on AVX2 ones).
+        torch.testing.assert_close(unet.eval()(x, 5).sample, loaded(x, 5).sample, rtol=1e-5, atol=1e-5)
 
 
 def test_load_with_dtype(tmp_path: Path) -> None:

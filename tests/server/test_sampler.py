@@ -200,7 +200,7 @@ def test_argument_errors(unets: dict) -> None:
         sample_inpainting(unet, card, occ[0], free[0], gens(1), steps=3)
 
 
-def test_bf16_cpu_precision_is_batch_invariant_and_keeps_observations() -> None:
+def test_bf16_cpu_precision_is_batch_invariant_and_keeps_observations(requires_cpu_bf16: None) -> None:
     torch.manual_seed(0)
     source = build_unet("tiny", geometry=GEO)
     settings = DeviceSettings.for_device(CPU, precision="bf16")

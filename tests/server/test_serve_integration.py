@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 import time
@@ -125,14 +126,37 @@ def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
     assert not th.is_alive()
 
 
+def _cpu_precision() -> str:
+    import torch
+
+    from occdiff.server.devices import bf16_support
+
+    return "bf16" if bf16_support(torch.device("cpu"))[0] else "fp32"
+
+
+def test_serve_refuses_a_precision_the_cpu_cannot_run(model_dir, tmp_path):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OCCDIFF_CPU_BF16": "0"}  # the no-bf16 path on any CPU
+    proc = subprocess.run([sys.executable, "-m", "occdiff", "serve", "--model", str(model_dir), "--precision", "bf16",
+                           "--http", f"127.0.0.1:{free_port()}", "--zenoh", "off"],
+                          capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "--precision bf16 cannot run on cpu" in last and "Traceback" not in proc.stderr
+
+
 def test_subprocess_survives_sigkill_restart_and_drains_on_sigterm(model_dir, tmp_path):
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
+    precision = _cpu_precision()  # bf16 where this CPU runs it, else fp32
     srv = start_test_server(model_dir, http_port=port, zenoh_endpoint=endpoint, server_id="sub-1",
-                            extra_args=["--max-batch-samples", "2", "--max-queue-samples", "8", "--precision", "bf16"],
+                            extra_args=["--max-batch-samples", "2", "--max-queue-samples", "8", "--precision",
+                                        precision],
                             log_dir=tmp_path)
     try:
-        assert httpx.get(srv.url + "/v1/model", timeout=10).json()["precision"] == "bf16"
+        assert httpx.get(srv.url + "/v1/model", timeout=10).json()["precision"] == precision
         # 1. SIGKILL while a client keeps sending; after the restart it is served again, never mismatched
         session = robot_session(endpoint)
         inbox: queue.Queue = queue.Queue()

@@ -163,7 +163,8 @@ def test_cli_trains_unconditional_epsilon(dataset: Path, tmp_path: Path) -> None
 
 
 @pytest.mark.slow
-def test_cli_trains_a_prior_skip_model_in_bf16_at_high_t(dataset: Path, tmp_path: Path) -> None:
+def test_cli_trains_a_prior_skip_model_in_bf16_at_high_t(dataset: Path, tmp_path: Path,
+                                                         requires_cpu_bf16: None) -> None:
     out = tmp_path / "skip-model"
     rc = main(["train", "--data", str(dataset), "--out", str(out), "--preset", "tiny", "--steps", "2",
                "--batch-size", "2", "--model-type", "conditioned", "--prediction-type", "sample",
@@ -182,3 +183,16 @@ def test_cli_trains_a_prior_skip_model_in_bf16_at_high_t(dataset: Path, tmp_path
                "--condition", "observed_occupied,observed_free,geometric_prior", "--init-from", str(out),
                "--checkpoint", str(tmp_path / "ck2.pt"), "--no-progress", "--threads", "1"])
     assert rc == 2
+
+
+def test_cli_refuses_bf16_training_on_a_cpu_without_it(dataset: Path, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("OCCDIFF_CPU_BF16", "0")  # the no-bf16 path, on any CPU
+    rc = main(["train", "--data", str(dataset), "--out", str(tmp_path / "m"), "--preset", "tiny", "--steps", "1",
+               "--batch-size", "2", "--precision", "bf16", "--checkpoint", str(tmp_path / "ck.pt"),
+               "--no-progress", "--threads", "1"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--precision bf16 cannot run on cpu" in err[0]
+    assert not (tmp_path / "m").exists()
