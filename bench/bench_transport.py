@@ -174,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overload", type=float, default=4.0)
     p.add_argument("--latency-budget-s", type=float, default=None,
                    help="the server's --latency-budget-s (default: off, queue bound alone)")
+    p.add_argument("--latency-budget", default=None, metavar="Nx|SECONDS|auto",
+                   help="the server's --latency-budget (e.g. 4x: four full-batch compute times)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                    help="U-Net precision of the engine baseline and the server (default fp32, the CPU default)")
     p.add_argument("--skip", default="", help="comma list of phases to skip: overhead,throughput,overload")
@@ -210,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                                 threads=args.threads, ready_timeout_s=600, log_dir=tmp / "serve",
                                 extra_args=["--max-batch-samples", str(args.batch), "--precision", args.precision] + (
                                     ["--latency-budget-s", str(args.latency_budget_s)]
-                                    if args.latency_budget_s else []))
+                                    if args.latency_budget_s else []) + (
+                                    ["--latency-budget", args.latency_budget] if args.latency_budget else []))
         try:
             http = HttpPredictor(srv.url, timeout_s=600)
             zp = ZenohPredictor([endpoint], timeout_s=600)

@@ -19,7 +19,9 @@ Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.serve
   queue); past that, :meth:`submit` raises :class:`~occdiff.shared.errors.Overloaded` at once with a
   ``retry_after_s`` estimate, unless the submitting robot holds less of the queue than the biggest holder,
   whose newest request is then evicted (answered ``Overloaded``) to make room;
-- **latency budget** (optional, ``latency_budget_s``): a request is admitted only if the batcher expects to
+- **latency budget** (optional, ``latency_budget_s`` seconds, or ``latency_budget_batches`` times the cost
+  model's time for one full batch at the request's steps, which carries over between machines and step
+  counts): a request is admitted only if the batcher expects to
   answer it, and every request already queued, within the budget of its arrival. The expectation comes from
   a cost model fitted online to the batches computed so far (seconds per step at each batch size, ``a + b
   m`` between sizes seen): the time left in the running batch plus the next batch with this request in it.
@@ -70,6 +72,8 @@ class BatchPolicy:
         latency_budget_s: if set, shed (:class:`Overloaded`) a request that the cost model expects could
             not be answered within this many seconds of its arrival, or whose admission would push an
             already queued request past its own budget. None: admit by ``max_queue_samples`` alone.
+        latency_budget_batches: the budget instead as a multiple of the cost model's time for one full
+            batch (``max_batch_samples``) at the request's steps; give at most one of the two.
     """
 
     max_batch_samples: int = 8
@@ -79,6 +83,7 @@ class BatchPolicy:
     active_window_s: float = 5.0
     wait_fraction: float = 0.05
     latency_budget_s: float | None = None
+    latency_budget_batches: float | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
@@ -94,6 +99,15 @@ class BatchPolicy:
         if self.latency_budget_s is not None and not (
                 isinstance(self.latency_budget_s, int | float) and 0 < self.latency_budget_s <= 3600):
             raise ValueError(f"latency_budget_s must lie in (0, 3600] s, got {self.latency_budget_s!r}")
+        if self.latency_budget_batches is not None and not (
+                isinstance(self.latency_budget_batches, int | float) and 1 <= self.latency_budget_batches <= 1000):
+            raise ValueError(f"latency_budget_batches must lie in [1, 1000], got {self.latency_budget_batches!r}")
+        if self.latency_budget_s is not None and self.latency_budget_batches is not None:
+            raise ValueError("give latency_budget_s or latency_budget_batches, not both")
+
+    @property
+    def has_budget(self) -> bool:
+        return self.latency_budget_s is not None or self.latency_budget_batches is not None
 
 
 class BatchCostModel:
@@ -282,7 +296,7 @@ class Batcher:
                 if late is not None:
                     self._shed_over_budget += 1
                     raise Overloaded(f"the server expects to answer this request in {late[0]:.2f} s, past its latency "
-                                     f"budget of {self.policy.latency_budget_s:g} s; retry after {late[1]:.2f} s",
+                                     f"budget of {late[2]:.3g} s; retry after {late[1]:.2f} s",
                                      retry_after_s=late[1])
                 if self._samples > 0 and self._samples + ticket.samples > self.policy.max_queue_samples:
                     plan = self._plan_eviction_locked(robot_id, ticket.samples)
@@ -598,9 +612,20 @@ class Batcher:
             total -= victim.samples
         return victims
 
-    def _over_budget_locked(self, ticket: _Ticket, now: float, *, commit: bool = True) -> tuple[float, float] | None:
-        """With a latency budget: ``(expected seconds from the ticket's arrival to its answer, retry-after)``
-        when admitting it would answer it, or any queued request, past the budget; else None.
+    def _budget_locked(self, ticket: _Ticket) -> float | None:
+        """The ticket's latency budget, seconds (None: no budget, or no cost model yet for a relative one)."""
+        if self.policy.latency_budget_s is not None:
+            return self.policy.latency_budget_s
+        if self.policy.latency_budget_batches is None:
+            return None
+        full = self._cost.estimate(self.policy.max_batch_samples, ticket.job.steps)
+        return None if full is None else self.policy.latency_budget_batches * full
+
+    def _over_budget_locked(self, ticket: _Ticket, now: float, *,
+                            commit: bool = True) -> tuple[float, float, float] | None:
+        """With a latency budget: ``(expected seconds from the ticket's arrival to its answer, retry-after,
+        the ticket's budget)`` when admitting it would answer it, or any queued request, past the budget;
+        else None.
 
         Pessimistic on purpose: the estimate is the time left in the running batch plus every queued
         group's batches with the ticket added, so whatever the round-robin order, everyone queued is
@@ -608,7 +633,7 @@ class Batcher:
         estimates. Before the first batch there is no cost model and no budget check. An admitted
         ticket keeps its estimate (``expected_done``) for that slack; ``commit=False`` only asks.
         """
-        budget = self.policy.latency_budget_s
+        budget = self._budget_locked(ticket)
         if budget is None or not self._cost.ready:
             return None
         # an idle engine and an empty queue: it cannot be answered sooner by anyone; refusing it would
@@ -631,8 +656,8 @@ class Batcher:
         expected = now + left + queue_s
         # plus how late answers have come against such estimates (batch start delays, answer time)
         done_at = expected + self._slack_s
-        promised = min([ticket.received_s + budget] + [t.received_s + budget for q in self._robots.values()
-                                                         for t in q])
+        promised = min([ticket.received_s + budget] + [t.received_s + (self._budget_locked(t) or budget)
+                                                         for q in self._robots.values() for t in q])
         if idle or done_at <= promised:
             if not commit:
                 return None
@@ -645,12 +670,12 @@ class Batcher:
                     if t.expected_done is not None and t.expected_done < expected:
                         t.expected_done = expected
             return None
-        return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3)
+        return done_at - ticket.received_s, round(max(0.05, done_at - promised), 3), budget
 
     def _budget_full_locked(self, head: _Ticket, now: float) -> bool:
         """With a latency budget: whether one more 1-sample request of ``head``'s group arriving now would be
         shed, so waiting for robots to rejoin the next batch can only add latency."""
-        if self.policy.latency_budget_s is None or not self._cost.ready:
+        if not self.policy.has_budget or not self._cost.ready:
             return False
         probe = _Ticket(robot_id="", job=replace(head.job, n_samples=1), received_s=now, queued_at=now,
                         deadline_at=None, budget_s=None)

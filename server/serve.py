@@ -69,7 +69,8 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
     metrics = ServerMetrics()
     policy = BatchPolicy(max_batch_samples=cfg.max_batch_samples, max_wait_s=cfg.max_wait_ms / 1000.0,
                          max_queue_samples=cfg.queue_samples, early_start=cfg.early_start,
-                         wait_fraction=cfg.wait_fraction, latency_budget_s=cfg.latency_budget_s)
+                         wait_fraction=cfg.wait_fraction, latency_budget_s=cfg.latency_budget_s,
+                         latency_budget_batches=cfg.latency_budget_batches)
     batcher = Batcher(engine, policy, observer=metrics)
     service = PredictionService(engine, batcher, metrics=metrics, server_id=cfg.server_id,
                                 max_message_bytes=cfg.max_body_bytes)
@@ -93,7 +94,7 @@ def serve(engine: Any, cfg: Settings, *, stop: threading.Event | None = None,
         engine.warmup()
         log.info("warm-up took %.2f s", time.monotonic() - t0)
         profile = getattr(engine, "profile", None)
-        if cfg.latency_budget_s is not None and profile is not None:
+        if policy.has_budget and profile is not None:
             # the latency budget's cost model starts from timed batches of each size, not from guesses
             sizes = sorted({1, cfg.max_batch_samples} | {2 ** k for k in range(1, 12) if 2 ** k < cfg.max_batch_samples})
             for samples, steps, seconds in profile(sizes, steps=4):

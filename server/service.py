@@ -81,7 +81,10 @@ class PredictionService:
         self.metrics = metrics if metrics is not None else ServerMetrics()
         self.server_id = server_id
         self.max_message_bytes = max_message_bytes
-        self.max_samples = max(1, min(MAX_SAMPLES, int(engine.max_batch_samples)))
+        # a request bigger than one engine batch is computed in several (the engine splits its rows), so
+        # the limit is what the queue can hold, not the batch size
+        self.max_samples = max(1, min(MAX_SAMPLES, max(int(engine.max_batch_samples),
+                                                       int(batcher.policy.max_queue_samples))))
         self.default_sampler = "ddpm" if "ddpm" in engine.samplers else engine.samplers[0]
         self._clock = clock
         self.ready = False
@@ -122,6 +125,7 @@ class PredictionService:
             "max_queue_samples": policy.max_queue_samples,
             "max_wait_ms": policy.max_wait_s * 1000.0,
             "latency_budget_s": policy.latency_budget_s,
+            "latency_budget_batches": policy.latency_budget_batches,
             # how the engine runs its U-Net; None for an engine that does not say (test fakes)
             "precision": getattr(getattr(self.engine, "settings", None), "precision", None),
             "max_message_bytes": self.max_message_bytes,

@@ -17,9 +17,15 @@ from typing import Any, Literal
 from occdiff.shared.errors import ConfigError
 from occdiff.shared.protocol import MAX_BATCH_ITEMS, MAX_MESSAGE_BYTES
 
-__all__ = ["ENV_PREFIX", "Settings", "add_arguments", "default_server_id"]
+__all__ = ["AUTO_BUDGET_BATCHES", "DEFAULT_MIN_QUEUE_SAMPLES", "ENV_PREFIX", "Settings", "add_arguments",
+           "default_server_id", "parse_latency_budget"]
 
 ENV_PREFIX = "OCCDIFF_"
+DEFAULT_MIN_QUEUE_SAMPLES = 16
+"""The default queue holds at least this many samples: a default robot round (1 robot-centric + 2
+frontier-centric cubes x 3 samples = 9) with room for a second robot's first request."""
+AUTO_BUDGET_BATCHES = 4.0
+"""``--latency-budget auto``: the budget is this many times the measured compute time of one full batch."""
 _OFF = ("", "off", "none", "no", "false", "0")
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
 
@@ -47,10 +53,11 @@ class Settings:
     server_id: str = "occdiff"
     max_batch_samples: int = 8
     max_wait_ms: float = 10.0
-    max_queue_samples: int | None = None  # None: = max_batch_samples
+    max_queue_samples: int | None = None  # None: see queue_samples
     early_start: bool = True
     wait_fraction: float = 0.05
-    latency_budget_s: float | None = None  # None: admit by queue length alone
+    latency_budget_s: float | None = None  # None: admit by queue length alone (or by latency_budget_batches)
+    latency_budget_batches: float | None = None  # the budget in full-batch compute times (measured at start)
     max_body_bytes: int = MAX_MESSAGE_BYTES
     body_timeout_s: float = 30.0
     max_batch_items: int = 64
@@ -86,6 +93,12 @@ class Settings:
             _check_range("max_queue_samples", self.max_queue_samples, 1, 1 << 20)
         if self.latency_budget_s is not None:
             _check_range("latency_budget_s", self.latency_budget_s, 1e-3, 3600)
+        if self.latency_budget_batches is not None:
+            _check_range("latency_budget_batches", self.latency_budget_batches, 1, 1000)
+            if self.latency_budget_s is not None:
+                raise ConfigError("give the latency budget once: in seconds (--latency-budget-s, --latency-budget "
+                                  "4.5s) or in batch times (--latency-budget 4x / auto), not both",
+                                  field="latency_budget")
         _check_range("max_body_bytes", self.max_body_bytes, 1024, 1 << 30)
         _check_range("body_timeout_s", self.body_timeout_s, 1e-3, 3600)
         _check_range("max_batch_items", self.max_batch_items, 1, MAX_BATCH_ITEMS)
@@ -101,8 +114,11 @@ class Settings:
 
     @property
     def queue_samples(self) -> int:
-        """The effective queue bound, samples."""
-        return self.max_queue_samples if self.max_queue_samples is not None else self.max_batch_samples
+        """The effective queue bound, samples: ``--max-queue-samples``, else ``max(2 x max batch samples,
+        DEFAULT_MIN_QUEUE_SAMPLES)`` so that one default robot round always fits an otherwise idle server."""
+        if self.max_queue_samples is not None:
+            return self.max_queue_samples
+        return max(2 * self.max_batch_samples, DEFAULT_MIN_QUEUE_SAMPLES)
 
     @property
     def http_url(self) -> str | None:
@@ -150,6 +166,15 @@ class Settings:
             kw["zenoh"] = None
         if kw.get("latency_budget_s") is _NONE:
             kw["latency_budget_s"] = None
+        raw_budget = getattr(args, "latency_budget", None)
+        if raw_budget is not None and getattr(args, "latency_budget_s", None) is not None:
+            raise ConfigError("give the latency budget once: --latency-budget or --latency-budget-s, not both",
+                              field="latency_budget")
+        if raw_budget is None and getattr(args, "latency_budget_s", None) is None:
+            raw_budget = env.get(ENV_PREFIX + "LATENCY_BUDGET")  # a flag beats the environment
+        if raw_budget is not None:
+            seconds, batches = parse_latency_budget(raw_budget)
+            kw["latency_budget_s"], kw["latency_budget_batches"] = seconds, batches
         if kw.get("zenoh_config") is not None:
             kw["zenoh_config"] = Path(kw["zenoh_config"])
         kw.setdefault("server_id", default_server_id())
@@ -161,14 +186,33 @@ class Settings:
 _NONE = object()  # "explicitly off" for --http / --zenoh
 
 
+def parse_latency_budget(raw: str) -> tuple[float | None, float | None]:
+    """``--latency-budget`` text to ``(seconds, batch_times)``, at most one of them set: ``"4x"`` ->
+    ``(None, 4.0)``, ``"4.5s"`` / ``"4.5"`` -> ``(4.5, None)``, ``"auto"`` -> ``(None, AUTO_BUDGET_BATCHES)``,
+    ``"off"`` -> ``(None, None)``."""
+    text = raw.strip().lower()
+    if text in _OFF:
+        return None, None
+    if text == "auto":
+        return None, AUTO_BUDGET_BATCHES
+    unit = text[-1:] if text[-1:] in ("x", "s") else "s"
+    number = text[:-1] if text[-1:] in ("x", "s") else text
+    try:
+        value = float(number)
+    except ValueError:
+        raise ConfigError(f"--latency-budget must be Nx (batch times), SECONDS (e.g. 4.5s), auto or off, "
+                          f"got {raw!r}", field="latency_budget") from None
+    return (value, None) if unit == "s" else (None, value)
+
+
 def _check_range(name: str, value: float, lo: float, hi: float) -> None:
     if isinstance(value, bool) or not isinstance(value, int | float) or not lo <= value <= hi:
         raise ConfigError(f"--{name.replace('_', '-')} must lie in [{lo:g}, {hi:g}], got {value!r}", field=name)
 
 
 _INTS = ("max_batch_samples", "max_queue_samples", "max_body_bytes", "max_batch_items", "threads")
-_FLOATS = ("max_wait_ms", "wait_fraction", "latency_budget_s", "body_timeout_s", "drain_timeout_s",
-           "switch_interval_s")
+_FLOATS = ("max_wait_ms", "wait_fraction", "latency_budget_s", "latency_budget_batches", "body_timeout_s",
+           "drain_timeout_s", "switch_interval_s")
 
 
 def _parse(name: str, raw: str) -> Any:
@@ -222,17 +266,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--max-batch-samples", type=int, help="samples per engine batch (default 8) [OCCDIFF_MAX_BATCH_SAMPLES]")
     a("--max-wait-ms", type=float, help="longest wait for a batch to fill, ms (default 10) [OCCDIFF_MAX_WAIT_MS]")
     a("--max-queue-samples", type=int,
-      help="queued samples before shedding (default = max batch samples) [OCCDIFF_MAX_QUEUE_SAMPLES]")
+      help=f"queued samples before shedding (default: max(2 x max batch samples, {DEFAULT_MIN_QUEUE_SAMPLES})) "
+           "[OCCDIFF_MAX_QUEUE_SAMPLES]")
     a("--no-early-start", dest="early_start", action="store_const", const=False,
       help="always wait --max-wait-ms for a batch to fill, even when every active robot is already queued "
            "[OCCDIFF_EARLY_START=false]")
     a("--wait-fraction", type=float,
       help="while active robots have nothing queued, a batch waits this fraction of a batch's compute time "
            "after the engine frees up for them (default 0.05) [OCCDIFF_WAIT_FRACTION]")
-    a("--latency-budget-s", type=float,
+    a("--latency-budget", metavar="Nx|SECONDS|auto|off",
       help="shed a request at once when the server expects to answer it (or one already queued) later than "
-           "this many seconds after arrival; learned from the batches run so far (default: off) "
-           "[OCCDIFF_LATENCY_BUDGET_S]")
+           "this after arrival: 'Nx' = N times the compute time of one full batch, measured at start and "
+           "learned from the batches run so far (portable across machines); '4.5s' or '4.5' = seconds; "
+           f"'auto' = {AUTO_BUDGET_BATCHES:g}x (default: off) [OCCDIFF_LATENCY_BUDGET]")
+    a("--latency-budget-s", type=float,
+      help="the latency budget in seconds (same as --latency-budget SECONDS) [OCCDIFF_LATENCY_BUDGET_S]")
     a("--max-body-bytes", type=int, help=f"HTTP body / Zenoh payload limit (default {MAX_MESSAGE_BYTES}) "
                                          "[OCCDIFF_MAX_BODY_BYTES]")
     a("--body-timeout-s", type=float,

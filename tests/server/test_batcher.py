@@ -618,3 +618,39 @@ def test_a_batch_waits_for_rejoining_robots_only_while_the_budget_has_room(budge
         assert fut.result(5).batch_samples == 1
     finally:
         b.close()
+
+
+@pytest.mark.parametrize(("scale", "budget", "admitted"), [
+    (1.0, {"latency_budget_batches": 2.5}, 3), (3.5, {"latency_budget_batches": 2.5}, 3),
+    (1.0, {"latency_budget_s": 4.5}, 4), (3.5, {"latency_budget_s": 4.5}, 0)])
+def test_a_budget_in_batch_times_admits_alike_on_a_slower_machine(scale, budget, admitted):
+    """The same traffic on a machine ``scale`` times slower: a budget in full-batch times (2.5 x the 2-sample
+    batch) admits the same requests; one in seconds admits everything on one machine and nothing on the other."""
+    clock = ManualClock()
+    engine = CostedEngine(clock, {1: 1.0 * scale, 2: 1.5 * scale, 3: 2.5 * scale})
+    b = clocked(engine, clock, max_batch_samples=2, **budget)
+    try:
+        b.seed_cost(1, 30, 1.0 * scale)
+        b.seed_cost(2, 30, 1.5 * scale)
+        engine.hold()
+        b.submit("r0", make_job(0))  # an idle server always takes one
+        wait_started(engine)
+        got, shed = [], []
+        for k in range(1, 6):  # 1 s (scaled) left in the running batch, then batches of 2
+            try:
+                got.append(b.submit(f"r{k}", make_job(k)))
+            except Overloaded as exc:
+                shed.append(str(exc))
+        assert len(got) == admitted
+        if shed and "latency_budget_batches" in budget:
+            assert f"budget of {3.75 * scale:.3g} s" in shed[0]  # 2.5 x the 1.5 s (scaled) batch
+    finally:
+        engine.release()
+        b.close()
+
+
+def test_a_policy_takes_one_kind_of_budget():
+    with pytest.raises(ValueError, match="not both"):
+        BatchPolicy(latency_budget_s=4.0, latency_budget_batches=2.0)
+    with pytest.raises(ValueError, match="latency_budget_batches"):
+        BatchPolicy(latency_budget_batches=0.5)

@@ -20,7 +20,11 @@ def parse(argv: list[str], env: dict[str, str] | None = None) -> Settings:
 def test_defaults_bind_loopback():
     s = parse(["--model", "m"])
     assert s.http == ("127.0.0.1", 8000) and s.zenoh == "tcp/127.0.0.1:7447" and s.zenoh_mode == "router"
-    assert s.queue_samples == s.max_batch_samples == 8
+    # the default queue holds a default robot round (1 RC + 2 FC cubes x 3 samples) with room to spare
+    assert s.max_batch_samples == 8 and s.queue_samples == 16
+    assert parse(["--model", "m", "--max-batch-samples", "2"]).queue_samples == 16
+    assert parse(["--model", "m", "--max-batch-samples", "32"]).queue_samples == 64
+    assert parse(["--model", "m", "--max-queue-samples", "3"]).queue_samples == 3
     assert s.api_token is None and s.http_url == "http://127.0.0.1:8000"
 
 
@@ -64,8 +68,27 @@ def test_off_turns_a_front_end_off():
     (["--model", "m", "--log-level", "loud"], {}, "--log-level"),
     (["--model", "m", "--latency-budget-s", "0"], {}, "--latency-budget-s must lie in"),
     (["--model", "m"], {"OCCDIFF_BODY_TIMEOUT_S": "0"}, "--body-timeout-s must lie in"),
+    (["--model", "m", "--latency-budget", "soon"], {}, "--latency-budget must be Nx"),
+    (["--model", "m", "--latency-budget", "0.5x"], {}, "--latency-budget-batches must lie in"),
+    (["--model", "m", "--latency-budget", "2x", "--latency-budget-s", "3"], {}, "not both"),
     (["--model", "m"], {"OCCDIFF_PRECISION": "fp16"}, "--precision must be auto, fp32 or bf16"),
 ])
 def test_bad_values_are_precise_config_errors(argv, env, words):
     with pytest.raises(ConfigError, match=words):
         parse(argv, env)
+
+
+def test_a_latency_budget_in_batch_times_or_seconds():
+    assert (parse(["--model", "m", "--latency-budget", "2.5x"]).latency_budget_batches,
+            parse(["--model", "m", "--latency-budget", "2.5x"]).latency_budget_s) == (2.5, None)
+    auto = parse(["--model", "m", "--latency-budget", "auto"])
+    assert auto.latency_budget_batches == settings_mod.AUTO_BUDGET_BATCHES and auto.latency_budget_s is None
+    for text in ("4.5s", "4.5", " 4.5S "):
+        s = parse(["--model", "m", "--latency-budget", text])
+        assert (s.latency_budget_s, s.latency_budget_batches) == (4.5, None)
+    off = parse(["--model", "m", "--latency-budget", "off"], {"OCCDIFF_LATENCY_BUDGET_S": "3"})
+    assert (off.latency_budget_s, off.latency_budget_batches) == (None, None)
+    env = parse(["--model", "m"], {"OCCDIFF_LATENCY_BUDGET": "3x"})
+    assert env.latency_budget_batches == 3.0
+    # a flag beats the environment, whichever of the two flags it is
+    assert parse(["--model", "m", "--latency-budget-s", "2"], {"OCCDIFF_LATENCY_BUDGET": "3x"}).latency_budget_s == 2.0
