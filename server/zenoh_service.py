@@ -78,6 +78,7 @@ class ZenohService:
         self.config_file = config_file
         self.max_payload_bytes = max_payload_bytes or service.max_message_bytes
         self._prefix = keys.requests_wildcard(self.server_id)[:-1]  # ".../requests/"
+        self._origin = keys.origin_attachment(self.server_id)  # on every reply: robots drop a server they did not ask
         self._session: zenoh.Session | None = None
         self._subscriber: Any = None
         self._queryable: Any = None
@@ -210,7 +211,7 @@ class ZenohService:
                 return
             robot, reply = item
             try:
-                self._publisher(robot).put(reply.body, encoding=CONTENT_TYPE)
+                self._publisher(robot).put(reply.body, encoding=CONTENT_TYPE, attachment=self._origin)
                 self.published += 1
             except Exception:
                 log.exception("could not publish the answer to robot %s", robot)

@@ -2,7 +2,9 @@
 
 - ``occdiff/v1/servers/{server_id}``: a liveliness token per live server.
 - ``occdiff/v1/servers/{server_id}/requests/{robot_id}``: robots publish requests to the server they chose.
-- ``occdiff/v1/predictions/{robot_id}``: servers publish every result and error for that robot.
+- ``occdiff/v1/predictions/{robot_id}``: servers publish every result and error for that robot, each
+  with the server's id as its Zenoh attachment (:func:`origin_attachment`), so a robot can drop a reply
+  from a server it did not ask.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ __all__ = [
     "requests_key",
     "requests_wildcard",
     "server_id_from_token",
+    "origin_attachment",
+    "origin_from_attachment",
     "server_token_key",
     "validate_id",
 ]
@@ -54,3 +58,18 @@ def server_id_from_token(key: str) -> str | None:
     if len(parts) == 4 and "/".join(parts[:3]) == f"{PREFIX}/servers":
         return parts[3]
     return None
+
+
+def origin_attachment(server_id: str) -> bytes:
+    """The attachment a server puts on each reply: its server id, UTF-8."""
+    return validate_id(server_id, "server_id").encode()
+
+
+def origin_from_attachment(raw: bytes | None) -> str | None:
+    """The server id a reply's attachment names, or None when it names none (or not a valid id)."""
+    if not raw:
+        return None
+    try:
+        return validate_id(raw.decode(), "server_id")
+    except (UnicodeDecodeError, ValueError):
+        return None

@@ -3,7 +3,9 @@
 Key expressions (:mod:`occdiff.shared.keys`): servers announce ``occdiff/v1/servers/{server_id}``
 as liveliness tokens; this side publishes requests on
 ``occdiff/v1/servers/{server_id}/requests/{robot_id}`` (reliable, congestion control BLOCK) and
-listens on ``occdiff/v1/predictions/{robot_id}`` for results and errors.
+listens on ``occdiff/v1/predictions/{robot_id}`` for results and errors. A reply whose attachment does
+not name the server its request went to (:func:`occdiff.shared.keys.origin_attachment`) is dropped and
+counted in ``stats["foreign_replies"]``; one for no request in flight in ``stats["unmatched_replies"]``.
 
 Threads, and why:
 
@@ -296,7 +298,8 @@ class ZenohPredictor:
             self._events.put(("live", sid, sample.kind == zenoh.SampleKind.PUT))
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        self._events.put(("reply", sample.payload.to_bytes()))
+        origin = sample.attachment
+        self._events.put(("reply", sample.payload.to_bytes(), None if origin is None else origin.to_bytes()))
 
     def _send_loop(self) -> None:
         while True:
@@ -359,14 +362,15 @@ class ZenohPredictor:
             try:
                 if ev is not None:
                     if ev[0] == "reply":
-                        self._handle_reply(ev[1])
+                        self._handle_reply(ev[1], keys.origin_from_attachment(ev[2]))
                     elif ev[0] == "live":
                         self._handle_liveliness(ev[1], ev[2])
                 self._expire()
             except Exception:  # keep the dispatcher alive whatever a reply holds
                 log.exception("Zenoh dispatcher error")
 
-    def _handle_reply(self, payload: bytes) -> None:
+    def _handle_reply(self, payload: bytes, origin: str | None) -> None:
+        """``origin``: the server id the reply's attachment names (None: none)."""
         try:
             msg = decode(payload)
         except OccdiffError as exc:
@@ -374,7 +378,15 @@ class ZenohPredictor:
             log.warning("dropped an undecodable Zenoh reply: %s", exc.message)
             return
         rid = msg.request_id if isinstance(msg, PredictResponse | ErrorReply) else None
-        p = self._finish(rid) if rid is not None else None
+        with self._lock:
+            asked = self._pending.get(rid) if rid is not None else None
+        if asked is not None and origin != asked.server_id:
+            # not from the server this request went to: dropped, the request keeps waiting for its own
+            self.stats["foreign_replies"] += 1
+            log.warning("dropped a reply to request %s from %s: it was sent to server %s", rid,
+                        f"server {origin}" if origin else "a sender that names no server", asked.server_id)
+            return
+        p = self._finish(rid, expect=asked) if asked is not None else None
         if p is None:
             # a late reply after a timeout or a resend, or for another listener of this robot
             self.stats["unmatched_replies"] += 1

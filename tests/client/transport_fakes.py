@@ -115,7 +115,7 @@ class EchoServer:
         if isinstance(out, PredictResponse | ErrorReply):
             out = encode(out)
         try:
-            self._session.put(keys.predictions_key(req.robot_id), out,
+            self._session.put(keys.predictions_key(req.robot_id), out, attachment=keys.origin_attachment(self.server_id),
                               congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError:
             pass  # closed while answering
