@@ -219,11 +219,10 @@ def _bench_import(n: int) -> dict[str, Any]:
 
 def bench_map(*, repeats: int = 5, n_scans: int = 4, quick: bool = False) -> dict[str, Any]:
     """Run every measurement; returns the JSON-ready record."""
-    from tqdm import tqdm
-
     from occdiff.client.mapping import OccupancyMap
     from occdiff.client.mapping.synthetic import box_room
     from occdiff.shared.cube import DEFAULT_GEOMETRY
+    from occdiff.shared.progress import progress_bar
 
     if quick:
         repeats = 2
@@ -240,7 +239,7 @@ def bench_map(*, repeats: int = 5, n_scans: int = 4, quick: bool = False) -> dic
     for method in ("pmm", "osmm"):
         warm.merge((0, 0, 0), DEFAULT_GEOMETRY, np.zeros(DEFAULT_GEOMETRY.shape, bool), method=method)
     warm.extract_cube(scans[0][1])
-    with tqdm(total=repeats * n_scans + 10, desc="bench map", unit="step") as bar:
+    with progress_bar(total=repeats * n_scans + 10, desc="bench map", unit="step") as bar:
         rec["insert"] = _bench_insert(scans, repeats, bar)
         import pyoctomap
 

@@ -170,7 +170,7 @@ class LoadConfig:
             ``max_backoff_s``) before the next send; False: send again at once.
         cubes: distinct synthetic cubes per robot (cycled).
         server_pid: also sample this process's RSS (the server on this machine).
-        progress: show a tqdm bar.
+        progress: show a progress bar (plain lines when stderr is not a terminal).
     """
 
     url: str | None = None
@@ -335,9 +335,9 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
 
         bar = None
         if cfg.progress:
-            from tqdm import tqdm
+            from occdiff.shared.progress import progress_bar
 
-            bar = tqdm(total=round(cfg.duration_s), desc="loadtest", unit="s", leave=False)
+            bar = progress_bar(total=round(cfg.duration_s), desc="loadtest", unit="s", leave=False)
         t0 = time.monotonic()
         rss_thread = threading.Thread(target=sample_rss, name="occdiff-loadtest-rss", daemon=True)
         rss_thread.start()

@@ -657,9 +657,9 @@ class RobotLoop:
             total = min(total, self.config.max_poses)
         bar = None
         if progress:
-            from tqdm import tqdm
+            from occdiff.shared.progress import progress_bar
 
-            bar = tqdm(total=total, desc=description or f"robot {self.source.name}", unit="pose", leave=True)
+            bar = progress_bar(total=total, desc=description or f"robot {self.source.name}", unit="pose", leave=True)
         try:
             t_src = time.perf_counter()
             for frame in self.frames():

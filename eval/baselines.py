@@ -339,6 +339,6 @@ def tune_geometric(val_data: Mapping[str, npt.ArrayLike], *, grid: Mapping[str, 
 def _progress(items: Any, enabled: bool, total: int) -> Any:
     if not enabled:
         return items
-    from tqdm import tqdm
+    from occdiff.shared.progress import progress_bar
 
-    return tqdm(items, total=total, desc="tune geometric", unit="params")
+    return progress_bar(items, total=total, desc="tune geometric", unit="params")

@@ -87,9 +87,9 @@ def inception_features(images: npt.NDArray[np.uint8], model: Callable[[Any], Any
     feats: list[npt.NDArray[np.float64]] = []
     starts = range(0, len(images), batch_size)
     if progress:
-        from tqdm import tqdm
+        from occdiff.shared.progress import progress_bar
 
-        starts = tqdm(starts, desc="inception", unit="batch")
+        starts = progress_bar(starts, desc="inception", unit="batch")
     for s in starts:
         batch = np.stack([resize_clean(im) for im in images[s:s + batch_size]])
         out = model(torch.from_numpy(batch))

@@ -220,7 +220,7 @@ def evaluate_predictor(predict_fn: PredictFn, data_dir: str | Path, split: str =
         batch_size: cubes per ``predict_fn`` call.
         inception: clean-fid Inception file for FID / KID; without it the ``fid`` entry says skipped.
         seed: seeds the kernel distance's subset draws.
-        progress: show a tqdm bar.
+        progress: show a progress bar (plain lines when stderr is not a terminal).
 
     Returns:
         ``{"data", "split", "limit", "kinds": {kind: {"n_cubes", "unknown_fraction", "whole": {...},
@@ -238,9 +238,9 @@ def evaluate_predictor(predict_fn: PredictFn, data_dir: str | Path, split: str =
     shape: tuple[int, ...] | None = None
     bar = None
     if progress:
-        from tqdm import tqdm
+        from occdiff.shared.progress import progress_bar
 
-        bar = tqdm(desc=f"eval {split}", unit="cube")
+        bar = progress_bar(desc=f"eval {split}", unit="cube")
     try:
         for shard in iter_cubes(data_dir, split, kinds=kinds, limit=limit):
             shape = shard["truth"].shape[1:]

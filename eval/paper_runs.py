@@ -289,9 +289,9 @@ def run_world(kind: str, world: Any, info: dict[str, Any], client: Any, plan: Pa
                 snap_at = sorted({int(round(i * (rounds_expected - 1) / max(1, snapshot_rounds - 1)))
                                   for i in range(snapshot_rounds)})
             if progress:
-                from tqdm import tqdm
+                from occdiff.shared.progress import progress_bar
 
-                bar = tqdm(total=n_poses, desc=f"paper: {kind}", unit="pose")
+                bar = progress_bar(total=n_poses, desc=f"paper: {kind}", unit="pose")
             _wait_for_model(loop, 120.0)
             for frame in loop.frames():
                 loop.process(frame)

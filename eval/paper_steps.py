@@ -44,9 +44,9 @@ def step_sweep(engine: Any, cubes: Sequence[CubeRecord], samplers: Sequence[str]
     grid = [(s, n) for s in samplers if s in engine.samplers for n in steps if n <= engine.max_steps]
     bar = None
     if progress:
-        from tqdm import tqdm
+        from occdiff.shared.progress import progress_bar
 
-        bar = tqdm(total=len(grid), desc="paper: sampler x steps", unit="setting")
+        bar = progress_bar(total=len(grid), desc="paper: sampler x steps", unit="setting")
     try:
         for sampler, n in grid:
             jobs = [Job(occupied=c.observed == OCCUPIED, free=c.observed == FREE, n_samples=1, steps=n,

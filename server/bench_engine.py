@@ -128,11 +128,11 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
     import copy
 
     import torch
-    from tqdm import tqdm
 
     from occdiff.server.devices import configure_threads, describe_machine, resolve_precision, select_device
     from occdiff.server.engine import Engine
     from occdiff.server.model import build_unet, count_parameters, load_model, make_card
+    from occdiff.shared.progress import progress_bar
 
     dev = select_device(device)
     if dev.type == "cpu":
@@ -171,7 +171,7 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
             cases.append((preset, "baseline", b, lambda u=plain, c=card, b=b: _plain_loop(u, c, b, steps, dev),
                           lambda u=plain, c=card, b=b: _plain_loop(u, c, b, 1, dev)))
     runs: dict[int, list[tuple[float, float]]] = {i: [] for i in range(len(cases))}
-    with tqdm(total=len(cases) * (repeats + 1), desc="bench engine", unit="run") as bar:
+    with progress_bar(total=len(cases) * (repeats + 1), desc="bench engine", unit="run") as bar:
         for preset, kind, b, _timed, warm in cases:
             bar.set_postfix_str(f"warm-up {preset} {kind} b={b}")
             warm()

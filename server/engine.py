@@ -126,7 +126,7 @@ class Engine:
     def predict_cube(self, observed: npt.ArrayLike, n_samples: int = 1, steps: int | None = None,
                      sampler: str = "ddpm", seed: int = 0, *, progress: bool = False) -> BoolArray:
         """Predict one ternary cube ``[z, x, y]`` (UNKNOWN/FREE/OCCUPIED uint8): ``(n_samples, nz, nx, ny)``
-        bool occupancy. ``progress`` shows a tqdm bar over the diffusion steps."""
+        bool occupancy. ``progress`` shows a progress bar over the diffusion steps."""
         cube = np.asarray(observed)
         if cube.shape != self.geometry.shape:
             raise ShapeMismatch(f"cube has shape {cube.shape}, the model's cube is {self.geometry.shape}",
@@ -137,10 +137,10 @@ class Engine:
                   steps=self.default_steps if steps is None else steps, sampler=sampler, seed=seed)
         if not progress:
             return self.run([job])[0]
-        from tqdm import tqdm
+        from occdiff.shared.progress import progress_bar
 
         chunks = -(-n_samples // self.max_batch_samples)
-        with tqdm(total=job.steps * chunks, desc="diffusion", unit="step") as bar:
+        with progress_bar(total=job.steps * chunks, desc="diffusion", unit="step") as bar:
             return self.run([job], on_step=lambda _i: bar.update(1))[0]
 
     def profile(self, batch_sizes: Sequence[int], *, steps: int = 2) -> list[tuple[int, int, float]]:

@@ -385,7 +385,6 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     import numpy as np
     import torch
     from diffusers import DDPMScheduler
-    from tqdm import tqdm
 
     from occdiff.server.model import (
         DEFAULT_SCHEDULER,
@@ -400,6 +399,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     from occdiff.server.train_eval import ValidationSet, validate
     from occdiff.shared.cube import CubeGeometry
     from occdiff.shared.errors import ModelError
+    from occdiff.shared.progress import progress_bar
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -493,8 +493,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     last_ckpt = t_start
     deadline = t_start + cfg.max_minutes * 60 if cfg.max_minutes else None
     start_step = state["step"]
-    bar = tqdm(total=cfg.steps, initial=start_step, desc="train", unit="step", disable=not progress,
-               dynamic_ncols=True)
+    bar = progress_bar(total=cfg.steps, initial=start_step, desc="train", unit="step", disable=not progress,
+                       dynamic_ncols=True)
     unet.train()
 
     def wall() -> float:

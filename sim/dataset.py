@@ -367,9 +367,9 @@ def generate(out_dir: str | os.PathLike[str], n_worlds: int, *, seed: int = 0, p
             buffers[split] = buf = [rest] if len(rest["truth"]) else []
 
     jobs = [(w, seed, params) for w in range(n_worlds)]
-    from tqdm import tqdm
+    from occdiff.shared.progress import progress_bar
 
-    bar = tqdm(total=n_worlds, desc="worlds", unit="world", disable=not progress)
+    bar = progress_bar(total=n_worlds, desc="worlds", unit="world", disable=not progress)
     t0 = time.perf_counter()
     try:
         if workers == 1:
