@@ -27,6 +27,9 @@ Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.serve
   m`` between sizes seen): the time left in the running batch plus the next batch with this request in it.
   Under overload this sheds at once what would have waited too long and keeps batches at the size whose
   wait + compute fits, instead of holding every admitted request for a full batch and then another;
+- **isolation**: a batch the engine raises on runs again job by job (:func:`~occdiff.server.jobs.run_isolated`),
+  so one job it cannot run fails alone (:class:`~occdiff.shared.errors.ServerInternal`) and its companions
+  get their answers;
 - **drain**: :meth:`close` refuses new work (:class:`~occdiff.shared.errors.ShuttingDown`), finishes what
   is queued and running, then stops the worker.
 
@@ -46,7 +49,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.server.jobs import EngineProtocol, Job
+from occdiff.server.jobs import EngineProtocol, Job, run_isolated
 from occdiff.shared.errors import DeadlineExceeded, Overloaded, ServerInternal, ShuttingDown
 
 __all__ = ["BatchCostModel", "BatchObserver", "BatchPolicy", "BatchReport", "BatchResult", "Batcher"]
@@ -448,15 +451,20 @@ class Batcher:
             self._running = (samples, steps)
         start = self._clock()
         queued = tuple(start - t.received_s for t in batch)
-        failed = False
+        failed = split = False
         results: list[tuple[_Ticket, BatchResult]] = []
+        alone: list[tuple[_Ticket, ServerInternal]] = []  # jobs that failed when run alone
         err: ServerInternal | None = None
         try:
-            outputs = self.engine.run([t.job for t in batch])
+            run = run_isolated(self.engine, [t.job for t in batch])
+            outputs, split = run.outputs, run.split
             if len(outputs) != len(batch):
                 raise RuntimeError(f"engine returned {len(outputs)} results for {len(batch)} jobs")
             compute = self._clock() - start
             for t, out, q in zip(batch, outputs, queued, strict=True):
+                if isinstance(out, Exception):
+                    alone.append((t, ServerInternal(f"the engine failed on this request: {type(out).__name__}: {out}")))
+                    continue
                 arr = np.asarray(out, dtype=bool)
                 want = (t.samples, *t.job.occupied.shape)
                 if arr.shape != want:
@@ -473,7 +481,7 @@ class Batcher:
             self._batch_started = None
             self._running = None
             self._last_batch_end = self._clock()
-            if not failed:
+            if not failed and not split:  # a split batch's time is several runs', not one batch's
                 self._cost.observe(samples, steps, compute)
                 late = [self._last_batch_end - t.expected_done for t in batch if t.expected_done is not None]
                 if late:
@@ -486,6 +494,8 @@ class Batcher:
             for t in batch:
                 _set_exception(t.future, err)
             return
+        for t, exc in alone:
+            _set_exception(t.future, exc)
         for t, result in results:
             if t.future.done():
                 continue

@@ -337,6 +337,42 @@ def test_an_engine_failure_fails_its_batch_not_the_worker():
         b.close()
 
 
+class PoisonEngine(FakeEngine):
+    """Raises on any batch that holds the job with marker ``poison``."""
+
+    def __init__(self, poison: int) -> None:
+        super().__init__()
+        self.poison = poison
+
+    def run(self, jobs):
+        out = super().run(jobs)
+        if self.poison in markers(jobs):
+            raise FloatingPointError(f"non-finite sample in job {self.poison}")
+        return out
+
+
+def test_one_bad_job_fails_alone_and_its_batch_companions_get_answers():
+    engine = PoisonEngine(poison=2)
+    b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
+    try:
+        engine.hold()
+        b.submit("r0", make_job(0))
+        wait_started(engine)
+        futs = {m: b.submit(f"r{m}", make_job(m)) for m in (1, 2, 3)}
+        engine.release()
+        with pytest.raises(ServerInternal, match="failed on this request: FloatingPointError: non-finite sample in job 2"):
+            futs[2].result(5)
+        for m in (1, 3):
+            res = futs[m].result(5)
+            assert (res.occupied & make_job(m).occupied).sum() == make_job(m).occupied.sum()  # its own answer
+            assert res.batch_requests == 3
+        # the batch of three failed as a whole, then each job ran alone
+        assert [markers(x) for x in engine.batches[1:]] == [[1, 2, 3], [1], [2], [3]]
+        assert b.submit("r1", make_job(4)).result(5).occupied.shape[0] == 1  # the worker lives on
+    finally:
+        b.close()
+
+
 def test_a_cancelled_request_is_never_computed(engine):
     b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
     try:
