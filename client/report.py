@@ -102,10 +102,14 @@ def format_summary(summary: dict[str, Any]) -> list[str]:
     lines.append(f"- per pose (median ms): scan source {med('source')}, map insert {med('insert')}, "
                  f"merge {med('merge')} (per cube {med('merge_cube')}), frontier selection {med('frontiers')}, "
                  f"cube cut + submit {med('submit')}, evaluation {med('metrics')}")
+    first = p.get("first_failure")
+    if first:
+        lines.append(f"- first failed request: {first['request_id']} at pose {first['pose']}: {first['code']}: "
+                     f"{first['message']}")
     ev = summary.get("availability", [])
     if ev:
         lines.append("- prediction availability: " + "; ".join(
-            f"pose {e['pose']}: {e['status']} ({e['reason'][:80]})" for e in ev[-8:]))
+            f"pose {e['pose']}: {e['status']} ({e['reason']})" for e in ev[-8:]))
     return lines
 
 

@@ -12,9 +12,13 @@ One pose of :meth:`RobotLoop.process`:
 3. **Predict.** When a round is due (every ``predict_every`` poses) and fewer than
    ``max_rounds_in_flight`` rounds are unanswered: cut the RC cube around the sensor, select
    frontiers (GBPlanner-style, :func:`~occdiff.client.frontiers.select_frontiers`) and cut an FC
-   cube around each; submit them all (``rc_samples`` / ``fc_samples`` samples each) without
-   blocking. A due round that finds the server busy goes out at the first pose with room; after a
-   shed request (``overloaded``) no round goes out until its ``Retry-After`` has passed.
+   cube around each; submit them (``rc_samples`` / ``fc_samples`` samples each) without
+   blocking. The server's model description sets two limits the loop keeps to: a cube's samples
+   go in requests of at most ``max_samples`` each (:func:`split_samples`), and requests wait on
+   the robot until their samples fit beside those in flight in the server's queue
+   (``max_queue_samples``; one request is always allowed). A due round that finds the server
+   busy goes out at the first pose with room; after a shed request (``overloaded``) no round
+   goes out until its ``Retry-After`` has passed.
 4. **Evaluate** every ``metrics_every`` poses: IoU / precision / recall of occupied voxels against
    the ground truth, for the sensor-only map (BL) and each merged map, in the *explored region*
    (the union of the RC cube boxes at every pose so far) and the *frontier region* (the union of
@@ -34,7 +38,7 @@ import logging
 import math
 import threading
 import time
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
@@ -53,7 +57,8 @@ from occdiff.shared.protocol import PredictRequest
 if TYPE_CHECKING:
     from occdiff.client.transports.client import PredictionClient, PredictionResult
 
-__all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "occupancy_scores"]
+__all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "occupancy_scores",
+           "split_samples"]
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +170,17 @@ class RobotConfig:
         return dataclasses.asdict(self)
 
 
+# ------------------------------------------------------------------------------------ requests
+
+def split_samples(n: int, max_per_request: int | None) -> list[int]:
+    """``n`` samples of one cube as request sizes of at most ``max_per_request`` (None: one request),
+    as even as they go: ``split_samples(5, 2) == [2, 2, 1]``."""
+    if max_per_request is None or n <= max_per_request:
+        return [n]
+    k = -(-n // max_per_request)
+    return [n // k + (1 if i < n % k else 0) for i in range(k)]
+
+
 # ------------------------------------------------------------------------------------ metrics
 
 def occupancy_scores(pred: B, true: B, region: B | None = None) -> dict[str, Any]:
@@ -245,6 +261,7 @@ class PredictionRecord:
     unknown_fraction: float
     ok: bool | None = None
     error: str | None = None
+    message: str | None = None  # the failure's full message
     transport: str | None = None
     server: str | None = None
     attempts: int = 0
@@ -341,6 +358,13 @@ class RobotLoop:
         self._request_seq = 0
         self._next_round_pose = 0
         self._hold_until = 0.0  # monotonic time before which no round goes out (a server's Retry-After)
+        self.max_samples: int | None = None  # the server's samples per request (model description)
+        self.max_in_flight_samples: int | None = None  # the server's queue (max_queue_samples), if it says
+        self._backlog: deque[tuple[PredictRequest, int]] = deque()  # cut, not yet sent: (request, round id)
+        self._samples_in_flight = 0
+        self._unsent: deque[tuple[str, int, OccdiffError]] = deque()  # refused by the client at send time
+        self._send_lock = threading.RLock()  # backlog and samples in flight: the client's thread sends too
+        self.first_failure: dict[str, Any] | None = None
         self._pose = -1
         self._t0 = time.monotonic()
         self._last_frontiers: FrontierResult | None = None
@@ -402,7 +426,11 @@ class RobotLoop:
                              f"{self.primary.resolution} m (cubes are cut without resampling)")
             return
         self.geometry, self.model_id = geo, got.model_id
-        self._set_status("waiting", f"model {got.model_id}, cube {geo.shape}")
+        self.max_samples = got.max_samples
+        queue = got.raw.get("max_queue_samples")
+        self.max_in_flight_samples = queue if type(queue) is int and queue >= 1 else None
+        self._set_status("waiting", f"model {got.model_id}, cube {geo.shape}, at most {got.max_samples} "
+                         f"sample(s) per request, queue {self.max_in_flight_samples or 'unstated'}")
 
     # ------------------------------------------------------------------ one pose
     def process(self, frame: Frame) -> PoseRecord:
@@ -467,31 +495,61 @@ class RobotLoop:
         self._round_ids += 1
         for kind, centre, n in centres:
             cube, origin = self.primary.extract_cube(centre, geo, view="sensor")
-            seed = (cfg.seed * 1_000_003 + self._request_seq) % (1 << 31)
-            self._request_seq += 1
-            try:
-                req = PredictRequest.from_cube(cube, request_id=client.new_request_id(),
-                                               robot_id=client.config.robot_id, geometry=geo, origin=origin,
-                                               n_samples=n, steps=cfg.steps, sampler=cfg.sampler,
-                                               seed=seed)
-                client.submit(req, deadline_s=cfg.deadline_s, tag=("occdiff-robot", id(self), rnd.id))
-            except OccdiffError as exc:  # the request itself is wrong (a bug or a bad model geometry)
-                self.counts["submit_errors"] += 1
-                self._set_status("unavailable", f"request rejected before sending: {exc.message}")
-                continue
-            req_id = req.request_id
-            rec = PredictionRecord(req_id, rnd.id, kind, tuple(int(v) for v in origin), n, self._pose,  # type: ignore[arg-type]
-                                   float(np.count_nonzero(cube == UNKNOWN)) / cube.size)
-            self.predictions[req_id] = rec
-            rnd.pending.add(req_id)
-            rnd.cubes.append((rec.origin, geo.shape, kind))
+            unknown = float(np.count_nonzero(cube == UNKNOWN)) / cube.size
+            # a cube's samples in requests the server accepts (its max_samples), merged one by one as they come
+            for part in split_samples(n, self.max_samples):
+                seed = (cfg.seed * 1_000_003 + self._request_seq) % (1 << 31)
+                self._request_seq += 1
+                try:
+                    req = PredictRequest.from_cube(cube, request_id=client.new_request_id(),
+                                                   robot_id=client.config.robot_id, geometry=geo, origin=origin,
+                                                   n_samples=part, steps=cfg.steps, sampler=cfg.sampler,
+                                                   seed=seed)
+                except OccdiffError as exc:  # the request itself is wrong (a bug or a bad model geometry)
+                    self.counts["submit_errors"] += 1
+                    self._set_status("unavailable", f"request rejected before sending: {exc.message}")
+                    continue
+                rec = PredictionRecord(req.request_id, rnd.id, kind, tuple(int(v) for v in origin), part,  # type: ignore[arg-type]
+                                       self._pose, unknown)
+                self.predictions[req.request_id] = rec
+                rnd.pending.add(req.request_id)
+                with self._send_lock:
+                    self._backlog.append((req, rnd.id))
+                self.counts[f"submitted_{kind}"] += 1
+            rnd.cubes.append((tuple(int(v) for v in origin), geo.shape, kind))  # type: ignore[arg-type]
             if kind == "fc":
-                self.frontier_region.add(rec.origin, geo.shape)
-            self.counts[f"submitted_{kind}"] += 1
+                self.frontier_region.add(tuple(int(v) for v in origin), geo.shape)  # type: ignore[arg-type]
         if rnd.pending:
             self._rounds[rnd.id] = rnd
             self.counts["rounds"] += 1
+        self._send_backlog()
         tm["submit"] = (time.perf_counter() - t) * 1e3
+
+    def _send_backlog(self) -> None:
+        """Send cut requests while their samples fit beside those in flight in the server's queue (one
+        request at least). Runs on the loop's thread and, as answers come, on the client's."""
+        client, limit = self.client, self.max_in_flight_samples
+        assert client is not None
+        with self._send_lock:
+            while self._backlog:
+                req, round_id = self._backlog[0]
+                if limit is not None and self._samples_in_flight and self._samples_in_flight + req.n_samples > limit:
+                    return  # the server holds no more: the rest waits for answers
+                self._backlog.popleft()
+                self._samples_in_flight += req.n_samples
+                try:
+                    client.submit(req, deadline_s=self.config.deadline_s, callback=self._on_result,
+                                  tag=("occdiff-robot", id(self), round_id))
+                except OccdiffError as exc:  # recorded by the loop's thread, in poll()
+                    self._samples_in_flight -= req.n_samples
+                    self._unsent.append((req.request_id, round_id, exc))
+
+    def _on_result(self, res: PredictionResult) -> None:
+        """The client's callback (its thread): free the samples' room and send what waits for it; the
+        result itself is merged by :meth:`poll` on the loop's thread."""
+        with self._send_lock:
+            self._samples_in_flight = max(0, self._samples_in_flight - res.request.n_samples)
+        self._send_backlog()
 
     # ------------------------------------------------------------------ results
     def poll(self) -> int:
@@ -499,6 +557,10 @@ class RobotLoop:
         if self.client is None:
             return 0
         n = 0
+        while self._unsent:
+            req_id, round_id, exc = self._unsent.popleft()
+            self.counts["submit_errors"] += 1
+            self._fail(self.predictions[req_id], round_id, exc.code, exc.message)
         for res in self.client.poll():
             tag = res.tag
             if not (isinstance(tag, tuple) and len(tag) == 3 and tag[0] == "occdiff-robot" and tag[1] == id(self)):
@@ -509,48 +571,57 @@ class RobotLoop:
 
     def _handle(self, res: PredictionResult, round_id: int) -> None:
         rec = self.predictions.get(res.request_id)
-        rnd = self._rounds.get(round_id)
         if rec is None:
             return
         rec.transport, rec.server, rec.attempts = res.transport, res.server, res.attempts
         rec.latency_s = round(res.latency_s, 4)
-        if res.ok:
-            resp = res.response
-            assert resp is not None and self.geometry is not None
-            t = time.perf_counter()
-            try:
-                occupied = resp.occupied()
-                for name, m in self.maps.items():
-                    rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name)
-            except OccdiffError as exc:  # a reply that does not fit the map: count it, keep mapping
-                rec.ok, rec.error = False, exc.code
-                self.counts[f"failed_{exc.code}"] += 1
-            else:
-                rec.ok = True
-                rec.merge_ms = round((time.perf_counter() - t) * 1e3, 3)
-                rec.queued_s, rec.compute_s = resp.timings.queued_s, resp.timings.compute_s
-                rec.batch_size = resp.timings.batch_size
-                self.timings["merge_cube"].append(rec.merge_ms)
-                self.counts[f"ok_{rec.kind}"] += 1
-                self._set_status("available", f"prediction {res.request_id} merged")
-        else:
+        if not res.ok:
             err = res.error
-            rec.ok, rec.error = False, err.code if err is not None else "unknown"
-            self.counts[f"failed_{rec.error}"] += 1
             if isinstance(err, Overloaded) and err.retry_after_s:  # honour Retry-After: the next round waits
                 self._hold_until = max(self._hold_until, time.monotonic() + min(err.retry_after_s, MAX_HOLD_S))
-            self._set_status("unavailable", f"{rec.error}: {err.message if err is not None else ''}")
+            self._fail(rec, round_id, err.code if err is not None else "unknown", err.message if err is not None else "")
+            return
+        resp = res.response
+        assert resp is not None and self.geometry is not None
+        t = time.perf_counter()
+        try:
+            occupied = resp.occupied()
+            for name, m in self.maps.items():
+                rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name)
+        except OccdiffError as exc:  # a reply that does not fit the map: count it, keep mapping
+            self._fail(rec, round_id, exc.code, exc.message)
+            return
+        rec.ok = True
+        rec.merge_ms = round((time.perf_counter() - t) * 1e3, 3)
+        rec.queued_s, rec.compute_s = resp.timings.queued_s, resp.timings.compute_s
+        rec.batch_size = resp.timings.batch_size
+        self.timings["merge_cube"].append(rec.merge_ms)
+        self.counts[f"ok_{rec.kind}"] += 1
+        self._set_status("available", f"prediction {res.request_id} merged")
+        self._finish(rec, round_id)
+
+    def _fail(self, rec: PredictionRecord, round_id: int, code: str, message: str) -> None:
+        rec.ok, rec.error, rec.message = False, code, message
+        self.counts[f"failed_{code}"] += 1
+        if self.first_failure is None:
+            self.first_failure = {"request_id": rec.request_id, "pose": self._pose, "code": code, "message": message}
+        self._set_status("unavailable", f"{code}: {message}")
+        self._finish(rec, round_id)
+
+    def _finish(self, rec: PredictionRecord, round_id: int) -> None:
         rec.merged_pose = self._pose
-        if rnd is not None:
-            rnd.pending.discard(res.request_id)
-            if rec.ok:
-                rnd.ok += 1
-            else:
-                rnd.failed += 1
-            if not rnd.pending:
-                del self._rounds[round_id]
-                if rnd.ok:
-                    self._maybe_snapshot(rnd)
+        rnd = self._rounds.get(round_id)
+        if rnd is None:
+            return
+        rnd.pending.discard(rec.request_id)
+        if rec.ok:
+            rnd.ok += 1
+        else:
+            rnd.failed += 1
+        if not rnd.pending:
+            del self._rounds[round_id]
+            if rnd.ok:
+                self._maybe_snapshot(rnd)
 
     # ------------------------------------------------------------------ snapshots
     def _maybe_snapshot(self, rnd: _Round | None, *, final: bool = False) -> None:
@@ -724,6 +795,8 @@ class RobotLoop:
                 "compute_s": _median_p90([r.compute_s for r in ok if r.compute_s is not None]),
                 "queued_s": _median_p90([r.queued_s for r in ok if r.queued_s is not None]),
                 "transports": dict(Counter(r.transport for r in ok)),
+                "first_failure": self.first_failure,
+                "server_limits": {"max_samples": self.max_samples, "max_queue_samples": self.max_in_flight_samples},
             },
             "status": self.status,
             "availability": list(self.events),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -156,9 +157,25 @@ def run(args: argparse.Namespace) -> int:
     if args.save_map:
         files["map"] = loop.primary.save(args.out / "map.npz")
         files["ply"] = loop.primary.export_ply(args.out / "map.ply")
-    final = loop.summary()["final"] or {}
+    summary = loop.summary()
+    final = summary["final"] or {}
     ex = final.get("explored", {})
     line = " ".join(f"{k} IoU {v['iou']:.3f}" for k, v in ex.items() if v.get("iou") is not None)
     print(f"occdiff robot: {len(loop.poses)} poses, predictions {loop.status}; {line}; report in {args.out}/",
           flush=True)
-    return 0
+    return _prediction_outcome(summary["predictions"])
+
+
+def _prediction_outcome(p: dict[str, object]) -> int:
+    """1 (with the first failure's reason in full on stderr) when predictions were asked for and none
+    merged; else 0."""
+    submitted, ok = int(p["submitted"]), int(p["ok"])  # type: ignore[call-overload]
+    if not submitted or ok:
+        return 0
+    first = p.get("first_failure")
+    if isinstance(first, dict):
+        why = f"the first ({first['request_id']}, pose {first['pose']}) failed with {first['code']}: {first['message']}"
+    else:
+        why = f"{p['unfinished']} were still unanswered at the end (raise --drain-s or --deadline-s)"
+    print(f"occdiff robot: error: no prediction merged ({submitted} requested); {why}", file=sys.stderr, flush=True)
+    return 1

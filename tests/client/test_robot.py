@@ -281,3 +281,135 @@ def test_a_shed_round_holds_the_next_one_for_retry_after(world):
             _drive(loop, frames, lambda: loop.counts["rounds"] == 2, 30)  # sent again once the wait is over
             assert time.monotonic() - shed_at >= 1.3
     assert loop.primary.scans > 10  # mapping never paused
+
+
+# ------------------------------------------------------------------------------------ the server's limits
+
+def test_split_samples_keeps_every_request_within_the_limit():
+    from occdiff.client.robot import split_samples
+
+    assert split_samples(3, None) == [3] and split_samples(3, 3) == [3] and split_samples(1, 2) == [1]
+    assert split_samples(3, 2) == [2, 1] and split_samples(5, 2) == [2, 2, 1] and split_samples(7, 3) == [3, 2, 2]
+    for n in range(1, 12):
+        for m in range(1, 6):
+            parts = split_samples(n, m)
+            assert sum(parts) == n and max(parts) <= m and max(parts) - min(parts) <= 1
+
+
+def _limited_server(max_samples: int, max_queue: int):
+    """A Zenoh echo server's behaviour that refuses more than ``max_samples`` per request (as the real
+    service does) and records the most samples it held at once."""
+    import threading
+
+    from transport_fakes import echo_response
+
+    from occdiff.shared.protocol import ErrorReply
+
+    lock = threading.Lock()
+    state = {"in_flight": 0, "peak": 0, "sizes": []}
+
+    def behave(req):
+        if req.n_samples > max_samples:
+            return ErrorReply("bad_value", f"field 'n_samples' = {req.n_samples} exceeds this server's maximum of "
+                              f"{max_samples} samples per request", field="n_samples", request_id=req.request_id,
+                              robot_id=req.robot_id)
+        with lock:
+            state["in_flight"] += req.n_samples
+            state["peak"] = max(state["peak"], state["in_flight"])
+            state["sizes"].append(req.n_samples)
+        time.sleep(0.05)
+        with lock:
+            state["in_flight"] -= req.n_samples
+        return echo_response(req)
+
+    return behave, state
+
+
+@pytest.mark.integration
+def test_the_loop_keeps_to_the_servers_samples_per_request_and_queue(world):
+    """Against a server that takes 2 samples per request and queues 2 (``--max-batch-samples 2``), a
+    round of 3-sample cubes goes out as 2 + 1 sample requests, never more than 2 samples in flight,
+    and every cube gets all its samples merged."""
+    import zenoh
+    from transport_fakes import GEOMETRY, EchoServer, free_port, router_config
+
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    behave, state = _limited_server(2, 2)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    frames = cycle(list(SimulatedSource(world, LIDAR, max_frames=6)))
+    cfg = RobotConfig(predict_every=1, rc_samples=3, fc_samples=3, frontier=FrontierConfig(n_max=2), metrics_every=0,
+                      snapshots=0, lidar=LIDAR)
+    model = {"model_id": "echo", "geometry": GEOMETRY.to_dict(), "max_samples": 2, "max_queue_samples": 2}
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", behavior=behave, model=model):
+        ccfg = ClientConfig(robot_id="limited-robot", zenoh=(endpoint,), deadline_s=5.0, max_attempts=1)
+        with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            _drive(loop, frames, lambda: loop.counts["rounds"] >= 3, 30)  # one round at a time: 0 and 1 are done
+            summary = loop.summary()
+    p = summary["predictions"]
+    assert p["failed"] == {} and p["server_limits"] == {"max_samples": 2, "max_queue_samples": 2}
+    done = [r for r in loop.predictions.values() if r.round < 2]
+    assert done and all(r.ok for r in done)
+    assert set(state["sizes"]) == {1, 2} and state["peak"] <= 2
+    per_cube = {}
+    for r in done:
+        per_cube[(r.round, r.kind, r.origin)] = per_cube.get((r.round, r.kind, r.origin), 0) + r.n_samples
+    assert set(per_cube.values()) == {3} and len(per_cube) >= 4
+
+
+@pytest.mark.integration
+def test_a_run_where_every_prediction_fails_exits_1_with_the_whole_reason(tmp_path, capsys):
+    import zenoh
+    from transport_fakes import GEOMETRY, EchoServer, free_port, router_config
+
+    from occdiff.shared.protocol import ErrorReply
+
+    reason = ("field 'steps' = 31 exceeds this model's maximum of 30; " + "a long explanation that goes on " * 6
+              + "and ends here")
+
+    def refuse(req):
+        return ErrorReply("bad_value", reason, field="steps", request_id=req.request_id, robot_id=req.robot_id)
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", behavior=refuse,
+                                                      model={"model_id": "echo", "geometry": GEOMETRY.to_dict()}):
+        rc = cli_main(["robot", "--world", "env2", "--server", endpoint, "--out", str(tmp_path / "out"),
+                       "--max-poses", "4", "--columns", "256", "--predict-every", "1", "--no-fc", "--metrics-every",
+                       "0", "--snapshots", "0", "--no-pictures", "--no-progress", "--drain-s", "5"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "no prediction merged" in err and f"bad_value: {reason}" in err
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["predictions"]["ok"] == 0 and m["predictions"]["first_failure"]["message"] == reason
+    assert reason in (tmp_path / "out" / "README.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def small_batch_server(tiny_model, tmp_path_factory):
+    """2 samples per batch and per request (a queue of 2), a 4.5 s latency budget: the setting every
+    default robot request once failed against (``bad_value``: 3 samples asked for)."""
+    from occdiff.server.testing import free_port, start_test_server
+
+    with start_test_server(tiny_model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
+                           server_id="robot-b2", extra_args=["--max-batch-samples", "2", "--max-queue-samples", "2",
+                                       "--latency-budget-s", "4.5"],
+                           log_dir=tmp_path_factory.mktemp("serve-b2")) as srv:
+        yield srv
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_a_default_robot_keeps_to_a_server_of_two_samples_per_request(small_batch_server, tmp_path):
+    srv = small_batch_server
+    out = tmp_path / "out"
+    rc = cli_main(["robot", "--world", "env2", "--server", srv.zenoh_endpoint, "--server", srv.url, "--out", str(out),
+                   "--max-poses", "6", "--columns", "256", "--steps", "2", "--predict-every", "2", "--metrics-every",
+                   "0", "--snapshots", "0", "--no-pictures", "--no-progress"])
+    assert rc == 0
+    p = json.loads((out / "metrics.json").read_text())["predictions"]
+    assert p["failed"] == {} and p["ok"] == p["submitted"] > 0 and p["unfinished"] == 0
+    assert p["server_limits"] == {"max_samples": 2, "max_queue_samples": 2}
+    preds = json.loads((out / "predictions.json").read_text())
+    assert {r["n_samples"] for r in preds} == {1, 2}  # each 3-sample cube as 2 + 1
