@@ -27,10 +27,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--fc-fraction", type=float, default=0.4)
     g.add_argument("--shard-size", type=int, default=256, help="cubes per shard file")
     g.add_argument("--range-noise", type=float, default=0.02, help="LiDAR range noise std, metres")
+    g.add_argument("--yaw-deg", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
+                   help="rotate each building by a yaw drawn from [LO, HI] degrees before scanning (default 0)")
+    g.add_argument("--sensor-height", type=_range, default=(0.9, 1.1), metavar="LO[,HI]",
+                   help="LiDAR height above the floor per world, metres (default 0.9,1.1)")
+    g.add_argument("--source-voxel", type=_range, default=(0.1, 0.1), metavar="LO[,HI]",
+                   help="resample each building as a map of this resolution would hold it, metres (default 0.1)")
+    g.add_argument("--dropout", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
+                   help="fraction of LiDAR rays that return nothing, per world (default 0)")
+    g.add_argument("--occupied-only", type=float, default=0.0,
+                   help="fraction of cubes whose observation has no free space (default 0)")
     g.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("info", help="print a dataset's manifest summary")
     i.add_argument("dir")
     i.add_argument("--json", action="store_true", help="print the whole manifest")
+
+
+def _range(text: str) -> tuple[float, float]:
+    """``"A"`` -> ``(A, A)``, ``"A,B"`` -> ``(A, B)``."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or LO,HI, got {text!r}") from None
+    if len(vals) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"expected a number or LO,HI, got {text!r}")
+    return (vals[0], vals[-1])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
     if args.data_command == "generate":
         params = dataset.DatasetParams(cubes_per_world=args.cubes_per_world, rc_fraction=args.rc_fraction,
                                        fc_fraction=args.fc_fraction, max_poses=args.max_poses,
-                                       range_noise=args.range_noise)
+                                       range_noise=args.range_noise, yaw_deg=args.yaw_deg,
+                                       sensor_height=args.sensor_height, source_voxel=args.source_voxel,
+                                       dropout=args.dropout, occupied_only=args.occupied_only)
         m = dataset.generate(args.out, args.worlds, seed=args.seed, params=params, workers=args.workers,
                              val_fraction=args.val_fraction, test_fraction=args.test_fraction,
                              shard_size=args.shard_size, progress=not args.no_progress)

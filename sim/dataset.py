@@ -51,6 +51,7 @@ from occdiff.sim.buildings import GENERATOR_VERSION, make_world
 from occdiff.sim.lidar import Lidar
 from occdiff.sim.observe import Observer
 from occdiff.sim.trajectory import trajectory
+from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world
 
 __all__ = [
     "ARRAYS",
@@ -91,6 +92,12 @@ class DatasetParams:
     lidar_columns: int = 1024
     max_range: float = 7.0
     range_noise: float = 0.02
+    # robustness by construction (occdiff.sim.variants); each (lo, hi) is drawn uniformly per world
+    yaw_deg: tuple[float, float] = (0.0, 0.0)
+    sensor_height: tuple[float, float] = (0.9, 1.1)
+    source_voxel: tuple[float, float] = (0.1, 0.1)
+    dropout: tuple[float, float] = (0.0, 0.0)
+    occupied_only: float = 0.0  # fraction of cubes whose observation loses its free space
     geometry: tuple[tuple[int, int, int], float, float] = (DEFAULT_GEOMETRY.shape, DEFAULT_GEOMETRY.voxel_size,
                                                            DEFAULT_GEOMETRY.z_below)
 
@@ -103,6 +110,14 @@ class DatasetParams:
             raise DataError(f"max_poses must be >= 2, got {self.max_poses}")
         if not (0 < self.fc_min_dist <= self.fc_max_dist):
             raise DataError(f"need 0 < fc_min_dist <= fc_max_dist, got {self.fc_min_dist}, {self.fc_max_dist}")
+        for name, lo, hi in (("yaw_deg", -360.0, 360.0), ("sensor_height", 0.1, 2.5), ("source_voxel", 0.025, 0.4),
+                             ("dropout", 0.0, 0.95)):
+            a, b = getattr(self, name)
+            if not (lo <= a <= b <= hi):
+                raise DataError(f"{name} must be a range (low, high) with {lo:g} <= low <= high <= {hi:g}, "
+                                f"got {(a, b)}")
+        if not 0.0 <= self.occupied_only <= 1.0:
+            raise DataError(f"occupied_only must lie in [0, 1], got {self.occupied_only}")
 
     @property
     def cube_geometry(self) -> CubeGeometry:
@@ -116,16 +131,21 @@ def world_seed(seed: int, world_id: int) -> int:
 
 
 def split_world_ids(n_worlds: int, val_fraction: float = 0.1, test_fraction: float = 0.1) -> dict[str, list[int]]:
-    """World ids per split: train first, then val, then test (each non-empty split gets >= 1 world)."""
+    """World ids per split: train first, then val, then test (each non-empty split gets >= 1 world).
+    Fractions adding up to 1 or more make an evaluation-only dataset (no training worlds)."""
     if n_worlds < 1:
         raise DataError(f"need at least one world, got {n_worlds}")
     n_val = int(round(n_worlds * val_fraction)) if val_fraction > 0 else 0
     n_test = int(round(n_worlds * test_fraction)) if test_fraction > 0 else 0
     if n_worlds >= 3:
         n_val, n_test = max(n_val, 1 if val_fraction > 0 else 0), max(n_test, 1 if test_fraction > 0 else 0)
+    if val_fraction + test_fraction >= 1.0:  # an evaluation-only dataset: no training split, asked for
+        n_val = min(n_val, n_worlds - 1) if test_fraction > 0 else n_worlds
+        n_test = n_worlds - n_val
     n_train = n_worlds - n_val - n_test
-    if n_train < 1:
-        raise DataError(f"{n_worlds} worlds leave none for training (val {n_val}, test {n_test})")
+    if n_train < 1 and val_fraction + test_fraction < 1.0:
+        raise DataError(f"{n_worlds} worlds leave none for training (val {n_val}, test {n_test}); for an "
+                        f"evaluation-only dataset ask for it: val + test fractions of 1")
     ids = list(range(n_worlds))
     return {"train": ids[:n_train], "val": ids[n_train:n_train + n_val], "test": ids[n_train + n_val:]}
 
@@ -140,8 +160,15 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     wseed = world_seed(seed, world_id)
     rng = np.random.default_rng([int(seed), int(world_id), 7])
     world = make_world(wseed)
+    # the variants draw from their own stream, so the defaults reproduce datasets made before they existed
+    vrng = np.random.default_rng([int(seed), int(world_id), 11])
+    yaw = float(vrng.uniform(*params.yaw_deg))
+    source_voxel = float(vrng.uniform(*params.source_voxel))
+    dropout = float(vrng.uniform(*params.dropout))
+    world = rotate_world(world, yaw) if yaw else world
+    world = resample_world(world, source_voxel) if abs(source_voxel - world.voxel_size) > 1e-9 else world
     poses = trajectory(world, seed=wseed)[: params.max_poses]
-    lidar = Lidar(columns=params.lidar_columns, mount_height=float(rng.uniform(0.9, 1.1)),
+    lidar = Lidar(columns=params.lidar_columns, mount_height=float(rng.uniform(*params.sensor_height)),
                   max_range=params.max_range, range_noise=params.range_noise, seed=wseed)
     obs = Observer(world)
     n_rc = int(round(params.cubes_per_world * params.rc_fraction))
@@ -155,7 +182,8 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
 
     def emit(origin: tuple[int, int, int], kind: int, center: npt.ArrayLike) -> None:
         out["truth"].append(world.cube(origin, geo))
-        out["observed"].append(obs.cube(origin, geo))
+        seen = obs.cube(origin, geo)
+        out["observed"].append(occupied_only(seen) if vrng.random() < params.occupied_only else seen)
         out["origin"].append(origin)
         out["world"].append(world_id)
         out["kind"].append(kind)
@@ -166,6 +194,7 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     lo2 = np.asarray(world.lo[:2])
     for p, pose in enumerate(poses):
         scan = lidar.cast(world, pose, rng=rng)
+        scan = drop_returns(scan, dropout, vrng) if dropout else scan
         obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
         for _ in range(int(np.sum(rc_at == p))):
             emit(geo.origin_for_center(scan.origin), 0, scan.origin)
@@ -178,7 +207,7 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
             break
         cell = free_cells[int(rng.integers(len(free_cells)))]
         xy = (cell + lo2 + rng.random(2)) * vs
-        c = np.array([xy[0], xy[1], world.floor_z + rng.uniform(0.9, 1.1)])
+        c = np.array([xy[0], xy[1], world.floor_z + rng.uniform(*params.sensor_height)])
         emit(geo.origin_for_center(c), 2, c)
     if not out["truth"]:
         shape = (0, *geo.shape)

@@ -99,8 +99,8 @@ def test_errors(tmp_path, tiny):
         load_split(out, "train", kinds=("xyz",))
     with pytest.raises(DataError, match="already"):
         generate(out, 3, params=SMALL, progress=False)
-    with pytest.raises(DataError):
-        split_world_ids(2, 0.5, 0.5)
+    with pytest.raises(DataError, match="leave none for training"):
+        split_world_ids(2, 0.5, 0.4)
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "shard-00000.npz").write_bytes(b"not a zip")
     with pytest.raises(DataError, match="unreadable"):
@@ -112,6 +112,9 @@ def test_errors(tmp_path, tiny):
 def test_split_world_ids():
     s = split_world_ids(50)
     assert (len(s["train"]), len(s["val"]), len(s["test"])) == (40, 5, 5)
+    # evaluation-only datasets, asked for by fractions adding up to 1
+    assert split_world_ids(10, 0.0, 1.0) == {"train": [], "val": [], "test": list(range(10))}
+    assert split_world_ids(10, 0.2, 0.8) == {"train": [], "val": [0, 1], "test": list(range(2, 10))}
     assert not set(s["train"]) & set(s["test"]) and not set(s["val"]) & set(s["test"])
 
 

@@ -1,0 +1,146 @@
+"""What differs between procedural buildings and real maps, as transforms a dataset draws per world or scan.
+
+Procedural buildings are axis-aligned to the map frame, voxelised at exactly 0.1 m, scanned from one
+sensor height with every ray returning. Real maps are aligned to wherever the robot started, come from
+0.05-0.2 m OctoMaps, are scanned by wheeled, legged and handheld sensors, lose returns (dark or glossy
+surfaces, glass) and are often exported occupied-only. Each transform below makes one of these differences
+on purpose, so that a model trained on them does not learn the procedural generator's habits:
+
+- :func:`rotate_world`: the building turned by a yaw about the vertical before voxelisation. Every
+  occupied voxel is supersampled (2 x 2 points across x-y) and rotated, so a thin wall at any angle stays
+  closed to rays (no diagonal gaps); the navigable plan is rotated with it (nearest cell, eroded by one
+  cell so that robots keep clear of the slightly thicker rotated walls).
+- :func:`resample_world`: the world as a map of another resolution (``source_voxel`` metres) would give it
+  after being read back into the 0.1 m lattice.
+- :func:`drop_returns`: a fraction of a scan's rays return nothing: no endpoint, nothing carved.
+- :func:`occupied_only`: an observation without its free space.
+
+Sensor height is a :class:`~occdiff.sim.lidar.Lidar` parameter, drawn per world by the dataset.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from occdiff.shared.cube import FREE, UNKNOWN
+from occdiff.shared.errors import DataError
+from occdiff.sim.lidar import Scan
+from occdiff.sim.world import CHUNK, ChunkedGrid, World
+
+__all__ = ["drop_returns", "occupied_only", "resample_world", "rotate_world"]
+
+_SUPERSAMPLE = np.array([[-0.25, -0.25], [-0.25, 0.25], [0.25, -0.25], [0.25, 0.25]])
+
+
+def _plan_centre(world: World) -> npt.NDArray[np.float64]:
+    """Centre of the world's x-y lattice box, in voxel units (global lattice coordinates), on a lattice corner
+    so that quarter turns map voxels exactly onto voxels."""
+    lo, hi = np.asarray(world.lo[:2], dtype=np.float64), np.asarray(world.hi[:2], dtype=np.float64)
+    return np.floor((lo + hi) / 2.0)
+
+
+def rotate_world(world: World, yaw_deg: float) -> World:
+    """``world`` turned by ``yaw_deg`` degrees (counter-clockwise seen from above) about the centre of its
+    x-y box; z is unchanged. Keeps ``floor_z``; rotates the plan and any ``waypoints`` in ``meta``; drops
+    rectangle metadata (doors, regions) that no longer describe axis-aligned boxes."""
+    if not math.isfinite(yaw_deg):
+        raise DataError(f"yaw must be a finite number of degrees, got {yaw_deg!r}")
+    if yaw_deg % 360.0 == 0.0:
+        return world
+    th = math.radians(yaw_deg)
+    c, s = math.cos(th), math.sin(th)
+    centre = _plan_centre(world)
+    vox = world.occupied_voxels()
+    # 4 points per voxel, rotated, binned: the rotated footprint covers the voxel's whole square
+    pts = (vox[:, None, :2] + 0.5 + _SUPERSAMPLE[None]).reshape(-1, 2) - centre
+    rot = np.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], axis=1) + centre
+    ij = np.floor(rot).astype(np.int64)
+    k = np.repeat(vox[:, 2], len(_SUPERSAMPLE))
+    ijk = np.unique(np.concatenate([ij, k[:, None]], axis=1), axis=0)
+    meta = {key: v for key, v in world.meta.items() if key not in ("doors", "regions", "stairwells")}
+    meta["yaw_deg"] = float(world.meta.get("yaw_deg", 0.0)) + float(yaw_deg)
+    vs = world.voxel_size
+    if world.meta.get("waypoints"):
+        w = np.asarray(world.meta["waypoints"], dtype=np.float64)
+        xy = w[:, :2] / vs - centre
+        w[:, :2] = (np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], axis=1) + centre) * vs
+        meta["waypoints"] = w.tolist()
+    out = World.from_voxels(world.name, ijk, voxel_size=vs, margin=2, floor_z=world.floor_z, meta=meta)
+    if world.free_2d is None:
+        return out
+    # the plan: each new cell looks up the old cell its centre came from
+    shape = (out.hi[0] - out.lo[0], out.hi[1] - out.lo[1])
+    gi, gj = np.meshgrid(np.arange(shape[0]) + out.lo[0] + 0.5, np.arange(shape[1]) + out.lo[1] + 0.5,
+                         indexing="ij")
+    x, y = gi - centre[0], gj - centre[1]
+    src_i = np.floor(c * x + s * y + centre[0]).astype(np.int64) - world.lo[0]
+    src_j = np.floor(-s * x + c * y + centre[1]).astype(np.int64) - world.lo[1]
+    ok = (src_i >= 0) & (src_i < world.free_2d.shape[0]) & (src_j >= 0) & (src_j < world.free_2d.shape[1])
+    plan = np.zeros(shape, dtype=bool)
+    plan[ok] = world.free_2d[src_i[ok], src_j[ok]]
+    plan = ndimage.binary_erosion(plan, structure=np.ones((3, 3), dtype=bool))
+    return World(name=out.name, lo=out.lo, hi=out.hi, index=out.index, pool=out.pool, voxel_size=vs,
+                 free_2d=plan, floor_z=out.floor_z, meta=out.meta)
+
+
+def resample_world(world: World, source_voxel: float) -> World:
+    """``world`` as a map of ``source_voxel`` metres would hold it, read back into ``world``'s lattice: a
+    source cell is occupied when any occupied lattice voxel's centre falls in it, and a lattice voxel is
+    occupied when its centre falls in an occupied source cell (any overlap, for coarser sources). Surfaces
+    move and thicken by up to a source cell, as they do in a coarser real map."""
+    vs = world.voxel_size
+    if not (math.isfinite(source_voxel) and 0.25 * vs <= source_voxel <= 4.0 * vs):
+        raise DataError(f"source_voxel must lie in [{0.25 * vs:g}, {4 * vs:g}] m, got {source_voxel!r}")
+    if abs(source_voxel - vs) < 1e-9:
+        return world
+    vox = world.occupied_voxels()
+    # (a small epsilon: lattice centres that lie exactly on a source cell's face go to the upper cell)
+    cells = np.unique(np.floor((vox + 0.5) * vs / source_voxel + 1e-7).astype(np.int64), axis=0)
+    # the lattice voxels whose centres lie in each source cell: [ceil(c r / vs - 0.5), ceil((c + 1) r / vs - 0.5))
+    a = np.ceil(cells * source_voxel / vs - 0.5 - 1e-9).astype(np.int64)
+    b = np.ceil((cells + 1) * source_voxel / vs - 0.5 - 1e-9).astype(np.int64)
+    n = b - a  # per axis 0, 1, 2 ... voxels
+    keep = np.all(n > 0, axis=1)
+    a, n = a[keep], n[keep]
+    span = int(n.max()) if len(n) else 0
+    offs = np.stack(np.meshgrid(*(np.arange(span),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    out = []
+    for off in offs:
+        m = np.all(off[None] < n, axis=1)
+        out.append(a[m] + off)
+    ijk = np.unique(np.concatenate(out), axis=0)
+    meta = {**world.meta, "source_voxel": float(source_voxel)}
+    # the original box and plan: resampling moves surfaces by less than a source cell
+    inside = np.all((ijk >= np.asarray(world.lo)) & (ijk < np.asarray(world.hi)), axis=1)
+    grid = ChunkedGrid(world.lo, tuple(int(h - lo) for h, lo in zip(world.hi, world.lo, strict=True)))
+    local = ijk[inside] - np.asarray(world.lo)
+    keys = local // CHUNK
+    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    keys, local = keys[order], local[order]
+    uniq, starts = np.unique(keys, axis=0, return_index=True)
+    for key, a0, a1 in zip(uniq, starts, np.append(starts[1:], len(local)), strict=True):
+        sel = local[a0:a1] - key * CHUNK
+        grid._chunk((int(key[0]), int(key[1]), int(key[2])))[sel[:, 0], sel[:, 1], sel[:, 2]] = 1
+    return World.from_grid(world.name, grid, voxel_size=vs, free_2d=world.free_2d, floor_z=world.floor_z,
+                           meta=meta)
+
+
+def drop_returns(scan: Scan, fraction: float, rng: np.random.Generator) -> Scan:
+    """``scan`` with each ray lost with probability ``fraction`` (no endpoint, so nothing carved along it)."""
+    if not 0.0 <= fraction < 1.0:
+        raise DataError(f"dropout fraction must lie in [0, 1), got {fraction!r}")
+    if fraction == 0.0:
+        return scan
+    keep = rng.random(len(scan.hit)) >= fraction
+    return Scan(endpoints=scan.endpoints[keep], hit=scan.hit[keep], origin=scan.origin)
+
+
+def occupied_only(observed: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """A ternary observation with its free voxels made unknown (as in occupied-only map exports)."""
+    out = np.array(observed, dtype=np.uint8, copy=True)
+    out[out == FREE] = UNKNOWN
+    return out

@@ -1,0 +1,110 @@
+"""Robustness variants: rotated and resampled worlds, lost returns, occupied-only observations, and the
+dataset parameters that draw them."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+from occdiff.shared.errors import DataError
+from occdiff.sim.buildings import make_world
+from occdiff.sim.dataset import DatasetParams, world_cubes
+from occdiff.sim.lidar import Lidar, Scan
+from occdiff.sim.raycast import cast
+from occdiff.sim.trajectory import is_collision_free, trajectory
+from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world
+from occdiff.sim.world import World
+
+
+def wall_world() -> World:
+    """A 1-voxel-thick wall along y at x = 0 (i = 0), 4 m long, 2 m high, with a floor plan beside it."""
+    ijk = np.array([(0, j, k) for j in range(-20, 20) for k in range(0, 20)])
+    w = World.from_voxels("wall", ijk, margin=30)
+    plan = np.zeros((w.hi[0] - w.lo[0], w.hi[1] - w.lo[1]), dtype=bool)
+    plan[-w.lo[0] + 5:-w.lo[0] + 25, 5:-5] = True  # x in [0.5, 2.5) m
+    return World(name=w.name, lo=w.lo, hi=w.hi, index=w.index, pool=w.pool, free_2d=plan, meta={})
+
+
+def test_quarter_turn_moves_the_wall_exactly():
+    w = wall_world()
+    r = rotate_world(w, 90.0)
+    occ = r.occupied_voxels()
+    # x = 0 becomes y = const about the box centre: a wall along x, one voxel thick
+    assert len(np.unique(occ[:, 1])) == 1 and np.ptp(occ[:, 0]) == 39 and r.n_occupied == w.n_occupied
+    assert r.meta["yaw_deg"] == 90.0
+
+
+@pytest.mark.parametrize("yaw", [10.0, 30.0, 45.0, 67.0])
+def test_a_thin_wall_at_any_angle_stops_every_ray(yaw):
+    w = wall_world()
+    r = rotate_world(w, yaw)
+    centre = (np.asarray(w.lo[:2]) + np.asarray(w.hi[:2])) / 2 * w.voxel_size
+    th = math.radians(yaw)
+    normal = np.array([math.cos(th), math.sin(th), 0.0])  # the wall's normal after rotation
+    along = np.array([-math.sin(th), math.cos(th), 0.0])
+    hits = 0
+    for t in np.linspace(-1.5, 1.5, 61):  # rays through the wall's middle, 1 m in front of it
+        wall_pt = np.array([*centre, 0.0]) + along * t + np.array([0.0, 0.0, 1.0])
+        origin = wall_pt - normal * 1.0
+        r_hit = cast(r, origin, normal[None, :], 3.0)[0, 1]
+        hits += bool(np.isfinite(r_hit))
+    assert hits == 61
+    # surfaces grow by the supersampling only a little
+    assert w.n_occupied <= r.n_occupied <= 2.5 * w.n_occupied
+
+
+def test_a_rotated_building_keeps_a_collision_free_tour():
+    w = make_world(3)
+    r = rotate_world(w, 30.0)
+    poses = trajectory(r, seed=3)
+    assert len(poses) > 50 and is_collision_free(r, poses)
+    assert rotate_world(w, 0.0) is w and rotate_world(w, 360.0) is w
+    with pytest.raises(DataError, match="yaw"):
+        rotate_world(w, float("nan"))
+
+
+def test_resampling_a_coarse_source_thickens_surfaces_in_the_same_box():
+    w = wall_world()
+    assert resample_world(w, 0.1) is w
+    assert resample_world(w, 0.05).n_occupied == w.n_occupied  # a finer source holds the same lattice
+    coarse = resample_world(w, 0.2)
+    assert (coarse.lo, coarse.hi) == (w.lo, w.hi) and coarse.free_2d is w.free_2d
+    xs = np.unique(coarse.occupied_voxels()[:, 0])
+    assert len(xs) == 2 and 0 in xs  # 0.2 m cells: the wall is two voxels thick now
+    assert coarse.meta["source_voxel"] == 0.2
+    with pytest.raises(DataError, match="source_voxel"):
+        resample_world(w, 1.0)
+
+
+def test_dropped_returns_and_occupied_only():
+    rng = np.random.default_rng(0)
+    scan = Scan(endpoints=np.zeros((10_000, 3), np.float32), hit=np.ones(10_000, bool), origin=np.zeros(3))
+    kept = drop_returns(scan, 0.3, rng)
+    assert 6_700 < len(kept.hit) < 7_300 and drop_returns(scan, 0.0, rng) is scan
+    with pytest.raises(DataError, match="dropout"):
+        drop_returns(scan, 1.0, rng)
+    cube = np.array([[[UNKNOWN, FREE, OCCUPIED]]], dtype=np.uint8)
+    assert occupied_only(cube).tolist() == [[[UNKNOWN, UNKNOWN, OCCUPIED]]] and cube[0, 0, 1] == FREE
+
+
+def test_dataset_variants_are_drawn_per_world():
+    small = {"cubes_per_world": 4, "max_poses": 5, "lidar_columns": 256, "fc_candidates": 8}
+    base = world_cubes(0, 5, DatasetParams(**small))
+    low = world_cubes(0, 5, DatasetParams(**small, sensor_height=(0.4, 0.4), occupied_only=1.0,
+                                          yaw_deg=(30.0, 30.0), dropout=(0.2, 0.2)))
+    assert not np.any(low["observed"] == FREE) and np.any(base["observed"] == FREE)
+    rc = low["kind"] == 0
+    lidar_z = float(low["center"][rc][0, 2])
+    assert lidar_z == pytest.approx(0.4, abs=1e-6)  # the sensor 0.4 m above the floor (floor_z = 0)
+    assert not np.array_equal(base["truth"], low["truth"])
+    with pytest.raises(DataError, match="sensor_height"):
+        DatasetParams(sensor_height=(1.5, 1.0))
+    with pytest.raises(DataError, match="occupied_only"):
+        DatasetParams(occupied_only=2.0)
+
+
+def test_lidar_mount_height_is_what_the_dataset_draws():
+    assert Lidar(mount_height=0.35).mount_height == 0.35
