@@ -66,6 +66,7 @@ MAX_HOLD_S = 30.0  # the longest a Retry-After holds the next round back
 
 MergeMethod = Literal["pmm", "osmm"]
 Status = Literal["disabled", "waiting", "available", "unavailable"]
+Pacing = Literal["unpaced", "realtime", "lockstep"]
 B = npt.NDArray[np.bool_]
 
 
@@ -108,6 +109,14 @@ class RobotConfig:
         pace_s: least seconds per pose in :meth:`RobotLoop.run`, as a robot driving at ``spacing /
             pace_s`` m/s would take (finished predictions are merged while it waits); None: as fast
             as the loop goes.
+        pacing: how :meth:`RobotLoop.run` times the source's frames: ``"unpaced"`` (as fast as the
+            loop goes; a round due while one is in flight is deferred), ``"realtime"`` (frame ``i``
+            is processed ``(stamp_i - stamp_0) / rate`` seconds after the first: a recording replayed
+            at its own speed; a frame already late is processed at once and counted) or
+            ``"lockstep"`` (after each pose, wait until that pose's round has been answered and any
+            Retry-After has passed, and before the first pose for the model description: every due
+            round goes out and the run does not depend on how fast the machine or the server is).
+        rate: speed-up of ``"realtime"`` pacing (2: twice the recording's speed).
         seed: seeds the diffusion requests (request ``k`` uses ``seed * 1_000_003 + k``).
     """
 
@@ -134,6 +143,8 @@ class RobotConfig:
     lidar: LidarSettings = field(default_factory=LidarSettings)
     max_poses: int | None = None
     pace_s: float | None = None
+    pacing: Pacing = "unpaced"
+    rate: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -161,6 +172,15 @@ class RobotConfig:
             _positive_int("max_poses", self.max_poses)
         if self.pace_s is not None:
             _positive("pace_s", self.pace_s)
+        if self.pacing not in ("unpaced", "realtime", "lockstep"):
+            raise ConfigError(f"pacing must be 'unpaced', 'realtime' or 'lockstep', got {self.pacing!r}",
+                              field="pacing")
+        _positive("rate", self.rate)
+        if self.rate != 1.0 and self.pacing != "realtime":
+            raise ConfigError(f"rate {self.rate!r} applies to realtime pacing only (pacing is {self.pacing!r})",
+                              field="rate")
+        if self.pace_s is not None and self.pacing == "realtime":
+            raise ConfigError("pace_s and realtime pacing both set the time between poses: give one", field="pace_s")
         for name, cls in (("frontier", FrontierConfig), ("region_geometry", CubeGeometry), ("sensor", SensorModel),
                           ("prediction", PredictionModel), ("lidar", LidarSettings)):
             if not isinstance(getattr(self, name), cls):
@@ -365,6 +385,9 @@ class RobotLoop:
         self._unsent: deque[tuple[str, int, OccdiffError]] = deque()  # refused by the client at send time
         self._send_lock = threading.RLock()  # backlog and samples in flight: the client's thread sends too
         self.first_failure: dict[str, Any] | None = None
+        self._pace_origin: tuple[float, float] | None = None  # (monotonic time, stamp) of the first frame
+        self._pace_lag_s = 0.0
+        self._lockstep_wait_s = 0.0
         self._pose = -1
         self._t0 = time.monotonic()
         self._last_frontiers: FrontierResult | None = None
@@ -714,6 +737,53 @@ class RobotLoop:
             time.sleep(min(0.05, left))
             self.poll()
 
+    def _pace_realtime(self, stamp: float) -> None:
+        """Wait until ``stamp`` is due on the wall clock (the first frame's stamp is due at once)."""
+        now = time.monotonic()
+        if self._pace_origin is None:
+            self._pace_origin = (now, float(stamp))
+        due = self._pace_origin[0] + (float(stamp) - self._pace_origin[1]) / self.config.rate
+        if now > due + 0.005:
+            self.counts["poses_late"] += 1
+            self._pace_lag_s = max(self._pace_lag_s, now - due)
+        else:
+            self._wait_until(due)
+
+    def _wait_for_model(self) -> None:
+        """Lockstep: wait (up to ``deadline_s``) for the model description before the first pose."""
+        if self.client is None or self.status == "disabled" or self.config.predict_every == 0:
+            return
+        t = time.monotonic()
+        end = t + self.config.deadline_s
+        while self.geometry is None and self.status == "waiting" and time.monotonic() < end:
+            time.sleep(0.02)
+            self._check_fetch()
+        self._lockstep_wait_s += time.monotonic() - t
+
+    def _wait_lockstep(self) -> None:
+        """Lockstep: wait until every round sent so far is answered and any Retry-After has passed.
+        Each request ends by its deadline, so the wait ends; the bound only guards against a client
+        that never answers."""
+        t = time.monotonic()
+        bound = t + self.config.deadline_s * (self.in_flight() + 1) + 1.0
+        while self._rounds and time.monotonic() < bound:
+            self._wait_until(time.monotonic() + 0.02)
+        if self._hold_until > time.monotonic():
+            self._wait_until(self._hold_until)
+        self._lockstep_wait_s += time.monotonic() - t
+
+    def pacing_summary(self) -> dict[str, Any]:
+        """How the run was timed: the mode and what it cost."""
+        cfg = self.config
+        out: dict[str, Any] = {"mode": cfg.pacing}
+        if cfg.pacing == "realtime":
+            out.update(rate=cfg.rate, poses_late=self.counts["poses_late"], max_lag_s=round(self._pace_lag_s, 3))
+        elif cfg.pacing == "lockstep":
+            out["waited_s"] = round(self._lockstep_wait_s, 3)
+        if cfg.pace_s is not None:
+            out["pace_s"] = cfg.pace_s
+        return out
+
     def frames(self) -> Iterable[Frame]:
         """The source's frames (cut to ``max_poses``)."""
         for i, f in enumerate(self.source):
@@ -732,13 +802,19 @@ class RobotLoop:
 
             bar = progress_bar(total=total, desc=description or f"robot {self.source.name}", unit="pose", leave=True)
         try:
+            if self.config.pacing == "lockstep":
+                self._wait_for_model()
             t_src = time.perf_counter()
             for frame in self.frames():
                 self.timings["source"].append((time.perf_counter() - t_src) * 1e3)
+                if self.config.pacing == "realtime":
+                    self._pace_realtime(frame.stamp)
                 t_pose = time.monotonic()
                 rec = self.process(frame)
                 if self.config.pace_s is not None:
                     self._wait_until(t_pose + self.config.pace_s)
+                if self.config.pacing == "lockstep":
+                    self._wait_lockstep()
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(self._postfix(rec), refresh=False)
@@ -786,6 +862,7 @@ class RobotLoop:
             "model_id": self.model_id,
             "geometry": self.geometry.to_dict() if self.geometry is not None else None,
             "merge": list(self.config.merge),
+            "pacing": self.pacing_summary(),
             "final": self.history[-1] if self.history else None,
             "predictions": {
                 "rounds": self.counts["rounds"], "rounds_deferred_busy": self.counts["rounds_deferred_busy"],

@@ -38,6 +38,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
     src.add_argument("--spacing", type=float, default=0.5, help="simulated poses every this many metres")
     src.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (64 beams)")
+    pace = parser.add_argument_group("pacing (how the frames are timed; reported in metrics.json)")
+    mode = pace.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="pacing", action="store_const", const="lockstep",
+                      help="after each prediction round, wait for its answers before the next scan: every due "
+                           "round goes out and results do not depend on machine speed (default with --recording)")
+    mode.add_argument("--realtime", dest="pacing", action="store_const", const="realtime",
+                      help="replay frames at the pace of their own timestamps (simulated worlds: one pose per "
+                           "second); late frames are processed at once and counted")
+    mode.add_argument("--unpaced", dest="pacing", action="store_const", const="unpaced",
+                      help="as fast as frames can be mapped; rounds due while one is in flight are skipped "
+                           "(default for simulated worlds)")
+    pace.add_argument("--rate", type=float, default=None,
+                      help="with --realtime (implied): play this many times faster than the timestamps")
     srv = parser.add_argument_group("server")
     srv.add_argument("--server", action="append", default=None,
                      help="tcp/HOST:PORT (Zenoh) or http://HOST:PORT, repeatable or comma-separated; 'none': no "
@@ -96,6 +109,24 @@ def parse_servers(values: list[str] | None) -> tuple[tuple[str, ...], tuple[str,
     return tuple(zenoh), tuple(http)
 
 
+def _pacing(args: argparse.Namespace) -> tuple[str, float]:
+    """``(pacing, rate)`` from the flags: recordings default to lockstep (an evaluation that any
+    machine repeats), simulated worlds to unpaced (as before)."""
+    from occdiff.shared.errors import ConfigError
+
+    pacing = getattr(args, "pacing", None)
+    rate = getattr(args, "rate", None)
+    if rate is not None:
+        if pacing not in (None, "realtime"):
+            raise ConfigError(f"--rate paces by the timestamps: it goes with --realtime, not --{pacing}", field="rate")
+        if not rate > 0:
+            raise ConfigError(f"--rate must be a positive number, got {rate!r}", field="rate")
+        pacing = "realtime"
+    if pacing is None:
+        pacing = "lockstep" if args.recording is not None else "unpaced"
+    return pacing, 1.0 if rate is None else float(rate)
+
+
 def run(args: argparse.Namespace) -> int:
     from occdiff.client.frontiers import FrontierConfig
     from occdiff.client.recordings import open_recording
@@ -106,13 +137,14 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.monotonic()
     zenoh, http = parse_servers(args.server)
+    pacing, rate = _pacing(args)
     merge = ("pmm", "osmm") if args.merge == "both" else (args.merge,)
     cfg = RobotConfig(merge=merge, predict_every=args.predict_every, robot_centric=not args.no_rc,
                       frontier_centric=not args.no_fc, rc_samples=args.rc_samples, fc_samples=args.fc_samples,
                       frontier=FrontierConfig(n_max=args.frontiers), steps=args.steps, sampler=args.sampler,
                       deadline_s=args.deadline_s, metrics_every=args.metrics_every, snapshots=args.snapshots,
                       drain_s=args.drain_s, lidar=LidarSettings(columns=args.columns, spacing=args.spacing),
-                      max_poses=args.max_poses)
+                      max_poses=args.max_poses, pacing=pacing, rate=rate)
     world = None
     if args.world is not None or args.recording is None:
         from occdiff.sim.buildings import make_world
@@ -153,7 +185,8 @@ def run(args: argparse.Namespace) -> int:
             client.close()
     files = write_report(loop, args.out, title=f"occdiff robot: {loop.source.name}", pictures=not args.no_pictures,
                          wall_s=time.monotonic() - t0,
-                         notes=[f"servers: Zenoh {list(zenoh) or '-'}, HTTP {list(http) or '-'}"])
+                         notes=[f"servers: Zenoh {list(zenoh) or '-'}, HTTP {list(http) or '-'}",
+                                f"pacing: {_describe_pacing(loop.pacing_summary())}"])
     if args.save_map:
         files["map"] = loop.primary.save(args.out / "map.npz")
         files["ply"] = loop.primary.export_ply(args.out / "map.ply")
@@ -164,6 +197,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"occdiff robot: {len(loop.poses)} poses, predictions {loop.status}; {line}; report in {args.out}/",
           flush=True)
     return _prediction_outcome(summary["predictions"])
+
+
+def _describe_pacing(p: dict[str, object]) -> str:
+    details = ", ".join(f"{k} {v}" for k, v in p.items() if k != "mode")
+    return f"{p['mode']} ({details})" if details else str(p["mode"])
 
 
 def _prediction_outcome(p: dict[str, object]) -> int:

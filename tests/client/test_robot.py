@@ -413,3 +413,93 @@ def test_a_default_robot_keeps_to_a_server_of_two_samples_per_request(small_batc
     assert p["server_limits"] == {"max_samples": 2, "max_queue_samples": 2}
     preds = json.loads((out / "predictions.json").read_text())
     assert {r["n_samples"] for r in preds} == {1, 2}  # each 3-sample cube as 2 + 1
+
+
+# ------------------------------------------------------------------------------------ pacing
+
+class _Frames:
+    """A recording-like source: given frames, restamped ``dt`` seconds apart."""
+
+    def __init__(self, frames, dt: float, name: str = "rec") -> None:
+        self.frames = [Frame(i, i * dt, f.points, f.origin, f.yaw) for i, f in enumerate(frames)]
+        self.name = name
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self):
+        return iter(self.frames)
+
+
+@pytest.fixture(scope="module")
+def sim_frames(world):
+    return list(SimulatedSource(world, LIDAR, max_frames=6))
+
+
+def test_realtime_pacing_follows_the_recordings_stamps(sim_frames):
+    src = _Frames(sim_frames[:5], dt=0.3)
+    cfg = RobotConfig(pacing="realtime", rate=2.0, metrics_every=0, snapshots=0)
+    t = time.monotonic()
+    with RobotLoop(src, None, cfg) as loop:
+        summary = loop.run(progress=False)
+    took = time.monotonic() - t
+    assert took >= 4 * 0.3 / 2 - 0.02  # the last frame is due 1.2 s of stamps after the first, at 2x
+    assert summary["pacing"]["mode"] == "realtime" and summary["pacing"]["rate"] == 2.0
+    assert summary["pacing"]["poses_late"] == 0
+    with RobotLoop(_Frames(sim_frames[:3], dt=0.0), None, RobotConfig(metrics_every=0, snapshots=0)) as loop:
+        assert loop.run(progress=False)["pacing"] == {"mode": "unpaced"}
+
+
+@pytest.mark.parametrize(("kw", "field"), [({"pacing": "fast"}, "pacing"), ({"rate": 2.0}, "rate"),
+                                           ({"pacing": "realtime", "rate": 0}, "rate"),
+                                           ({"pacing": "realtime", "pace_s": 0.5}, "pace_s")])
+def test_pacing_settings_that_cannot_mean_what_they_say_are_refused(kw, field):
+    with pytest.raises(ConfigError) as exc:
+        RobotConfig(**kw)
+    assert exc.value.field == field
+
+
+@pytest.mark.integration
+def test_lockstep_sends_every_due_round_where_unpaced_skips_some(sim_frames):
+    """Against a server that takes 0.25 s per request: unpaced, rounds due while one is in flight are
+    skipped; in lockstep every pose's round goes out and is merged before the next scan."""
+    import zenoh
+    from transport_fakes import GEOMETRY, EchoServer, free_port, router_config
+
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    results = {}
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", delay_s=0.25,
+                                                      model={"model_id": "echo", "geometry": GEOMETRY.to_dict()}):
+        for pacing in ("unpaced", "lockstep"):
+            cfg = RobotConfig(predict_every=1, frontier_centric=False, rc_samples=1, metrics_every=0, snapshots=0,
+                              pacing=pacing, drain_s=5.0)
+            ccfg = ClientConfig(robot_id=f"{pacing}-robot", zenoh=(endpoint,), deadline_s=5.0)
+            with PredictionClient(ccfg) as client, RobotLoop(_Frames(sim_frames, dt=0.0), client, cfg) as loop:
+                results[pacing] = loop.run(progress=False)
+    lock = results["lockstep"]
+    assert lock["pacing"]["mode"] == "lockstep" and lock["pacing"]["waited_s"] >= 6 * 0.25
+    assert lock["predictions"]["rounds"] == 6 and lock["predictions"]["ok"] == 6
+    assert lock["predictions"]["rounds_deferred_busy"] == 0
+    assert [r.submitted_pose for r in loop.predictions.values()] == [0, 1, 2, 3, 4, 5]
+    assert all(r.merged_pose == r.submitted_pose for r in loop.predictions.values())
+    free = results["unpaced"]
+    assert free["pacing"] == {"mode": "unpaced"} and free["predictions"]["rounds"] < 6
+
+
+def test_occdiff_robot_pacing_flags(world, tmp_path, capsys):
+    from bag_writers import write_folder
+
+    rec = write_folder(tmp_path / "rec", list(SimulatedSource(world, LIDAR, max_frames=2)))
+    base = ["robot", "--recording", str(rec), "--world", "env2", "--server", "none", "--no-pictures", "--no-progress",
+            "--metrics-every", "0"]
+    assert cli_main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["pacing"]["mode"] == "lockstep"
+    assert "pacing: lockstep" in (tmp_path / "a" / "README.md").read_text()
+    assert cli_main([*base, "--out", str(tmp_path / "b"), "--rate", "50"]) == 0
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["pacing"]["mode"] == "realtime"
+    capsys.readouterr()
+    assert cli_main([*base, "--out", str(tmp_path / "c"), "--rate", "2", "--lockstep"]) == 2
+    assert "--rate paces by the timestamps" in capsys.readouterr().err
