@@ -9,6 +9,8 @@
 - ``occdiff_queue_seconds`` (per computed request) and ``occdiff_compute_seconds`` (per batch).
 - ``occdiff_samples_total`` (rate() gives samples/s) and ``occdiff_samples_per_second`` (moving average).
 - ``occdiff_dropped_total{reason}``: requests answered without computing (deadline, eviction, shutdown).
+- ``occdiff_zenoh_handoff_dropped_total{queue}``: what a Zenoh callback handed off and a full hand-off queue
+  dropped, oldest first (``requests``, ``model_queries``): never answered, the sender's deadline ends it.
 """
 
 from __future__ import annotations
@@ -63,6 +65,9 @@ class ServerMetrics(BatchObserver):
         self.samples_per_second = Gauge("occdiff_samples_per_second",
                                         "Samples per second over recent batches (moving average)", registry=r)
         self.dropped = Counter("occdiff_dropped", "Requests answered without computing", ["reason"], registry=r)
+        self.handoff_dropped = Counter("occdiff_zenoh_handoff_dropped",
+                                       "Zenoh callback hand-offs dropped (oldest first) from a full queue", ["queue"],
+                                       registry=r)
         self._lock = threading.Lock()
         self._window: list[tuple[float, float, int]] = []  # (start, end, samples) of recent batches
 

@@ -2,11 +2,14 @@
 
 - declares the liveliness token ``occdiff/v1/servers/{server_id}`` once the model is warm;
 - subscribes to ``occdiff/v1/servers/{server_id}/requests/*``: the callback only stamps the receipt time and
-  hands the bytes to an intake thread (a slow callback would stall the whole session's receive path);
+  hands the bytes to an intake thread (a slow callback would stall the whole session's receive path) through a
+  bounded :class:`~occdiff.shared.handoff.HandoffQueue`: when the intake falls behind a flood, the oldest
+  request is dropped and counted in ``occdiff_zenoh_handoff_dropped_total{queue="requests"}``, never waited on;
 - the intake thread runs :meth:`PredictionService.handle`; answers go to a reply thread that publishes them
   on ``occdiff/v1/predictions/{robot_id}``, reliable with congestion control BLOCK (DROP lost replies
   under load), so neither the session nor the engine thread waits on the other;
-- answers queries on ``occdiff/v1/servers/{server_id}/model`` with the ``GET /v1/model`` JSON.
+- answers queries on ``occdiff/v1/servers/{server_id}/model`` with the ``GET /v1/model`` JSON, from a thread of
+  its own fed the same way (``queue="model_queries"``).
 
 ``mode="router"``: this session is the router robots connect to (listens on the endpoint);
 ``mode="client"``: it connects to an existing router. Scouting is always off.
@@ -29,6 +32,7 @@ import zenoh
 from occdiff.server.service import PredictionService, Reply
 from occdiff.shared import keys
 from occdiff.shared.errors import ConfigError, FieldValueError, MessageTooLarge, OccdiffError
+from occdiff.shared.handoff import HandoffClosed, HandoffQueue
 from occdiff.shared.protocol import CONTENT_TYPE, PredictRequest, encode, error_reply_from_exception
 
 __all__ = ["MODEL_SUFFIX", "ZenohService", "server_config"]
@@ -66,11 +70,16 @@ def server_config(endpoint: str, mode: Literal["router", "client"], config_file:
 
 class ZenohService:
     """Serves :class:`PredictionService` over one Zenoh session. Use as a context manager or call
-    :meth:`start` / :meth:`close`; :meth:`announce` declares the liveliness token (after warm-up)."""
+    :meth:`start` / :meth:`close`; :meth:`announce` declares the liveliness token (after warm-up).
+
+    ``queue_capacity``: most received requests (and most model queries) waiting for their thread; past that
+    the oldest is dropped and counted in the service's metrics."""
 
     def __init__(self, service: PredictionService, *, endpoint: str, mode: Literal["router", "client"] = "router",
                  server_id: str | None = None, config_file: Path | None = None,
-                 max_payload_bytes: int | None = None) -> None:
+                 max_payload_bytes: int | None = None, queue_capacity: int = 256) -> None:
+        if not isinstance(queue_capacity, int) or isinstance(queue_capacity, bool) or queue_capacity < 1:
+            raise ConfigError(f"queue_capacity must be an int >= 1, got {queue_capacity!r}", field="queue_capacity")
         self.service = service
         self.endpoint = endpoint
         self.mode = mode
@@ -84,7 +93,13 @@ class ZenohService:
         self._queryable: Any = None
         self._token: Any = None
         self._publishers: OrderedDict[str, Any] = OrderedDict()
-        self._intake: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        dropped = service.metrics.handoff_dropped
+        self._intake: HandoffQueue[tuple[float, str, bytes]] = HandoffQueue(
+            queue_capacity, name="requests", on_drop=lambda _i: dropped.labels(queue="requests").inc())
+        self._queries: HandoffQueue[Any] = HandoffQueue(
+            queue_capacity, name="model_queries", on_drop=lambda _q: dropped.labels(queue="model_queries").inc())
+        for name in ("requests", "model_queries"):
+            dropped.labels(queue=name)  # shown at 0 from the start
         self._replies: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._threads: list[threading.Thread] = []
         self._lock = threading.Lock()
@@ -102,7 +117,8 @@ class ZenohService:
             raise ConfigError(f"cannot open a Zenoh {self.mode} session on {self.endpoint}: {exc}",
                               field="zenoh") from None
         self._threads = [threading.Thread(target=self._intake_loop, name="occdiff-zenoh-intake", daemon=True),
-                         threading.Thread(target=self._reply_loop, name="occdiff-zenoh-replies", daemon=True)]
+                         threading.Thread(target=self._reply_loop, name="occdiff-zenoh-replies", daemon=True),
+                         threading.Thread(target=self._query_loop, name="occdiff-zenoh-queries", daemon=True)]
         for t in self._threads:
             t.start()
         self._subscriber = self._session.declare_subscriber(keys.requests_wildcard(self.server_id), self._on_sample)
@@ -135,9 +151,10 @@ class ZenohService:
                 log.debug("subscriber undeclare failed", exc_info=True)
         if self._threads:
             self._flush_timeout_s = flush_timeout_s
-            self._intake.put(_STOP)
-            self._threads[0].join(flush_timeout_s)
-            self._threads[1].join(flush_timeout_s)
+            self._intake.close()  # what was received before still gets its answer
+            self._queries.close()
+            for t in self._threads:
+                t.join(flush_timeout_s)
             self._threads = []
         session, self._session = self._session, None
         if session is not None:
@@ -156,19 +173,29 @@ class ZenohService:
         self._intake.put((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_model_query(self, query: zenoh.Query) -> None:
-        try:
-            body = json.dumps(self.service.model_info()).encode()
-            query.reply(query.key_expr, body, encoding="application/json")
-        except Exception:
-            log.exception("could not answer a model query")
+        self._queries.put(query)  # answered from the query thread; a query dropped unanswered just times out
+
+    def _query_loop(self) -> None:
+        while True:
+            try:
+                query = self._queries.get()
+            except HandoffClosed:
+                return
+            try:
+                body = json.dumps(self.service.model_info()).encode()
+                query.reply(query.key_expr, body, encoding="application/json")
+            except Exception:
+                log.exception("could not answer a model query")
+            finally:
+                query.drop()  # the querier's get() ends now, not when this object is collected
 
     def _intake_loop(self) -> None:
         pending: list[Future[Reply]] = []
         while True:
-            item = self._intake.get()
-            if item is _STOP:
+            try:
+                received, key, data = self._intake.get()
+            except HandoffClosed:
                 break
-            received, key, data = item
             robot = key[len(self._prefix):] if key.startswith(self._prefix) else ""
             try:
                 keys.validate_id(robot, "robot_id")

@@ -232,7 +232,7 @@ class PredictionClient:
         self._events: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._closed = False
         self._model: ModelInfo | None = None
-        self.stats: Counter[str] = Counter()
+        self._stats: Counter[str] = Counter()
         if self._zenoh is not None and hasattr(self._zenoh, "add_listener"):
             self._zenoh.add_listener(self._on_liveliness)
         self._worker = threading.Thread(target=self._work_loop, name="occdiff-client", daemon=True)
@@ -271,6 +271,17 @@ class PredictionClient:
     def geometry(self) -> CubeGeometry:
         """The cube the server's model wants (from :meth:`model_info`)."""
         return self.model_info().geometry
+
+    @property
+    def stats(self) -> Counter[str]:
+        """What happened so far (a copy): routing, fallbacks, retries, ``results_dropped``, and the Zenoh
+        predictor's hand-off drops as ``zenoh_dropped_replies`` / ``zenoh_dropped_liveliness`` once any."""
+        with self._lock:
+            out = Counter(self._stats)
+        dropped = getattr(self._zenoh, "dropped", None)
+        if callable(dropped):
+            out.update({f"zenoh_dropped_{k}": v for k, v in dropped().items() if v})
+        return out
 
     def live_servers(self) -> set[str]:
         """Zenoh servers currently live."""
@@ -461,7 +472,7 @@ class PredictionClient:
 
     def _count(self, key: str) -> None:
         with self._lock:  # several threads count: caller, worker
-            self.stats[key] += 1
+            self._stats[key] += 1
 
     def _on_liveliness(self, server_id: str, alive: bool) -> None:
         # a server that (re)announces itself is worth trying again at once
@@ -492,7 +503,7 @@ class PredictionClient:
             with self._lock:
                 if len(self._results) >= self.config.max_results:
                     self._results.popleft()
-                    self.stats["results_dropped"] += 1  # under the lock already
+                    self._stats["results_dropped"] += 1  # under the lock already
                 self._results.append(res)
         if st.callback is not None:
             try:

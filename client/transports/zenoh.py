@@ -14,9 +14,13 @@ Threads, and why:
   back at once. Once open, Zenoh reconnects by itself after a router restart.
 - *sender*: ``put`` with congestion control BLOCK may wait on a full link; the caller (a robot's
   map loop) must never wait, so puts happen here.
-- *dispatcher*: Zenoh callbacks only append to a queue (a slow callback would stall the session's
-  receive path); this thread decodes replies, completes futures, applies liveliness changes and
-  fires per-request timeouts. Futures are completed outside every lock.
+- *dispatcher*: Zenoh callbacks only append to a bounded queue (a slow callback would stall the
+  session's receive path), one for replies and one for liveliness changes
+  (:class:`~occdiff.shared.handoff.HandoffQueue`, ``queue_capacity`` items each); this thread
+  decodes replies, completes futures, applies liveliness changes and fires per-request timeouts.
+  Futures are completed outside every lock. When the dispatcher falls behind a flood, a full queue
+  drops its oldest item, counted in ``stats["dropped_replies"]`` / ``stats["dropped_liveliness"]``
+  (a dropped reply's request ends by its deadline): the session itself never waits.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from occdiff.shared.errors import (
     ServerInternal,
     TransportError,
 )
+from occdiff.shared.handoff import HandoffQueue
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode
 
 from .base import ModelInfo, check_response, fail_future, resolve_future
@@ -110,6 +115,8 @@ class ZenohPredictor:
         reconnect_s: ``(first, max)`` seconds between tries to open the session while the router
             is unreachable (doubling in between).
         config: a ready :class:`zenoh.Config` instead of building one from ``endpoints``.
+        queue_capacity: most replies, and most liveliness changes, waiting for the dispatcher;
+            past that the oldest is dropped and counted.
 
     Listeners added with :meth:`add_listener` hear ``(server_id, alive)`` on each liveliness
     change, from the dispatcher thread (keep them short; never block there).
@@ -118,9 +125,12 @@ class ZenohPredictor:
     name = "zenoh"
 
     def __init__(self, endpoints: Sequence[str] | str, *, timeout_s: float = 30.0,
-                 reconnect_s: tuple[float, float] = (0.1, 2.0), config: zenoh.Config | None = None) -> None:
+                 reconnect_s: tuple[float, float] = (0.1, 2.0), config: zenoh.Config | None = None,
+                 queue_capacity: int = 1024) -> None:
         if not timeout_s > 0:
             raise ConfigError(f"timeout_s must be > 0, got {timeout_s!r}")
+        if not isinstance(queue_capacity, int) or isinstance(queue_capacity, bool) or queue_capacity < 1:
+            raise ConfigError(f"queue_capacity must be an int >= 1, got {queue_capacity!r}", field="queue_capacity")
         self.endpoints = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self._config = config if config is not None else zenoh_config(self.endpoints)
         self.timeout_s = float(timeout_s)
@@ -138,9 +148,15 @@ class ZenohPredictor:
         self._subscribed: dict[str, Any] = {}  # robot_id -> zenoh subscriber of its predictions
         self._publishers: dict[str, Any] = {}  # request key -> publisher (sender thread only)
         self._listeners: list[Callable[[str, bool], None]] = []
-        self._events: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        self._sends: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.stats: Counter[str] = Counter()
+        self._wake = threading.Event()  # the dispatcher has something to do (or a new earliest deadline)
+        # the callbacks' hand-off queues; drops are counted under each queue's lock
+        self._replies: HandoffQueue[tuple[bytes, bytes | None]] = HandoffQueue(
+            queue_capacity, name="replies", wake=self._wake, on_drop=lambda _r: self._count_drop("dropped_replies"))
+        self._liveliness: HandoffQueue[tuple[str, bool]] = HandoffQueue(
+            queue_capacity, name="liveliness", wake=self._wake,
+            on_drop=lambda _e: self._count_drop("dropped_liveliness"))
+        self._sends: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._threads = [
             threading.Thread(target=self._connect_loop, name="occdiff-zenoh-connect", daemon=True),
             threading.Thread(target=self._dispatch_loop, name="occdiff-zenoh-dispatch", daemon=True),
@@ -240,7 +256,7 @@ class ZenohPredictor:
         if error is not None:
             fail_future(fut, error)
             return fut
-        self._events.put(None)  # wake the dispatcher: this may be the earliest deadline
+        self._wake.set()  # this may be the earliest deadline
         self._sends.put(p)
         return fut
 
@@ -295,11 +311,21 @@ class ZenohPredictor:
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         sid = keys.server_id_from_token(str(sample.key_expr))
         if sid is not None:
-            self._events.put(("live", sid, sample.kind == zenoh.SampleKind.PUT))
+            self._liveliness.put((sid, sample.kind == zenoh.SampleKind.PUT))
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
         origin = sample.attachment
-        self._events.put(("reply", sample.payload.to_bytes(), None if origin is None else origin.to_bytes()))
+        self._replies.put((sample.payload.to_bytes(), None if origin is None else origin.to_bytes()))
+
+    def _count_drop(self, key: str) -> None:
+        self.stats[key] += 1
+        if self.stats[key] == 1 or self.stats[key] % 1000 == 0:
+            log.warning("Zenoh dispatcher behind: %d %s dropped so far (oldest first)", self.stats[key],
+                        key.removeprefix("dropped_"))
+
+    def dropped(self) -> dict[str, int]:
+        """Items the Zenoh callbacks handed off and a full queue dropped: ``{"replies": n, "liveliness": m}``."""
+        return {"replies": self._replies.dropped, "liveliness": self._liveliness.dropped}
 
     def _send_loop(self) -> None:
         while True:
@@ -350,24 +376,28 @@ class ZenohPredictor:
             self._subscribed[robot_id] = sub
 
     def _dispatch_loop(self) -> None:
-        while True:
+        while not self._closed.is_set():
             with self._lock:
                 wait = (self._heap[0][0] - time.monotonic()) if self._heap else None
-            try:
-                ev = self._events.get(timeout=None if wait is None else max(0.0, wait))
-            except queue.Empty:
-                ev = None
-            if ev is _STOP:
-                return
-            try:
-                if ev is not None:
-                    if ev[0] == "reply":
-                        self._handle_reply(ev[1], keys.origin_from_attachment(ev[2]))
-                    elif ev[0] == "live":
-                        self._handle_liveliness(ev[1], ev[2])
-                self._expire()
-            except Exception:  # keep the dispatcher alive whatever a reply holds
-                log.exception("Zenoh dispatcher error")
+            self._wake.wait(None if wait is None else max(0.0, wait))
+            self._wake.clear()  # before taking: whatever comes after this sets it again
+            while not self._closed.is_set():
+                # one reply at a time, so a flood waits in the bounded queue (and drops there), not here
+                replies, changes = self._replies.drain(1), self._liveliness.drain()
+                for payload, origin in replies:
+                    self._dispatch(self._handle_reply, payload, keys.origin_from_attachment(origin))
+                for sid, alive in changes:
+                    self._dispatch(self._handle_liveliness, sid, alive)
+                self._dispatch(self._expire)
+                if not replies and not changes:
+                    break
+
+    @staticmethod
+    def _dispatch(fn: Callable[..., None], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception:  # keep the dispatcher alive whatever a reply holds
+            log.exception("Zenoh dispatcher error")
 
     def _handle_reply(self, payload: bytes, origin: str | None) -> None:
         """``origin``: the server id the reply's attachment names (None: none)."""
@@ -492,7 +522,9 @@ class ZenohPredictor:
             session, self._session = self._session, None
         for p in pending:
             fail_future(p.future, TransportError("Zenoh predictor was closed"))
-        self._events.put(_STOP)
+        self._replies.close()
+        self._liveliness.close()
+        self._wake.set()
         self._sends.put(_STOP)
         for t in self._threads:
             if t is not threading.current_thread():

@@ -4,6 +4,7 @@ echo servers standing in for the model)."""
 from __future__ import annotations
 
 import random
+import threading
 import time
 
 import pytest
@@ -12,6 +13,7 @@ from transport_fakes import GEOMETRY, EchoServer, echo_response, free_port, make
 
 from occdiff.client.transports import ClientConfig, PredictionClient
 from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config
+from occdiff.shared import keys
 from occdiff.shared.errors import (
     DeadlineExceeded,
     FieldValueError,
@@ -181,3 +183,36 @@ def test_requests_the_server_could_not_decode_fail_before_sending(router):
         exc = zp.submit(replace(make_request(1), occupied=b"\x00")).exception(1)
         assert isinstance(exc, ShapeMismatch)
         assert server.received == [] and zp.outstanding() == {}
+
+
+def test_a_reply_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_stats(router):
+    endpoint, session = router
+    zp = ZenohPredictor([endpoint], timeout_s=5.0, queue_capacity=4)
+    silent = EchoServer(endpoint, "s1", behavior=lambda r: None)
+    with silent, PredictionClient(ClientConfig(robot_id="rob1", zenoh=(endpoint,)), zenoh=zp) as client:
+        zp.wait_for_servers(1)
+        zp.submit(make_request(0))  # subscribes this robot's predictions key
+        assert wait_until(lambda: zp.stats["sent"] == 1)
+        time.sleep(0.3)  # let the subscription reach the router
+        gate, busy = threading.Event(), threading.Event()
+        handle = zp._handle_reply
+
+        def stuck_handle(payload, origin):  # the dispatcher stuck on its first reply
+            busy.set()
+            gate.wait(10)
+            handle(payload, origin)
+
+        zp._handle_reply = stuck_handle
+        for i in range(40):
+            session.put(keys.predictions_key("rob1"), f"not msgpack {i}".encode())
+        # the callback took every sample though the dispatcher took only one: it never waited
+        assert wait_until(lambda: zp._replies.received == 40) and busy.is_set()
+        assert zp.dropped() == {"replies": 40 - 1 - 4, "liveliness": 0}
+        assert zp.stats["dropped_replies"] == 35 and client.stats["zenoh_dropped_replies"] == 35
+        # nor did the session: a new server's token reaches the (bounded) liveliness queue meanwhile
+        with EchoServer(endpoint, "s2"):
+            assert wait_until(lambda: zp._liveliness.received >= 2)
+            gate.set()
+            # the one in hand and the four newest are handled; the dispatcher then sees s2
+            assert wait_until(lambda: zp.stats["undecodable_replies"] == 5)
+            assert zp.wait_for_servers(2, timeout_s=5) == {"s1", "s2"}

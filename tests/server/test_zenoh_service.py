@@ -198,3 +198,46 @@ def test_a_busy_endpoint_is_a_config_error():
                 ZenohService(service, endpoint=endpoint, mode="router").start()
     finally:
         batcher.close(timeout_s=5)
+
+
+def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics():
+    engine, batcher, service = make_stack(max_batch_samples=4, max_queue_samples=64)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    gate, busy = threading.Event(), threading.Event()
+    handle = service.handle
+
+    def stuck_handle(*args, **kwargs):  # the intake thread stuck on its first request
+        busy.set()
+        gate.wait(10)
+        return handle(*args, **kwargs)
+
+    service.handle = stuck_handle
+    svc = ZenohService(service, endpoint=endpoint, mode="router", queue_capacity=4).start()
+    svc.announce()
+    robot = Robot(endpoint, "flood")
+    try:
+        time.sleep(0.3)  # let the subscriber's declaration reach the router
+        robot.send(encode(make_request("f-0", "flood")))
+        assert busy.wait(5)
+        for i in range(1, 41):
+            robot.send(encode(make_request(f"f-{i}", "flood")))
+        # the callback took every sample though nothing was taken off its queue: it never waited
+        assert wait_for(lambda: svc._intake.received == 41)
+        assert svc._intake.dropped == 40 - 4
+        # nor did the session: the model query is answered while the intake is stuck
+        replies = [r for r in robot.session.get(f"{keys.server_token_key('test-server')}/model", timeout=5) if r.ok]
+        assert json.loads(replies[0].ok.payload.to_bytes())["model_id"] == "fake-model"
+        text = service.metrics.render().decode()
+        assert 'occdiff_zenoh_handoff_dropped_total{queue="requests"} 36.0' in text
+        assert 'occdiff_zenoh_handoff_dropped_total{queue="model_queries"} 0.0' in text
+        gate.set()
+        # the oldest were dropped: what is answered is the one in hand and the four newest
+        got = {robot.receive().request_id for _ in range(5)}
+        assert got == {"f-0", "f-37", "f-38", "f-39", "f-40"}
+        with pytest.raises(queue.Empty):
+            robot.inbox.get(timeout=0.5)
+    finally:
+        gate.set()
+        robot.close()
+        batcher.close(timeout_s=5)
+        svc.close()
