@@ -180,7 +180,9 @@ class ChunkStore:
         coords = np.asarray(arrays["chunk_coords"], dtype=np.int64).reshape(-1, 3)
         n = len(coords)
         store = cls(capacity=max(1, n))
-        store.table = np.ascontiguousarray(arrays["table"], dtype=np.int32)
+        # a copy: OccupancyMap.copy passes its own table, and sharing it would let one map's new chunks
+        # point the other's table past its pools
+        store.table = np.array(arrays["table"], dtype=np.int32, order="C", copy=True)
         store.table_lo = np.asarray(arrays["table_lo"], dtype=np.int64).reshape(3).copy()
         store._empty = bool(arrays["table_empty"])
         store.chunk_coords[:n] = coords

@@ -185,7 +185,7 @@ def test_bad_arguments_raise_precise_errors(room):
 def _state(m: OccupancyMap) -> dict[str, np.ndarray]:
     st = m.store
     return {"sensor": st.sensor[st.used()], "merged": st.merged[st.used()], "flags": st.flags[st.used()],
-            "table": st.table, "osmm": m._osmm}
+            "table": st.table}
 
 
 def test_save_load_is_lossless(tmp_path, room, scan):
@@ -217,6 +217,21 @@ def test_copy_is_independent(room, scan):
     c.insert_scan(scan + 1.0, ORIGIN + 1.0)
     assert c.n_observed > room.n_observed
     assert same(map_voxels(room.copy()), map_voxels(room))
+
+
+def test_a_copy_allocating_chunks_leaves_the_original_table_alone(room):
+    # chunks created in the copy inside the table's current extent (no table growth)
+    table = room.store.table
+    free = np.argwhere(table < 0)
+    assert len(free), "the room's table has no empty entry to allocate"
+    lo = (free[0] + room.store.table_lo) * 16
+    before = table.copy()
+    c = room.copy()
+    g = CubeGeometry(shape=(4, 4, 4), z_below=0.0)
+    c.merge(tuple(int(v) for v in lo), g, np.ones(g.shape, bool), method="pmm")
+    assert c.store.count > room.store.count
+    assert np.array_equal(room.store.table, before)
+    assert room.store.table.max() < room.store.count
 
 
 def test_load_rejects_what_is_not_a_map(tmp_path):
