@@ -12,14 +12,18 @@ update, done by :meth:`OccupancyMap.insert_scan`); a voxel first predicted and l
 continues from its merged value. Samples of one prediction are applied in order, so several samples
 of one pose vote.
 
-OSMM ("fire and forget"): the predicted occupied cells of the newest prediction are set to occupied
-in a temporary layer; the next prediction replaces the layer. Here the layer covers never-observed
-voxels only (the inpainting model leaves observed ones as they are) and, given several samples,
-keeps the last one (each sample replaces the one before).
+OSMM (the paper, section IV: it "simply takes the current local occupancy map and a SceneSense
+occupancy prediction and populates the predicted occupancy information in the running map"): a
+one-shot layer over never-observed voxels, one bit per voxel. A prediction writes its cube into the
+layer: a never-observed voxel of the cube is in the layer iff the prediction calls it occupied. A
+newer prediction therefore replaces an older one where their cubes overlap, and earlier predictions
+stay everywhere else. Given several samples, the last one is the prediction (each sample replaces
+the one before). Observed voxels always win: a prediction never writes them, and the merged view
+shows an observed voxel by its log-odds whatever the layer holds.
 
-The pure functions :func:`pmm_update` and :func:`osmm_layer` state the rules on dense arrays; the
-map applies the same rules in numba (:mod:`occdiff.client.mapping.blocks`) and the tests hold the two
-to bit-for-bit agreement.
+The pure functions :func:`pmm_update`, :func:`osmm_layer` and :func:`osmm_update` state the rules on
+dense arrays; the map applies the same rules in numba (:mod:`occdiff.client.mapping.blocks`) and the
+tests hold the two to bit-for-bit agreement.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from occdiff.client.mapping.sensor_model import PredictionModel
 from occdiff.client.mapping.storage import ChunkStore
 from occdiff.shared.errors import GeometryError
 
-__all__ = ["as_samples", "merge_osmm", "merge_pmm", "osmm_layer", "pmm_update"]
+__all__ = ["as_samples", "merge_osmm", "merge_pmm", "osmm_layer", "osmm_update", "pmm_update"]
 
 B = npt.NDArray[np.bool_]
 F32 = npt.NDArray[np.float32]
@@ -82,11 +86,23 @@ def pmm_update(log_odds: Any, observed: Any, predicted: Any, model: PredictionMo
 
 
 def osmm_layer(observed: Any, predicted: Any) -> B:
-    """The one-shot layer on dense arrays: the last sample's occupied voxels that were never observed."""
+    """One prediction's part of the one-shot layer on dense arrays: the last sample's occupied voxels
+    that were never observed."""
     pred = np.asarray(predicted, dtype=bool)
     obs = np.asarray(observed, dtype=bool)
     last = pred if pred.shape == obs.shape else pred[-1]
     return last & ~obs
+
+
+def osmm_update(layer: Any, observed: Any, predicted: Any) -> B:
+    """The one-shot layer ``(...)`` bool after one prediction, on dense arrays covering the prediction's
+    cube: never-observed voxels take the last sample's value, observed ones keep theirs (the views
+    ignore the layer there)."""
+    lay = np.asarray(layer, dtype=bool)
+    obs = np.asarray(observed, dtype=bool)
+    if lay.shape != obs.shape:
+        raise GeometryError(f"shapes disagree: layer {lay.shape}, observed {obs.shape}", field="layer")
+    return np.where(obs, lay, osmm_layer(obs, predicted))
 
 
 def merge_pmm(store: ChunkStore, origin: npt.NDArray[np.int64], predicted: B, model: PredictionModel) -> int:
@@ -101,15 +117,12 @@ def merge_pmm(store: ChunkStore, origin: npt.NDArray[np.int64], predicted: B, mo
                                        model.clamp_max_log))
 
 
-def merge_osmm(store: ChunkStore, origin: npt.NDArray[np.int64], predicted: B,
-               previous: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
-    """Replace the one-shot layer (flat indices ``previous``) by :func:`osmm_layer` of ``predicted``
-    at ``origin``; returns the new layer's flat indices."""
+def merge_osmm(store: ChunkStore, origin: npt.NDArray[np.int64], predicted: B) -> int:
+    """Apply :func:`osmm_update` to the box of ``predicted`` ``(S, nz, nx, ny)`` at lattice ``origin``
+    of ``store``; returns how many voxels of the box are in the one-shot layer now."""
     from occdiff.client.mapping import blocks
 
     last = np.ascontiguousarray(predicted[-1])
     nz, nx, ny = last.shape
     store.allocate_box(origin, (nx, ny, nz))
-    out = np.empty(last.size, dtype=np.int64)
-    n = blocks.merge_osmm_kernel(store.table, store.table_lo, store.flags, origin, last, previous, out)
-    return out[:n].copy()
+    return int(blocks.merge_osmm_kernel(store.table, store.table_lo, store.flags, origin, last))

@@ -111,13 +111,12 @@ def merge_pmm_kernel(table, tlo, merged, flags, lo, predicted, inc_occupied, inc
 
 
 @numba.njit(cache=True, nogil=True)
-def merge_osmm_kernel(table, tlo, flags, lo, predicted, previous, out):  # type: ignore[no-untyped-def]
-    """Replace the one-shot layer: clear the voxels in ``previous`` (flat indices), then mark every
-    unobserved voxel ``predicted`` (nz, nx, ny) bool calls occupied. Writes their flat indices to
-    ``out`` and returns how many. Every chunk of the box must exist.
+def merge_osmm_kernel(table, tlo, flags, lo, predicted):  # type: ignore[no-untyped-def]
+    """Populate the one-shot layer from one predicted cube: every unobserved voxel of the box joins the
+    layer where ``predicted`` (nz, nx, ny) bool calls it occupied and leaves it where it calls it free;
+    voxels outside the box keep what earlier predictions gave them. Returns how many voxels of the box
+    are in the layer now. Every chunk of the box must exist.
     """
-    for i in range(previous.shape[0]):
-        flags[previous[i]] &= _NOT_OSMM
     nz, nx, ny = predicted.shape
     n = 0
     for z in range(nz):
@@ -132,9 +131,12 @@ def merge_osmm_kernel(table, tlo, flags, lo, predicted, previous, out):  # type:
                 base = cid * 4096 + (((iz & 15) << 8) | ((ix & 15) << 4) | (iy & 15))
                 for k in range(run):
                     f = base + k
-                    if predicted[z, x, y + k] and not (flags[f] & _OBSERVED):
+                    if flags[f] & _OBSERVED:
+                        continue
+                    if predicted[z, x, y + k]:
                         flags[f] |= _OSMM
-                        out[n] = f
                         n += 1
+                    else:
+                        flags[f] &= _NOT_OSMM
                 y += run
     return n

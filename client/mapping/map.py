@@ -127,7 +127,6 @@ class OccupancyMap:
         self.store = ChunkStore(initial_chunks)
         self._stamp = 0
         self.scans = 0
-        self._osmm = np.zeros(0, dtype=np.int64)  # flat indices of the current one-shot layer
         # the kernels release the GIL (so transports keep running during a scan); the lock keeps two
         # threads from working on the store at once (e.g. a merge from a prediction callback)
         self._lock = threading.RLock()
@@ -288,9 +287,9 @@ class OccupancyMap:
 
         ``predicted_occupied``: ``(S, nz, nx, ny)`` or ``(nz, nx, ny)`` bool, ``S`` samples of one
         prediction. ``"pmm"``: Eq. 2 for each sample in turn, on never-observed voxels only
-        (:func:`occdiff.client.merge.merge_pmm`). ``"osmm"``: the previous one-shot layer is dropped
-        and the last sample's occupied, never-observed voxels become the new one
-        (:func:`occdiff.client.merge.merge_osmm`).
+        (:func:`occdiff.client.merge.merge_pmm`). ``"osmm"``: the cube's never-observed voxels of the
+        one-shot layer become the last sample's occupied ones; the layer outside the cube is kept
+        (:func:`occdiff.client.merge.merge_osmm`); returns how many of the cube's voxels are in the layer.
         """
         self._check_geometry(geometry)
         o = self._origin(origin)
@@ -298,15 +297,14 @@ class OccupancyMap:
         if method == "pmm":
             return _merge.merge_pmm(self.store, o, pred, self.prediction)
         if method == "osmm":
-            self._osmm = _merge.merge_osmm(self.store, o, pred, self._osmm)
-            return len(self._osmm)
+            return _merge.merge_osmm(self.store, o, pred)
         raise ConfigError(f"method must be 'pmm' or 'osmm', got {method!r}", field="method")
 
     @_locked
     def clear_osmm(self) -> None:
         """Drop the one-shot prediction layer."""
-        self.store.flags[self._osmm] &= np.uint8(255 - OSMM)
-        self._osmm = np.zeros(0, dtype=np.int64)
+        u = self.store.used()
+        self.store.flags[u] &= np.uint8(255 - OSMM)
 
     # ------------------------------------------------------------------ point queries
     def _flat(self, xyz: Any) -> I64:
@@ -419,7 +417,6 @@ class OccupancyMap:
         other = OccupancyMap(self.resolution, self.sensor, self.prediction, initial_chunks=1)
         other.store = ChunkStore.from_arrays(self.store.to_arrays())
         other.scans = self.scans
-        other._osmm = self._osmm.copy()
         return other
 
     @_locked
@@ -430,7 +427,9 @@ class OccupancyMap:
             p = p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz")
         meta = {"format": MAP_FORMAT, "resolution": self.resolution, "sensor": self.sensor.to_dict(),
                 "prediction": self.prediction.to_dict(), "scans": self.scans}
-        np.savez_compressed(p, meta=np.array(json.dumps(meta)), osmm=self._osmm, **self.store.to_arrays())
+        # the layer lives in the flags; its flat indices are written too, as format v1 has them
+        osmm = np.flatnonzero(self.store.flags[self.store.used()] & OSMM).astype(np.int64)
+        np.savez_compressed(p, meta=np.array(json.dumps(meta)), osmm=osmm, **self.store.to_arrays())
         return p
 
     @classmethod
@@ -459,7 +458,6 @@ class OccupancyMap:
             raise DataError(f"{p} is not a valid occdiff map: {exc}", field="path") from None
         if len(osmm) and (osmm.min() < 0 or osmm.max() >= m.store.count * 4096):
             raise DataError(f"{p}: OSMM layer indices out of range", field="osmm")
-        m._osmm = osmm
         return m
 
     def export_octomap(self, path: str | Path, view: View = "sensor") -> Path:

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from occdiff.client.mapping import OccupancyMap, PredictionModel
 from occdiff.client.mapping.log_odds import log_odds
-from occdiff.client.merge import as_samples, osmm_layer, pmm_update
+from occdiff.client.merge import as_samples, osmm_layer, osmm_update, pmm_update
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConfigError, GeometryError
 
@@ -121,26 +121,78 @@ def test_predicted_then_observed_continues_from_the_merged_value():
     assert m.log_odds([[0, 0, 4]], "merged")[0][0] == after
 
 
-def test_osmm_keeps_only_the_newest_prediction_and_never_observed_voxels():
+def _layer(m: OccupancyMap) -> set[tuple[int, int, int]]:
+    """The never-observed voxels of the one-shot layer (nothing was merged with PMM here)."""
+    return {tuple(int(c) for c in v) for v in m.predicted_voxels()}
+
+
+def test_osmm_merges_one_prediction_and_never_observed_voxels():
     m = _scene_map(0)
-    a, b = (-6, -6, -3), (-2, -4, -2)
+    a = (-6, -6, -3)
     pa = np.random.default_rng(1).random((3, *GEOM.shape)) < 0.5
-    pb = np.random.default_rng(2).random(GEOM.shape) < 0.5
     sensor_before = m.occupied_voxels("sensor")
     _, _, obs_a = _box(m, a)
     n_a = m.merge(a, GEOM, pa, method="osmm")
     assert n_a == int(osmm_layer(obs_a, pa).sum()) > 0
     cube_a = m.cut(a, GEOM, "merged")
     assert (cube_a[osmm_layer(obs_a, pa)] == OCCUPIED).all()  # the last sample's unobserved occupied voxels
+    assert np.array_equal(cube_a[obs_a], m.cut(a, GEOM, "sensor")[obs_a])  # observed voxels win
     assert np.allclose(m.probability(m.voxel_center(_idx(a, osmm_layer(obs_a, pa)))), 1.0)
-    m.merge(b, GEOM, pb, method="osmm")
-    _, _, obs_b = _box(m, b)
-    layer_b = {tuple(v) for v in _idx(b, osmm_layer(obs_b, pb))}
-    layer_now = {tuple(v) for v in m.predicted_voxels()}
-    assert layer_now == layer_b  # the first layer is gone (nothing was merged with PMM here)
     assert np.array_equal(m.occupied_voxels("sensor"), sensor_before)
     m.clear_osmm()
     assert len(m.predicted_voxels()) == 0
+
+
+def test_osmm_keeps_earlier_predictions_outside_the_newest_cube():
+    m = _scene_map(0)
+    a, b = (-20, -20, -3), (10, 10, -3)  # boxes 9 x 7 x 5 voxels apart: no overlap
+    pa = np.random.default_rng(1).random(GEOM.shape) < 0.5
+    pb = np.random.default_rng(2).random(GEOM.shape) < 0.5
+    _, _, obs_a = _box(m, a)
+    _, _, obs_b = _box(m, b)
+    m.merge(a, GEOM, pa, method="osmm")
+    m.merge(b, GEOM, pb, method="osmm")
+    layer_a = {tuple(v) for v in _idx(a, osmm_layer(obs_a, pa))}
+    layer_b = {tuple(v) for v in _idx(b, osmm_layer(obs_b, pb))}
+    assert layer_a and layer_b
+    assert _layer(m) == layer_a | layer_b  # both predictions survive
+
+
+def test_osmm_newer_prediction_replaces_the_older_in_the_overlap_only():
+    m = _scene_map(0)
+    a, b = (-6, -6, -3), (-2, -4, -2)  # overlapping boxes
+    pa = np.ones(GEOM.shape, bool)  # everything occupied, then everything free where b overlaps
+    pb = np.zeros(GEOM.shape, bool)
+    _, _, obs_a = _box(m, a)
+    m.merge(a, GEOM, pa, method="osmm")
+    m.merge(b, GEOM, pb, method="osmm")
+    in_b = {tuple(v) for v in _idx(b, np.ones(GEOM.shape, bool))}
+    expected = {tuple(v) for v in _idx(a, osmm_layer(obs_a, pa))} - in_b
+    assert expected and _layer(m) == expected
+    m.merge(b, GEOM, ~pb, method="osmm")  # and occupied again: b's unobserved voxels join the layer
+    _, _, obs_b = _box(m, b)
+    assert _layer(m) == expected | {tuple(v) for v in _idx(b, ~obs_b)}
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10), steps=st.lists(st.tuples(origins, st.integers(1, 3), st.integers(0, 99)),
+                                               min_size=1, max_size=5))
+def test_map_osmm_equals_the_pure_rule(seed, steps):
+    m = _scene_map(seed)
+    lo = np.array([-12, -12, -6])  # a dense box holding every origin's cube, as (x, y, z)
+    nz, nx, ny = GEOM.shape
+    layer = np.zeros((8 + nz + 1, 16 + nx + 1, 16 + ny + 1), bool)  # [z, x, y] like a cube
+    for origin, n_samples, pseed in steps:
+        pred = np.random.default_rng(pseed).random((n_samples, *GEOM.shape)) < 0.4
+        _, _, observed = _box(m, origin)
+        x0, y0, z0 = np.asarray(origin) - lo
+        sub = layer[z0:z0 + nz, x0:x0 + nx, y0:y0 + ny]
+        layer[z0:z0 + nz, x0:x0 + nx, y0:y0 + ny] = osmm_update(sub, observed, pred)
+        assert m.merge(origin, GEOM, pred, method="osmm") == int(osmm_layer(observed, pred).sum())
+    z, x, y = np.nonzero(layer)
+    ijk = np.stack([x, y, z], axis=1) + lo
+    ijk = ijk[~m.is_observed(m.voxel_center(ijk))] if len(ijk) else ijk
+    assert _layer(m) == {tuple(int(c) for c in v) for v in ijk}
 
 
 def _idx(origin, mask):
