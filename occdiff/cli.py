@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("occdiff.server.serve", "run the prediction server (HTTP and Zenoh, batched diffusion)"),
     "loadtest": ("occdiff.client.loadtest", "drive a prediction server with simulated robots and report latency"),
     "robot": ("occdiff.client.robot_cli", "run the online robot loop (simulated world or recording) against a server"),
+    "ros": ("occdiff.client.ros2.cli", "run the robot loop on a live ROS 2 robot over rmw_zenoh (no ROS install needed)"),
     "demo": ("occdiff.demo", "start a server in-process and drive a simulated robot through env2; writes a report"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
     "bench": ("occdiff.commands_bench", "benchmarks writing JSON to bench/results/ (targets: engine)"),
