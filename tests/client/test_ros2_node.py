@@ -243,3 +243,18 @@ def test_bad_input_is_a_log_line_and_a_counter(router, caplog, robot_distro, lab
                  "(tf not yet)", "(tf stale)", "3 sample(s) lost before sequence number", "unreadable attachment"):
         assert line in text, line
     assert ("another ROS 2 distro" in text) == (robot_distro == "humble")
+
+
+def test_occdiff_ros_command_runs_and_documents_topics(router, capsys):
+    from occdiff.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["ros", "--help"])
+    helptext = capsys.readouterr().out
+    for word in ("sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage", "/tf_static", "nav_msgs/msg/Odometry",
+                 "octomap_msgs/msg/Octomap", "visualization_msgs/msg/MarkerArray", "MAP_FRAME", "SENSOR_FRAME"):
+        assert word in helptext
+    assert main(["ros", "--router", router, "--cloud-topic", "/points", "--map-frame", "odom", "--duration-s", "1",
+                 "--stats-every-s", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "occdiff ros: node /occdiff on" in out and "no cloud mapped yet" in out and '"clouds_received": 0' in out
