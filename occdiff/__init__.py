@@ -6,11 +6,21 @@ frontiers, transports), :mod:`occdiff.sim` (worlds, LiDAR, datasets), :mod:`occd
 (the paper's experiments).
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("occdiff")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
+from __future__ import annotations
 
 __all__ = ["__version__"]
+
+
+def __getattr__(name: str) -> str:
+    # read on first use: importlib.metadata is slow to import, and ``import occdiff.client`` on a robot
+    # should not pay for it
+    if name != "__version__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("occdiff")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        value = "0.0.0+unknown"
+    globals()["__version__"] = value
+    return value

@@ -51,13 +51,14 @@ def test_bare_import_loads_only_the_standard_library():
 
 
 def test_bare_import_time():
-    # -X importtime reports microseconds per module; the package's own line (its cumulative time, the
-    # parent ``occdiff`` excluded) stays far below what numpy or httpx alone costs
+    # -X importtime reports microseconds per module; the package's line counts everything its import
+    # ran (the parent ``occdiff`` included), which stays far below what numpy, httpx or
+    # importlib.metadata alone costs
     err = subprocess.run([sys.executable, "-X", "importtime", "-c", "import occdiff.client"],
                          capture_output=True, text=True, check=True).stderr
     line = next(ln for ln in err.splitlines() if ln.rstrip().endswith("| occdiff.client"))
     cumulative_us = int(line.split("|")[1])
-    assert cumulative_us < 100_000, line
+    assert cumulative_us < 50_000, err
 
 
 def test_names_bring_only_what_they_need():
