@@ -1,0 +1,269 @@
+"""Robustness, diversity and calibration of a model's samples on held-out variant datasets.
+
+``occdiff eval robustness --data base=DIR --data rot30=DIR ... --model DIR [--model DIR] --json PATH``
+scores, for each dataset (a variant of the procedural worlds: rotated, another sensor height,
+occupied-only observations, coarser source maps, see :mod:`occdiff.sim.variants`) and each cube kind
+(``rc`` robot-centric, ``fc`` frontier-centric):
+
+- whole-cube IoU of occupied voxels (voxels inside the world), per cube, as a mean with its 95 %
+  interval (normal approximation over cubes) and pooled: sensor-only, the geometric completion, one
+  model sample, and the ``K`` samples merged as PMM merges them into a map (paper, Eq. 2, with the fixed
+  0.55 / 0.45 sample probabilities: on voxels the map has not observed this is a majority vote);
+  the paired per-cube difference model-minus-geometric with its interval;
+- diversity where nothing was observed: the share of unobserved in-world voxels on which the ``K``
+  samples disagree, and the IoU between every pair of samples there (the paper's Fig. 7);
+- calibration on unobserved in-world voxels of the per-voxel sample frequency read as a probability:
+  expected calibration error over 10 equal-width bins and the Brier score, beside the geometric
+  completion's Brier score (its 0/1 guess read as a probability); and a reliability diagram.
+
+Pure scoring functions (:func:`score_cube`, :class:`Calibration`) take arrays; :func:`run` loads data,
+runs the engine (torch, imported there) and writes JSON + PNGs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+
+__all__ = ["Calibration", "add_arguments", "interval", "pmm_vote", "run", "score_cube"]
+
+BoolArray = npt.NDArray[np.bool_]
+N_BINS = 10
+
+
+def pmm_vote(observed: npt.NDArray[np.uint8], samples: BoolArray, p_occupied: float = 0.55) -> BoolArray:
+    """The cube PMM leaves in a map that had not observed its unknown voxels: each sample adds
+    ``logit(p_occupied)`` where it predicts occupied and ``logit(1 - p_occupied)`` where free; a voxel is
+    occupied when the sum is positive. Observed voxels keep the observation. ``samples`` ``(K, z, x, y)``."""
+    step = math.log(p_occupied / (1.0 - p_occupied))
+    votes = samples.sum(axis=0).astype(np.float64)
+    log_odds = step * votes - step * (len(samples) - votes)
+    return np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, log_odds > 0))
+
+
+def _iou(pred: BoolArray, truth: BoolArray, mask: BoolArray) -> float:
+    p, t = pred[mask], truth[mask]
+    union = np.count_nonzero(p | t)
+    return float(np.count_nonzero(p & t) / union) if union else 1.0
+
+
+@dataclass
+class Calibration:
+    """Reliability bins over voxels: counts, summed predicted probability and summed outcomes; and the
+    summed squared error (Brier)."""
+
+    n: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(N_BINS, np.int64))
+    p_sum: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_BINS))
+    y_sum: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(N_BINS))
+    sq_err: float = 0.0
+
+    def add(self, prob: npt.ArrayLike, outcome: npt.ArrayLike) -> None:
+        p = np.asarray(prob, dtype=np.float64).ravel()
+        y = np.asarray(outcome, dtype=np.float64).ravel()
+        b = np.minimum((p * N_BINS).astype(np.int64), N_BINS - 1)
+        self.n += np.bincount(b, minlength=N_BINS)
+        self.p_sum += np.bincount(b, weights=p, minlength=N_BINS)
+        self.y_sum += np.bincount(b, weights=y, minlength=N_BINS)
+        self.sq_err += float(np.sum((p - y) ** 2))
+
+    def result(self) -> dict[str, Any]:
+        total = int(self.n.sum())
+        if total == 0:
+            return {"voxels": 0, "ece": None, "brier": None, "bins": []}
+        nz = self.n > 0
+        gap = np.abs(self.p_sum[nz] / self.n[nz] - self.y_sum[nz] / self.n[nz])
+        bins = [{"lo": i / N_BINS, "hi": (i + 1) / N_BINS, "voxels": int(self.n[i]),
+                 "mean_p": float(self.p_sum[i] / self.n[i]) if self.n[i] else None,
+                 "freq": float(self.y_sum[i] / self.n[i]) if self.n[i] else None} for i in range(N_BINS)]
+        return {"voxels": total, "ece": float(np.sum(self.n[nz] / total * gap)), "brier": self.sq_err / total,
+                "bins": bins}
+
+
+def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], samples: BoolArray,
+               geometric: BoolArray, frequency_cal: Calibration | None = None,
+               geometric_cal: Calibration | None = None) -> dict[str, Any]:
+    """Scores of one cube (see the module docstring); ``samples`` ``(K, z, x, y)`` bool, ``geometric`` the
+    geometric completion ``(z, x, y)``. Calibration accumulators, when given, get the unobserved voxels."""
+    inside = truth != UNKNOWN
+    occ = truth == OCCUPIED
+    unobserved = inside & (observed == UNKNOWN)
+    k = len(samples)
+    out: dict[str, Any] = {
+        "iou_sensor": _iou(observed == OCCUPIED, occ, inside),
+        "iou_geometric": _iou(geometric, occ, inside),
+        "iou_sample": _iou(samples[0], occ, inside),
+        "iou_pmm": _iou(pmm_vote(observed, samples), occ, inside),
+        "unobserved_share": float(np.count_nonzero(unobserved) / max(1, np.count_nonzero(inside))),
+    }
+    n_un = int(np.count_nonzero(unobserved))
+    if k >= 2 and n_un:
+        s = samples[:, unobserved]
+        votes = s.sum(axis=0)
+        out["disagree"] = float(np.count_nonzero((votes > 0) & (votes < k)) / n_un)
+        out["pairwise_iou"] = [_iou(s[a], s[b], np.ones(n_un, bool)) for a in range(k) for b in range(a + 1, k)]
+    if n_un:
+        freq = samples[:, unobserved].mean(axis=0)
+        if frequency_cal is not None:
+            frequency_cal.add(freq, occ[unobserved])
+        if geometric_cal is not None:
+            geometric_cal.add(geometric[unobserved].astype(np.float64), occ[unobserved])
+    return out
+
+
+def interval(values: list[float]) -> dict[str, float | int | None]:
+    """Mean and 95 % interval (normal approximation) of per-cube values."""
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64)
+    if len(v) == 0:
+        return {"n": 0, "mean": None, "lo": None, "hi": None}
+    half = 1.96 * float(v.std(ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else 0.0
+    m = float(v.mean())
+    return {"n": int(len(v)), "mean": round(m, 4), "lo": round(m - half, 4), "hi": round(m + half, 4)}
+
+
+def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calibration) -> dict[str, Any]:
+    """Per-kind summary of :func:`score_cube` results."""
+    out: dict[str, Any] = {"cubes": len(cubes)}
+    for key in ("iou_sensor", "iou_geometric", "iou_sample", "iou_pmm", "disagree", "unobserved_share"):
+        out[key] = interval([c.get(key) for c in cubes])
+    out["pmm_minus_geometric"] = interval([c["iou_pmm"] - c["iou_geometric"] for c in cubes])
+    out["pmm_minus_sensor"] = interval([c["iou_pmm"] - c["iou_sensor"] for c in cubes])
+    pairs = [p for c in cubes for p in c.get("pairwise_iou", [])]
+    out["pairwise_iou"] = {"median": float(np.median(pairs)) if pairs else None,
+                           "q10": float(np.quantile(pairs, 0.1)) if pairs else None,
+                           "q90": float(np.quantile(pairs, 0.9)) if pairs else None, "values": pairs}
+    out["calibration_frequency"] = freq_cal.result()
+    out["calibration_geometric"] = {k: v for k, v in geo_cal.result().items() if k != "bins"}
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    a = parser.add_argument
+    a("--data", action="append", required=True, metavar="NAME=DIR",
+      help="a variant dataset to score (its test split), repeatable")
+    a("--model", action="append", required=True, metavar="DIR", help="model directory, repeatable (side by side)")
+    a("--samples", type=int, default=5, help="samples per cube, merged as PMM merges them (default 5)")
+    a("--steps", type=int, default=None, help="diffusion steps (default: the model card's)")
+    a("--sampler", default=None, help="ddpm, ddim or dpmsolver (default: the card's default sampler, else ddpm)")
+    a("--limit", type=int, default=None, help="at most this many cubes per kind and dataset")
+    a("--threads", type=int, default=None, help="torch threads")
+    a("--seed", type=int, default=0)
+    a("--json", type=Path, required=True, help="results JSON; the PNGs go beside it")
+
+
+def _parse_data(items: list[str]) -> list[tuple[str, Path]]:
+    from occdiff.shared.errors import ConfigError
+
+    out = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"--data must be NAME=DIR, got {item!r}", field="data")
+        if not Path(path).is_dir():
+            raise ConfigError(f"--data {name}: {path} is not a directory", field="data")
+        out.append((name, Path(path)))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from occdiff.eval.baselines import geometric_completion
+    from occdiff.eval.heldout import load_cubes
+    from occdiff.server.devices import describe_machine
+    from occdiff.server.engine import Engine
+    from occdiff.server.jobs import Job
+
+    datasets = _parse_data(args.data)
+    if args.samples < 1:
+        from occdiff.shared.errors import ConfigError
+
+        raise ConfigError(f"--samples must be >= 1, got {args.samples}", field="samples")
+    report: dict[str, Any] = {"samples": args.samples, "models": {}, "datasets": {n: str(p) for n, p in datasets}}
+    t_start = time.monotonic()
+    for model_dir in args.model:
+        engine = Engine.from_dir(model_dir, device="cpu", threads=args.threads, max_batch_samples=20)
+        steps = args.steps or engine.default_steps
+        sampler = args.sampler or ("ddpm" if "ddpm" in engine.samplers else engine.samplers[0])
+        entry: dict[str, Any] = {"model_id": engine.model_id, "steps": steps, "sampler": sampler, "variants": {}}
+        for name, path in datasets:
+            per_kind: dict[str, Any] = {}
+            for kind in ("rc", "fc"):
+                cubes = load_cubes(path, "test", kinds=(kind,), limit=args.limit)
+                freq_cal, geo_cal = Calibration(), Calibration()
+                scores = []
+                t0 = time.monotonic()
+                for lo in range(0, len(cubes["truth"]), 4):
+                    obs = cubes["observed"][lo:lo + 4]
+                    jobs = [Job(occupied=o == OCCUPIED, free=o == FREE, n_samples=args.samples, steps=steps,
+                                sampler=sampler, seed=args.seed + lo + i) for i, o in enumerate(obs)]
+                    preds = engine.run(jobs)
+                    geo = geometric_completion(obs)
+                    for i, o in enumerate(obs):
+                        scores.append(score_cube(cubes["truth"][lo + i], o, preds[i], geo[i], freq_cal, geo_cal))
+                per_kind[kind] = summarise(scores, freq_cal, geo_cal)
+                per_kind[kind]["seconds"] = round(time.monotonic() - t0, 1)
+                s = per_kind[kind]
+                print(f"{engine.model_id} {name} {kind}: sensor {s['iou_sensor']['mean']:.3f} geo "
+                      f"{s['iou_geometric']['mean']:.3f} sample {s['iou_sample']['mean']:.3f} pmm{args.samples} "
+                      f"{s['iou_pmm']['mean']:.3f} [{s['pmm_minus_geometric']['lo']:+.3f}, "
+                      f"{s['pmm_minus_geometric']['hi']:+.3f}] disagree {s['disagree']['mean'] or 0:.3f} "
+                      f"ECE {s['calibration_frequency']['ece'] or 0:.3f}", flush=True)
+            entry["variants"][name] = per_kind
+        report["models"][str(model_dir)] = entry
+    report["seconds"] = round(time.monotonic() - t_start, 1)
+    report["machine"] = describe_machine()
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(report, indent=1))
+    _figures(report, args.json.with_suffix(""))
+    return 0
+
+
+def _figures(report: dict[str, Any], stem: Path) -> None:
+    """``STEM-reliability.png`` (frequency vs predicted probability, pooled over variants) and
+    ``STEM-pairwise.png`` (pairwise IoU of samples, RC vs FC, per model)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    models = report["models"]
+    fig, axes = plt.subplots(1, len(models), figsize=(4.5 * len(models), 4), squeeze=False)
+    for ax, entry in zip(axes[0], models.values(), strict=True):
+        for kind, colour in (("rc", "tab:blue"), ("fc", "tab:red")):
+            n, p, y = np.zeros(N_BINS), np.zeros(N_BINS), np.zeros(N_BINS)
+            for v in entry["variants"].values():
+                for i, b in enumerate(v[kind]["calibration_frequency"]["bins"]):
+                    if b["voxels"]:
+                        n[i] += b["voxels"]
+                        p[i] += b["mean_p"] * b["voxels"]
+                        y[i] += b["freq"] * b["voxels"]
+            ok = n > 0
+            ax.plot(p[ok] / n[ok], y[ok] / n[ok], "o-", color=colour, label=kind.upper())
+        ax.plot([0, 1], [0, 1], "k:", lw=1)
+        ax.set_xlabel("sample frequency (predicted probability)")
+        ax.set_ylabel("observed frequency of occupied")
+        ax.set_title(f"{entry['model_id']} ({entry['steps']} {entry['sampler']} steps)", fontsize=9)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(f"{stem}-reliability.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(models), figsize=(4.5 * len(models), 3.5), squeeze=False)
+    for ax, (_, entry) in zip(axes[0], models.items(), strict=True):
+        for kind, colour in (("rc", "tab:blue"), ("fc", "tab:red")):
+            vals = [x for v in entry["variants"].values() for x in v[kind]["pairwise_iou"]["values"]]
+            if vals:
+                ax.hist(vals, bins=np.linspace(0, 1, 41), alpha=0.55, color=colour, label=kind.upper(), density=True)
+        ax.set_xlabel("IoU between two samples (unobserved voxels)")
+        ax.set_title(entry["model_id"], fontsize=9)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(f"{stem}-pairwise.png", dpi=110)
+    plt.close(fig)
