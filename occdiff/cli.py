@@ -39,6 +39,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# commands that open Zenoh sessions: Zenoh's own log (a refused certificate or password, an unreachable
+# router) is printed at warning level (Zenoh writes it to stdout); RUST_LOG overrides the level
+_ZENOH_COMMANDS = frozenset({"router", "serve", "robot", "loadtest"})
+
+
+def _zenoh_log() -> None:
+    try:
+        import zenoh
+    except ImportError:
+        return
+    zenoh.init_log_from_env_or("warn")
+
+
 def _load(module: str) -> ModuleType | None:
     try:
         return importlib.import_module(module)
@@ -77,6 +90,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"occdiff {args.command}: this command needs an extra that is not installed "
               f"(try: pip install 'occdiff[all]')", file=sys.stderr)
         return 2
+    if args.command in _ZENOH_COMMANDS:
+        _zenoh_log()
     try:
         return int(args._run(args) or 0)
     except OccdiffError as exc:

@@ -1,13 +1,14 @@
 """``occdiff router``: a standalone Zenoh router for a deployment with several servers and robots.
 
-There is no ``zenohd`` on the package registries, but the Python binding opens a session in
-``router`` mode, which routes for every ``client`` session connected to it (DESIGN.md, Zenoh). Servers
+The Python binding opens a session in ``router`` mode, which routes for every ``client`` session
+connected to it, so no separate ``zenohd`` is needed. Servers
 (``occdiff serve --zenoh-mode client``) and robots connect to this router; the router itself holds no
 occdiff state, so servers can come and go behind it.
 
 Multicast and gossip scouting are always off: peers are found only through the explicit endpoints.
 Settings come from flags, then ``OCCDIFF_ROUTER_LISTEN`` (comma-separated endpoints) and
-``OCCDIFF_ZENOH_CONFIG`` (a Zenoh JSON5 file, e.g. for TLS and access control), built once in
+``OCCDIFF_ZENOH_CONFIG`` (a Zenoh JSON5 file, e.g. for TLS and access control: ``occdiff security init``
+writes one, docs/security.md), built once in
 :func:`settings_from`. The router runs until SIGTERM or SIGINT (or ``--duration`` seconds), then
 closes its session.
 """

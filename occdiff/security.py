@@ -129,6 +129,9 @@ def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[
 def _robot_rules(robot: str) -> list[dict[str, Any]]:
     return [
         _rule(f"{robot}-send", "ingress", ["put"], [f"{_P}/servers/*/requests/{robot}"]),
+        # a publisher sends only once it knows of a matching subscriber, so the servers' subscriptions
+        # (declared on .../requests/*) must reach the robot
+        _rule(f"{robot}-see-takers", "egress", ["declare_subscriber"], [f"{_P}/servers/*/requests/*"]),
         _rule(f"{robot}-listen", "ingress", ["declare_subscriber"], [f"{_P}/predictions/{robot}"]),
         _rule(f"{robot}-hear", "egress", ["put"], [f"{_P}/predictions/{robot}"]),
     ]
@@ -148,6 +151,7 @@ def _server_rules(server: Identity) -> list[dict[str, Any]]:
         _rule(f"{name}-take", "ingress", ["declare_subscriber"], [f"{_P}/servers/{sid}/requests/*"]),
         _rule(f"{name}-get", "egress", ["put"], [f"{_P}/servers/{sid}/requests/*"]),
         _rule(f"{name}-answer", "ingress", ["put"], [f"{_P}/predictions/*"]),
+        _rule(f"{name}-see-listeners", "egress", ["declare_subscriber"], [f"{_P}/predictions/*"]),
         _rule(f"{name}-announce", "ingress", ["liveliness_token", "declare_queryable", "reply"],
               [f"{_P}/servers/{sid}", f"{_P}/servers/{sid}/model"]),
         _rule(f"{name}-describe", "egress", ["query"], [f"{_P}/servers/{sid}/model"]),
