@@ -6,6 +6,11 @@ fields of its dataclass. Arrays travel as packed bit-planes with their shape, ne
 
 :func:`decode` validates everything (size, version, fields, types, ranges, finiteness, bit-plane
 lengths, conflicting voxels) and raises one precise :class:`~occdiff.shared.errors.ProtocolError`.
+
+Optional fields (``probability`` in a request and in a reply) are written only when they are set, so
+a message that does not use them is byte for byte what a reader that does not know them expects, and
+such a reader never sees them unless it asked. A server that can answer ``probability`` says so in its
+model description (``"probability": true``); a client asks only such servers.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from occdiff.shared.errors import (
     MessageTooLarge,
     MissingField,
     OccdiffError,
+    ShapeMismatch,
     UnknownField,
     VersionMismatch,
 )
@@ -51,6 +57,7 @@ __all__ = [
     "encode",
     "encode_batch",
     "error_reply_from_exception",
+    "quantise_probability",
 ]
 
 PROTOCOL_VERSION: Final = 1
@@ -74,7 +81,8 @@ class PredictRequest:
     over the ``[z, x, y]`` array of ``geometry.shape``). ``origin`` is the lattice index
     ``(ix, iy, iz)`` of the cube's min corner in the map frame. ``deadline_s`` is a budget in
     seconds counted from the server's receipt: past it the request is answered with
-    ``deadline_exceeded`` and never computed.
+    ``deadline_exceeded`` and never computed. ``probability``: also return the per-voxel probability
+    of occupancy (:attr:`PredictResponse.probability`); written to the wire only when True.
     """
 
     request_id: str
@@ -88,6 +96,7 @@ class PredictRequest:
     sampler: Sampler | None = None
     seed: int | None = None
     deadline_s: float | None = None
+    probability: bool = False
     version: int = PROTOCOL_VERSION
 
     @classmethod
@@ -117,7 +126,12 @@ class Timings:
 
 @dataclass(frozen=True)
 class PredictResponse:
-    """Predicted occupancy of one cube: one packed bit-plane per sample, observed voxels kept."""
+    """Predicted occupancy of one cube: one packed bit-plane per sample, observed voxels kept.
+
+    ``probability`` (only when the request asked for it): the per-voxel probability of occupancy,
+    one uint8 per voxel of the ``[z, x, y]`` cube in C order, ``round(255 p)``; observed voxels are
+    exactly 0 (free) or 255 (occupied). Read it with :meth:`probability_cube`.
+    """
 
     request_id: str
     robot_id: str
@@ -127,12 +141,17 @@ class PredictResponse:
     samples: tuple[bytes, ...]
     timings: Timings
     sampler: Sampler = "ddpm"
+    probability: bytes | None = None
     version: int = PROTOCOL_VERSION
 
     @classmethod
-    def from_masks(cls, masks: npt.ArrayLike, **kw: Any) -> PredictResponse:
+    def from_masks(cls, masks: npt.ArrayLike, *, probability: npt.ArrayLike | None = None,
+                   **kw: Any) -> PredictResponse:
+        """A response from ``(n_samples, z, x, y)`` bool masks and, optionally, a ``(z, x, y)``
+        probability cube of floats in [0, 1] (quantised to uint8 here)."""
         arr = np.asarray(masks, dtype=bool)
-        return cls(samples=tuple(pack_mask(m) for m in arr), **kw)
+        return cls(samples=tuple(pack_mask(m) for m in arr),
+                   probability=None if probability is None else quantise_probability(probability), **kw)
 
     def occupied(self) -> npt.NDArray[np.bool_]:
         """Predicted occupancy, ``(n_samples, z, x, y)`` bool."""
@@ -140,6 +159,28 @@ class PredictResponse:
         if not self.samples:
             return np.zeros((0, *shape), dtype=bool)
         return np.stack([unpack_mask(s, shape, field=f"samples[{i}]") for i, s in enumerate(self.samples)])
+
+    def probability_cube(self) -> npt.NDArray[np.float32] | None:
+        """Per-voxel probability of occupancy ``(z, x, y)`` float32 in [0, 1], or None when the reply
+        has none."""
+        if self.probability is None:
+            return None
+        q = np.frombuffer(self.probability, dtype=np.uint8)
+        if q.size != math.prod(self.geometry.shape):
+            raise ShapeMismatch(f"field 'probability' has {q.size} bytes; a cube of shape "
+                                f"{list(self.geometry.shape)} needs {math.prod(self.geometry.shape)}",
+                                field="probability")
+        out: npt.NDArray[np.float32] = (q.astype(np.float32) / np.float32(255.0)).reshape(self.geometry.shape)
+        return out
+
+
+def quantise_probability(probability: npt.ArrayLike) -> bytes:
+    """The wire form of a probability cube: ``round(255 p)`` as uint8, C order. Raises
+    :class:`~occdiff.shared.errors.FieldValueError` unless every value is finite and in [0, 1]."""
+    p = np.asarray(probability, dtype=np.float64)
+    if not np.all(np.isfinite(p)) or (p.size and (p.min() < 0.0 or p.max() > 1.0)):
+        raise FieldValueError("a probability cube must hold finite values in [0, 1]", field="probability")
+    return np.rint(p * 255.0).astype(np.uint8).tobytes(order="C")
 
 
 @dataclass(frozen=True)
@@ -184,6 +225,10 @@ def error_reply_from_exception(exc: OccdiffError, *, request_id: str | None = No
 # --------------------------------------------------------------------------------------------- encode
 
 
+# fields written only when they differ from their default (see the module docstring)
+_OPTIONAL: dict[type[Any], tuple[str, ...]] = {PredictRequest: ("probability",), PredictResponse: ("probability",)}
+
+
 def _to_wire(value: Any) -> Any:
     if isinstance(value, CubeGeometry):
         return value.to_dict()
@@ -201,8 +246,11 @@ def encode(msg: Message) -> bytes:
         raise TypeError(f"not a protocol message: {type(msg).__name__}")
     body: dict[str, Any] = {"type": name}
     for f in fields(msg):
+        value = getattr(msg, f.name)
+        if f.name in _OPTIONAL.get(type(msg), ()) and value == f.default:
+            continue  # left out unless set: v1 readers see the bytes they always saw
         key = "v" if f.name == "version" else f.name
-        body[key] = _to_wire(getattr(msg, f.name))
+        body[key] = _to_wire(value)
     out: bytes = msgpack.packb(body, use_bin_type=True)
     return out
 
@@ -297,6 +345,15 @@ class _Reader:
             raise FieldValueError(f"field {name!r} = {fval:g} is out of range [{lo:g}, {hi:g}]", field=name)
         return fval
 
+    def bool_(self, name: str) -> bool:
+        """An optional bool field: absent is False."""
+        val = self.get(name, required=False)
+        if val is None:
+            return False
+        if type(val) is not bool:
+            raise FieldTypeError(f"field {name!r} must be a bool, got {type(val).__name__}", field=name)
+        return val
+
     def bytes_(self, name: str) -> bytes:
         val = self.get(name)
         if not isinstance(val, bytes):
@@ -356,6 +413,7 @@ def _build(cls: type[Any], body: dict[Any, Any]) -> Message:
             sampler=sampler,  # type: ignore[arg-type]
             seed=r.int_("seed", 0, (1 << 63) - 1, required=False),
             deadline_s=r.float_("deadline_s", 0.0, MAX_DEADLINE_S, required=False),
+            probability=r.bool_("probability"),
         )
     if cls is PredictResponse:
         samples = r.get("samples")
@@ -377,6 +435,10 @@ def _build(cls: type[Any], body: dict[Any, Any]) -> Message:
         sampler = r.str_("sampler")
         if sampler not in SAMPLERS:
             raise FieldValueError(f"field 'sampler' = {sampler!r} is not one of {list(SAMPLERS)}", field="sampler")
+        probability = r.get("probability", required=False)
+        if probability is not None and not isinstance(probability, bytes):
+            raise FieldTypeError(f"field 'probability' must be binary (uint8 per voxel), got "
+                                 f"{type(probability).__name__}", field="probability")
         return PredictResponse(
             request_id=r.str_("request_id", ident=True),  # type: ignore[arg-type]
             robot_id=r.str_("robot_id", ident=True),  # type: ignore[arg-type]
@@ -386,6 +448,7 @@ def _build(cls: type[Any], body: dict[Any, Any]) -> Message:
             samples=tuple(samples),
             timings=timings,
             sampler=sampler,  # type: ignore[arg-type]
+            probability=probability,
         )
     return ErrorReply(
         code=r.str_("code", max_len=64),  # type: ignore[arg-type]
@@ -403,6 +466,7 @@ def _validate(msg: Message) -> None:
         msg.cube()  # raises ShapeMismatch / ConflictingVoxels
     elif isinstance(msg, PredictResponse):
         msg.occupied()
+        msg.probability_cube()  # raises ShapeMismatch unless one byte per voxel
 
 
 # --------------------------------------------------------------------------------------------- batches

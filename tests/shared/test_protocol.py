@@ -56,6 +56,7 @@ def requests(draw):
         sampler=draw(st.none() | st.sampled_from(["ddpm", "ddim", "dpmsolver"])),
         seed=draw(st.none() | st.integers(0, 2**63 - 1)),
         deadline_s=draw(st.none() | st.floats(0, 3600, allow_nan=False)),
+        probability=draw(st.booleans()),
     )
 
 
@@ -181,3 +182,89 @@ def test_random_maps_only_raise_from_the_tree(raw):
         decode(_pack(raw))
     except E.ProtocolError:
         pass
+
+
+# ------------------------------------------------------------------------------------------ probability
+
+# encode() of these messages before the optional fields existed: a message that does not use them must
+# stay byte for byte the same, so that readers of protocol v1 without them are unaffected
+_GOLDEN_REQUEST_DEFAULTS = (
+    "8da474797065af707265646963745f72657175657374aa726571756573745f6964a3722d31a8726f626f745f6964a673706f742e31"
+    "a867656f6d6574727983a5736861706593030404aa766f78656c5f73697a65cb3fb999999999999aa77a5f62656c6f77cb3fb99999"
+    "9999999aa66f726967696e9301fe03a86f63637570696564c406000080000000a466726565c406ffff00000000a96e5f73616d706c"
+    "657301a57374657073c0a773616d706c6572c0a473656564c0aa646561646c696e655f73c0a17601")
+_GOLDEN_REQUEST = (
+    "8da474797065af707265646963745f72657175657374aa726571756573745f6964a3722d31a8726f626f745f6964a673706f742e31"
+    "a867656f6d6574727983a5736861706593030404aa766f78656c5f73697a65cb3fb999999999999aa77a5f62656c6f77cb3fb99999"
+    "9999999aa66f726967696e9301fe03a86f63637570696564c406000080000000a466726565c406ffff00000000a96e5f73616d706c"
+    "657303a5737465707302a773616d706c6572a46464696da47365656407aa646561646c696e655f73cb3ff8000000000000a17601")
+_GOLDEN_RESPONSE = (
+    "8aa474797065b0707265646963745f726573706f6e7365aa726571756573745f6964a3722d31a8726f626f745f6964a673706f742e"
+    "31a86d6f64656c5f6964ab6f6363646966662d637075a867656f6d6574727983a5736861706593030404aa766f78656c5f73697a65"
+    "cb3fb999999999999aa77a5f62656c6f77cb3fb999999999999aa66f726967696e9301fe03a773616d706c657392c4060000ffff00"
+    "00c40600000000000fa774696d696e677384a87175657565645f73cb3fd0000000000000a9636f6d707574655f73cb3fe000000000"
+    "0000aa62617463685f73697a6502a5737465707302a773616d706c6572a46464696da17601")
+
+
+def _golden_response(**kw):
+    masks = np.zeros((2, *SMALL.shape), bool)
+    masks[0, 1] = True
+    masks[1, 2, 3] = True
+    return PredictResponse.from_masks(
+        masks, request_id="r-1", robot_id="spot.1", model_id="occdiff-cpu", geometry=SMALL, origin=(1, -2, 3),
+        timings=Timings(queued_s=0.25, compute_s=0.5, batch_size=2, steps=2), sampler="ddim", **kw)
+
+
+def test_messages_without_probability_encode_as_before():
+    assert encode(_request()).hex() == _GOLDEN_REQUEST_DEFAULTS
+    req = _request(n_samples=3, steps=2, sampler="ddim", seed=7, deadline_s=1.5)
+    assert encode(req).hex() == _GOLDEN_REQUEST
+    assert encode(_golden_response()).hex() == _GOLDEN_RESPONSE
+    assert decode(bytes.fromhex(_GOLDEN_REQUEST)) == req  # and old bytes decode to probability off
+    assert decode(bytes.fromhex(_GOLDEN_RESPONSE)).probability is None
+
+
+def test_probability_roundtrip():
+    req = _request(probability=True)
+    assert _raw(req)["probability"] is True
+    assert decode(encode(req)) == req
+    p = np.linspace(0.0, 1.0, math.prod(SMALL.shape)).reshape(SMALL.shape)
+    resp = _golden_response(probability=p)
+    assert len(resp.probability) == p.size
+    back = decode(encode(resp))
+    assert back == resp
+    got = back.probability_cube()
+    assert got.shape == SMALL.shape and got.dtype == np.float32
+    assert np.abs(got - p).max() <= 0.5 / 255 + 1e-7  # round to the nearest of 256 levels
+    assert got[0, 0, 0] == 0.0 and got[-1, -1, -1] == 1.0  # the ends are exact
+    assert _golden_response().probability_cube() is None
+
+
+def _mutate_response(**changes):
+    raw = _raw(_golden_response())
+    raw.update(changes)
+    return _pack(raw)
+
+
+BAD_PROBABILITY = [
+    ("request int", _mutate(probability=1), E.FieldTypeError, "must be a bool"),
+    ("request str", _mutate(probability="yes"), E.FieldTypeError, "must be a bool"),
+    ("reply short", _mutate_response(probability=bytes(47)), E.ShapeMismatch, "has 47 bytes"),
+    ("reply long", _mutate_response(probability=bytes(49)), E.ShapeMismatch, "needs 48"),
+    ("reply list", _mutate_response(probability=[0] * 48), E.FieldTypeError, "must be binary"),
+    ("reply str", _mutate_response(probability="x" * 48), E.FieldTypeError, "must be binary"),
+]
+
+
+@pytest.mark.parametrize(("name", "data", "exc", "text"), BAD_PROBABILITY, ids=[b[0] for b in BAD_PROBABILITY])
+def test_bad_probability_fields_get_precise_errors(name, data, exc, text):
+    with pytest.raises(exc) as info:
+        decode(data)
+    assert type(info.value) is exc and info.value.field == "probability"
+    assert text in info.value.message
+
+
+def test_probability_values_must_be_probabilities():
+    for bad in (np.full(SMALL.shape, 1.5), np.full(SMALL.shape, -0.1), np.full(SMALL.shape, np.nan)):
+        with pytest.raises(E.FieldValueError, match=r"\[0, 1\]"):
+            _golden_response(probability=bad)
