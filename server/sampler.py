@@ -65,6 +65,16 @@ def _row_noise(generators: Sequence[torch.Generator], shape: tuple[int, ...], de
     return torch.cat([torch.randn((1, *shape), generator=g, device=device) for g in generators])
 
 
+def _x0_estimate(out: torch.Tensor, x_t: torch.Tensor, signal: torch.Tensor, noise: torch.Tensor,
+                 prediction_type: str) -> torch.Tensor:
+    """The clean-sample estimate from the model's output ``out`` at ``x_t = signal x0 + noise eps``."""
+    if prediction_type == "sample":
+        return out
+    if prediction_type == "epsilon":
+        return (x_t - noise * out) / signal
+    return signal * x_t - noise * out  # v_prediction: v = signal eps - noise x0
+
+
 def sample_inpainting(
     unet: Callable[..., Any],
     card: ModelCard,
@@ -76,6 +86,7 @@ def sample_inpainting(
     sampler: str = "ddpm",
     settings: DeviceSettings | None = None,
     on_step: Callable[[int], None] | None = None,
+    on_x0: Callable[[int, torch.Tensor], None] | None = None,
 ) -> torch.Tensor:
     """Predict occupancy for a batch of cubes by inpainting diffusion.
 
@@ -89,6 +100,11 @@ def sample_inpainting(
         sampler: ``"ddpm"``, ``"ddim"`` or ``"dpmsolver"``.
         settings: autocast / memory format (default: plain, on ``occupied.device``).
         on_step: called with the step index after every step (progress bars).
+        on_x0: called after every step with the step index and the network's estimate of the clean
+            cube at that step, ``(B, nz, nx, ny)`` float32 in the card's value encoding, observed voxels
+            pasted in (what the scheduler derives ``pred_original_sample`` from, before any clipping).
+            At the first step (the highest noise level) it is the network's mean occupancy given the
+            observations. Not computed unless given.
 
     Returns:
         ``(B, nz, nx, ny)`` bool predicted occupancy on the device; observed voxels are exactly the
@@ -145,6 +161,9 @@ def sample_inpainting(
             inp = model_input(scheduler.scale_model_input(x, t), occ_f, free_f, card.model_type, cond=cond)
             with autocast:
                 out = denoise(unet, inp.to(dtype=model_dtype).contiguous(memory_format=fmt), timesteps_dev[i], skip)
+            if on_x0 is not None:
+                on_x0(i, torch.where(observed, clean_observed, _x0_estimate(out, x, level_signal[i], level_noise[i],
+                                                                            card.prediction_type)))
             x = scheduler.step(out, t, x, return_dict=False, **step_kwargs)[0]
             if on_step is not None:
                 on_step(i)

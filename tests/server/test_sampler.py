@@ -255,3 +255,48 @@ def test_prior_skip_adds_the_geometric_prior_to_the_output() -> None:
                       condition=blocks, threshold=0.0)
     assert torch.equal(sample_inpainting(unet, plain, occ, free, gens(1, 2), steps=1, sampler="ddim",
                                          settings=SETTINGS), occ)
+
+
+class RandomOutUNet:
+    """Records its input and answers a fixed random output (a stand-in denoiser of any prediction type)."""
+
+    def __init__(self) -> None:
+        self.inputs: list[torch.Tensor] = []
+        self.outputs: list[torch.Tensor] = []
+
+    def __call__(self, x: torch.Tensor, t: torch.Tensor) -> SimpleNamespace:
+        self.inputs.append(x.clone())
+        out = torch.randn((x.shape[0], GEO.nz, GEO.nx, GEO.ny), generator=torch.Generator().manual_seed(len(self.inputs)))
+        self.outputs.append(out)
+        return SimpleNamespace(sample=out)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
+def test_on_x0_is_the_schedulers_clean_estimate_with_observations_pasted(prediction_type: str) -> None:
+    from occdiff.server.model import make_scheduler
+
+    base = make_card("t", "tiny", geometry=GEO, prediction_type=prediction_type)
+    card = make_card("t", "tiny", geometry=GEO, prediction_type=prediction_type,
+                     scheduler={**base.scheduler, "clip_sample": False, "timestep_spacing": "trailing"})
+    occ, free = random_masks(2, seed=3)
+    fake = RandomOutUNet()
+    seen: list[tuple[int, torch.Tensor]] = []
+    sample_inpainting(fake, card, occ, free, gens(1, 2), steps=3, sampler="ddim",
+                      on_x0=lambda i, x0: seen.append((i, x0.clone())))
+    assert [i for i, _ in seen] == [0, 1, 2]
+    sched = make_scheduler("ddim", card)
+    sched.set_timesteps(3)
+    assert int(sched.timesteps[0]) == 999  # trailing spacing: the first step is the highest noise level
+    for (i, x0), x_in, out in zip(seen, fake.inputs, fake.outputs, strict=True):
+        ref = sched.step(out, sched.timesteps[i], x_in, return_dict=True).pred_original_sample
+        unknown = ~(occ | free)
+        assert torch.allclose(x0[unknown], ref[unknown], rtol=1e-4, atol=1e-4)
+        assert torch.equal(x0[occ], torch.ones_like(x0[occ])) and torch.equal(x0[free], -torch.ones_like(x0[free]))
+
+
+def test_on_x0_does_not_change_the_result(unets: dict) -> None:
+    card = make_card("t", "tiny", geometry=GEO)
+    occ, free = random_masks(2, seed=4)
+    plain = sample_inpainting(unets["unconditional"], card, occ, free, gens(5, 6), steps=2)
+    hooked = sample_inpainting(unets["unconditional"], card, occ, free, gens(5, 6), steps=2, on_x0=lambda i, x: None)
+    assert torch.equal(plain, hooked)
