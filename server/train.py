@@ -97,6 +97,7 @@ class TrainConfig:
     eval_every: int = 0
     eval_cubes: int = 16
     eval_steps: int = 10
+    eval_sampler: str = "ddim"
     default_steps: int = 30
     max_minutes: float | None = None
     model_id: str | None = None
@@ -131,6 +132,8 @@ class TrainConfig:
             raise bad("prior_skip", f"must be a finite number >= 0, got {self.prior_skip}")
         if self.prior_skip and (self.prediction_type != "sample" or "geometric_prior" not in (self.condition or ())):
             raise bad("prior_skip", "needs --prediction-type sample and a geometric_prior --condition block")
+        if self.eval_sampler not in ("ddim", "ddpm"):
+            raise bad("eval_sampler", f"must be ddim or ddpm, got {self.eval_sampler!r}")
         if self.precision not in ("fp32", "bf16"):
             raise bad("precision", f"must be fp32 or bf16, got {self.precision!r}")
         if self.crop is not None and not (8 <= self.crop and self.crop % 8 == 0):
@@ -507,7 +510,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         probe = copy.deepcopy(unet)
         ema.copy_to(probe)
         res = validate(probe, scheduler, cfg.model_type, val, steps=cfg.eval_steps, seed=cfg.seed,
-                       condition=cfg.condition, prior_skip=cfg.prior_skip)
+                       condition=cfg.condition, prior_skip=cfg.prior_skip, sampler=cfg.eval_sampler)
         res["step"] = state["step"]
         state["evals"].append(res)
         state["threshold"] = res["threshold"]
@@ -640,7 +643,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--init-from", type=Path, default=None, help="start from a model dir's weights and step count")
     a("--eval-every", type=int, default=d.eval_every, help="score validation cubes every N steps (0: never)")
     a("--eval-cubes", type=int, default=d.eval_cubes, help="validation cubes per kind (rc, fc)")
-    a("--eval-steps", type=int, default=d.eval_steps, help="DDIM inpainting steps for validation")
+    a("--eval-steps", type=int, default=d.eval_steps, help="inpainting steps for validation")
+    a("--eval-sampler", default=d.eval_sampler, choices=("ddim", "ddpm"),
+      help="validation sampler, which also picks the card's threshold: use the one the model will be served "
+           "with (default %(default)s)")
     a("--default-steps", type=int, default=d.default_steps,
       help="inference steps the card asks for when a request names none (default %(default)s, the paper's)")
     a("--max-minutes", type=float, default=None, help="stop (and save) after this much wall time")
@@ -662,7 +668,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         seed=args.seed, device=args.device,
         threads=args.threads, checkpoint=args.checkpoint, checkpoint_every_s=args.checkpoint_every,
         resume=args.resume, init_from=args.init_from, eval_every=args.eval_every, eval_cubes=args.eval_cubes,
-        eval_steps=args.eval_steps, default_steps=args.default_steps, max_minutes=args.max_minutes, model_id=args.model_id,
+        eval_steps=args.eval_steps, eval_sampler=args.eval_sampler, default_steps=args.default_steps, max_minutes=args.max_minutes, model_id=args.model_id,
         command="occdiff train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2
         else "occdiff train",
     )

@@ -50,14 +50,14 @@ def iou(pred: npt.NDArray[np.bool_], truth: npt.NDArray[np.bool_]) -> float:
 
 def inpaint(unet: Any, scheduler_config: dict[str, Any], model_type: str, occupied: Any, free: Any, *,
             steps: int, seed: int, batch: int = 8, condition: Any = None,
-            prior_skip: float = 0.0) -> npt.NDArray[np.float32]:
-    """DDIM (eta 0) occupancy inpainting; returns the final clean samples ``(N, z, x, y)`` float32.
+            prior_skip: float = 0.0, sampler: str = "ddim") -> npt.NDArray[np.float32]:
+    """DDIM (eta 0) or DDPM occupancy inpainting; returns the final clean samples ``(N, z, x, y)`` float32.
 
     ``occupied``/``free``: observed masks ``(N, z, x, y)`` bool. Observed voxels end exactly at +1
     (occupied) / -1 (free).
     """
     import torch
-    from diffusers import DDIMScheduler
+    from diffusers import DDIMScheduler, DDPMScheduler
 
     from occdiff.server.model import condition_channels, denoise, model_input, prior_skip_term
 
@@ -76,21 +76,22 @@ def inpaint(unet: Any, scheduler_config: dict[str, Any], model_type: str, occupi
             occ_f, fre_f = occ.to(dtype), fre.to(dtype)
             cond = condition_channels(occ, fre, model_type, condition)
             skip = prior_skip_term(cond, model_type, condition, prior_skip)
-            sched = DDIMScheduler.from_config(cfg)
+            sched = (DDPMScheduler if sampler == "ddpm" else DDIMScheduler).from_config(cfg)
             sched.set_timesteps(steps)
+            kw = {"generator": gen} if sampler == "ddpm" else {}
             x = torch.randn(occ.shape, generator=gen).to(device, dtype)
             for t in sched.timesteps:
                 noise = torch.randn(occ.shape, generator=gen).to(device, dtype)
                 x = torch.where(known, sched.add_noise(x_known, noise, t.reshape(1)), x)
                 out = denoise(unet, model_input(x, occ_f, fre_f, model_type, cond=cond), t.to(device), skip)
-                x = sched.step(out.to(dtype), t, x).prev_sample
+                x = sched.step(out.to(dtype), t, x, **kw).prev_sample
             x = torch.where(known, x_known, x)
             outs.append(x.float().cpu().numpy())
     return np.concatenate(outs)
 
 
 def validate(unet: Any, scheduler: Any, model_type: str, val: ValidationSet, *, steps: int, seed: int,
-             condition: Any = None, prior_skip: float = 0.0) -> dict[str, Any]:
+             condition: Any = None, prior_skip: float = 0.0, sampler: str = "ddim") -> dict[str, Any]:
     """Whole-cube IoU per kind at the best threshold, plus the sensor-only IoU for reference.
 
     Returns ``{"rc", "fc", "threshold", "sensor_rc", "sensor_fc", "by_threshold": {t: [rc, fc]}}``.
@@ -98,7 +99,7 @@ def validate(unet: Any, scheduler: Any, model_type: str, val: ValidationSet, *, 
     samples = {}
     for kind, (_, occ, free) in val.cubes.items():
         samples[kind] = inpaint(unet, dict(scheduler.config), model_type, occ, free, steps=steps, seed=seed,
-                                condition=condition, prior_skip=prior_skip)
+                                condition=condition, prior_skip=prior_skip, sampler=sampler)
     by_t: dict[str, list[float]] = {}
     for th in THRESHOLDS:
         by_t[f"{th:+.1f}"] = [round(iou(samples[k] > th, val.cubes[k][0]), 4) for k in ("rc", "fc")]

@@ -196,3 +196,24 @@ def test_cli_refuses_bf16_training_on_a_cpu_without_it(dataset: Path, tmp_path: 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--precision bf16 cannot run on cpu" in err[0]
     assert not (tmp_path / "m").exists()
+
+
+def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset: Path) -> None:
+    from occdiff.server.model import build_unet, make_card, make_scheduler
+    from occdiff.server.train_eval import ValidationSet, inpaint, validate
+
+    torch.manual_seed(0)
+    unet = build_unet("tiny", geometry=GEO)
+    val = ValidationSet.load(dataset, 2)
+    _, occ, free = val.cubes["fc"]
+    cfg = dict(make_scheduler("ddpm", make_card("t", "tiny", geometry=GEO)).config)
+    a = inpaint(unet, cfg, "unconditional", occ, free, steps=3, seed=1, sampler="ddpm")
+    b = inpaint(unet, cfg, "unconditional", occ, free, steps=3, seed=1, sampler="ddpm")
+    c = inpaint(unet, cfg, "unconditional", occ, free, steps=3, seed=1, sampler="ddim")
+    assert np.array_equal(a, b) and not np.array_equal(a, c)  # seeded, and not DDIM's deterministic path
+    assert np.all(a[occ] == 1.0) and np.all(a[free] == -1.0)
+    res = validate(unet, make_scheduler("ddpm", make_card("t", "tiny", geometry=GEO)), "unconditional", val,
+                   steps=2, seed=0, sampler="ddpm")
+    assert -1.0 < res["threshold"] < 1.0 and 0.0 <= res["fc"] <= 1.0
+    with pytest.raises(FieldValueError, match="eval_sampler"):
+        TrainConfig(data=Path("."), out=Path("m"), eval_sampler="euler")
