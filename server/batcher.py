@@ -173,7 +173,8 @@ class BatchCostModel:
 
 @dataclass(frozen=True)
 class BatchResult:
-    """One request's answer. ``occupied`` is ``(n_samples, z, x, y)`` bool; times in seconds."""
+    """One request's answer. ``occupied`` is ``(n_samples, z, x, y)`` bool; times in seconds;
+    ``probability`` ``(z, x, y)`` float32 when the job asked for it."""
 
     occupied: npt.NDArray[np.bool_]
     queued_s: float
@@ -182,6 +183,7 @@ class BatchResult:
     batch_requests: int
     steps: int
     sampler: str
+    probability: npt.NDArray[np.float32] | None = None
 
 
 @dataclass(frozen=True)
@@ -458,10 +460,11 @@ class Batcher:
         try:
             run = run_isolated(self.engine, [t.job for t in batch])
             outputs, split = run.outputs, run.split
+            probability = run.probability or [None] * len(outputs)
             if len(outputs) != len(batch):
                 raise RuntimeError(f"engine returned {len(outputs)} results for {len(batch)} jobs")
             compute = self._clock() - start
-            for t, out, q in zip(batch, outputs, queued, strict=True):
+            for t, out, prob, q in zip(batch, outputs, probability, queued, strict=True):
                 if isinstance(out, Exception):
                     alone.append((t, ServerInternal(f"the engine failed on this request: {type(out).__name__}: {out}")))
                     continue
@@ -469,9 +472,12 @@ class Batcher:
                 want = (t.samples, *t.job.occupied.shape)
                 if arr.shape != want:
                     raise RuntimeError(f"engine returned shape {arr.shape} for a job of shape {want}")
+                if t.job.probability and (prob is None or prob.shape != want[1:]):
+                    raise RuntimeError(f"engine returned no probability cube of shape {want[1:]} for a job that "
+                                       "asked for one")
                 results.append((t, BatchResult(occupied=arr, queued_s=max(0.0, q), compute_s=compute,
                                                batch_samples=samples, batch_requests=len(batch),
-                                               steps=steps, sampler=sampler)))
+                                               steps=steps, sampler=sampler, probability=prob)))
         except Exception as exc:  # an engine bug must fail its batch, never the worker
             failed = True
             compute = self._clock() - start

@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 __all__ = ["Engine"]
 
 BoolArray = npt.NDArray[np.bool_]
+FloatArray = npt.NDArray[np.float32]
 
 
 class Engine:
@@ -100,6 +101,23 @@ class Engine:
     def run(self, jobs: Sequence[Job], *, on_step: Any = None) -> list[BoolArray]:
         """Run one batch; returns per job ``(n_samples, nz, nx, ny)`` bool predicted occupancy with every
         observed voxel kept exactly. ``on_step(step_index)`` is called after every diffusion step."""
+        return self._run(jobs, on_step, probability=False)[0]
+
+    def run_with_probability(self, jobs: Sequence[Job], *,
+                             on_step: Any = None) -> list[tuple[BoolArray, FloatArray | None]]:
+        """As :meth:`run`, and for each job whose ``probability`` is set its per-voxel probability of
+        occupancy ``(nz, nx, ny)`` float32 (None for the others).
+
+        The probability is the network's clean-cube estimate at the first denoising step (the highest
+        noise level: its mean occupancy given the observations) read in the card's value encoding as
+        ``(x0 - free) / (occupied - free)``, clipped to [0, 1] and averaged over the job's samples;
+        observed voxels are exactly 0 (free) or 1 (occupied).
+        """
+        masks, probability = self._run(jobs, on_step, probability=True)
+        return list(zip(masks, probability, strict=True))
+
+    def _run(self, jobs: Sequence[Job], on_step: Any, *,
+             probability: bool) -> tuple[list[BoolArray], list[FloatArray | None]]:
         import torch
 
         steps, sampler = self._check(jobs)
@@ -108,20 +126,40 @@ class Engine:
         occ_jobs = torch.from_numpy(np.stack([np.asarray(job.occupied, dtype=bool) for job in jobs]))
         free_jobs = torch.from_numpy(np.stack([np.asarray(job.free, dtype=bool) for job in jobs]))
         occ_jobs, free_jobs = occ_jobs.to(self.device), free_jobs.to(self.device)
+        want = probability and any(job.probability for job in jobs)
         outs: list[torch.Tensor] = []
+        first_x0: list[torch.Tensor] = []
+
+        def keep_first(i: int, x0: torch.Tensor) -> None:
+            if i == 0:
+                first_x0.append(x0)
+
         for start in range(0, len(rows), self.max_batch_samples):
             chunk = rows[start:start + self.max_batch_samples]
             index = torch.tensor([j for j, _ in chunk], device=self.device)
             pred = sample_inpainting(
                 self.unet, self.card, occ_jobs[index], free_jobs[index], [gens[j][k] for j, k in chunk],
-                steps=steps, sampler=sampler, settings=self.settings, on_step=on_step)
+                steps=steps, sampler=sampler, settings=self.settings, on_step=on_step,
+                on_x0=keep_first if want else None)
             outs.append(pred)
         flat = torch.cat(outs).cpu().numpy()
         result, at = [], 0
         for job in jobs:
             result.append(flat[at:at + job.n_samples])
             at += job.n_samples
-        return result
+        probs: list[FloatArray | None] = [None] * len(jobs)
+        if want:
+            enc = self.card.value_encoding
+            lo, hi = float(enc["free"]), float(enc["occupied"])
+            x0 = torch.cat(first_x0)
+            at = 0
+            for j, job in enumerate(jobs):
+                if job.probability:
+                    p = ((x0[at:at + job.n_samples].mean(dim=0) - lo) / (hi - lo)).clamp(0.0, 1.0)
+                    p = torch.where(occ_jobs[j], 1.0, torch.where(free_jobs[j], 0.0, p))
+                    probs[j] = p.cpu().numpy().astype(np.float32, copy=False)
+                at += job.n_samples
+        return result, probs
 
     def predict_cube(self, observed: npt.ArrayLike, n_samples: int = 1, steps: int | None = None,
                      sampler: str = "ddpm", seed: int = 0, *, progress: bool = False) -> BoolArray:

@@ -27,7 +27,8 @@ class Job:
 
     ``occupied`` and ``free`` are the observed masks, ``geometry.shape`` bool arrays ``[z, x, y]``.
     The ``n_samples`` samples of a job use seeds derived from ``seed`` only, so a result never depends
-    on what else shared its batch.
+    on what else shared its batch. ``probability``: also return the per-voxel probability of occupancy
+    (:meth:`EngineProtocol.run_with_probability`).
     """
 
     occupied: npt.NDArray[np.bool_]
@@ -36,6 +37,10 @@ class Job:
     steps: int
     sampler: str
     seed: int
+    probability: bool = False
+
+
+Probability = npt.NDArray[np.float32]
 
 
 class EngineProtocol(Protocol):
@@ -53,6 +58,13 @@ class EngineProtocol(Protocol):
         occupancy ``(n_samples, z, x, y)`` bool with every observed voxel kept exactly."""
         ...
 
+    def run_with_probability(self, jobs: Sequence[Job]) -> list[tuple[npt.NDArray[np.bool_], Probability | None]]:
+        """As :meth:`run`, and per job also its probability of occupancy ``(z, x, y)`` float32 in [0, 1]
+        (observed voxels exactly 0 or 1) where ``job.probability`` is set, None elsewhere. Called only for
+        a batch with such a job; an engine without it serves no probability (the service says so in its
+        model description and refuses such requests)."""
+        ...
+
     def warmup(self) -> None: ...
 
 
@@ -64,6 +76,14 @@ class IsolatedRun:
 
     outputs: list[npt.NDArray[np.bool_] | Exception]
     split: bool
+    probability: list[Probability | None] | None = None  # per job, when some job asked for it
+
+
+def _run(engine: EngineProtocol, jobs: Sequence[Job]) -> tuple[list[npt.NDArray[np.bool_]], list[Probability | None]]:
+    if any(j.probability for j in jobs):
+        pairs = engine.run_with_probability(jobs)
+        return [m for m, _ in pairs], [p for _, p in pairs]
+    return list(engine.run(jobs)), [None] * len(jobs)
 
 
 def run_isolated(engine: EngineProtocol, jobs: Sequence[Job]) -> IsolatedRun:
@@ -76,18 +96,22 @@ def run_isolated(engine: EngineProtocol, jobs: Sequence[Job]) -> IsolatedRun:
     its own masks and seed (:class:`Job`).
     """
     try:
-        return IsolatedRun(list(engine.run(jobs)), split=False)
+        outputs, probability = _run(engine, jobs)
+        return IsolatedRun(list(outputs), split=False, probability=probability)
     except Exception as exc:
         if len(jobs) < 2:
             raise
         log.warning("engine failed on a batch of %d jobs (%s: %s); running them one by one",
                     len(jobs), type(exc).__name__, exc)
     outputs: list[npt.NDArray[np.bool_] | Exception] = []
+    probabilities: list[Probability | None] = []
     for i, job in enumerate(jobs):
         try:
-            (out,) = engine.run([job])
+            (out,), (prob,) = _run(engine, [job])
             outputs.append(out)
+            probabilities.append(prob)
         except Exception as exc:
             log.exception("engine failed on job %d of %d, run alone", i + 1, len(jobs))
             outputs.append(exc)
-    return IsolatedRun(outputs, split=True)
+            probabilities.append(None)
+    return IsolatedRun(outputs, split=True, probability=probabilities)

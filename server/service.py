@@ -86,6 +86,7 @@ class PredictionService:
         self.max_samples = max(1, min(MAX_SAMPLES, max(int(engine.max_batch_samples),
                                                        int(batcher.policy.max_queue_samples))))
         self.default_sampler = "ddpm" if "ddpm" in engine.samplers else engine.samplers[0]
+        self.probability = callable(getattr(engine, "run_with_probability", None))
         self._clock = clock
         self.ready = False
         self.not_ready_reason = "warming up"
@@ -131,6 +132,8 @@ class PredictionService:
             "max_message_bytes": self.max_message_bytes,
             "protocol_version": PROTOCOL_VERSION,
             "content_type": CONTENT_TYPE,
+            # a request may ask for the per-voxel probability of occupancy (PredictRequest.probability)
+            "probability": self.probability,
         }
 
     # ----------------------------------------------------------------------------------------- steps
@@ -157,6 +160,9 @@ class PredictionService:
         if req.n_samples > self.max_samples:
             raise FieldValueError(f"field 'n_samples' = {req.n_samples} exceeds this server's maximum of "
                                   f"{self.max_samples} samples per request", field="n_samples")
+        if req.probability and not self.probability:
+            raise FieldValueError("field 'probability': this server's engine returns no probability cube "
+                                  "(GET /v1/model says \"probability\": false)", field="probability")
 
     def to_job(self, req: PredictRequest) -> Job:
         shape = req.geometry.shape
@@ -165,7 +171,8 @@ class PredictionService:
                    n_samples=req.n_samples,
                    steps=req.steps if req.steps is not None else int(self.engine.default_steps),
                    sampler=req.sampler if req.sampler is not None else self.default_sampler,
-                   seed=req.seed if req.seed is not None else derive_seed(req.request_id))
+                   seed=req.seed if req.seed is not None else derive_seed(req.request_id),
+                   probability=req.probability)
 
     def to_response(self, req: PredictRequest, result: BatchResult) -> PredictResponse:
         return PredictResponse.from_masks(
@@ -173,7 +180,7 @@ class PredictionService:
             geometry=req.geometry, origin=req.origin,
             timings=Timings(queued_s=result.queued_s, compute_s=result.compute_s,
                             batch_size=result.batch_samples, steps=result.steps),
-            sampler=result.sampler)
+            sampler=result.sampler, probability=result.probability if req.probability else None)
 
     # ----------------------------------------------------------------------------------------- the path
 

@@ -11,7 +11,7 @@ import numpy as np
 from occdiff.server.jobs import Job
 from occdiff.shared.cube import CubeGeometry
 
-__all__ = ["FakeEngine", "SMALL_GEOMETRY", "make_job", "make_request", "make_stack"]
+__all__ = ["FakeEngine", "ProbabilityFakeEngine", "SMALL_GEOMETRY", "make_job", "make_request", "make_stack"]
 
 SMALL_GEOMETRY = CubeGeometry(shape=(3, 4, 4), voxel_size=0.1, z_below=0.1)
 
@@ -66,15 +66,28 @@ class FakeEngine:
         return out
 
 
+class ProbabilityFakeEngine(FakeEngine):
+    """A :class:`FakeEngine` that also answers a probability cube: a job's sample frequency."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.probability_batches: list[list[Job]] = []
+
+    def run_with_probability(self, jobs: Sequence[Job]) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        self.probability_batches.append(list(jobs))
+        out = self.run(jobs)
+        return [(m, m.mean(axis=0, dtype=np.float32) if j.probability else None) for j, m in zip(jobs, out, strict=True)]
+
+
 def make_job(marker: int = 0, *, n_samples: int = 1, steps: int = 30, sampler: str = "ddpm",
-             geometry: CubeGeometry = SMALL_GEOMETRY) -> Job:
+             geometry: CubeGeometry = SMALL_GEOMETRY, probability: bool = False) -> Job:
     """A job whose observed occupied voxels spell ``marker`` in binary (so results identify their job)."""
     occ = np.zeros(geometry.shape, dtype=bool)
     flat = occ.reshape(-1)
     for bit in range(min(flat.size, 40)):
         flat[bit] = bool((marker >> bit) & 1)
     return Job(occupied=occ, free=np.zeros(geometry.shape, dtype=bool), n_samples=n_samples, steps=steps,
-               sampler=sampler, seed=marker)
+               sampler=sampler, seed=marker, probability=probability)
 
 
 def make_request(request_id: str = "req-1", robot_id: str = "robot-1", *, geometry: CubeGeometry = SMALL_GEOMETRY,

@@ -194,3 +194,32 @@ def test_bench_engine_cli_refuses_bf16_on_a_cpu_without_it(tmp_path: Path, monke
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--precision bf16 cannot run on cpu" in err[0] and "OCCDIFF_CPU_BF16" in err[0]
     assert not out.exists()
+
+
+def test_run_with_probability(engine: Engine) -> None:
+    from dataclasses import replace
+
+    from occdiff.server.sampler import row_generators, sample_inpainting
+
+    asking = replace(job(1, 2), probability=True)
+    jobs = [asking, job(2, 2), replace(job(3, 1), probability=True)]  # 5 rows: two chunks of at most 3
+    pairs = engine.run_with_probability(jobs)
+    plain = engine.run(jobs)
+    assert len(pairs) == 3 and pairs[1][1] is None
+    for (masks, _), ref in zip(pairs, plain, strict=True):
+        assert np.array_equal(masks, ref)  # the samples are what run() gives
+    p = pairs[0][1]
+    assert p is not None and p.shape == GEO.shape and p.dtype == np.float32
+    assert p.min() >= 0.0 and p.max() <= 1.0
+    assert np.all(p[asking.occupied] == 1.0) and np.all(p[asking.free] == 0.0)
+    # the first step's clean estimate, averaged over the job's samples, in the card's value encoding
+    first: list = []
+    sample_inpainting(engine.unet, engine.card, torch.from_numpy(asking.occupied)[None].repeat(2, 1, 1, 1),
+                      torch.from_numpy(asking.free)[None].repeat(2, 1, 1, 1), row_generators(1, 2, engine.device),
+                      steps=3, settings=engine.settings, on_x0=lambda i, x0: first.append(x0) if i == 0 else None)
+    expected = ((first[0].mean(dim=0) + 1.0) / 2.0).clamp(0, 1).numpy()
+    unknown = ~(asking.occupied | asking.free)
+    assert np.allclose(p[unknown], expected[unknown], atol=1e-5)
+    # a job's probability does not depend on its batch companions
+    (_, alone), = engine.run_with_probability([asking])
+    assert np.allclose(alone, p, atol=1e-6)

@@ -377,3 +377,31 @@ def test_real_uvicorn_answers_a_stalled_body_with_408(free_port):
     finally:
         stop.set()
         th.join(20)
+
+
+def test_probability_only_when_asked_and_served():
+    from server_fakes import ProbabilityFakeEngine
+
+    engine, batcher, service = make_stack(ProbabilityFakeEngine())
+    try:
+        app = create_app(service)
+        assert call(app, "GET", "/v1/model").json()["probability"] is True
+        plain = call(app, "POST", "/v1/predict", content=encode(make_request("p0", n_samples=2)), headers=MSGPACK)
+        assert "probability" not in msgpack.unpackb(plain.content)  # a v1 reader sees what it always saw
+        req = make_request("p1", n_samples=2, probability=True)
+        resp = call(app, "POST", "/v1/predict", content=encode(req), headers=MSGPACK)
+        out = decode(resp.content)
+        assert isinstance(out, PredictResponse)
+        assert np.allclose(out.probability_cube(), out.occupied().mean(axis=0), atol=0.5 / 255)
+    finally:
+        batcher.close(timeout_s=5)
+
+
+def test_a_server_without_probability_says_so_and_refuses_to_fake_it(stack):
+    _, _, service = stack
+    app = create_app(service)
+    assert call(app, "GET", "/v1/model").json()["probability"] is False
+    resp = call(app, "POST", "/v1/predict", content=encode(make_request(probability=True)), headers=MSGPACK)
+    assert resp.status_code == 400
+    err = error_of(resp)
+    assert err.field == "probability" and "no probability" in err.message

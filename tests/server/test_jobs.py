@@ -39,3 +39,28 @@ def test_a_single_job_raises_as_it_is():
     engine = FakeEngine(fail_with=ValueError("bad masks"))
     run = run_isolated(engine, [make_job(1), make_job(2)])
     assert run.split and all(isinstance(o, ValueError) for o in run.outputs)
+
+
+def test_probability_is_asked_for_only_when_a_job_wants_it():
+    from server_fakes import ProbabilityFakeEngine
+
+    engine = ProbabilityFakeEngine()
+    run = run_isolated(engine, [make_job(1), make_job(2)])
+    assert engine.probability_batches == [] and run.probability == [None, None]
+    run = run_isolated(engine, [make_job(1), make_job(2, n_samples=2, probability=True)])
+    assert len(engine.probability_batches) == 1 and run.probability[0] is None
+    assert run.probability[1].shape == run.outputs[1].shape[1:]
+
+
+def test_a_split_batch_keeps_each_jobs_probability():
+    from server_fakes import ProbabilityFakeEngine
+
+    class Split(ProbabilityFakeEngine):
+        def run(self, jobs):
+            out = super().run(jobs)
+            if len(jobs) > 1:
+                raise MemoryError("batch too big")
+            return out
+
+    run = run_isolated(Split(), [make_job(1, probability=True), make_job(2)])
+    assert run.split and run.probability[0] is not None and run.probability[1] is None

@@ -7,6 +7,7 @@ import queue
 import threading
 import time
 
+import numpy as np
 import pytest
 import zenoh
 from server_fakes import make_request, make_stack
@@ -238,6 +239,28 @@ def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics()
             robot.inbox.get(timeout=0.5)
     finally:
         gate.set()
+        robot.close()
+        batcher.close(timeout_s=5)
+        svc.close()
+
+
+def test_probability_over_zenoh():
+    from server_fakes import ProbabilityFakeEngine
+
+    engine, batcher, service = make_stack(ProbabilityFakeEngine(), max_batch_samples=4, max_queue_samples=4)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    svc = ZenohService(service, endpoint=endpoint, mode="router").start()
+    svc.announce()
+    robot = Robot(endpoint, "rp")
+    try:
+        time.sleep(0.2)
+        replies = list(robot.session.get(f"{keys.server_token_key('test-server')}/model", timeout=5))
+        assert json.loads(replies[0].ok.payload.to_bytes())["probability"] is True
+        robot.send(encode(make_request("zp", "rp", n_samples=2, probability=True)))
+        out = robot.receive()
+        assert isinstance(out, PredictResponse) and out.request_id == "zp"
+        assert np.allclose(out.probability_cube(), out.occupied().mean(axis=0), atol=0.5 / 255)
+    finally:
         robot.close()
         batcher.close(timeout_s=5)
         svc.close()
