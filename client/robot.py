@@ -57,8 +57,8 @@ from occdiff.shared.protocol import PredictRequest
 if TYPE_CHECKING:
     from occdiff.client.transports.client import PredictionClient, PredictionResult
 
-__all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "occupancy_scores",
-           "split_samples"]
+__all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "floor_below",
+           "occupancy_scores", "split_samples"]
 
 log = logging.getLogger(__name__)
 
@@ -199,6 +199,21 @@ def split_samples(n: int, max_per_request: int | None) -> list[int]:
         return [n]
     k = -(-n // max_per_request)
     return [n // k + (1 if i < n % k else 0) for i in range(k)]
+
+
+# ------------------------------------------------------------------------------------ sensor height
+
+def floor_below(column_box: npt.NDArray[np.uint8], *, min_voxels: int = 30) -> int | None:
+    """The floor layer of a ternary box ``[z, x, y]`` of the map under and around the sensor: the layer
+    with the most occupied voxels, when it holds at least ``min_voxels`` and three times the median
+    layer's (walls fill every layer alike; a floor fills one). None when no layer stands out."""
+    counts = np.count_nonzero(column_box == OCCUPIED, axis=(1, 2))
+    if counts.size == 0:
+        return None
+    k = int(np.argmax(counts))
+    if counts[k] < min_voxels or counts[k] < 3 * float(np.median(counts)):
+        return None
+    return k
 
 
 # ------------------------------------------------------------------------------------ metrics
@@ -385,6 +400,8 @@ class RobotLoop:
         self._unsent: deque[tuple[str, int, OccdiffError]] = deque()  # refused by the client at send time
         self._send_lock = threading.RLock()  # backlog and samples in flight: the client's thread sends too
         self.first_failure: dict[str, Any] | None = None
+        self.trained_sensor_height: tuple[float, float] | None = None  # the model card's, from the server
+        self.sensor_height: dict[str, Any] | None = None  # the latest estimate and whether it warned
         self._pace_origin: tuple[float, float] | None = None  # (monotonic time, stamp) of the first frame
         self._pace_lag_s = 0.0
         self._lockstep_wait_s = 0.0
@@ -393,7 +410,7 @@ class RobotLoop:
         self._last_frontiers: FrontierResult | None = None
         self._snapshot_every = 0
         self._next_snapshot_pose = 0
-        self._truth_cache: dict[str, tuple[Any, B]] = {}
+        self._truth_cache: dict[str, tuple[Any, tuple[B, B]]] = {}
         self._fetch_lock = threading.Lock()
         self._fetch_thread: threading.Thread | None = None
         self._fetched: Any = None  # ModelInfo or OccdiffError, handed over by the fetch thread
@@ -450,6 +467,10 @@ class RobotLoop:
             return
         self.geometry, self.model_id = geo, got.model_id
         self.max_samples = got.max_samples
+        ranges = got.raw.get("training_ranges")
+        h = ranges.get("sensor_height_m") if isinstance(ranges, dict) else None
+        if isinstance(h, list | tuple) and len(h) == 2 and all(isinstance(v, int | float) for v in h):
+            self.trained_sensor_height = (float(h[0]), float(h[1]))
         queue = got.raw.get("max_queue_samples")
         self.max_in_flight_samples = queue if type(queue) is int and queue >= 1 else None
         self._set_status("waiting", f"model {got.model_id}, cube {geo.shape}, at most {got.max_samples} "
@@ -497,6 +518,7 @@ class RobotLoop:
     def _submit_round(self, frame: Frame, tm: dict[str, float]) -> None:
         cfg, geo, client = self.config, self.geometry, self.client
         assert geo is not None and client is not None
+        self._check_sensor_height(frame.origin)
         centres: list[tuple[str, Any, int]] = []
         if cfg.robot_centric:
             centres.append(("rc", frame.origin, cfg.rc_samples))
@@ -547,6 +569,38 @@ class RobotLoop:
             self.counts["rounds"] += 1
         self._send_backlog()
         tm["submit"] = (time.perf_counter() - t) * 1e3
+
+    def _check_sensor_height(self, origin: npt.NDArray[np.float64], *, radius_m: float = 7.0,
+                             depth_m: float = 2.5) -> None:
+        """Estimate the floor under the robot from the map (:func:`floor_below` in a box ``radius_m``
+        around and ``depth_m`` below the sensor: a LiDAR sees the floor only some metres away, not
+        under itself) and warn once when the sensor's height above it lies
+        outside the model card's ``sensor_height_m`` (by more than half a voxel): the cube is cut
+        relative to the sensor, so the floor would sit where the model never saw one."""
+        trained = self.trained_sensor_height
+        if trained is None or (self.sensor_height is not None and self.sensor_height["warned"]):
+            return
+        res = self.primary.resolution
+        r, d = int(math.ceil(radius_m / res)), int(math.ceil(depth_m / res))
+        c = np.floor(np.asarray(origin) / res).astype(np.int64)
+        lo = (int(c[0]) - r, int(c[1]) - r, int(c[2]) - d)
+        k = floor_below(self.primary.cut_box(lo, (d, 2 * r + 1, 2 * r + 1), "sensor"))
+        if k is None:
+            return
+        floor_top = (lo[2] + k + 1) * res
+        height = float(origin[2]) - floor_top
+        outside = not (trained[0] - res / 2 <= height <= trained[1] + res / 2)
+        self.sensor_height = {"estimate_m": round(height, 3), "floor_top_z_m": round(floor_top, 3),
+                              "pose": self._pose, "trained_m": list(trained), "warned": outside}
+        if outside:
+            z_below = self.geometry.z_below if self.geometry is not None else None
+            log.warning("the sensor is %.2f m above the floor under the robot (pose %d: sensor at z = %.2f m, floor "
+                        "top at z = %.2f m, from the map); the model was trained with the sensor %.2f-%.2f m above "
+                        "the floor, and the cube is cut from %s m below the sensor, so the floor falls where the "
+                        "model never saw one: predictions will be poor", height, self._pose, float(origin[2]),
+                        floor_top, trained[0], trained[1], z_below)
+            self._event(self.status, f"sensor {height:.2f} m above the floor, trained {trained[0]:.2f}-"
+                        f"{trained[1]:.2f} m")
 
     def _send_backlog(self) -> None:
         """Send cut requests while their samples fit beside those in flight in the server's queue (one
@@ -680,20 +734,27 @@ class RobotLoop:
                              cubes=list(rnd.cubes) if rnd is not None else [])
 
     # ------------------------------------------------------------------ evaluation
-    def _truth_block(self, region: str, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> B:
+    def _truth_block(self, region: str, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> tuple[B, B]:
+        """``(occupied, known)`` ``[z, x, y]`` of the truth in a box; known: where the truth says
+        occupied or free (a loaded OctoMap knows only its leaves; truths without ``known_block``
+        know every voxel)."""
         key = (lo, shape)
         cached = self._truth_cache.get(region)
         if cached is not None and cached[0] == key:
             return cached[1]  # the truth is static: only a grown region box needs a new cut
         nz, nx, ny = shape
         occ = np.asarray(self.truth.occupied_block(lo, (nx, ny, nz)), dtype=bool)  # [i, j, k]
+        known_block = getattr(self.truth, "known_block", None)
+        known = np.asarray(known_block(lo, (nx, ny, nz)), dtype=bool) if known_block is not None else None
         block = np.ascontiguousarray(occ.transpose(2, 0, 1))
-        self._truth_cache[region] = (key, block)
-        return block
+        kblock = np.ascontiguousarray(known.transpose(2, 0, 1)) if known is not None else np.ones_like(block)
+        self._truth_cache[region] = (key, (block, kblock))
+        return block, kblock
 
     def evaluate(self) -> dict[str, Any]:
         """Map quality now: per region (``explored``, ``explored_unobserved``, ``frontier``,
-        ``frontier_unobserved``) the :func:`occupancy_scores` of BL and each merged map."""
+        ``frontier_unobserved``) the :func:`occupancy_scores` of BL and each merged map. Voxels whose
+        truth is unknown count as neither (``truth_unknown_voxels`` says how many were left out)."""
         out: dict[str, Any] = {"pose": self._pose, "t_s": round(time.monotonic() - self._t0, 3)}
         if self.truth is None:
             return out
@@ -702,8 +763,9 @@ class RobotLoop:
             if box is None:
                 continue
             lo, shape = box
-            true = self._truth_block(region_name, lo, shape)
-            region = tracker.mask
+            true, known = self._truth_block(region_name, lo, shape)
+            region = tracker.mask & known
+            out.setdefault("truth_unknown_voxels", {})[region_name] = int(np.count_nonzero(tracker.mask & ~known))
             sensor = self.primary.cut_box(lo, shape, "sensor")
             unobserved = region & (sensor == UNKNOWN)
             views = {"bl": sensor == OCCUPIED}
@@ -863,6 +925,7 @@ class RobotLoop:
             "geometry": self.geometry.to_dict() if self.geometry is not None else None,
             "merge": list(self.config.merge),
             "pacing": self.pacing_summary(),
+            "sensor_height": self.sensor_height,
             "final": self.history[-1] if self.history else None,
             "predictions": {
                 "rounds": self.counts["rounds"], "rounds_deferred_busy": self.counts["rounds_deferred_busy"],

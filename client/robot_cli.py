@@ -3,6 +3,7 @@
     occdiff robot --world env2 --server tcp/127.0.0.1:7447 --server http://127.0.0.1:8000 --out run/
     occdiff robot --recording scans/ --world env2 --server http://127.0.0.1:8000 --out run/   # scored on env2
     occdiff robot --recording run.bag --truth building.bt --server none --out run/              # sensor only
+    occdiff robot --world building.bt --server none --out run/        # a tour planned on a real map
 
 ``--server`` takes Zenoh endpoints (``tcp/HOST:PORT``, optionally ``zenoh:``-prefixed: Zenoh first)
 and HTTP base URLs (``http://...``: the fallback), repeated or comma-separated; ``none`` runs without
@@ -23,21 +24,28 @@ __all__ = ["add_arguments", "parse_servers", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_argument_group("input")
     src.add_argument("--world", default=None,
-                     help="env1, env2 or an int seed: the simulated building to drive (default env2); with "
-                          "--recording, the ground truth to score it against")
+                     help="env1, env2, an int seed or a map file (.bt/.ot/.pcd/.ply/.npy): the building the "
+                          "simulated robot drives, on a tour planned on it, and the ground truth (default env2); "
+                          "with --recording, only the ground truth to score it against")
     src.add_argument("--recording", type=Path, default=None,
                      help="recorded input: a folder of PCD/PLY/npy clouds with poses.csv/poses.json, a ROS 1 .bag "
                           "or a ROS 2 bag folder")
     src.add_argument("--truth", type=Path, default=None,
-                     help="ground-truth map file for a recording (.bt/.ot/.pcd/.ply/.npy)")
+                     help="ground-truth map file for --recording (.bt/.ot/.pcd/.ply/.npy); an OctoMap's free "
+                          "leaves are free, voxels it has no leaf for are unknown and not scored")
+    src.add_argument("--resample", choices=("centre", "any"), default=None,
+                     help="how an OctoMap on another grid becomes 0.1 m voxels: centre (a voxel takes the leaf "
+                          "its centre lies in; a smaller leaf goes to the voxel holding its centre) or any (a "
+                          "voxel takes every leaf it overlaps) (default centre)")
     src.add_argument("--cloud-topic", default=None, help="bag: the PointCloud2 topic (default: the only one)")
     src.add_argument("--odom-topic", default=None, help="bag: the Odometry topic ('' for TF only)")
     src.add_argument("--map-frame", default=None, help="bag: the map frame (default: odometry's frame or TF root)")
     src.add_argument("--points-frame", choices=("sensor", "map"), default=None,
                      help="folder: the frame the clouds are in (default: poses.json's 'frame', else sensor)")
     src.add_argument("--max-poses", type=int, default=None, help="stop after this many poses")
-    src.add_argument("--spacing", type=float, default=0.5, help="simulated poses every this many metres")
-    src.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (64 beams)")
+    src.add_argument("--spacing", type=float, default=None, help="simulated poses every this many metres (default 0.5)")
+    src.add_argument("--columns", type=int, default=None,
+                     help="simulated LiDAR columns per revolution, 64 beams (default 1024)")
     pace = parser.add_argument_group("pacing (how the frames are timed; reported in metrics.json)")
     mode = pace.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="pacing", action="store_const", const="lockstep",
@@ -127,6 +135,51 @@ def _pacing(args: argparse.Namespace) -> tuple[str, float]:
     return pacing, 1.0 if rate is None else float(rate)
 
 
+MAP_SUFFIXES = (".bt", ".ot", ".pcd", ".ply", ".npy")
+
+
+def _refuse_meaningless(args: argparse.Namespace) -> None:
+    """Raise :class:`~occdiff.shared.errors.ConfigError` for flags that cannot mean what they say together."""
+    from occdiff.shared.errors import ConfigError
+
+    if args.truth is not None and args.recording is None:
+        raise ConfigError(f"--truth scores a recording and needs --recording; to drive the simulated robot through "
+                          f"{args.truth}, give it as --world {args.truth} (it is then the ground truth too)",
+                          field="truth")
+    if args.truth is not None and args.world is not None:
+        raise ConfigError("give either --world or --truth as the ground truth of a recording, not both", field="truth")
+    if args.recording is not None:
+        for flag in ("spacing", "columns"):
+            if getattr(args, flag) is not None:
+                raise ConfigError(f"--{flag} sets the simulated robot; a recording brings its own scans",
+                                  field=flag)
+    else:
+        for flag in ("cloud_topic", "odom_topic", "map_frame", "points_frame"):
+            if getattr(args, flag) is not None:
+                raise ConfigError(f"--{flag.replace('_', '-')} describes a recording; there is no --recording",
+                                  field=flag)
+    if args.resample is not None:
+        maps = [str(v) for v in (args.world, args.truth) if v is not None]
+        if not any(m.lower().endswith((".bt", ".ot")) for m in maps):
+            raise ConfigError("--resample says how an OctoMap (.bt/.ot) is read; no --world or --truth names one",
+                              field="resample")
+
+
+def _load_map(name: str, resample: str | None, *, plan: bool) -> object:
+    """A simulated building (``env1``, ``env2``, a seed) or a map file as a world."""
+    if not name.lower().endswith(MAP_SUFFIXES) and not Path(name).is_file():
+        from occdiff.sim.buildings import make_world
+
+        return make_world(name)
+    from occdiff.sim.loaders import load_world
+
+    w = load_world(name, plan=plan, resample=resample or "centre")  # type: ignore[arg-type]
+    res = w.meta.get("resampling")
+    if res:
+        print(f"occdiff robot: {res['message']}", flush=True)
+    return w
+
+
 def run(args: argparse.Namespace) -> int:
     from occdiff.client.frontiers import FrontierConfig
     from occdiff.client.recordings import open_recording
@@ -143,29 +196,30 @@ def run(args: argparse.Namespace) -> int:
                       frontier_centric=not args.no_fc, rc_samples=args.rc_samples, fc_samples=args.fc_samples,
                       frontier=FrontierConfig(n_max=args.frontiers), steps=args.steps, sampler=args.sampler,
                       deadline_s=args.deadline_s, metrics_every=args.metrics_every, snapshots=args.snapshots,
-                      drain_s=args.drain_s, lidar=LidarSettings(columns=args.columns, spacing=args.spacing),
+                      drain_s=args.drain_s,
+                      lidar=LidarSettings(columns=args.columns or 1024, spacing=args.spacing or 0.5),
                       max_poses=args.max_poses, pacing=pacing, rate=rate)
+    _refuse_meaningless(args)
     world = None
     if args.world is not None or args.recording is None:
-        from occdiff.sim.buildings import make_world
-
-        world = make_world(args.world or "env2")
-    truth = world
-    if args.truth is not None:
-        if world is not None and args.world is not None:
-            raise ConfigError("give either --world or --truth as the ground truth, not both", field="truth")
-        from occdiff.sim.loaders import load_world
-
-        truth = load_world(args.truth, plan=False)
+        world = _load_map(args.world or "env2", args.resample, plan=args.recording is None)
+    truth = world if args.truth is None else _load_map(str(args.truth), args.resample, plan=False)
     if args.recording is not None:
         kw = {}
+        bag_flags = {k: v for k, v in (("cloud_topic", args.cloud_topic), ("odom_topic", args.odom_topic),
+                                       ("map_frame", args.map_frame)) if v is not None}
         if args.recording.is_dir() and ((args.recording / "poses.csv").is_file()
                                         or (args.recording / "poses.json").is_file()):
+            if bag_flags:
+                raise ConfigError(f"{args.recording} is a folder recording: --{next(iter(bag_flags)).replace('_', '-')} "
+                                  "applies to bags only", field=next(iter(bag_flags)))
             if args.points_frame:
                 kw["points_frame"] = args.points_frame
         else:
-            kw = {k: v for k, v in (("cloud_topic", args.cloud_topic), ("odom_topic", args.odom_topic),
-                                    ("map_frame", args.map_frame)) if v is not None}
+            if args.points_frame:
+                raise ConfigError(f"--points-frame applies to folder recordings; {args.recording} is not one",
+                                  field="points_frame")
+            kw = bag_flags
         source = open_recording(args.recording, **kw)
     else:
         source = world

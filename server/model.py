@@ -256,6 +256,8 @@ class ModelCard:
             is the U-Net's output plus ``prior_skip * (2 * prior - 1)``, so the network learns a
             correction to the geometric completion rather than carrying it through every layer
             (:func:`denoise`). 0: the output alone.
+        training_ranges: what the training data spanned, ``{name: [min, max]}``; robots check their own
+            against it, e.g. ``sensor_height_m``: the sensor's height above the floor, metres.
     """
 
     model_id: str
@@ -273,6 +275,7 @@ class ModelCard:
     metrics: dict[str, Any] = field(default_factory=dict)
     condition: tuple[str, ...] | None = None
     prior_skip: float = 0.0
+    training_ranges: dict[str, list[float]] = field(default_factory=dict)
     card_version: int = CARD_VERSION
 
     def __post_init__(self) -> None:
@@ -314,6 +317,13 @@ class ModelCard:
                                 or "geometric_prior" not in (_condition(self.model_type, self.condition) or ())):
             raise ModelError("model card: prior_skip needs prediction_type 'sample' and a 'geometric_prior' "
                              "condition block", field="prior_skip")
+        if not isinstance(self.training_ranges, dict) or not all(
+                isinstance(v, list | tuple) and len(v) == 2 and all(isinstance(x, int | float) and math.isfinite(x)
+                                                                    for x in v) and v[0] <= v[1]
+                for v in self.training_ranges.values()):
+            raise ModelError(f"model card: training_ranges must map names to [min, max] numbers, got "
+                             f"{self.training_ranges!r}", field="training_ranges")
+        self.training_ranges = {str(k): [float(v[0]), float(v[1])] for k, v in self.training_ranges.items()}
         unknown = [s for s in self.samplers if s not in SAMPLERS]
         if unknown or not self.samplers:
             raise ModelError(f"model card: samplers must be a non-empty subset of {list(SAMPLERS)}, got "

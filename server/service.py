@@ -117,6 +117,7 @@ class PredictionService:
             "model_type": getattr(card, "model_type", None),
             "preset": getattr(card, "preset", None),
             "prediction_type": getattr(card, "prediction_type", None),
+            "training_ranges": dict(getattr(card, "training_ranges", None) or {}),
             "samplers": list(self.engine.samplers),
             "default_sampler": self.default_sampler,
             "default_steps": int(self.engine.default_steps),

@@ -2,8 +2,13 @@
 
 ``load_world(path) -> World`` by suffix:
 
-- ``.bt`` / ``.ot``: OctoMap binary / full trees via pyoctomap (the ``maps`` extra, imported only here);
-  occupied leaves are kept, a leaf larger than a voxel fills every voxel it covers.
+- ``.bt`` / ``.ot``: OctoMap binary / full trees via pyoctomap (the ``maps`` extra, imported only here).
+  Leaves become voxel boxes by a resampling rule (:data:`RESAMPLE_RULES`, ``resample=``): ``"centre"``
+  (default; a voxel takes the leaf its centre lies in, a leaf smaller than a voxel the voxel holding its
+  centre, so a file on a finer grid loses no occupied cell) or ``"any"`` (a voxel takes every leaf it
+  overlaps: thicker walls). On the file's own grid both give the leaves exactly. Occupied leaves are the
+  world's occupied voxels; its free leaves are :attr:`World.free`, and everything else is unknown (scored
+  as neither). A file with no free leaves at all is read like a point cloud (below).
 - ``.pcd``: PCL point clouds, ``DATA ascii``, ``binary`` and ``binary_compressed`` (LZF), fields x y z
   (others ignored), NaN points dropped.
 - ``.ply``: ``ascii``, ``binary_little_endian`` and ``binary_big_endian``, the ``vertex`` element's x y z.
@@ -11,26 +16,32 @@
 
 Points become the occupied voxels ``floor(p / voxel_size)``. Loaded worlds get a navigable plan derived
 from the map (:func:`derive_plan`): the dominant floor height, and the columns that have floor and nothing
-in the robot's body height above it. Everything else in the world's bounds is free in :meth:`World.cube`
-(a map file says nothing about the space it missed). Errors: :class:`~occdiff.shared.errors.DataError`.
+in the robot's body height above it. For point clouds (and OctoMaps without free leaves) everything else
+in the world's bounds is free in :meth:`World.cube`. Errors: :class:`~occdiff.shared.errors.DataError`.
 
 Writers for tests and exports: :func:`write_pcd`, :func:`write_ply`.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from occdiff.shared.errors import DataError
-from occdiff.sim.world import World
+from occdiff.sim.world import CHUNK, ChunkedGrid, World
 
-__all__ = ["derive_plan", "load_world", "read_octomap", "read_pcd", "read_ply", "write_pcd", "write_ply",
+__all__ = ["RESAMPLE_RULES", "OctoMapLeaves", "derive_plan", "leaf_boxes", "load_world", "octomap_world",
+           "read_octomap", "read_octomap_leaves", "read_pcd", "read_ply", "write_pcd", "write_ply",
            "world_from_points"]
+
+log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -252,12 +263,67 @@ def write_ply(path: str | os.PathLike[str], points: npt.ArrayLike, *, binary: bo
 
 # ---- OctoMap ---------------------------------------------------------------------------------------
 
-def read_octomap(path: str | os.PathLike[str], voxel_size: float = 0.1) -> npt.NDArray[np.int64]:
-    """Occupied voxels ``(N, 3)`` int64 on the ``voxel_size`` lattice from an OctoMap ``.bt`` / ``.ot``."""
+Resample = Literal["centre", "any"]
+RESAMPLE_RULES: dict[str, str] = {
+    "centre": "a voxel takes a leaf where the voxel's centre lies in it, and a leaf smaller than a voxel "
+              "goes to the voxel holding its centre",
+    "any": "a voxel takes every leaf it overlaps",
+}
+
+
+@dataclass(frozen=True)
+class OctoMapLeaves:
+    """An OctoMap's leaves as voxel boxes on the ``voxel_size`` lattice.
+
+    Attributes:
+        occupied, free: ``(N, 2, 3)`` int64 half-open boxes ``[lo, hi)`` of lattice indices ``(i, j, k)``.
+        resolution: the file's own finest cell edge, metres.
+        voxel_size: the lattice's voxel edge, metres.
+        resample: the rule that mapped leaves to voxels (:data:`RESAMPLE_RULES`).
+        n_occupied_leaves, n_free_leaves: leaves read.
+    """
+
+    occupied: npt.NDArray[np.int64]
+    free: npt.NDArray[np.int64]
+    resolution: float
+    voxel_size: float
+    resample: str
+    n_occupied_leaves: int
+    n_free_leaves: int
+
+    @property
+    def resampled(self) -> bool:
+        return not math.isclose(self.resolution, self.voxel_size, rel_tol=1e-6)
+
+
+def leaf_boxes(lo: npt.ArrayLike, size: npt.ArrayLike, voxel_size: float,
+               resample: Resample = "centre") -> npt.NDArray[np.int64]:
+    """Lattice boxes ``(N, 2, 3)`` ``[lo, hi)`` of axis-aligned cubes with min corners ``lo`` ``(N, 3)``
+    and edges ``size`` ``(N,)`` metres, by one of :data:`RESAMPLE_RULES` (per axis)."""
+    a = np.asarray(lo, dtype=np.float64).reshape(-1, 3) / voxel_size
+    e = a + np.asarray(size, dtype=np.float64).reshape(-1, 1) / voxel_size
+    eps = 1e-6  # float32 leaf coordinates: edges within this of a voxel boundary count as on it
+    if resample == "any":
+        i0, i1 = np.floor(a + eps), np.ceil(e - eps)
+    elif resample == "centre":
+        i0, i1 = np.ceil(a - 0.5 - eps), np.ceil(e - 0.5 - eps)
+        small = i1 <= i0  # no voxel centre inside: the voxel holding the leaf's centre
+        c = np.floor((a + e) / 2)
+        i0, i1 = np.where(small, c, i0), np.where(small, c + 1, i1)
+    else:
+        raise DataError(f"resample must be 'centre' or 'any', got {resample!r}", field="resample")
+    return np.stack([i0, i1], axis=1).astype(np.int64)
+
+
+def read_octomap_leaves(path: str | os.PathLike[str], voxel_size: float = 0.1, *,
+                        resample: Resample = "centre") -> OctoMapLeaves:
+    """Occupied and free leaves of an OctoMap ``.bt`` / ``.ot`` as voxel boxes (see :func:`leaf_boxes`)."""
     try:
         import pyoctomap
     except ImportError:
         raise DataError("reading OctoMap files needs pyoctomap: pip install 'occdiff[maps]'") from None
+    if resample not in RESAMPLE_RULES:
+        raise DataError(f"resample must be 'centre' or 'any', got {resample!r}", field="resample")
     p = str(path)
     if not Path(p).is_file():
         raise DataError(f"{p}: no such file")
@@ -274,23 +340,94 @@ def read_octomap(path: str | os.PathLike[str], voxel_size: float = 0.1) -> npt.N
         raise
     except Exception as exc:  # pyoctomap raises assorted types on a bad file
         raise DataError(f"{p}: unreadable OctoMap file ({type(exc).__name__}: {exc})") from None
-    out: list[npt.NDArray[np.int64]] = []
+    res = float(tree.getResolution())
+    centres: list[tuple[float, float, float]] = []
+    sizes: list[float] = []
+    occupied: list[bool] = []
     for it in tree.begin_leafs():
-        if not tree.isNodeOccupied(it.current_node):
-            continue
-        # iterator coordinates are float32: round to the lattice, never floor the centre directly
-        c = np.asarray(it.getCoordinate(), dtype=np.float64)
-        s = float(it.getSize())
-        if s <= voxel_size * 1.0001:
-            out.append(np.floor(c / voxel_size + 1e-6).astype(np.int64)[None, :])
-            continue
-        lo = np.round((c - s / 2) / voxel_size).astype(np.int64)
-        n = int(round(s / voxel_size))
-        g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-        out.append(lo + g)
-    if not out:
+        centres.append(tuple(it.getCoordinate()))
+        sizes.append(float(it.getSize()))
+        occupied.append(bool(tree.isNodeOccupied(it.current_node)))
+    occ = np.asarray(occupied, dtype=bool)
+    if not occ.any():
         raise DataError(f"{p}: the OctoMap has no occupied leaves")
-    return np.unique(np.concatenate(out), axis=0)
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    sz = np.asarray(sizes, dtype=np.float64)
+    # iterator coordinates are float32: put each leaf's min corner back on the file's own lattice
+    lo = np.round((c - sz[:, None] / 2) / res) * res
+    boxes = leaf_boxes(lo, sz, voxel_size, resample)
+    return OctoMapLeaves(boxes[occ], boxes[~occ], res, voxel_size, resample, int(occ.sum()), int((~occ).sum()))
+
+
+def _box_voxels(boxes: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """Every lattice voxel ``(M, 3)`` of ``boxes`` ``(N, 2, 3)``."""
+    ext = boxes[:, 1] - boxes[:, 0]
+    out = []
+    for shape in np.unique(ext, axis=0):
+        b = boxes[np.all(ext == shape, axis=1), 0]
+        g = np.stack(np.meshgrid(*[np.arange(int(n)) for n in shape], indexing="ij"), axis=-1).reshape(-1, 3)
+        out.append((b[:, None, :] + g[None, :, :]).reshape(-1, 3))
+    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+
+def _paint(grid: ChunkedGrid, boxes: npt.NDArray[np.int64]) -> None:
+    """Mark ``boxes`` in ``grid``: small ones voxel by voxel at once, large ones box by box."""
+    vol = np.prod(boxes[:, 1] - boxes[:, 0], axis=1)
+    small = vol <= 64
+    v = _box_voxels(boxes[small]) - grid.lo
+    v = v[np.all((v >= 0) & (v < grid.shape), axis=1)]
+    if len(v):
+        c = v // CHUNK
+        order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
+        c, v = c[order], v[order]
+        keys, starts = np.unique(c, axis=0, return_index=True)
+        for key, s0, s1 in zip(keys, starts, np.append(starts[1:], len(c)), strict=True):
+            rel = v[s0:s1] - key * CHUNK
+            grid._chunk((int(key[0]), int(key[1]), int(key[2])))[rel[:, 0], rel[:, 1], rel[:, 2]] = 1
+    for b in boxes[~small]:
+        grid.paint_box(int(b[0, 0]), int(b[1, 0]), int(b[0, 1]), int(b[1, 1]), int(b[0, 2]), int(b[1, 2]))
+
+
+def octomap_world(name: str, leaves: OctoMapLeaves, *, margin: int = 36) -> World:
+    """A world of an OctoMap's leaves: its occupied voxels, and its free leaves as :attr:`World.free`
+    (voxels neither occupied nor free by the file are unknown). A file without free leaves (occupied
+    cells only) says nothing of free space: every other voxel in the bounds is free, as for point
+    clouds. ``meta["resampling"]`` says how it was read."""
+    every = np.concatenate([leaves.occupied, leaves.free]) if len(leaves.free) else leaves.occupied
+    lo = every[:, 0].min(axis=0) - margin
+    hi = every[:, 1].max(axis=0) + margin
+    shape = tuple(int(v) for v in hi - lo)
+    grid = ChunkedGrid(tuple(int(v) for v in lo), shape)  # type: ignore[arg-type]
+    _paint(grid, leaves.occupied)
+    w = World.from_grid(name, grid, voxel_size=leaves.voxel_size)
+    if len(leaves.free):
+        free_grid = ChunkedGrid(tuple(int(v) for v in lo), shape)  # type: ignore[arg-type]
+        _paint(free_grid, leaves.free)
+        w.free = World.from_grid(f"{name} (free)", free_grid, voxel_size=leaves.voxel_size)
+    n_free = w.free.n_occupied if w.free is not None else 0
+    w.meta = {**w.meta, "resampling": {
+        "file_resolution_m": leaves.resolution, "voxel_size_m": leaves.voxel_size, "rule": leaves.resample,
+        "resampled": leaves.resampled, "occupied_leaves": leaves.n_occupied_leaves,
+        "free_leaves": leaves.n_free_leaves, "occupied_voxels": w.n_occupied,
+        "free_voxels": n_free if w.free is not None else None,
+        "message": _resampling_message(name, leaves, w.n_occupied, n_free if w.free is not None else None)}}
+    return w
+
+
+def _resampling_message(name: str, leaves: OctoMapLeaves, n_occ: int, n_free: int | None) -> str:
+    how = (f"resampled from its {leaves.resolution:g} m cells onto the {leaves.voxel_size:g} m grid by "
+           f"'{leaves.resample}' ({RESAMPLE_RULES[leaves.resample]})" if leaves.resampled
+           else f"read on its own {leaves.resolution:g} m grid")
+    free = (f"{leaves.n_free_leaves} free leaves -> {n_free} free voxels (the rest unknown)" if n_free is not None
+            else "no free leaves (every other voxel in the bounds counts as free)")
+    return f"{name}: OctoMap {how}: {leaves.n_occupied_leaves} occupied leaves -> {n_occ} occupied voxels, {free}"
+
+
+def read_octomap(path: str | os.PathLike[str], voxel_size: float = 0.1, *,
+                 resample: Resample = "centre") -> npt.NDArray[np.int64]:
+    """Occupied voxels ``(N, 3)`` int64 on the ``voxel_size`` lattice from an OctoMap ``.bt`` / ``.ot``."""
+    leaves = read_octomap_leaves(path, voxel_size, resample=resample)
+    return np.unique(_box_voxels(leaves.occupied), axis=0)
 
 
 # ---- worlds ----------------------------------------------------------------------------------------
@@ -331,16 +468,18 @@ def world_from_points(name: str, points: npt.ArrayLike, *, voxel_size: float = 0
     return derive_plan(w) if plan else w
 
 
-def load_world(path: str | os.PathLike[str], *, voxel_size: float = 0.1, plan: bool = True) -> World:
-    """A :class:`World` from a map file (see the module docstring), resampled to ``voxel_size`` metres."""
+def load_world(path: str | os.PathLike[str], *, voxel_size: float = 0.1, plan: bool = True,
+               resample: Resample = "centre") -> World:
+    """A :class:`World` from a map file (see the module docstring), resampled to ``voxel_size`` metres
+    (OctoMaps by ``resample``, :data:`RESAMPLE_RULES`; ``world.meta["resampling"]["message"]`` says how)."""
     p = Path(path)
     if not p.is_file():
         raise DataError(f"{p}: no such map file")
     suffix = p.suffix.lower()
     try:
         if suffix in (".bt", ".ot"):
-            ijk = read_octomap(p, voxel_size)
-            w = World.from_voxels(p.name, ijk, voxel_size=voxel_size, margin=36)
+            w = octomap_world(p.name, read_octomap_leaves(p, voxel_size, resample=resample))
+            log.info("%s", w.meta["resampling"]["message"])
             return derive_plan(w) if plan else w
         if suffix == ".pcd":
             pts = read_pcd(p)

@@ -3,7 +3,9 @@
 Frames and indices: the map frame is metres; voxel ``(i, j, k)`` spans
 ``[i, i + 1) * voxel_size`` in x, and likewise in y, z (so ``floor(p / voxel_size)`` is the voxel of
 point ``p``). A world covers the lattice box ``[lo, hi)`` (:attr:`World.bounds`); inside it every voxel
-is free or occupied, outside it every voxel is unknown (``UNKNOWN`` in :meth:`World.cube`).
+is free or occupied, outside it every voxel is unknown (``UNKNOWN`` in :meth:`World.cube`) — unless the
+world carries the map's own free voxels (:attr:`World.free`, an OctoMap's free leaves): then only those
+are free, and the rest of the box that is not occupied is unknown too.
 
 Storage: ``CHUNK``\\ :sup:`3` voxel chunks; only chunks holding an occupied voxel are stored (a uint8
 pool ``(n_chunks, C, C, C)`` plus an int32 index ``(ncx, ncy, ncz)`` of pool rows, ``-1`` for empty),
@@ -139,6 +141,8 @@ class World:
         floor_z: metres, the height of the floor surface the robot stands on (the top face of the floor
             voxels).
         meta: free-form description (generator parameters, doors, waypoints, ...).
+        free: the voxels the map knows to be free, as a world of their own (its occupied voxels), or
+            ``None``: every voxel inside the bounds that is not occupied is free.
     """
 
     name: str
@@ -150,6 +154,7 @@ class World:
     free_2d: npt.NDArray[np.bool_] | None = None
     floor_z: float = 0.0
     meta: dict[str, Any] = field(default_factory=dict)
+    free: World | None = None
 
     def __post_init__(self) -> None:
         if self.index.ndim != 3 or self.pool.ndim != 4 or self.pool.shape[1:] != (CHUNK, CHUNK, CHUNK):
@@ -249,20 +254,27 @@ class World:
                                   s[2] - base[2]:e[2] - base[2]] > 0
         return out
 
+    def known_block(self, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
+        """Dense bool ``[i, j, k]`` block: where the truth is known (occupied, or free by the map)."""
+        if self.free is not None:
+            return self.occupied_block(lo, shape) | self.free.occupied_block(lo, shape)
+        idx = [np.arange(n) + int(o) for n, o in zip(shape, lo, strict=True)]
+        ins = [(ix >= a) & (ix < b) for ix, a, b in zip(idx, self.lo, self.hi, strict=True)]
+        return ins[0][:, None, None] & ins[1][None, :, None] & ins[2][None, None, :]
+
     def cube(self, origin: tuple[int, int, int], geometry: CubeGeometry = DEFAULT_GEOMETRY) -> npt.NDArray[np.uint8]:
         """Ground-truth ternary cube ``[z, x, y]`` uint8 whose min corner is lattice index ``origin``.
 
-        FREE or OCCUPIED inside the world's bounds, UNKNOWN outside them.
+        FREE or OCCUPIED where known (:meth:`known_block`), UNKNOWN elsewhere.
         """
         if abs(geometry.voxel_size - self.voxel_size) > 1e-9:
             raise GeometryError(f"cube voxel {geometry.voxel_size} m != world voxel {self.voxel_size} m",
                                 field="voxel_size")
         shape_ijk = (geometry.nx, geometry.ny, geometry.nz)
-        occ = self.occupied_block(tuple(int(v) for v in origin), shape_ijk)  # type: ignore[arg-type]
-        idx = [np.arange(n) + int(o) for n, o in zip(shape_ijk, origin, strict=True)]
-        ins = [(ix >= lo) & (ix < hi) for ix, lo, hi in zip(idx, self.lo, self.hi, strict=True)]
-        inside = ins[0][:, None, None] & ins[1][None, :, None] & ins[2][None, None, :]
-        out = np.where(inside, np.where(occ, OCCUPIED, FREE), UNKNOWN).astype(np.uint8)
+        lo = tuple(int(v) for v in origin)
+        occ = self.occupied_block(lo, shape_ijk)  # type: ignore[arg-type]
+        known = self.known_block(lo, shape_ijk)  # type: ignore[arg-type]
+        out = np.where(known, np.where(occ, OCCUPIED, FREE), UNKNOWN).astype(np.uint8)
         return np.ascontiguousarray(out.transpose(2, 0, 1))  # [i, j, k] -> [z, x, y]
 
     def occupied_voxels(self) -> npt.NDArray[np.int64]:

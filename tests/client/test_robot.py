@@ -503,3 +503,125 @@ def test_occdiff_robot_pacing_flags(world, tmp_path, capsys):
     capsys.readouterr()
     assert cli_main([*base, "--out", str(tmp_path / "c"), "--rate", "2", "--lockstep"]) == 2
     assert "--rate paces by the timestamps" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------ real maps
+
+def _write_bt(world, path, *, resolution: float = 0.1, free_height_m: float = 2.0):
+    """``world`` as an OctoMap .bt of ``resolution`` m cells: its occupied voxels, and free leaves only above
+    the navigable plan up to ``free_height_m`` (below the floor and behind walls the file knows nothing)."""
+    import pyoctomap
+
+    vs = world.voxel_size
+    occ = (world.occupied_voxels().astype(np.float64) + 0.5) * vs
+    cells = np.argwhere(world.free_2d) + np.asarray(world.lo[:2])
+    ks = np.arange(int(round(world.floor_z / vs)), int(round((world.floor_z + free_height_m) / vs)))
+    free = np.concatenate([np.column_stack([cells, np.full(len(cells), k)]) for k in ks])
+    free = free[~world.occupied(free)]
+    tree = pyoctomap.OcTree(resolution)
+    tree.updateNodes((free.astype(np.float64) + 0.5) * vs, -2.0, True)
+    tree.updateNodes(occ, 2.0, True)
+    tree.updateInnerOccupancy()
+    assert tree.writeBinary(str(path))
+    return path
+
+
+@pytest.mark.slow
+def test_occdiff_robot_drives_a_tour_planned_on_a_bt_map(world, tmp_path, capsys):
+    pytest.importorskip("pyoctomap")
+    bt = _write_bt(world, tmp_path / "building.bt")
+    out = tmp_path / "out"
+    rc = cli_main(["robot", "--world", str(bt), "--server", "none", "--out", str(out), "--max-poses", "4",
+                   "--columns", "256", "--metrics-every", "0", "--snapshots", "0", "--no-pictures", "--no-progress"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["source"] == "building.bt" and m["poses"] == 4
+    ex = m["final"]["explored"]["bl"]
+    assert ex["iou"] > 0.2 and ex["precision"] > 0.9
+    # the file's free leaves are the only free truth: below the floor and behind walls is unknown, not scored
+    assert m["final"]["truth_unknown_voxels"]["explored"] > 0
+    assert "OctoMap read on its own 0.1 m grid" in capsys.readouterr().out
+
+
+def test_unknown_truth_is_scored_as_neither(world):
+    """With a truth that knows only its occupied voxels, nothing the map holds can be a false positive."""
+    import dataclasses
+
+    from occdiff.sim.world import ChunkedGrid, World
+
+    shape = tuple(h - lo for lo, h in zip(world.lo, world.hi, strict=True))
+    nothing_free = World.from_grid("none", ChunkedGrid(world.lo, shape))
+    truth = dataclasses.replace(world, free=nothing_free)
+    cfg = RobotConfig(metrics_every=0, snapshots=0, lidar=LIDAR, max_poses=3)
+    scores = {}
+    for name, t in (("known", world), ("occupied only", truth)):
+        with RobotLoop(world, None, cfg, truth=t) as loop:
+            scores[name] = loop.run(progress=False)["final"]
+    assert scores["known"]["explored"]["bl"]["precision"] < 1.0
+    assert scores["known"]["truth_unknown_voxels"]["explored"] == 0
+    assert scores["occupied only"]["explored"]["bl"]["precision"] == 1.0
+    assert scores["occupied only"]["explored"]["bl"]["recall"] == scores["known"]["explored"]["bl"]["recall"]
+    assert scores["occupied only"]["truth_unknown_voxels"]["explored"] > 0
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["--truth", "x.bt"], "--truth scores a recording and needs --recording"),
+    (["--resample", "any"], "--resample says how an OctoMap"),
+    (["--cloud-topic", "/points"], "--cloud-topic describes a recording"),
+    (["--points-frame", "map"], "--points-frame describes a recording"),
+    (["--world", "nowhere.bt"], "no such map file"),
+])
+def test_occdiff_robot_refuses_what_cannot_mean_what_it_says(tmp_path, capsys, argv, says):
+    assert cli_main(["robot", "--server", "none", "--out", str(tmp_path / "o"), *argv]) == 2
+    assert says in capsys.readouterr().err
+
+
+def test_occdiff_robot_refuses_simulation_flags_with_a_recording(world, tmp_path, capsys):
+    from bag_writers import write_folder
+
+    rec = write_folder(tmp_path / "rec", list(SimulatedSource(world, LIDAR, max_frames=1)))
+    for argv, says in ((["--columns", "256"], "--columns sets the simulated robot"),
+                       (["--cloud-topic", "/points"], "--cloud-topic applies to bags only")):
+        assert cli_main(["robot", "--recording", str(rec), "--server", "none", "--out", str(tmp_path / "o"),
+                         *argv]) == 2
+        assert says in capsys.readouterr().err
+
+
+def test_floor_below_finds_the_floor_layer():
+    from occdiff.client.robot import floor_below
+    from occdiff.shared.cube import FREE, OCCUPIED
+
+    box = np.full((20, 30, 30), FREE, dtype=np.uint8)
+    box[:, 0, :] = OCCUPIED  # a wall fills every layer alike
+    assert floor_below(box) is None
+    box[6, 5:25, 5:25] = OCCUPIED
+    assert floor_below(box) == 6
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(("mount", "warned"), [(1.4, True), (1.0, False)])
+def test_a_sensor_outside_the_trained_heights_warns_once_with_numbers(world, caplog, mount, warned):
+    import logging
+
+    import zenoh
+    from transport_fakes import GEOMETRY, EchoServer, free_port, router_config
+
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    lidar = LidarSettings(columns=256, mount_height=mount)
+    frames = cycle(list(SimulatedSource(world, lidar, max_frames=8)))
+    cfg = RobotConfig(predict_every=1, frontier_centric=False, rc_samples=1, metrics_every=0, snapshots=0, lidar=lidar)
+    model = {"model_id": "echo", "geometry": GEOMETRY.to_dict(), "training_ranges": {"sensor_height_m": [0.9, 1.1]}}
+    caplog.set_level(logging.WARNING, logger="occdiff.client.robot")
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", model=model):
+        ccfg = ClientConfig(robot_id="tall-robot", zenoh=(endpoint,), deadline_s=5.0)
+        with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            _drive(loop, frames, lambda: loop.counts["rounds"] >= 6, 30)
+    h = loop.summary()["sensor_height"]
+    assert h is not None and h["trained_m"] == [0.9, 1.1] and h["estimate_m"] == pytest.approx(mount, abs=0.051)
+    warnings = [r.getMessage() for r in caplog.records if "above the floor" in r.getMessage()]
+    assert h["warned"] is warned and len(warnings) == (1 if warned else 0)
+    if warned:
+        assert f"{mount:.2f} m above the floor" in warnings[0] and "0.90-1.10 m" in warnings[0]

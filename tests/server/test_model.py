@@ -197,3 +197,21 @@ def test_save_rejects_card_mismatch(tmp_path: Path) -> None:
     unet = build_unet("tiny", geometry=SMALL)
     with pytest.raises(ModelError, match="channels"):
         save_model(tmp_path / "m", unet, make_card("m", "tiny", model_type="conditioned", geometry=SMALL))
+
+
+def test_card_training_ranges_are_read_and_checked():
+    from pathlib import Path
+
+    from occdiff.server.model import ModelCard, make_card, read_card
+    from occdiff.shared.errors import ModelError
+    from occdiff.sim.dataset import DatasetParams
+
+    shipped = read_card(Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu")
+    # the shipped model was trained on cubes of the generator's default sensor heights
+    assert shipped.training_ranges == {"sensor_height_m": list(DatasetParams().sensor_height)}
+    card = make_card("t", "tiny", training_ranges={"sensor_height_m": (0.4, 0.6)})
+    assert ModelCard.from_dict(card.to_dict()).training_ranges == {"sensor_height_m": [0.4, 0.6]}
+    for bad in ({"sensor_height_m": [1.1, 0.9]}, {"sensor_height_m": [0.9]}, {"sensor_height_m": "1 m"}):
+        with pytest.raises(ModelError) as exc:
+            make_card("t", "tiny", training_ranges=bad)
+        assert exc.value.field == "training_ranges"

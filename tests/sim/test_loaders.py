@@ -147,3 +147,51 @@ def test_bad_files_raise_data_error(tmp_path, content, suffix, match):
 def test_missing_file(tmp_path):
     with pytest.raises(DataError, match="no such"):
         load_world(tmp_path / "nope.pcd")
+
+
+def test_leaf_boxes_by_centre_and_by_any_overlap():
+    from occdiff.sim.loaders import leaf_boxes
+
+    lo = np.array([[0.08, 0.08, 0.08], [0.0, 0.0, 0.0], [0.56, 0.0, 0.0]])
+    size = np.array([0.08, 0.2, 0.08])
+    centre = leaf_boxes(lo, size, 0.1, "centre")
+    anyov = leaf_boxes(lo, size, 0.1, "any")
+    assert centre[0].tolist() == [[1, 1, 1], [2, 2, 2]]  # the voxel holding the small leaf's centre
+    assert anyov[0].tolist() == [[0, 0, 0], [2, 2, 2]]  # both voxels it overlaps, per axis
+    assert centre[1].tolist() == anyov[1].tolist() == [[0, 0, 0], [2, 2, 2]]  # on the grid: the same
+    assert centre[2, :, 0].tolist() == [6, 7]  # [0.56, 0.64) holds no voxel centre: its own centre's voxel
+
+
+def test_octomap_on_another_grid_says_how_it_was_resampled(tmp_path):
+    import pyoctomap
+
+    tree = pyoctomap.OcTree(0.08)
+    tree.updateNode(np.array([0.12, 0.12, 0.12]), True)  # the cell [0.08, 0.16)^3
+    for x in np.arange(0.04, 1.6, 0.08):
+        tree.updateNode(np.array([x, 0.44, 0.04]), False)
+    tree.writeBinary(str(tmp_path / "fine.bt"))
+    by_centre = load_world(tmp_path / "fine.bt", plan=False)
+    by_any = load_world(tmp_path / "fine.bt", plan=False, resample="any")
+    assert by_centre.n_occupied == 1 and by_any.n_occupied == 8
+    r = by_centre.meta["resampling"]
+    assert r["resampled"] and r["file_resolution_m"] == pytest.approx(0.08) and r["rule"] == "centre"
+    assert ("OctoMap resampled from its 0.08 m cells onto the 0.1 m grid by 'centre'" in r["message"]
+            and "1 occupied leaves -> 1 occupied voxels" in r["message"])
+    # free leaves are the only free truth; the rest of the box is unknown
+    assert by_centre.free is not None and by_centre.free.n_occupied == 16
+    cube = by_centre.cube((0, 0, 0))
+    from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+    assert cube[1, 1, 1] == OCCUPIED and cube[0, 5, 4] == FREE and cube[5, 5, 5] == UNKNOWN
+    known = by_centre.known_block((0, 4, 0), (16, 1, 1))
+    assert known[:, 0, 0].all()
+
+
+def test_octomap_without_free_leaves_reads_like_a_point_cloud(tmp_path):
+    import pyoctomap
+
+    tree = pyoctomap.OcTree(0.1)
+    tree.updateNode(np.array([0.05, 0.05, 0.05]), True)
+    tree.writeBinary(str(tmp_path / "occ.bt"))
+    w = load_world(tmp_path / "occ.bt", plan=False)
+    assert w.free is None and w.cube((0, 0, 0))[0, 1, 1] != 0
+    assert "no free leaves" in w.meta["resampling"]["message"]
