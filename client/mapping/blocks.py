@@ -10,7 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["VIEW_MERGED", "VIEW_SENSOR", "cut_ternary", "merge_osmm_kernel", "merge_pmm_kernel"]
+__all__ = ["VIEW_MERGED", "VIEW_SENSOR", "cut_ternary", "merge_osmm_kernel", "merge_pmm_increment_kernel",
+           "merge_pmm_kernel"]
 
 VIEW_SENSOR = 0
 VIEW_MERGED = 1
@@ -103,6 +104,40 @@ def merge_pmm_kernel(table, tlo, merged, flags, lo, predicted, inc_occupied, inc
                             v = lmin
                         elif v > lmax:
                             v = lmax
+                    merged[f] = v
+                    flags[f] |= _PREDICTED
+                    count += 1
+                y += run
+    return count
+
+
+@numba.njit(cache=True, nogil=True)
+def merge_pmm_increment_kernel(table, tlo, merged, flags, lo, increment, lmin, lmax):  # type: ignore[no-untyped-def]
+    """Eq. 2, prediction branch, with a per-voxel ``P(m | d)``: one clamped log-odds update of every
+    unobserved voxel of the box by ``increment`` (nz, nx, ny) float32; returns how many were updated.
+    Every chunk of the box must exist.
+    """
+    nz, nx, ny = increment.shape
+    count = 0
+    for z in range(nz):
+        iz = lo[2] + z
+        for x in range(nx):
+            ix = lo[0] + x
+            y = 0
+            while y < ny:
+                iy = lo[1] + y
+                run = min(16 - (iy & 15), ny - y)
+                cid = _chunk_id(table, tlo, ix, iy, iz)
+                base = cid * 4096 + (((iz & 15) << 8) | ((ix & 15) << 4) | (iy & 15))
+                for k in range(run):
+                    f = base + k
+                    if flags[f] & _OBSERVED:
+                        continue
+                    v = merged[f] + increment[z, x, y + k]
+                    if v < lmin:
+                        v = lmin
+                    elif v > lmax:
+                        v = lmax
                     merged[f] = v
                     flags[f] |= _PREDICTED
                     count += 1

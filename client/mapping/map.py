@@ -282,7 +282,7 @@ class OccupancyMap:
     # ------------------------------------------------------------------ merging
     @_locked
     def merge(self, origin: Any, geometry: CubeGeometry, predicted_occupied: Any,
-              method: MergeMethod = "pmm") -> int:
+              method: MergeMethod = "pmm", *, probability: Any = None) -> int:
         """Merge a predicted cube at lattice ``origin`` into the map; returns the voxels changed.
 
         ``predicted_occupied``: ``(S, nz, nx, ny)`` or ``(nz, nx, ny)`` bool, ``S`` samples of one
@@ -290,13 +290,21 @@ class OccupancyMap:
         (:func:`occdiff.client.merge.merge_pmm`). ``"osmm"``: the cube's never-observed voxels of the
         one-shot layer become the last sample's occupied ones; the layer outside the cube is kept
         (:func:`occdiff.client.merge.merge_osmm`); returns how many of the cube's voxels are in the layer.
+
+        ``probability``: ``(nz, nx, ny)`` per-voxel probability of occupancy in [0, 1] of this
+        prediction (the server's probability cube, or :func:`occdiff.client.merge.sample_frequency` of
+        the samples); with ``"pmm"`` it is ``P(m | d)`` of one update in place of the fixed
+        per-sample pair (:func:`occdiff.client.merge.pmm_probability_update`). ``"osmm"`` takes none.
         """
         self._check_geometry(geometry)
         o = self._origin(origin)
         pred = _merge.as_samples(predicted_occupied, geometry.shape)
         if method == "pmm":
-            return _merge.merge_pmm(self.store, o, pred, self.prediction)
+            prob = None if probability is None else _merge.as_probability(probability, geometry.shape)
+            return _merge.merge_pmm(self.store, o, pred, self.prediction, probability=prob)
         if method == "osmm":
+            if probability is not None:
+                raise ConfigError("OSMM takes no probability (it keeps the last sample)", field="probability")
             return _merge.merge_osmm(self.store, o, pred)
         raise ConfigError(f"method must be 'pmm' or 'osmm', got {method!r}", field="method")
 

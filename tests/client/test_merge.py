@@ -9,7 +9,16 @@ from hypothesis import strategies as st
 
 from occdiff.client.mapping import OccupancyMap, PredictionModel
 from occdiff.client.mapping.log_odds import log_odds
-from occdiff.client.merge import as_samples, osmm_layer, osmm_update, pmm_update
+from occdiff.client.merge import (
+    PROBABILITY_BOUNDS,
+    as_samples,
+    osmm_layer,
+    osmm_update,
+    pmm_increment,
+    pmm_probability_update,
+    pmm_update,
+    sample_frequency,
+)
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConfigError, GeometryError
 
@@ -219,3 +228,62 @@ def test_bad_predictions_raise_precise_errors():
         PredictionModel(clamp_min=0.6)
     with pytest.raises(ConfigError):
         PredictionModel(prior=1.0)
+
+
+# ------------------------------------------------------------------------------------------ per-voxel P(m | d)
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10), model=models, steps=st.lists(st.tuples(origins, st.integers(0, 99)),
+                                                               min_size=1, max_size=4))
+def test_map_merge_with_probability_equals_the_pure_rule(seed, model, steps):
+    m = _scene_map(seed, model)
+    for origin, pseed in steps:
+        rng = np.random.default_rng(pseed)
+        prob = rng.random(GEOM.shape).astype(np.float32)
+        prob[rng.random(GEOM.shape) < 0.2] = 0.0  # the ends, as observed voxels come
+        prob[rng.random(GEOM.shape) < 0.2] = 1.0
+        merged, sensor, observed = _box(m, origin)
+        expected, _ = pmm_probability_update(merged, observed, prob, model)
+        samples = rng.random((2, *GEOM.shape)) < 0.5  # unused when a probability is given
+        assert m.merge(origin, GEOM, samples, method="pmm", probability=prob) == int((~observed).sum())
+        merged2, sensor2, observed2 = _box(m, origin)
+        assert np.array_equal(merged2.view(np.int32), expected.view(np.int32))  # bit for bit
+        assert np.array_equal(sensor2, sensor) and np.array_equal(observed2, observed)
+
+
+def test_probability_is_p_m_given_d_clamped():
+    model = PredictionModel(clamp_min=0.12, clamp_max=0.97)  # wide, so the clamp of P(m | d) shows
+    lo, hi = PROBABILITY_BOUNDS
+    p = np.array([0.0, 0.01, 0.05, 0.3, 0.5, 0.8, 0.95, 0.999, 1.0])
+    inc = pmm_increment(p, model)
+    assert np.all(np.isfinite(inc)) and inc.dtype == np.float32
+    expected = np.log(np.clip(p, lo, hi) / (1 - np.clip(p, lo, hi)))
+    assert np.allclose(inc, expected, atol=1e-6)
+    assert inc[4] == 0.0  # p = prior: no change
+    out, touched = pmm_probability_update(np.zeros(p.shape, np.float32), np.zeros(p.shape, bool), p, model)
+    assert np.allclose(out, np.clip(expected, log_odds(0.12), log_odds(0.97)), atol=1e-6) and touched.all()
+    # the default prediction clamp keeps the sensor in charge whatever the probability says
+    out, _ = pmm_probability_update(np.zeros(3, np.float32), np.zeros(3, bool), np.ones(3), PredictionModel())
+    assert np.all(out == PredictionModel().clamp_max_log)
+
+
+def test_sample_frequency_and_one_update_per_prediction():
+    pred = np.zeros((4, *GEOM.shape), bool)
+    pred[:3, 0, 0, 0] = True  # 3 of 4 say occupied
+    freq = sample_frequency(pred)
+    assert freq.dtype == np.float32 and freq[0, 0, 0] == 0.75 and freq[1, 1, 1] == 0.0
+    m = OccupancyMap(0.1, prediction=PredictionModel(clamp_min=0.12, clamp_max=0.97))
+    m.merge((0, 0, 0), GEOM, pred, probability=freq)
+    got = m.log_odds([[0, 0, 0], [1, 1, 1]], "merged")[0]
+    assert np.allclose(got, [np.log(3.0), log_odds(0.12)], atol=1e-6)  # logit 0.75; 0 clamped to 0.05, then 0.12
+
+
+def test_bad_probabilities_raise_precise_errors():
+    m = OccupancyMap(0.1)
+    pred = np.zeros(GEOM.shape, bool)
+    for bad in (np.full(GEOM.shape, 1.2), np.full(GEOM.shape, np.nan), np.zeros((2, 2, 2))):
+        with pytest.raises(GeometryError) as info:
+            m.merge((0, 0, 0), GEOM, pred, probability=bad)
+        assert info.value.field == "probability"
+    with pytest.raises(ConfigError, match="OSMM takes no probability"):
+        m.merge((0, 0, 0), GEOM, pred, method="osmm", probability=np.zeros(GEOM.shape))
