@@ -62,6 +62,8 @@ class ModelInfo:
         max_steps: the most steps one request may ask for.
         max_samples: the most samples one request may ask for.
         value_encoding: the model's value encoding (informational).
+        probability: the server returns a per-voxel probability cube when a request asks for it
+            (``PredictRequest.probability``); False for servers that do not say.
         raw: the description as the server sent it, for fields this class does not name.
     """
 
@@ -72,6 +74,7 @@ class ModelInfo:
     max_steps: int = MAX_STEPS
     max_samples: int = MAX_SAMPLES
     value_encoding: Mapping[str, Any] | None = None
+    probability: bool = False
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
@@ -108,7 +111,8 @@ class ModelInfo:
         return cls(model_id=model_id, geometry=geometry, samplers=tuple(samplers),
                    default_steps=_int("default_steps", 30), max_steps=_int("max_steps", MAX_STEPS),
                    max_samples=_int("max_samples", MAX_SAMPLES),
-                   value_encoding=enc if isinstance(enc, Mapping) else None, raw=dict(d))
+                   value_encoding=enc if isinstance(enc, Mapping) else None,
+                   probability=d.get("probability") is True, raw=dict(d))
 
 
 @runtime_checkable

@@ -296,18 +296,20 @@ class PredictionClient:
                     geometry: CubeGeometry | None = None, n_samples: int = 1, steps: int | None = None,
                     sampler: Sampler | None = None, seed: int | None = None,
                     deadline_s: float | None = None, callback: Callable[[PredictionResult], None] | None = None,
-                    tag: Any = None) -> Future[PredictResponse]:
+                    tag: Any = None, probability: bool = False) -> Future[PredictResponse]:
         """Ask for a prediction of the ternary ``cube`` (``[z, x, y]`` uint8 of the server's
         geometry) whose min corner is the lattice index ``origin`` ``(ix, iy, iz)``.
 
         ``geometry`` defaults to the server's (fetched once, blocking, on the first call).
+        ``probability``: also ask for the per-voxel probability cube (ask only a server whose
+        :meth:`model_info` says ``probability``; one that cannot answers ``bad_value``).
         Bad input raises a :class:`~occdiff.shared.errors.GeometryError` or
         :class:`~occdiff.shared.errors.ProtocolError` here; everything after is in the future."""
         geo = geometry if geometry is not None else self.geometry
         req = PredictRequest.from_cube(cube, request_id=self.new_request_id(), robot_id=self.config.robot_id,
                                        geometry=geo, origin=(int(origin[0]), int(origin[1]), int(origin[2])),
                                        n_samples=n_samples,
-                                       steps=steps, sampler=sampler, seed=seed)
+                                       steps=steps, sampler=sampler, seed=seed, probability=probability)
         return self.submit(req, deadline_s=deadline_s, callback=callback, tag=tag)
 
     def submit(self, request: PredictRequest, *, deadline_s: float | None = None,

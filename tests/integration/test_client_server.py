@@ -205,3 +205,29 @@ def test_sigkill_and_restart_while_clients_keep_sending(servers):
     finally:
         stop.set()
         client.close()
+
+
+def test_probability_cube_over_http_and_zenoh(server):
+    """The real server advertises the probability cube, answers it only when asked, on both transports."""
+    from occdiff.shared.cube import FREE, OCCUPIED
+
+    cfg = ClientConfig(robot_id="it-prob", zenoh=(server.zenoh_endpoint,), http=(server.url,), token=TOKEN,
+                       deadline_s=20)
+    with PredictionClient(cfg) as client, HttpPredictor(server.url, token=TOKEN, timeout_s=20) as hp, \
+            ZenohPredictor([server.zenoh_endpoint], timeout_s=20) as zp:
+        info = client.model_info(timeout_s=10)
+        assert info.probability and info.raw["probability"] is True
+        zp.wait_for_servers(1, timeout_s=10)
+        for i, predictor in enumerate((hp, zp)):
+            req = request_for(40 + i, info.geometry, n_samples=2, steps=STEPS, probability=True)
+            resp = predictor.submit(req).result(30)
+            assert verify_response(req, resp) == []
+            p = resp.probability_cube()
+            assert p is not None and p.shape == info.geometry.shape
+            cube = req.cube()
+            assert np.all(p[cube == OCCUPIED] == 1.0) and np.all(p[cube == FREE] == 0.0)
+            plain = predictor.submit(request_for(50 + i, info.geometry, steps=STEPS)).result(30)
+            assert plain.probability is None
+        fut = client.submit_cube(room_cube(np.random.default_rng(7), info.geometry), (0, 0, 0), steps=STEPS,
+                                 probability=True)
+        assert fut.result(30).probability_cube() is not None
