@@ -48,6 +48,7 @@ import numpy.typing as npt
 
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, select_frontiers
 from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
+from occdiff.client.merge import sample_frequency
 from occdiff.client.render import MapSnapshot, take_snapshot
 from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
 from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
@@ -88,6 +89,10 @@ class RobotConfig:
         merge: merge methods, ``"pmm"`` and/or ``"osmm"``; the first is the primary map (the one
             cubes are cut from and pictures show); a second keeps its own map fed with the same
             scans and the same predictions, for a side-by-side comparison.
+        pmm_probability: ``P(m | d)`` of a PMM update (:meth:`OccupancyMap.merge`): ``"fixed"`` (the
+            prediction model's pair, one update per sample), ``"model"`` (the server's probability cube,
+            asked for when its model description offers it, one update per prediction; fixed where it
+            does not) or ``"frequency"`` (the samples' occupied fraction, one update per prediction).
         predict_every: poses between prediction rounds (0: never predict, BL only).
         robot_centric: ask for an RC prediction in every round.
         frontier_centric: ask for FC predictions at the selected frontiers in every round.
@@ -121,6 +126,7 @@ class RobotConfig:
     """
 
     merge: tuple[MergeMethod, ...] = ("pmm",)
+    pmm_probability: Literal["fixed", "model", "frequency"] = "fixed"
     predict_every: int = 4
     robot_centric: bool = True
     frontier_centric: bool = True
@@ -152,6 +158,9 @@ class RobotConfig:
         object.__setattr__(self, "merge", merge)
         if not merge or any(m not in ("pmm", "osmm") for m in merge) or len(set(merge)) != len(merge):
             raise ConfigError(f"merge must name 'pmm' and/or 'osmm' once each, got {self.merge!r}", field="merge")
+        if self.pmm_probability not in ("fixed", "model", "frequency"):
+            raise ConfigError(f"pmm_probability must be fixed, model or frequency, got {self.pmm_probability!r}",
+                              field="pmm_probability")
         _positive_int("predict_every", self.predict_every, zero=True)
         _positive_int("rc_samples", self.rc_samples)
         _positive_int("fc_samples", self.fc_samples)
@@ -394,6 +403,7 @@ class RobotLoop:
         self._next_round_pose = 0
         self._hold_until = 0.0  # monotonic time before which no round goes out (a server's Retry-After)
         self.max_samples: int | None = None  # the server's samples per request (model description)
+        self.serves_probability = False  # the server returns a probability cube (model description)
         self.max_in_flight_samples: int | None = None  # the server's queue (max_queue_samples), if it says
         self._backlog: deque[tuple[PredictRequest, int]] = deque()  # cut, not yet sent: (request, round id)
         self._samples_in_flight = 0
@@ -467,6 +477,7 @@ class RobotLoop:
             return
         self.geometry, self.model_id = geo, got.model_id
         self.max_samples = got.max_samples
+        self.serves_probability = got.probability
         ranges = got.raw.get("training_ranges")
         h = ranges.get("sensor_height_m") if isinstance(ranges, dict) else None
         if isinstance(h, list | tuple) and len(h) == 2 and all(isinstance(v, int | float) for v in h):
@@ -549,7 +560,8 @@ class RobotLoop:
                     req = PredictRequest.from_cube(cube, request_id=client.new_request_id(),
                                                    robot_id=client.config.robot_id, geometry=geo, origin=origin,
                                                    n_samples=part, steps=cfg.steps, sampler=cfg.sampler,
-                                                   seed=seed)
+                                                   seed=seed, probability=cfg.pmm_probability == "model"
+                                                   and self.serves_probability)
                 except OccdiffError as exc:  # the request itself is wrong (a bug or a bad model geometry)
                     self.counts["submit_errors"] += 1
                     self._set_status("unavailable", f"request rejected before sending: {exc.message}")
@@ -663,8 +675,11 @@ class RobotLoop:
         t = time.perf_counter()
         try:
             occupied = resp.occupied()
+            prob = (resp.probability_cube() if self.config.pmm_probability == "model"
+                    else sample_frequency(occupied) if self.config.pmm_probability == "frequency" else None)
             for name, m in self.maps.items():
-                rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name)
+                rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name,
+                                                  probability=prob if name == "pmm" else None)
         except OccdiffError as exc:  # a reply that does not fit the map: count it, keep mapping
             self._fail(rec, round_id, exc.code, exc.message)
             return

@@ -72,6 +72,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pred = parser.add_argument_group("predictions")
     pred.add_argument("--merge", choices=("pmm", "osmm", "both"), default="pmm",
                       help="merge method; both: PMM primary and OSMM in a second map (default pmm)")
+    pred.add_argument("--pmm-probability", choices=("fixed", "model", "frequency"), default="fixed",
+                      help="P(m|d) of a PMM update: fixed (0.55 / 0.45 per sample), model (the server's "
+                           "probability cube, one update per prediction; fixed where the server has none) "
+                           "or frequency (the samples' occupied fraction, one update per prediction) "
+                           "(default fixed)")
     pred.add_argument("--predict-every", type=int, default=4, help="poses between prediction rounds (0: never)")
     pred.add_argument("--rc-samples", type=int, default=3, help="samples per robot-centric cube")
     pred.add_argument("--fc-samples", type=int, default=3, help="samples per frontier-centric cube")
@@ -192,7 +197,8 @@ def run(args: argparse.Namespace) -> int:
     zenoh, http = parse_servers(args.server)
     pacing, rate = _pacing(args)
     merge = ("pmm", "osmm") if args.merge == "both" else (args.merge,)
-    cfg = RobotConfig(merge=merge, predict_every=args.predict_every, robot_centric=not args.no_rc,
+    cfg = RobotConfig(merge=merge, pmm_probability=args.pmm_probability, predict_every=args.predict_every,
+                      robot_centric=not args.no_rc,
                       frontier_centric=not args.no_fc, rc_samples=args.rc_samples, fc_samples=args.fc_samples,
                       frontier=FrontierConfig(n_max=args.frontiers), steps=args.steps, sampler=args.sampler,
                       deadline_s=args.deadline_s, metrics_every=args.metrics_every, snapshots=args.snapshots,

@@ -66,6 +66,7 @@ def test_region_tracker_is_the_union_of_its_boxes():
     ({"rc_samples": 0}, "rc_samples"), ({"steps": 0}, "steps"), ({"sampler": "euler"}, "sampler"),
     ({"deadline_s": 0}, "deadline_s"), ({"max_rounds_in_flight": 0}, "max_rounds_in_flight"),
     ({"drain_s": -1}, "drain_s"), ({"max_poses": 0}, "max_poses"), ({"frontier": {}}, "frontier"),
+    ({"pmm_probability": "calibrated"}, "pmm_probability"),
 ])
 def test_robot_config_rejects_bad_values(kw, field):
     with pytest.raises(ConfigError) as exc:
@@ -625,3 +626,33 @@ def test_a_sensor_outside_the_trained_heights_warns_once_with_numbers(world, cap
     assert h["warned"] is warned and len(warnings) == (1 if warned else 0)
     if warned:
         assert f"{mount:.2f} m above the floor" in warnings[0] and "0.90-1.10 m" in warnings[0]
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_pmm_with_the_servers_probability_cube(world, server):
+    """--pmm-probability model against the real server: it advertises the cube, the loop asks for it and
+    merges each prediction into the PMM map as one update with the cube as P(m|d)."""
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    srv = server["srv"]
+    frames = cycle(list(SimulatedSource(world, LIDAR, max_frames=8)))
+    cfg = RobotConfig(merge=("pmm", "osmm"), pmm_probability="model", predict_every=1, rc_samples=2,
+                      fc_samples=1, frontier=FrontierConfig(n_max=1), steps=2, deadline_s=10.0, metrics_every=0,
+                      snapshots=0, lidar=LIDAR)
+    ccfg = ClientConfig(robot_id="prob-robot", zenoh=(srv.zenoh_endpoint,), http=(srv.url,), deadline_s=10.0)
+    with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+        seen: dict[str, list] = {"pmm": [], "osmm": []}
+        for name, m in loop.maps.items():
+            def spy(*a, _merge=m.merge, _name=name, **kw):
+                seen[_name].append(kw.get("probability"))
+                return _merge(*a, **kw)
+            m.merge = spy
+        _drive(loop, frames, lambda: any(r.ok for r in loop.predictions.values()), 90)
+        assert loop.serves_probability
+        assert seen["osmm"] and all(p is None for p in seen["osmm"])
+        probs = seen["pmm"]
+        assert probs and all(p is not None and p.shape == loop.geometry.shape for p in probs)
+        assert all(0.0 <= p.min() and p.max() <= 1.0 for p in probs)
+        ok = [r for r in loop.predictions.values() if r.ok]
+        assert ok[0].merged_voxels["pmm"] > 0
