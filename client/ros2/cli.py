@@ -68,8 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     top.add_argument("--frontier-topic", default="/occdiff/frontiers",
                      help="frontier MarkerArray output (default /occdiff/frontiers)")
     top.add_argument("--publish-hz", type=float, default=2.0, help="output rate, Hz (default 2)")
-    top.add_argument("--queue-depth", type=int, default=2,
-                     help="clouds waiting at most; a newer cloud drops the oldest, counted (default 2)")
+    top.add_argument("--queue-depth", type=int, default=1,
+                     help="clouds waiting at most; a newer cloud drops the oldest, counted (default 1: "
+                          "always the newest cloud)")
     top.add_argument("--tf-wait-s", type=float, default=0.3,
                      help="seconds a cloud waits for its transform before it is dropped (default 0.3)")
     srv = parser.add_argument_group("predictions")

@@ -5,7 +5,9 @@ Threads and queues::
     Zenoh thread ── cloud sample ──> CloudQueue (bounded: the oldest is dropped, counted)
     Zenoh thread ── /tf, /tf_static, odometry ──> TfBuffer (decoded at once: small)
     loop thread: take a cloud -> decode -> transform at its stamp -> RobotLoop.process (map,
-                 merge, predict) -> every 1 / publish_hz s publish map cloud, octomap, frontiers
+                 merge, predict) -> every 1 / publish_hz s take the map's voxel sets
+    publishing thread: encode them (map cloud, octomap, frontiers) and put them on Zenoh
+                 (one snapshot waiting at most: a newer one replaces it)
 
 The loop thread is the only one that touches the map. A cloud whose transform is not there yet
 waits up to ``tf_wait_s`` (transforms often arrive just after the cloud); past that, or when its
@@ -84,7 +86,7 @@ class RosConfig:
     octomap_topic: str = "/occdiff/octomap"
     frontier_topic: str = "/occdiff/frontiers"
     publish_hz: float = 2.0
-    queue_depth: int = 2
+    queue_depth: int = 1
     tf_wait_s: float = 0.3
     max_gap_s: float = 0.2
 
@@ -192,6 +194,11 @@ class RosRobot:
         self._index = 0
         self._stamp = 0.0
         self._waiting: Received | None = None
+        self._pub_cv = threading.Condition()
+        self._pub_next: tuple[dict[str, Any], threading.Event] | None = None
+        self._pub_stop = False
+        self._pub_thread = threading.Thread(target=self._publish_loop, name="occdiff-ros-publish", daemon=True)
+        self._pub_thread.start()
 
     # ------------------------------------------------------------------ inputs (Zenoh threads)
     def _decode(self, rx: Received, msgtype: str) -> Any:
@@ -302,21 +309,51 @@ class RosRobot:
             self.step()
 
     # ------------------------------------------------------------------ outputs
-    def publish(self) -> None:
-        """Publish the merged map (cloud and octomap) and the latest frontiers now."""
-        t = time.perf_counter()
-        m, cfg, c = self.loop.primary, self.config, self.codec
+    def publish(self, *, wait: bool = False) -> None:
+        """Publish the merged map (cloud and octomap) and the latest frontiers: the voxel sets are
+        taken here (on the loop thread, between clouds), encoded and sent by the publishing thread
+        so that the next cloud does not wait for them (``wait``: block until sent)."""
+        m = self.loop.primary
         occ = m.occupied_voxels("merged")
         free = m.free_voxels("merged")
         centres = m.voxel_center(occ)
-        observed = m.is_observed(centres)
-        prob = m.probability(centres, "merged")
-        stamp = self._stamp
-        self.pub_map.publish(c.map_cloud(centres, prob, observed, cfg.map_frame, stamp), c)
-        self.pub_octomap.publish(c.octomap(binary_octree(occ, free), m.resolution, cfg.map_frame, stamp), c)
-        fr = self.loop._last_frontiers
-        pos = fr.positions if fr is not None else np.zeros((0, 3))
-        self.pub_frontiers.publish(c.frontier_markers(pos, cfg.map_frame, stamp), c)
+        snap = {"occ": occ, "free": free, "centres": centres, "observed": m.is_observed(centres),
+                "prob": m.probability(centres, "merged"), "stamp": self._stamp, "resolution": m.resolution,
+                "frontiers": (self.loop._last_frontiers.positions if self.loop._last_frontiers is not None
+                              else np.zeros((0, 3)))}
+        done = threading.Event()
+        with self._pub_cv:
+            if self._pub_next is not None:
+                self.counts["publish_skipped"] += 1  # the previous one is still being sent: send the newest
+            self._pub_next = (snap, done)
+            self._pub_cv.notify()
+        if wait:
+            done.wait(30)
+
+    def _publish_loop(self) -> None:
+        while True:
+            with self._pub_cv:
+                while self._pub_next is None and not self._pub_stop:
+                    self._pub_cv.wait()
+                if self._pub_next is None:
+                    return
+                snap, done = self._pub_next
+                self._pub_next = None
+            try:
+                self._send(snap)
+            except Exception:  # a bug in encoding must not stop the outputs for good
+                self.counts["publish_errors"] += 1
+                log.exception("publishing the map failed")
+            finally:
+                done.set()
+
+    def _send(self, snap: dict[str, Any]) -> None:
+        t = time.perf_counter()
+        cfg, c, stamp = self.config, self.codec, snap["stamp"]
+        self.pub_map.publish(c.map_cloud(snap["centres"], snap["prob"], snap["observed"], cfg.map_frame, stamp), c)
+        self.pub_octomap.publish(c.octomap(binary_octree(snap["occ"], snap["free"]), snap["resolution"],
+                                           cfg.map_frame, stamp), c)
+        self.pub_frontiers.publish(c.frontier_markers(snap["frontiers"], cfg.map_frame, stamp), c)
         self.counts["published"] += 1
         self.publish_ms.append((time.perf_counter() - t) * 1e3)
 
@@ -338,6 +375,10 @@ class RosRobot:
         }
 
     def close(self) -> None:
+        with self._pub_cv:
+            self._pub_stop = True
+            self._pub_cv.notify()
+        self._pub_thread.join(30)
         self.loop.close()
         if self._own_graph:
             self.graph.close()

@@ -98,6 +98,10 @@ class FakeRobot:
         else:
             self.pubs[topic].put(cdr, attachment=att)
 
+    def matched(self) -> bool:
+        """Whether every plain publisher has a matching subscriber (Zenoh's routing has settled)."""
+        return all(p.matching_status.matching for p in self.pubs.values() if isinstance(p, zenoh.Publisher))
+
     def close(self) -> None:
         for t in self.tokens:
             t.undeclare()

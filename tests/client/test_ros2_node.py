@@ -109,7 +109,7 @@ def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
         try:
             assert wait_for(lambda: ros.counts["tf_static_messages"] == 1), "no /tf_static from the cache"
             assert wait_for(lambda: subscribed(robot, ros.graph.zid)), "occdiff's subscriptions never showed"
-            time.sleep(0.3)  # the router learns the subscriptions with the tokens; let both settle
+            assert wait_for(robot.matched), "the robot's publishers never matched occdiff's subscriptions"
             for topic, raw in msgs:
                 if topic != "/tf_static":
                     robot.put(topic, raw)
@@ -126,7 +126,7 @@ def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
             assert sum("/MP/%/%/occdiff/%occdiff%" in t for t in tokens) == 3
             time.sleep(0.2)
             n0 = len(out.got.get("occdiff/octomap", []))
-            ros.publish()
+            ros.publish(wait=True)
             assert wait_for(lambda: len(out.got.get("occdiff/octomap", [])) > n0)
         finally:
             stop.set()
@@ -197,8 +197,7 @@ def test_bad_input_is_a_log_line_and_a_counter(router, caplog, robot_distro, lab
                              tf_wait_s=0.2), RobotConfig(predict_every=0))
     caplog.set_level(logging.INFO)
     try:
-        assert wait_for(lambda: subscribed(robot, ros.graph.zid))
-        time.sleep(0.3)
+        assert wait_for(lambda: subscribed(robot, ros.graph.zid)) and wait_for(robot.matched)
         robot.put("/tf_static", _tf_msg(c, 0.0, "base_link", "lidar", (0, 0, 0.5)))
         for k in range(11):
             robot.put("/tf", _tf_msg(c, 10.0 + 0.1 * k, "odom", "base_link", (0.1 * k, 0, 0)))
