@@ -1,4 +1,4 @@
-"""The layout rules of DESIGN.md: packaging mapping, import directions, a light client."""
+"""The layout rules of docs/architecture.md: packaging mapping, import directions, a light client."""
 
 from __future__ import annotations
 
