@@ -1,4 +1,4 @@
-"""Frontier identification and ranking, GBPlanner-style (paper, III-B and Eq. 1; DESIGN.md).
+"""Frontier identification and ranking, GBPlanner-style (paper, III-B and Eq. 1; gbplanner_ros ground-robot config).
 
 Around the robot, in the map's known free space:
 
@@ -100,8 +100,8 @@ class GainSensor:
 
 @dataclass(frozen=True)
 class FrontierConfig:
-    """Settings of the frontier search (defaults: DESIGN.md's GBPlanner ground-robot values where it
-    gives them, the paper's 7 m, and choices stated here).
+    """Settings of the frontier search (defaults: GBPlanner's ground-robot values, from gbplanner_ros, where
+    it gives them, the paper's 7 m, and choices stated here).
 
     Attributes:
         max_distance: metres; vertices and frontiers lie within this of the robot (paper: 7 m).

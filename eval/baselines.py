@@ -3,8 +3,8 @@
 Both take observed ternary cubes ``[z, x, y]`` (UNKNOWN=0, FREE=1, OCCUPIED=2), one ``(nz, nx, ny)``
 or a batch ``(N, nz, nx, ny)``, and return the boolean occupied mask of the same shape.
 
-:func:`geometric_completion` is meant as a fair, strong reference (DESIGN.md "Training on this CPU":
-a naive rule that copies wall profiles everywhere scores worse than the sensor alone). It only ever
+:func:`geometric_completion` is meant as a fair, strong reference (docs/training.md, "Earlier model-type
+comparison": a naive rule that copies wall profiles everywhere scores worse than the sensor alone). It only ever
 turns UNKNOWN voxels occupied, never overrides an observation, and works in the cube's own axes
 (cubes are axis-aligned with the map, as the buildings' walls mostly are):
 

@@ -92,7 +92,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the paper's Table I network: 101,144,845 parameters at 13 height layers, 101,167,895 at 23
     "paper": {"block_out_channels": (128, 256, 512, 512), "layers_per_block": 2,
               "down_block_types": _DOWN, "up_block_types": _UP},
-    # predicts a cube in about a second on a 2-core CPU, batched (DESIGN.md, "Training on this CPU")
+    # small enough to train and serve on a CPU (timings: bench/results/engine.md, docs/training.md)
     "cpu": {"block_out_channels": (32, 64, 128, 128), "layers_per_block": 1,
             "down_block_types": _DOWN, "up_block_types": _UP},
     # for fast tests only; GroupNorm needs channels divisible by the group count

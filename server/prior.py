@@ -2,7 +2,8 @@
 
 An optional extra input of the ``conditioned`` U-Net (card ``condition`` entry ``"geometric_prior"``):
 the model then learns a residual over a strong hand-made completion instead of learning floors and
-walls from scratch, which a CPU cannot train long enough for (DESIGN.md, "Training on this CPU").
+walls from scratch, which a CPU cannot train long enough for (docs/training.md, "Earlier model-type
+comparison").
 
 The rule follows the geometric-completion baseline of ``occdiff.eval.baselines`` (which the server may
 not import): in the cube's own axes,

@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = Settings.from_args(args, os.environ)
-    # the engine thread holds the CPU: switch often so the front-ends' threads still answer in ms (DESIGN.md)
+    # the engine thread holds the GIL for a whole batch: switch often so the front-ends' threads still answer
+    # (docs/architecture.md, "Why the threads")
     sys.setswitchinterval(cfg.switch_interval_s)
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from occdiff.server.devices import resolve_precision, select_device

@@ -3,7 +3,7 @@
 The paper's recipe is the default (section IV): DDPM with 1,000 noise steps, noise (epsilon)
 prediction, AdamW, a cosine learning-rate schedule after a 500-step linear warm-up from 1e-6 to
 1e-4, batch 32. Everything is a flag, because on a CPU that recipe fills unknown space with noise
-(DESIGN.md, "Training on this CPU"); v- or sample-prediction, the ``conditioned`` model type and a
+(docs/training.md, "Earlier model-type comparison"); v- or sample-prediction, the ``conditioned`` model type and a
 loss that weighs the unobserved part are the levers.
 
 One step: draw a batch of training cubes, rotate/flip them in x-y, optionally hide part of each
@@ -54,7 +54,7 @@ class TrainConfig:
     trailing DDIM steps only ever sees t = 999 (and 499), so its capacity need not go to small t.
     ``prior_skip``: the card's :attr:`~occdiff.server.model.ModelCard.prior_skip`; a fresh model then starts
     with a zeroed output convolution, i.e. exactly at its prior skip term.
-    ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (AMX: about 2-3x faster);
+    ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (worth it on CPUs with AMX);
     CUDA always uses bf16 autocast.
     """
 

@@ -11,7 +11,7 @@
 - answers queries on ``occdiff/v1/servers/{server_id}/model`` with the ``GET /v1/model`` JSON, from a thread of
   its own fed the same way (``queue="model_queries"``).
 
-``mode="router"``: this session is the router robots connect to (listens on the endpoint);
+``mode="router"``: the service's own Zenoh session is the router robots connect to (listens on the endpoint);
 ``mode="client"``: it connects to an existing router. Scouting is always off.
 """
 

@@ -13,8 +13,8 @@ Default prediction values, and why (the paper leaves them to the user, asking on
   (+0.85) and half a sensor miss (-0.41), so the LiDAR always outweighs a sample. Equal magnitudes
   make several samples of one pose a majority vote (occupied iff more samples say occupied than free),
   which is what "the merged map filters out unlikely voxel predictions" (paper, Fig. 4) needs: the
-  models here predict occupied voxels at low precision (DESIGN.md: 0.37 on the unknown part), and a
-  one-in-three vote would keep their speckle.
+  models here predict occupied voxels at low precision (docs/training.md, "Earlier model-type
+  comparison"), and a one-in-three vote would keep their speckle.
 - ``clamp = (0.3, 0.7)``: a voxel only predictions have touched never gets surer than one sensor hit
   would make it, so repeated predictions cannot build up a belief the sensor then needs many scans
   to undo: one hit turns a fully predicted-free voxel occupied, three misses turn a fully

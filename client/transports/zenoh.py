@@ -229,7 +229,7 @@ class ZenohPredictor:
         try:
             payload = encode(request)
             # the server's decoder, run here: a request it cannot decode would be answered without
-            # its request id (unmatchable), so it fails now with the server's precise error (~0.1 ms)
+            # its request id (unmatchable), so it fails now with the server's precise error (cheap next to a put)
             decode(payload, expect=PredictRequest)
         except (OccdiffError, TypeError, ValueError) as exc:
             fail_future(fut, exc if isinstance(exc, OccdiffError) else FieldValueError(str(exc)))

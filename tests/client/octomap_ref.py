@@ -23,7 +23,7 @@ def _sorted(ijk: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def octomap_voxels(tree: pyoctomap.OcTree) -> tuple[np.ndarray, np.ndarray]:
     """Every leaf voxel of ``tree`` (pruned leaves expanded): sorted voxel keys and float32 log-odds.
 
-    Iterator coordinates are float32 (DESIGN.md): the lattice index is recovered by rounding.
+    pyoctomap's iterator coordinates are float32: the lattice index is recovered by rounding, not flooring.
     """
     res = tree.getResolution()
     rows = [(*leaf.getCoordinate(), leaf.getSize(), leaf.current_node.getLogOdds()) for leaf in tree.begin_leafs()]
