@@ -233,6 +233,8 @@ def _private(path: Path) -> None:
 
 def make_ca(folder: Path, *, days: int, name: str = "occdiff fleet CA") -> tuple[Path, Path]:
     """A self-signed CA (EC P-256): ``(ca.pem, ca-key.pem)`` in ``folder``."""
+    # absolute: openssl runs in ``folder``, where a relative ``folder`` would name a subfolder of itself
+    folder = folder.resolve()
     cert, key = folder / "ca.pem", folder / "ca-key.pem"
     _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
              "-keyout", str(key), "-out", str(cert), "-days", str(days), "-subj", f"/CN={name}",
@@ -250,6 +252,7 @@ def issue_certificate(folder: Path, name: str, *, ca: tuple[Path, Path], dns: Se
     ``not_after`` (UTC) set its validity window (default: now for ``days``)."""
     start = not_before or dt.datetime.now(dt.UTC) - dt.timedelta(minutes=5)
     end = not_after or start + dt.timedelta(days=days)
+    folder = folder.resolve()  # absolute: openssl runs in a temporary folder
     cert, key = folder / f"{name}.pem", folder / f"{name}-key.pem"
     sans = [f"DNS:{d}" for d in (name, *dns)] + [f"IP:{ip}" for ip in ips]
     with tempfile.TemporaryDirectory(prefix="occdiff-ca-") as tmp:

@@ -110,3 +110,14 @@ def test_security_init_with_mtls_makes_a_ca_and_one_certificate_each(tmp_path):
     assert verify.returncode == 0, verify.stderr
     assert json.loads((out / "scout.json5").read_text())["transport"]["link"]["tls"]["root_ca_certificate"] == \
         "/etc/occdiff/zenoh/ca.pem"
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command line")
+def test_security_init_takes_a_relative_out_folder(tmp_path, monkeypatch):
+    # as documented: `occdiff security init ... --out security` in the folder of compose.yaml
+    monkeypatch.chdir(tmp_path)
+    assert main(["security", "init", "--robots", "1", "--hosts", "router", "--out", "security",
+                 "--paths-as", "/etc/occdiff/zenoh"]) == 0
+    for name in ("ca", "router", "robot-1", "server"):
+        assert (tmp_path / "security" / f"{name}.pem").is_file() and (tmp_path / "security" / f"{name}-key.pem").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["security"]
