@@ -1,9 +1,12 @@
-"""The paper's own numbers (``shared/paper``, sections IV-V) and the prototype's, to print beside ours.
+"""The paper's own numbers (sections IV-V) and the prototype's, to print beside ours.
+
+The paper: "Online Diffusion-Based 3D Occupancy Prediction at the Frontier with Probabilistic Map
+Reconciliation".
 
 Nothing here is measured by occdiff: these are constants transcribed from the paper's Table I,
-Table II, Fig. 7 (the tikz bars of its two IoU probability mass functions) and text, and from
-DESIGN.md's measurements of the authors' prototype. :mod:`occdiff.eval.paper_report` prints them
-in the column "paper" beside the columns this machine measured.
+Table II, Fig. 7 (the tikz bars of its two IoU probability mass functions) and text, and the
+measurements of the authors' prototype in docs/architecture.md ("Wire protocol v1").
+:mod:`occdiff.eval.paper_report` prints them in the column "paper" beside the columns this machine measured.
 """
 
 from __future__ import annotations
@@ -30,11 +33,11 @@ TABLE_I: dict[str, dict[str, Any]] = {
         "params": 101_144_845, "step_s": 0.0147, "inference_s": 0.4437, "backbone_s": None, "end_to_end_s": 0.4437},
 }
 
-# DESIGN.md: the authors' Flask prototype sends numpy arrays as JSON strings; occdiff's wire format.
+# the authors' Flask prototype sends numpy arrays as JSON strings; occdiff's wire format beside it
 PROTOTYPE_TRANSPORT: dict[str, Any] = {
     "prototype_json_encode_s": 0.453, "prototype_json_bytes": 581_000,
     "msgpack_roundtrip_s": 0.00008, "msgpack_bytes": 23_600,
-    "source": "DESIGN.md, 'Upstream transport, for comparison' (2-core CPU, before any project code)",
+    "source": "docs/architecture.md, 'Wire protocol v1' (throwaway scripts on a 2-core x86-64 CPU)",
 }
 
 # Table II: FID and KID x 1000 of the local occupancy grids (real robot, two environments).

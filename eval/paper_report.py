@@ -82,7 +82,7 @@ def _header(r: dict[str, Any]) -> list[str]:
         + (" (the model card's default)" if plan.get("steps") is None else ""),
         f"- plan: `{plan['name']}`, seed {r['seed']}, torch deterministic, {r['threads']} CPU thread(s)",
         f"- machine: {mach.get('cpu')}, {mach.get('cpu_count')} cores, {mach.get('platform')}, torch {mach.get('torch')}, "
-        f"no GPU (none was lent to this task: the GPU column of Table I is the paper's only)",
+        f"no GPU (the GPU column of Table I is the paper's only)",
         f"- wall time: {r['wall_s']['total_s']:.0f} s in all ({_wall_parts(r['wall_s'])})",
         "",
     ]
@@ -190,7 +190,7 @@ def _table_i(r: dict[str, Any]) -> list[str]:
     p = PROTOTYPE_TRANSPORT
     lines += ["Transport cost of one request (the cube above, 23 x 64 x 64):", ""]
     lines += _table(["", "encode", "bytes", "decode"], [
-        ["prototype (Flask, numpy `array2string` in JSON), DESIGN.md", _s(p["prototype_json_encode_s"]),
+        ["prototype (Flask, numpy `array2string` in JSON), docs/architecture.md", _s(p["prototype_json_encode_s"]),
          _f(p["prototype_json_bytes"]), "–"],
         ["prototype style re-created here (`array2string` of the cube in JSON)", _s(w["prototype_style_encode_s"]),
          _f(w["prototype_style_bytes"]), "–"],
@@ -435,7 +435,7 @@ def _discussion(r: dict[str, Any]) -> list[str]:
 def _timing_sentence(r: dict[str, Any]) -> str:
     rows = {row["preset"]: row for row in r["table_i"]["rows"]}
     paper_gpu = TABLE_I["unconditional (the paper's model)"]
-    s = ("The paper's Table I ran on a GPU; no GPU was lent to this task, so only CPU numbers were measured. ")
+    s = ("The paper's Table I ran on a GPU; this report ran on a CPU only, so only CPU numbers were measured. ")
     big, small = rows.get("paper"), next((v for k, v in rows.items() if k != "paper"), None)
     if big and big.get("step_s"):
         s += (f"The paper's 101M-parameter network takes {big['step_s'] / paper_gpu['step_s']:.0f}x the paper's GPU "

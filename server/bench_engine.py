@@ -4,8 +4,8 @@ For each preset (random-init weights are fine for timing) or a model directory, 
 ``B``, the engine runs ``B`` one-sample jobs with random observations (about 60% of the cube unknown)
 for ``--steps`` steps, ``--repeats`` times after a warm-up. Side by side, in the same process, the
 plain diffusers loop (``UNet2DModel`` + ``DDPMScheduler``, ``torch.inference_mode``, no inpainting)
-runs on a copy of the same weights: the baseline DESIGN.md measured (568 ms per step at batch 1 for
-``paper`` on a 2-core CPU).
+runs on a copy of the same weights: the baseline the engine is held to (its numbers:
+``bench/results/engine.md``, "The baseline").
 
 Engine precisions (``--precision fp32,bf16``) run side by side too. Reported per batch size: median
 per-step latency, per-sample-step time, samples per second at the
@@ -87,7 +87,7 @@ def _random_jobs(geometry: Any, n: int, steps: int, sampler: str, seed: int) -> 
 
 
 def _plain_loop(unet: Any, card: Any, batch: int, steps: int, device: Any) -> tuple[float, float]:
-    """Seconds for one run of the plain diffusers DDPM loop (what DESIGN.md measured): no inpainting."""
+    """Seconds for one run of the plain diffusers DDPM loop (the baseline in bench/results/engine.md): no inpainting."""
     import torch
     from diffusers import DDPMScheduler
 

@@ -54,7 +54,7 @@ class TrainConfig:
     trailing DDIM steps only ever sees t = 999 (and 499), so its capacity need not go to small t.
     ``prior_skip``: the card's :attr:`~occdiff.server.model.ModelCard.prior_skip`; a fresh model then starts
     with a zeroed output convolution, i.e. exactly at its prior skip term.
-    ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (worth it on CPUs with AMX);
+    ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (its speed-up on a CPU: docs/training.md);
     CUDA always uses bf16 autocast.
     """
 

@@ -31,7 +31,7 @@ def test_room_cubes_are_plausible(geometry):
         assert (col == OCCUPIED).any() and (col == FREE).any()
     if geometry is DEFAULT_GEOMETRY:
         unknown = np.mean([(room_cube(rng, geometry) == UNKNOWN).mean() for _ in range(8)])
-        assert 0.4 < unknown < 0.95  # most of a robot-centric cube is unseen (DESIGN: 63 %)
+        assert 0.4 < unknown < 0.95  # most of a robot-centric cube is unseen (docs/training.md: 63 %)
 
 
 def test_verify_response_names_each_problem():
