@@ -103,7 +103,8 @@ class Publisher:
         return len(payload)
 
     def close(self) -> None:
-        for e in (self._token, self._pub):
+        entities: tuple[Any, ...] = (self._token, self._pub)
+        for e in entities:
             try:
                 e.undeclare()
             except Exception:  # already gone with the session
@@ -199,6 +200,7 @@ class RosGraph:
                 self.counts["callback_errors"] += 1
                 log.exception("%s: sample handler failed", topic)
 
+        sub: Any
         if q.durability == TRANSIENT_LOCAL:
             sub = zenoh.ext.declare_advanced_subscriber(
                 self.session, key, on_sample,
@@ -219,7 +221,7 @@ class RosGraph:
             except Exception:  # undeclaring twice, or the session already closed
                 pass
         self._entities.clear()
-        self.session.close()
+        self.session.close()  # type: ignore[no-untyped-call]
 
     def __enter__(self) -> RosGraph:
         return self

@@ -67,11 +67,11 @@ class Codec:
     def type_hash(self, msgtype: str) -> str:
         """The type-hash chunk of a data key: ``RIHS01_<hex>``, or ``TypeHashNotSupported`` on Humble."""
         if self.distro == "humble":
-            return NO_TYPE_HASH
+            return str(NO_TYPE_HASH)
         return str(self.store.hash_rihs01(msgtype))
 
     def dds_name(self, msgtype: str) -> str:
-        return dds_type_name(msgtype)
+        return str(dds_type_name(msgtype))
 
     # ------------------------------------------------------------------ CDR
     def encode(self, msg: Any) -> bytes:
@@ -126,7 +126,7 @@ class Codec:
         """A ``MarkerArray``: delete the previous markers, then one sphere list (namespace
         ``frontiers``) at ``(N, 3)`` metres."""
         t = self.types
-        Marker = t["visualization_msgs/msg/Marker"]
+        Marker: Any = t["visualization_msgs/msg/Marker"]
         P = t["geometry_msgs/msg/Point"]
         pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         pose = t["geometry_msgs/msg/Pose"](P(0.0, 0.0, 0.0), t["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0))

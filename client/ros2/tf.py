@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 LookupFailure = Literal["unknown_frame", "not_connected", "tf_not_yet", "tf_stale"]
 
 
-class TfBuffer(_TfBuffer):
+class TfBuffer(_TfBuffer):  # type: ignore[misc]
     """Args:
         max_gap_s: seconds a stamp may lie beyond the transforms of an edge (or inside a gap).
         cache_s: seconds of dynamic history kept per edge, behind its newest transform.
