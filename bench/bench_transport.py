@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads of the engine and the server (default 1: on a shared, busy CPU more "
-                        "threads spin in OpenMP barriers and run 10x slower)")
+                        "threads spin in OpenMP barriers; see bench/results/engine.md)")
     p.add_argument("--rounds", type=int, default=5, help="overhead rounds (direct, HTTP, Zenoh each)")
     p.add_argument("--robots", type=int, default=8)
     p.add_argument("--batch", type=int, default=8, help="engine batch = server max batch samples")

@@ -1,10 +1,9 @@
 """How much ``occdiff eval paper`` does: the sizes that decide its run time on a 2-core CPU.
 
-:data:`FULL` is the committed report: with the shipped model (2 diffusion steps by its card) about
-10-12 minutes on the 2-core machine this project is built on, shared with other work; a 30-step
-model is held to about 20-25 minutes by the sample-step budget (see the report's "Sizes and run
-time"). :data:`QUICK` is the end-to-end smoke run of the tests (well under a minute with a tiny
-model). Every size is stated in the report it produces.
+:data:`FULL` is the committed report; the sample-step budget holds a many-step model to a bounded
+run time (see the report's "Sizes and run time"). :data:`QUICK` is the end-to-end smoke run of the
+tests, with a tiny model. Every size is stated in the report it produces; run times on a 2-core CPU
+are in ``bench/results/runtimes.md``.
 
 Worlds (:attr:`PaperPlan.worlds`):
 

@@ -204,9 +204,9 @@ def time_table_i(plan: PaperPlan, model_dir: Path, *, threads: int, seed: int, s
                 print(f"occdiff eval paper: Table I row {entry!r} ({desc['weights']}) ...", flush=True)
             unet, card = load_model(path)
             row: dict[str, Any] = {**desc, "params": count_parameters(unet)}
-            batch = plan.timing_batch if card.preset != "paper" else 0  # 8 x 30 steps of 101M params: minutes here
+            batch = plan.timing_batch if card.preset != "paper" else 0  # 101M params: far too slow on a CPU to batch
             engine = Engine(unet, card, device="cpu", threads=threads, max_batch_samples=max(1, batch))
-            # the paper preset takes ~20-30 s per 30-step inference on this CPU: one timed repeat
+            # the paper preset is slow on a CPU (bench/results/runtimes.md): one timed repeat
             repeats = 1 if card.preset == "paper" else plan.timing_repeats
             row.update(time_engine(engine, steps=plan.timing_steps, repeats=repeats, batch=batch))
             del engine, unet
@@ -223,7 +223,7 @@ def time_table_i(plan: PaperPlan, model_dir: Path, *, threads: int, seed: int, s
                     ccfg = ClientConfig(robot_id="paper-timing", zenoh=(srv.zenoh_endpoint,), http=(srv.http_url,),
                                         deadline_s=900.0)
                     with PredictionClient(ccfg) as client:
-                        # the paper preset: one request (~45 s here); the server warmed its engine up at start
+                        # the paper preset: one request (slow on a CPU); the server warmed its engine up at start
                         big = card.preset == "paper"
                         row["end_to_end"] = time_end_to_end(client, m, origins, card_geo, steps=plan.timing_steps,
                                                             requests=1 if big else plan.e2e_requests,

@@ -10,8 +10,8 @@
 4. Writes the report folder (default ``demo-report/``): Fig.-1-like pictures, metrics JSON,
    timings, a README.md summary.
 
-The prediction load is sized for a 2-core CPU (see :data:`FULL` / :data:`QUICK`): about 3 minutes
-for the full tour, well under 90 s with ``--quick``.
+The prediction load is sized for a 2-core CPU (see :data:`FULL` / :data:`QUICK`; run times:
+``bench/results/runtimes.md``).
 
 This module lives in the top-level ``occdiff`` package because it is the one place that imports
 both halves (the client never imports the server).
@@ -65,11 +65,11 @@ class DemoPlan:
 
 
 # One round = 1 RC cube + up to 2 FC cubes, 3 samples each (odd: with PMM's symmetric +/- votes an even split
-# sums to log-odds 0, which OctoMap's ">= threshold" rule calls occupied), 9 samples in one engine batch x 8 DDIM
-# steps (when asked for): 6-12 s on one core of this (shared) CPU with the cpu preset (75-150 ms per sample-step). The robot drives
-# 0.5 m per 0.3 s, so the tour takes 85-125 s and a new round goes out as soon as the last one is merged (every
-# 15-30 poses). By default the card's own steps and sampler are used: the shipped model was tuned at 1 DDPM
-# step and gets worse with more DDIM steps (reports/paper, quality against steps).
+# sums to log-odds 0, which OctoMap's ">= threshold" rule calls occupied), 9 samples in one engine batch. The robot
+# drives 0.5 m per 0.3 s and a new round goes out as soon as the last one is merged, so rounds pace themselves to
+# the server (times on a 2-core CPU: bench/results/runtimes.md). By default the card's own steps and sampler are
+# used: the shipped model was tuned at 1 DDPM step and gets worse with more DDIM steps (reports/paper, quality
+# against steps).
 FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=2, steps=None,
                 metrics_every=15, snapshots=4, deadline_s=40.0, drain_s=20.0, pace_s=0.3)
 QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=None,
