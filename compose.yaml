@@ -1,9 +1,15 @@
-# occdiff deployment: one Zenoh router, prediction server replicas, two simulated robots, optional Prometheus.
+# occdiff deployment: one Zenoh router, prediction server replicas, simulated robots, optional Prometheus.
 #
 #   docker compose --profile gpu up -d --build          # servers on the NVIDIA GPU (default model: models/occdiff-cpu)
 #   docker compose --profile cpu up -d --build          # servers on CPU only
 #   docker compose --profile gpu --profile monitoring up -d   # + Prometheus on 127.0.0.1:9090
 #   docker compose --profile gpu up -d --scale server=4       # more replicas
+#
+# The same fleet with mutual TLS and the router's access control (docs/security.md), from the files of
+#   occdiff security init --robots 4 --hosts router,WORKSTATION --paths-as /etc/occdiff/zenoh --out security
+#   sudo chown -R 10001:10001 security                   # Linux: the containers' user reads the keys
+#   docker compose --profile secure up -d --build       # GPU servers; --profile secure-cpu on CPU only
+# A profile chooses the whole fleet: open (gpu, cpu) or secure (secure, secure-cpu), never both at once.
 #
 # Robots find servers through the router by their Zenoh liveliness tokens and spread requests over every
 # live replica; a replica that dies drops out within milliseconds and its requests go to the others.
@@ -31,6 +37,22 @@ x-server-environment: &server-environment
   # empty: no token; set one before exposing HTTP beyond this host (docs/deployment.md)
   OCCDIFF_API_TOKEN: ${OCCDIFF_DEPLOY_API_TOKEN:-}
 
+x-router: &router
+  image: occdiff-client:latest
+  build:
+    context: .
+    dockerfile: docker/client.Dockerfile
+  command: ["router"]
+  ports:
+    # robots on the network connect here (tcp/WORKSTATION:7447, tls/WORKSTATION:7447 when secure)
+    - "${OCCDIFF_DEPLOY_ZENOH_PORT:-7447}:7447"
+  restart: unless-stopped
+  healthcheck:
+    test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), timeout=3).close()"]
+    interval: 10s
+    timeout: 5s
+    retries: 3
+
 x-server: &server
   command: ["serve"]
   depends_on:
@@ -48,6 +70,7 @@ x-server: &server
   stop_grace_period: 40s
 
 x-robot: &robot
+  profiles: [gpu, cpu]
   image: occdiff-client:latest
   build:
     context: .
@@ -63,24 +86,38 @@ x-robot-environment: &robot-environment
   # the HTTP fallback's bearer token (the robots' other settings are their command's flags)
   OCCDIFF_API_TOKEN: ${OCCDIFF_DEPLOY_API_TOKEN:-}
 
+x-server-secure-environment: &server-secure-environment
+  <<: *server-environment
+  OCCDIFF_ZENOH: tls/router:7447
+  OCCDIFF_ZENOH_CONFIG: /etc/occdiff/zenoh/server.json5
+
+x-server-secure: &server-secure
+  <<: *server
+  depends_on:
+    router-secure:
+      condition: service_started
+  ports:
+    # HTTP only from the workstation itself (one port per replica)
+    - "127.0.0.1:${OCCDIFF_DEPLOY_HTTP_PORTS:-8000-8003}:8000"
+  volumes:
+    - ./security:/etc/occdiff/zenoh:ro
+
+x-robot-secure: &robot-secure
+  <<: *robot
+  profiles: [secure, secure-cpu]
+  depends_on:
+    router-secure:
+      condition: service_started
+  volumes:
+    - reports:/reports
+    - ./security:/etc/occdiff/zenoh:ro
+
 services:
   router:
-    image: occdiff-client:latest
-    build:
-      context: .
-      dockerfile: docker/client.Dockerfile
-    command: ["router"]
+    <<: *router
+    profiles: [gpu, cpu]
     environment:
       OCCDIFF_ROUTER_LISTEN: tcp/0.0.0.0:7447
-    ports:
-      # robots on the network connect here (tcp/WORKSTATION:7447)
-      - "${OCCDIFF_DEPLOY_ZENOH_PORT:-7447}:7447"
-    restart: unless-stopped
-    healthcheck:
-      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), timeout=3).close()"]
-      interval: 10s
-      timeout: 5s
-      retries: 3
 
   server:
     <<: *server
@@ -137,6 +174,84 @@ services:
               "--out", "/reports/robot-2", "--no-progress"]
     environment:
       <<: *robot-environment
+
+  # ---- the secure fleet: every Zenoh link is mutual TLS, the router applies the access control of
+  # `occdiff security init` (run with --paths-as /etc/occdiff/zenoh; docs/security.md). Robots speak Zenoh
+  # only: HTTP has no per-robot identity, so the servers' HTTP is published on the host's loopback only.
+
+  router-secure:
+    <<: *router
+    profiles: [secure, secure-cpu]
+    environment:
+      OCCDIFF_ROUTER_LISTEN: tls/0.0.0.0:7447
+      OCCDIFF_ZENOH_CONFIG: /etc/occdiff/zenoh/router.json5
+    volumes:
+      - ./security:/etc/occdiff/zenoh:ro
+    networks:
+      default:
+        # the name the servers and robots dial, and the router certificate's (--hosts router,...)
+        aliases: [router]
+
+  server-secure:
+    <<: *server-secure
+    profiles: [secure]
+    image: occdiff-server:cuda
+    build:
+      context: .
+      dockerfile: docker/server.Dockerfile
+      args:
+        VARIANT: cuda
+    environment:
+      <<: *server-secure-environment
+      OCCDIFF_DEVICE: cuda
+    deploy:
+      replicas: ${OCCDIFF_DEPLOY_REPLICAS:-2}
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+
+  server-cpu-secure:
+    <<: *server-secure
+    profiles: [secure-cpu]
+    image: occdiff-server:cpu
+    build:
+      context: .
+      dockerfile: docker/server.Dockerfile
+      args:
+        VARIANT: cpu
+    environment:
+      <<: *server-secure-environment
+      OCCDIFF_DEVICE: cpu
+      OCCDIFF_THREADS: ${OCCDIFF_DEPLOY_CPU_THREADS:-2}
+    deploy:
+      replicas: ${OCCDIFF_DEPLOY_REPLICAS:-2}
+
+  robot-secure-1:
+    <<: *robot-secure
+    command: ["robot", "--robot-id", "robot-1", "--world", "env2",
+              "--server", "tls/router:7447", "--zenoh-config", "/etc/occdiff/zenoh/robot-1.json5",
+              "--out", "/reports/robot-1", "--no-progress"]
+
+  robot-secure-2:
+    <<: *robot-secure
+    command: ["robot", "--robot-id", "robot-2", "--world", "env2",
+              "--server", "tls/router:7447", "--zenoh-config", "/etc/occdiff/zenoh/robot-2.json5",
+              "--out", "/reports/robot-2", "--no-progress"]
+
+  robot-secure-3:
+    <<: *robot-secure
+    command: ["robot", "--robot-id", "robot-3", "--world", "env2",
+              "--server", "tls/router:7447", "--zenoh-config", "/etc/occdiff/zenoh/robot-3.json5",
+              "--out", "/reports/robot-3", "--no-progress"]
+
+  robot-secure-4:
+    <<: *robot-secure
+    command: ["robot", "--robot-id", "robot-4", "--world", "env2",
+              "--server", "tls/router:7447", "--zenoh-config", "/etc/occdiff/zenoh/robot-4.json5",
+              "--out", "/reports/robot-4", "--no-progress"]
 
   prometheus:
     profiles: [monitoring]

@@ -1,5 +1,6 @@
-"""compose.yaml as the tests read it: loading, Compose variable interpolation, and turning a service's
-``command`` + ``environment`` into a loopback process (hosts and ports rewritten).
+"""compose.yaml as the tests read it: loading, Compose variable interpolation, which services a set of
+profiles starts, turning a service's ``command`` + ``environment`` into a loopback process (hosts and
+ports rewritten), and the ``occdiff security init`` line the secure profiles are documented with.
 
 The loopback integration test must run *the same* commands and environment the containers run, so it
 takes them from here rather than restating them.
@@ -17,10 +18,23 @@ from typing import Any
 
 import yaml
 
-__all__ = ["ROOT", "compose_schema", "free_port", "interpolate", "load_compose", "service_process"]
+__all__ = [
+    "ROOT",
+    "SECURITY_MOUNT",
+    "compose_schema",
+    "documented_security_init",
+    "free_port",
+    "interpolate",
+    "load_compose",
+    "service_process",
+    "started_services",
+]
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "compose.yaml"
+DEPLOYMENT_DOC = ROOT / "docs" / "deployment.md"
+# where the secure services see the folder of `occdiff security init` (its --paths-as)
+SECURITY_MOUNT = "/etc/occdiff/zenoh"
 
 # ${VAR}, ${VAR:-default}, ${VAR-default}, ${VAR:?message}, ${VAR?message}, $VAR and the $$ escape
 _VAR = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)(?P<op>:?[-?])?(?P<arg>[^}]*)\}"
@@ -63,6 +77,28 @@ def interpolate(value: Any, env: Mapping[str, str]) -> Any:
         return current or ""
 
     return _VAR.sub(sub, value)
+
+
+def started_services(compose: Mapping[str, Any], profiles: list[str]) -> set[str]:
+    """The services ``docker compose --profile P ... up`` starts: those without ``profiles`` and those
+    naming one of ``profiles``."""
+    return {name for name, svc in compose["services"].items()
+            if not svc.get("profiles") or set(svc["profiles"]) & set(profiles)}
+
+
+def documented_security_init(doc: Path = DEPLOYMENT_DOC) -> list[str]:
+    """The ``occdiff security init ...`` command of docs/deployment.md, as argv (``occdiff`` first).
+
+    The first line of the document that starts with it; a ``\\`` continuation joins the next line."""
+    lines = doc.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if line.strip().startswith("occdiff security init "):
+            text = line.strip()
+            while text.endswith("\\"):
+                i += 1
+                text = text[:-1] + " " + lines[i].strip()
+            return text.split("#", 1)[0].split()
+    raise AssertionError(f"{doc} shows no `occdiff security init` command")
 
 
 def free_port() -> int:

@@ -1,9 +1,10 @@
-"""compose.yaml: valid Compose Specification, and the deployment issue 8 asks for.
+"""compose.yaml: valid Compose Specification, and the deployment issues 8 and 18 ask for.
 
 No Docker engine runs here, so these check what can be checked without one: the file against the
 Compose Specification JSON schema (vendored by check-jsonschema), and its structure: a router with
 scouting off, GPU and CPU server replicas, two robots, optional Prometheus, named volumes, and only
-commands the ``occdiff`` CLI really has.
+commands the ``occdiff`` CLI really has; and the secure fleet (profiles ``secure`` / ``secure-cpu``):
+the same services on ``tls/`` with the files of the documented ``occdiff security init`` mounted.
 """
 
 from __future__ import annotations
@@ -13,7 +14,15 @@ import copy
 import jsonschema
 import pytest
 import yaml
-from compose_file import ROOT, compose_schema, interpolate, load_compose
+from compose_file import (
+    ROOT,
+    SECURITY_MOUNT,
+    compose_schema,
+    documented_security_init,
+    interpolate,
+    load_compose,
+    started_services,
+)
 
 from occdiff.cli import COMMANDS
 
@@ -57,6 +66,23 @@ def _flag_values(command: list[str], flag: str) -> list[str]:
     return [command[i + 1] for i, a in enumerate(command[:-1]) if a == flag]
 
 
+OPEN = {"gpu": {"router", "server", "robot-1", "robot-2"}, "cpu": {"router", "server-cpu", "robot-1", "robot-2"}}
+SECURE_ROBOTS = {f"robot-secure-{i}" for i in range(1, 5)}
+SECURE = {"secure": {"router-secure", "server-secure", *SECURE_ROBOTS},
+          "secure-cpu": {"router-secure", "server-cpu-secure", *SECURE_ROBOTS}}
+
+
+@pytest.mark.parametrize("profile", [*OPEN, *SECURE])
+def test_each_server_profile_starts_one_whole_fleet(compose, profile):
+    # A profile can only add services, so the open router and robots carry the open profiles: with a
+    # secure profile they must not start beside the secure router (one host port 7447, one alias `router`).
+    assert started_services(compose, [profile]) == {**OPEN, **SECURE}[profile]
+    assert started_services(compose, [profile, "monitoring"]) == {**OPEN, **SECURE}[profile] | {"prometheus"}
+    zenoh_ports = [p for n in started_services(compose, [profile]) for p in compose["services"][n].get("ports", [])
+                   if str(p).endswith(":7447")]
+    assert len(zenoh_ports) == 1, zenoh_ports
+
+
 def test_robot_commands_parse_with_occdiff_robot(compose):
     import argparse
 
@@ -69,6 +95,14 @@ def test_robot_commands_parse_with_occdiff_robot(compose):
         args = parser.parse_args(command[1:])
         assert args.world == "env2" and args.robot_id == name and str(args.out) == f"/reports/{name}"
         assert parse_servers(args.server) == (("tcp/router:7447",), ("http://predictor:8000",))
+        assert args.zenoh_config is None
+    for name in sorted(SECURE_ROBOTS):
+        robot_id = name.replace("-secure", "")
+        args = parser.parse_args(interpolate(compose, {})["services"][name]["command"][1:])
+        assert args.world == "env2" and args.robot_id == robot_id and str(args.out) == f"/reports/{robot_id}"
+        # Zenoh only: HTTP has no per-robot identity, so a secure robot has no HTTP fallback
+        assert parse_servers(args.server) == (("tls/router:7447",), ())
+        assert args.zenoh_config == f"{SECURITY_MOUNT}/{robot_id}.json5"
 
 
 def test_every_command_is_an_occdiff_subcommand(compose):
@@ -94,39 +128,81 @@ def test_router_listens_on_all_interfaces_and_everyone_connects_to_it(compose):
         assert _flag_values(services[name]["command"], "--server") == ["tcp/router:7447", "http://predictor:8000"]
 
 
-def test_servers_gpu_reservation_cpu_profile_and_replicas(compose):
+def test_the_secure_fleet_speaks_tls_to_its_router_with_the_mounted_files(compose):
     services = compose["services"]
-    gpu, cpu = services["server"], services["server-cpu"]
-    assert gpu["profiles"] == ["gpu"] and cpu["profiles"] == ["cpu"]
+    router = services["router-secure"]
+    assert router["command"] == ["router"]
+    assert router["environment"] == {"OCCDIFF_ROUTER_LISTEN": "tls/0.0.0.0:7447",
+                                     "OCCDIFF_ZENOH_CONFIG": f"{SECURITY_MOUNT}/router.json5"}
+    assert router["healthcheck"] == services["router"]["healthcheck"]
+    assert "router" in router["networks"]["default"]["aliases"]  # the name dialled, and in the certificate
+    mount = f"./security:{SECURITY_MOUNT}:ro"
+    for name in ("router-secure", "server-secure", "server-cpu-secure", *SECURE_ROBOTS):
+        assert mount in services[name]["volumes"], name
+        assert services[name]["volumes"] == [*(["reports:/reports"] if "robot" in name else []), mount], name
+    for name in ("server-secure", "server-cpu-secure"):
+        env = services[name]["environment"]
+        assert env["OCCDIFF_ZENOH"] == "tls/router:7447" and env["OCCDIFF_ZENOH_MODE"] == "client", name
+        assert env["OCCDIFF_ZENOH_CONFIG"] == f"{SECURITY_MOUNT}/server.json5", name
+        assert list(services[name]["depends_on"]) == ["router-secure"], name
+        # the servers' HTTP is no way around the access control: the workstation's loopback only
+        assert all(str(p).startswith("127.0.0.1:") for p in services[name]["ports"]), name
+    for name in SECURE_ROBOTS:
+        assert list(services[name]["depends_on"]) == ["router-secure"], name
+        assert "environment" not in services[name], "a secure robot needs no HTTP token"
+
+
+def test_the_documented_security_init_writes_what_the_secure_services_read():
+    import argparse
+
+    from occdiff.commands_security import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(documented_security_init()[2:])
+    assert args.security_command == "init" and args.auth == "mtls" and args.servers == "server=*"
+    assert args.robots == 4 and str(args.out) == "security"        # robot-1..robot-4 in ./security
+    assert args.paths_as == SECURITY_MOUNT                          # the paths inside the files: the mount
+    assert "router" in args.hosts.split(",")                        # the name the secure services dial
+
+
+@pytest.mark.parametrize(("gpu_name", "cpu_name"), [("server", "server-cpu"), ("server-secure", "server-cpu-secure")])
+def test_servers_gpu_reservation_cpu_profile_and_replicas(compose, gpu_name, cpu_name):
+    services = compose["services"]
+    gpu, cpu = services[gpu_name], services[cpu_name]
+    profiles = {"server": (["gpu"], ["cpu"]), "server-secure": (["secure"], ["secure-cpu"])}[gpu_name]
+    assert (gpu["profiles"], cpu["profiles"]) == profiles
     devices = gpu["deploy"]["resources"]["reservations"]["devices"]
     assert any(d["driver"] == "nvidia" and "gpu" in d["capabilities"] for d in devices)
     assert gpu["environment"]["OCCDIFF_DEVICE"] == "cuda" and cpu["environment"]["OCCDIFF_DEVICE"] == "cpu"
     assert gpu["build"]["args"]["VARIANT"] == "cuda" and cpu["build"]["args"]["VARIANT"] == "cpu"
     defaults = interpolate(compose, {})["services"]
-    assert int(defaults["server"]["deploy"]["replicas"]) >= 2
-    assert int(defaults["server-cpu"]["deploy"]["replicas"]) >= 2
-    assert int(interpolate(compose, {"OCCDIFF_DEPLOY_REPLICAS": "5"})["services"]["server"]["deploy"]["replicas"]) == 5
+    assert int(defaults[gpu_name]["deploy"]["replicas"]) >= 2
+    assert int(defaults[cpu_name]["deploy"]["replicas"]) >= 2
+    assert int(interpolate(compose, {"OCCDIFF_DEPLOY_REPLICAS": "5"})["services"][gpu_name]["deploy"]["replicas"]) == 5
     for svc in (gpu, cpu):
         assert svc["environment"]["OCCDIFF_HTTP"] == "0.0.0.0:8000"
         assert "predictor" in svc["networks"]["default"]["aliases"]
         # a stop must leave time for the server's drain
         assert int(svc["stop_grace_period"].rstrip("s")) > int(svc["environment"]["OCCDIFF_DRAIN_TIMEOUT_S"])
     # a replica range on the host, so `--scale` does not collide on one port
-    host_ports = defaults["server"]["ports"][0].split(":")[0]
+    host_ports = defaults[gpu_name]["ports"][0].split(":")[-2]  # [127.0.0.1:]8000-8003:8000
     low, high = map(int, host_ports.split("-"))
-    assert high - low + 1 >= int(defaults["server"]["deploy"]["replicas"])
+    assert high - low + 1 >= int(defaults[gpu_name]["deploy"]["replicas"])
 
 
-def test_two_robots_write_reports_to_a_named_volume(compose):
+@pytest.mark.parametrize(("profile", "want"), [("gpu", {"robot-1", "robot-2"}),
+                                             ("secure", {f"robot-{i}" for i in range(1, 5)})])
+def test_the_robots_write_reports_to_a_named_volume(compose, profile, want):
     services = compose["services"]
-    robots = [n for n, s in services.items() if s["command"][:1] == ["robot"]]
-    assert sorted(robots) == ["robot-1", "robot-2"]
+    robots = [n for n in started_services(compose, [profile]) if services[n]["command"][:1] == ["robot"]]
     ids = {_flag_values(services[r]["command"], "--robot-id")[0] for r in robots}
-    assert ids == {"robot-1", "robot-2"}
+    assert ids == want and len(robots) == len(want)
     for r in robots:
         assert "reports:/reports" in services[r]["volumes"]
         assert any(a.startswith("/reports/") for a in services[r]["command"])
-        assert "profiles" not in services[r], "robots run in every profile"
+        # formerly "no profile": the robots now come with every server profile instead (see above)
+        assert set(services[r]["profiles"]) == ({"gpu", "cpu"} if profile in OPEN else {"secure", "secure-cpu"})
     assert "reports" in compose["volumes"]
 
 
@@ -168,7 +244,7 @@ def _settings_env(env: dict) -> dict[str, str]:
     return {k: str(v) for k, v in env.items() if v is not None}
 
 
-@pytest.mark.parametrize("service", ["server", "server-cpu"])
+@pytest.mark.parametrize("service", ["server", "server-cpu", "server-secure", "server-cpu-secure"])
 def test_server_environment_is_what_occdiff_serve_reads(compose, service):
     import argparse
     from dataclasses import fields
@@ -181,7 +257,9 @@ def test_server_environment_is_what_occdiff_serve_reads(compose, service):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     settings = Settings.from_args(parser.parse_args([]), env)
-    assert settings.http == ("0.0.0.0", 8000) and settings.zenoh == "tcp/router:7447"
+    secure = service.endswith("-secure")
+    assert settings.http == ("0.0.0.0", 8000) and settings.zenoh == ("tls" if secure else "tcp") + "/router:7447"
+    assert str(settings.zenoh_config) == (f"{SECURITY_MOUNT}/server.json5" if secure else "None")
     assert settings.zenoh_mode == "client" and settings.api_token is None  # compose's empty default: no token
     assert str(settings.model).startswith("/opt/occdiff/models/")
     with_token = _settings_env(interpolate(compose, {"OCCDIFF_DEPLOY_API_TOKEN": "t0k"})["services"][service]

@@ -5,6 +5,11 @@ free ports, the model directory to a tiny model saved for the test, the robots' 
 Both servers must get work; one is SIGKILLed mid-run; the robots must carry on with the other and every
 request must end with a correct prediction (none lost, none answered twice). The image's HEALTHCHECK
 command is run against the live and the killed server too.
+
+The secure profile the same way, from the files of the ``occdiff security init`` command that
+docs/deployment.md shows (its mount folder rewritten to the test's folder, the router dialled as
+``tls/localhost:PORT``): its robots predict through the mTLS router and its access control, and a robot
+that holds no certificate of its own is refused at the handshake.
 """
 
 from __future__ import annotations
@@ -19,7 +24,14 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from compose_file import ROOT, free_port, load_compose, service_process
+from compose_file import (
+    ROOT,
+    SECURITY_MOUNT,
+    documented_security_init,
+    free_port,
+    load_compose,
+    service_process,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -73,6 +85,14 @@ class Processes:
                 proc.kill()
         for proc in self.procs.values():
             proc.wait(timeout=10)
+
+
+def _wait_log(procs: Processes, name: str, text: str, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while text not in procs.log(name):
+        if procs.procs[name].poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"{name}: no {text!r} in its log:\n{procs.log(name)}")
+        time.sleep(0.1)
 
 
 def _wait_ready(procs: Processes, name: str, url: str, timeout_s: float = 90.0) -> None:
@@ -220,6 +240,78 @@ def test_two_replicas_share_four_robots_and_survive_a_sigkill(tmp_path):
 
         # the survivor drains and exits cleanly on SIGTERM, the router too
         for name in ("server-b", "router"):
+            procs.procs[name].send_signal(signal.SIGTERM)
+            assert procs.procs[name].wait(timeout=40) == 0, procs.log(name)
+    finally:
+        procs.stop_all()
+
+
+def test_the_secure_profile_predicts_for_its_robots_and_refuses_one_without_a_certificate(tmp_path):
+    compose = load_compose()
+    model = _tiny_model(tmp_path / "model")
+    router_port, http_port = free_port(), free_port()
+    files = tmp_path / "security"  # ./security beside compose.yaml, mounted at SECURITY_MOUNT
+    to_loopback = {"tls/0.0.0.0:7447": f"tls/localhost:{router_port}",
+                   "tls/router:7447": f"tls/localhost:{router_port}", SECURITY_MOUNT: str(files)}
+    procs = Processes(tmp_path)
+    try:
+        # the documented first-time command; WORKSTATION, its placeholder for the robots' name of the
+        # workstation, is this host's loopback name, and the mount is where the files really are
+        argv = [to_loopback.get(a, a.replace("WORKSTATION", "localhost")) for a in documented_security_init()]
+        assert argv[0] == "occdiff"
+        done = subprocess.run([sys.executable, "-m", *argv], cwd=tmp_path, env=_base_env(), capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert {f"robot-{i}.json5" for i in range(1, 5)} | {"router.json5", "server.json5"} <= \
+            {p.name for p in files.iterdir()}
+
+        args, env = service_process(compose, "router-secure", rewrite=to_loopback)
+        assert env["OCCDIFF_ZENOH_CONFIG"] == str(files / "router.json5")
+        procs.start("router-secure", args, env)
+        _wait_log(procs, "router-secure", "listening on")
+        args, env = service_process(
+            compose, "server-cpu-secure",
+            rewrite={**to_loopback, "0.0.0.0:8000": f"127.0.0.1:{http_port}",
+                     "/opt/occdiff/models/occdiff-cpu": str(model)},
+            extra_env={"OCCDIFF_SERVER_ID": "secure-a", "OCCDIFF_THREADS": "1"})
+        procs.start("server", args, env)
+        url = f"http://127.0.0.1:{http_port}"
+        _wait_ready(procs, "server", url)
+
+        outs = {}
+        for i in (1, 2):
+            args, env = service_process(compose, f"robot-secure-{i}",
+                                        rewrite={**to_loopback, "/reports": str(tmp_path / "reports")})
+            assert "--zenoh-config" in args and not any(a.startswith("http") for a in args)
+            outs[f"robot-{i}"] = tmp_path / "reports" / f"robot-{i}"
+            procs.start(f"robot-{i}", [*args, *ROBOT_TEST_FLAGS], env)
+        # robot-secure-3's command with a file that trusts the fleet's CA but holds no certificate
+        ca_only = tmp_path / "ca-only.json5"
+        ca_only.write_text(json.dumps({"transport": {"link": {"tls": {"root_ca_certificate": str(files / "ca.pem")}}}}))
+        args, env = service_process(compose, "robot-secure-3",
+                                    rewrite={**to_loopback, "/reports": str(tmp_path / "reports")})
+        args[args.index("--zenoh-config") + 1] = str(ca_only)
+        procs.start("robot-3", [*args, *ROBOT_TEST_FLAGS], env)
+
+        for r in ("robot-1", "robot-2", "robot-3"):
+            assert procs.procs[r].wait(timeout=120) == 0, procs.log(r)
+        submitted = 0
+        for r, out in outs.items():
+            summary, records = _robot_records(out)
+            pred = summary["predictions"]
+            assert pred["submitted"] >= 2, (r, pred)
+            assert pred["failed"] == {} and pred["unfinished"] == 0 and pred["ok"] == pred["submitted"], (r, pred)
+            assert {rec["server"] for rec in records} == {"secure-a"} and all(rec["ok"] for rec in records)
+            submitted += pred["submitted"]
+        assert _zenoh_ok(url) >= submitted
+
+        # no session for robot-3: it mapped on without a single prediction; both ends say why
+        refused, _ = _robot_records(tmp_path / "reports" / "robot-3")
+        assert refused["predictions"]["submitted"] == 0 and refused["predictions"]["ok"] == 0
+        assert "CertificateRequired" in procs.log("robot-3")
+        assert "peer sent no certificates" in (tmp_path / "router-secure.log").read_text(errors="replace")
+
+        for name in ("server", "router-secure"):
             procs.procs[name].send_signal(signal.SIGTERM)
             assert procs.procs[name].wait(timeout=40) == 0, procs.log(name)
     finally:
