@@ -11,7 +11,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["dijkstra_dense", "edges_clear", "volumetric_counts"]
+__all__ = ["dijkstra_dense", "edges_clear", "volumetric_counts", "volumetric_weighted"]
 
 _UNKNOWN = 0
 _FREE = 1
@@ -99,9 +99,23 @@ def volumetric_counts(block, origins, dirs, max_t):  # type: ignore[no-untyped-d
     """Unknown, free and occupied voxels seen from each origin (continuous voxel units ``(V, 3)``
     as ``(x, y, z)``) along unit ``dirs`` (R, 3), each voxel counted once per origin. A ray stops
     after the first occupied voxel, at ``max_t`` voxels, or when it leaves the block. Returns (V, 3)."""
+    weights = np.zeros((1, 1, 1), dtype=np.float32)
+    return _volumetric(block, weights, False, origins, dirs, max_t)[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def volumetric_weighted(block, weights, origins, dirs, max_t):  # type: ignore[no-untyped-def]
+    """As :func:`volumetric_counts`, and the sum of ``weights`` (float32, the block's shape) over the
+    unknown voxels each origin sees: ``(counts (V, 3), unknown_sum (V,))``."""
+    return _volumetric(block, weights, True, origins, dirs, max_t)
+
+
+@numba.njit(cache=True, nogil=True)
+def _volumetric(block, weights, weighted, origins, dirs, max_t):  # type: ignore[no-untyped-def]
     nz, nx, ny = block.shape
     seen = np.full(block.shape, -1, dtype=np.int16)  # vertex ids < 32767 (max_vertices is checked)
     out = np.zeros((origins.shape[0], 3), dtype=np.int64)
+    wsum = np.zeros(origins.shape[0], dtype=np.float64)
     for v in range(origins.shape[0]):
         ox = origins[v, 0]
         oy = origins[v, 1]
@@ -130,6 +144,8 @@ def volumetric_counts(block, origins, dirs, max_t):  # type: ignore[no-untyped-d
                 if seen[iz, ix, iy] != v:
                     seen[iz, ix, iy] = v
                     out[v, state] += 1
+                    if weighted and state == _UNKNOWN:
+                        wsum[v] += weights[iz, ix, iy]
                 if state == _OCCUPIED:
                     break
                 if tx < ty and tx < tz:
@@ -144,4 +160,4 @@ def volumetric_counts(block, origins, dirs, max_t):  # type: ignore[no-untyped-d
                     t = tz
                     tz += ddz
                     iz += sz
-    return out
+    return out, wsum

@@ -239,7 +239,8 @@ def _exploration_direction(direction: Any) -> F64 | None:
 
 
 def find_frontiers(block: Any, block_origin: Any, resolution: float, robot_position: Any,
-                   config: FrontierConfig | None = None, exploration_direction: Any = None) -> FrontierResult:
+                   config: FrontierConfig | None = None, exploration_direction: Any = None, *,
+                   unknown_weights: Any = None) -> FrontierResult:
     """Frontiers in a ternary block.
 
     Args:
@@ -250,6 +251,10 @@ def find_frontiers(block: Any, block_origin: Any, resolution: float, robot_posit
         config: search settings.
         exploration_direction: yaw (radians) or vector of the preferred exploration direction, or
             ``None`` (no direction term).
+        unknown_weights: ``[z, x, y]`` float array of the block's shape, or ``None``: a factor on
+            ``gain.unknown_weight`` per unknown voxel (e.g. a predicted probability of being free), so
+            an unknown voxel a ray meets adds ``unknown_weight * unknown_weights[voxel]`` to the
+            volumetric gain instead of ``unknown_weight``; the unknown fraction still counts voxels.
     """
     cfg = config if config is not None else FrontierConfig()
     t_start = time.perf_counter()
@@ -317,11 +322,18 @@ def find_frontiers(block: Any, block_origin: Any, resolution: float, robot_posit
     # ---- 3. volumetric gain
     g = cfg.gain
     origins = np.column_stack([vxy[reach], np.full(int(reach.sum()), rv[2])])
-    counts = fk.volumetric_counts(grid, origins, g.directions(), g.range_m / res)
     vol = np.zeros(n_v)
     unknown_frac = np.zeros(n_v)
-    weights_v = np.array([g.unknown_weight, g.free_weight, g.occupied_weight])
-    vol[reach] = counts @ weights_v
+    if unknown_weights is None:
+        counts = fk.volumetric_counts(grid, origins, g.directions(), g.range_m / res)
+        vol[reach] = counts @ np.array([g.unknown_weight, g.free_weight, g.occupied_weight])
+    else:
+        uw = np.ascontiguousarray(unknown_weights, dtype=np.float32)
+        if uw.shape != grid.shape:
+            raise GeometryError(f"unknown_weights must have the block's shape {grid.shape}, got {uw.shape}",
+                                field="unknown_weights")
+        counts, unknown_sum = fk.volumetric_weighted(grid, uw, origins, g.directions(), g.range_m / res)
+        vol[reach] = g.unknown_weight * unknown_sum + counts @ np.array([0.0, g.free_weight, g.occupied_weight])
     unknown_frac[reach] = counts[:, 0] / np.maximum(counts.sum(axis=1), 1)
     t_gain = time.perf_counter()
 

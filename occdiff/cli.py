@@ -33,6 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "loadtest": ("occdiff.client.loadtest", "drive a prediction server with simulated robots and report latency"),
     "robot": ("occdiff.client.robot_cli", "run the online robot loop (simulated world or recording) against a server"),
     "ros": ("occdiff.client.ros2.cli", "run the robot loop on a live ROS 2 robot over rmw_zenoh (no ROS install needed)"),
+    "explore": ("occdiff.eval.explore.command",
+                "explore a simulated building (GBPlanner-style goals, optional prediction-aware gain); writes JSON + PNG"),
     "demo": ("occdiff.demo", "start a server in-process and drive a simulated robot through env2; writes a report"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
     "bench": ("occdiff.commands_bench", "benchmarks writing JSON to bench/results/ (targets: engine)"),

@@ -1,0 +1,16 @@
+"""Exploration with the robot's map: goal choice, paths on observed free space, prediction-aware gain.
+
+- :mod:`~occdiff.client.explore.navigation`: the plan grid at the robot's height, shortest paths, frontier cells.
+- :mod:`~occdiff.client.explore.gain`: gain variants, the layer of predicted cubes, the tapping client.
+- :mod:`~occdiff.client.explore.planner`: one planner step (goal and path), :class:`ExploreConfig`.
+- :mod:`~occdiff.client.explore.loop`: the exploration loop around :class:`~occdiff.client.robot.RobotLoop`.
+"""
+
+from __future__ import annotations
+
+from occdiff.client.explore.gain import GAIN_VARIANTS, GainVariant, PredictionLayer, PredictionTap
+from occdiff.client.explore.loop import Explorer, ExploreRecord
+from occdiff.client.explore.planner import ExploreConfig, Planner, PlanStep
+
+__all__ = ["GAIN_VARIANTS", "ExploreConfig", "ExploreRecord", "Explorer", "GainVariant", "PlanStep", "Planner",
+           "PredictionLayer", "PredictionTap"]

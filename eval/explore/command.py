@@ -1,0 +1,62 @@
+"""``occdiff explore``: one exploration run in a simulated building; writes the run's JSON and a top-down
+picture of its trajectory into ``--out``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from occdiff.client.explore import GAIN_VARIANTS
+    from occdiff.eval.explore.serving import SERVER_HELP
+
+    parser.add_argument("--world", default="env2", help="env1, env2 or an int seed of a procedural building")
+    parser.add_argument("--variant", choices=GAIN_VARIANTS, default=None,
+                        help="gain variant (default: sensor with --server none, information otherwise)")
+    parser.add_argument("--server", default="none", help=f"predictor: {SERVER_HELP} (default none)")
+    parser.add_argument("--model", type=Path, default=None, help="model dir for --server inprocess")
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads of an in-process server")
+    parser.add_argument("--seed", type=int, default=0, help="run seed (LiDAR noise, frontier sampling, diffusion)")
+    parser.add_argument("--budget", type=float, default=200.0, help="path-length budget, metres")
+    parser.add_argument("--coverage-target", type=float, default=0.9, help="stop at this coverage")
+    parser.add_argument("--columns", type=int, default=256, help="LiDAR columns per revolution (64 beams)")
+    parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
+    parser.add_argument("--samples", type=int, default=3, help="samples per RC / FC cube")
+    parser.add_argument("--out", type=Path, default=Path("explore-run"), help="output folder")
+    parser.add_argument("--no-pictures", action="store_true", help="skip the PNG")
+
+
+def run(args: argparse.Namespace) -> int:
+    from occdiff.client.explore import ExploreConfig
+    from occdiff.eval.explore.report import _plot_trajectories
+    from occdiff.eval.explore.runs import RunSettings, run_one
+    from occdiff.eval.explore.serving import predictor
+    from occdiff.eval.explore.world import explore_world
+    from occdiff.shared.errors import ConfigError
+
+    variant = args.variant or ("sensor" if args.server == "none" else "information")
+    if variant != "sensor" and args.server == "none":
+        raise ConfigError(f"variant {variant!r} needs predictions: give --server", field="server")
+    ew = explore_world(args.world, columns=args.columns, seed=args.seed)
+    cfg = ExploreConfig(variant=variant, path_budget_m=args.budget, coverage_target=args.coverage_target,
+                        seed=args.seed)
+    settings = RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
+    with predictor(args.server if variant != "sensor" else "none", model=args.model, threads=args.threads) as (client, desc):
+        res, _ = run_one(ew, cfg, settings, client)
+    res["server"] = desc
+    args.out.mkdir(parents=True, exist_ok=True)
+    name = f"{ew.world.name}-{variant}"
+    (args.out / f"{name}.json").write_text(json.dumps(res))
+    if not args.no_pictures:
+        _plot_trajectories(args.world, [res], args.out / f"{name}.png")
+    p = res["path_to"]
+    print(f"occdiff explore {ew.world.name} {variant}: {res['stop_reason']} after {res['path_m']:.1f} m, coverage "
+          f"{res['coverage_final']:.3f}; path to 50 / 80 / 90 %: {p['50']} / {p['80']} / {p['90']} m; collisions "
+          f"{res['collisions']}, dead-end entries {res['dead_end_entries']}, replans {res['replans']}, prediction "
+          f"requests {res['prediction_requests']}; planner step median {res['plan_ms']['median']:.0f} ms; "
+          f"written to {args.out}/{name}.json", flush=True)
+    return 0

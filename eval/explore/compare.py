@@ -1,0 +1,91 @@
+"""``occdiff eval explore``: prediction-aware exploration against the sensor-only planner, side by side on
+the same worlds, seeds and budgets; writes ``runs/*.json``, ``results.json``, PNGs and ``README.md`` into
+``--out`` (default ``reports/explore/``).
+
+Each (world, variant) run is written as soon as it ends and is not run again while its file is there
+(``--fresh`` runs everything again), so an interrupted comparison goes on where it stopped; the report
+is made from whatever runs are there (``--report-only``: no new runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_arguments", "run", "run_comparison"]
+
+DEFAULT_WORLDS = "heldout8,env1,env2"
+DEFAULT_VARIANTS = "sensor,blocked,expected,information"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from occdiff.eval.explore.serving import SERVER_HELP
+
+    parser.add_argument("--out", type=Path, default=Path("reports/explore"), help="report folder")
+    parser.add_argument("--worlds", default=DEFAULT_WORLDS,
+                        help=f"comma-separated: env1, env2, procedural seeds, heldoutN (default {DEFAULT_WORLDS})")
+    parser.add_argument("--variants", default=DEFAULT_VARIANTS,
+                        help=f"gain variants (default {DEFAULT_VARIANTS}); sensor runs without predictions")
+    parser.add_argument("--server", default="inprocess", help=f"predictor of the prediction-aware variants: {SERVER_HELP}")
+    parser.add_argument("--model", type=Path, default=None, help="model dir for --server inprocess")
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads of an in-process server")
+    parser.add_argument("--seed", type=int, default=0, help="run seed (LiDAR noise, frontier sampling, diffusion)")
+    parser.add_argument("--budget", type=float, default=200.0, help="path-length budget per run, metres")
+    parser.add_argument("--coverage-target", type=float, default=0.9, help="stop a run at this coverage")
+    parser.add_argument("--columns", type=int, default=256, help="LiDAR columns per revolution (64 beams)")
+    parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
+    parser.add_argument("--samples", type=int, default=3, help="samples per RC / FC cube")
+    parser.add_argument("--fresh", action="store_true", help="run every (world, variant) again")
+    parser.add_argument("--report-only", action="store_true", help="write the report from the runs there")
+
+
+def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[str, Any]:
+    from occdiff.client.explore import ExploreConfig
+    from occdiff.eval.explore.runs import RunSettings, run_one
+    from occdiff.eval.explore.serving import predictor
+    from occdiff.eval.explore.world import explore_world, world_names
+    from occdiff.shared.errors import ConfigError
+
+    worlds = world_names(args.worlds)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    out: Path = args.out
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    settings = RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
+    todo = [(w, v) for w in worlds for v in variants
+            if args.fresh or not (runs_dir / f"{w}-{v}.json").is_file()]
+    need_server = any(v != "sensor" for _, v in todo) and not args.report_only
+    if need_server and args.server == "none":
+        raise ConfigError("prediction-aware variants need a server: give --server or --variants sensor",
+                          field="server")
+    t0 = time.monotonic()
+    server_desc: dict[str, Any] = {"server": "none"}
+    if todo and not args.report_only:
+        with predictor(args.server if need_server else "none", model=args.model, threads=args.threads) as (client, desc):
+            server_desc = desc
+            for w, v in todo:
+                ew = explore_world(w, columns=args.columns, seed=args.seed)
+                cfg = ExploreConfig(variant=v, path_budget_m=args.budget, coverage_target=args.coverage_target,  # type: ignore[arg-type]
+                                    seed=args.seed)
+                res, _ = run_one(ew, cfg, settings, client if v != "sensor" else None)
+                res["server"] = desc if v != "sensor" else {"server": "none"}
+                (runs_dir / f"{w}-{v}.json").write_text(json.dumps(res))
+                if progress:
+                    print(f"explore {w} {v}: {res['stop_reason']}, {res['path_m']:.1f} m, coverage "
+                          f"{res['coverage_final']:.3f}, 80 % at {res['path_to']['80']} m, collisions "
+                          f"{res['collisions']}, {res['wall_s']:.0f} s", flush=True)
+    from occdiff.eval.explore.report import write_report
+
+    command = "occdiff " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    return write_report(out, worlds, variants, settings=vars(args) | {"out": str(out), "model": str(args.model)},
+                        server=server_desc, command=command, wall_s=time.monotonic() - t0)
+
+
+def run(args: argparse.Namespace) -> int:
+    run_comparison(args)
+    return 0
