@@ -98,13 +98,14 @@ def gain_inputs(variant: GainVariant, sensor_block: U8, merged_block: U8 | None,
     block[predicted_wall] = OCCUPIED
     if variant == "blocked" or frequency is None or covered is None:
         return block, None
-    p_free = np.where(covered, 1.0 - frequency, prior_free).astype(np.float32)
-    if variant == "expected":
-        return block, p_free
-    if variant != "information":
+    if variant not in ("expected", "information"):
         raise ValueError(f"unknown gain variant {variant!r}")
-    disagreement = np.where(covered, 4.0 * frequency * (1.0 - frequency), 0.0).astype(np.float32)
-    return block, (p_free + disagreement_weight * disagreement).astype(np.float32)
+    f = np.asarray(frequency, dtype=np.float32)
+    weights = np.float32(1.0) - f  # the predicted probability of being free
+    if variant == "information":  # plus the disagreement 4 f (1 - f)
+        weights += np.float32(4.0 * disagreement_weight) * f * weights
+    weights[~covered] = prior_free
+    return block, weights
 
 
 class PredictionTap:

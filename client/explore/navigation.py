@@ -13,7 +13,7 @@ prediction),
   counts as seen free,
 - no observed-occupied column and no wholly unknown column lies within ``clearance`` metres of the cell
   centre (the footprint stands on space the sensor has seen),
-- the floor under it is not observed free (a hole, a stairwell).
+- the floor under it is not observed free two layers deep (a hole, a stairwell).
 
 Predictions never make a cell passable: they guide the choice of goal, only observations clear the way.
 """
@@ -79,7 +79,7 @@ def nav_grid(slab: U8, lo: tuple[int, int, int], resolution: float, sensor_layer
 
     Args:
         slab: ``[z, x, y]`` ternary box of the map's sensor view whose min corner is lattice ``lo``; its
-            layers must reach from ``floor_layer`` to above ``sensor_layer``.
+            layers must reach from under ``floor_layer`` to above ``sensor_layer``.
         lo: lattice ``(ix, iy, iz)`` of ``slab[0, 0, 0]``.
         sensor_layer, floor_layer: lattice ``iz`` of the sensor's voxel and of the floor's top voxel
             (the robot's body spans the layers above the floor up to the top of the slab).
@@ -101,7 +101,9 @@ def nav_grid(slab: U8, lo: tuple[int, int, int], resolution: float, sensor_layer
     seen_free |= gap
     unknown &= ~gap
     dist = ndimage.distance_transform_edt(~(occupied | unknown)) * resolution
-    hole = slab[kf] == FREE
+    # a hole (a stairwell): the floor layer and the one under it seen free; the floor layer alone is
+    # carved now and then by a ray grazing it before its return
+    hole = (slab[kf] == FREE) & (slab[kf - 1] == FREE) if kf >= 1 else slab[kf] == FREE
     passable = seen_free & (dist > clearance) & ~hole
     return NavGrid((int(lo[0]), int(lo[1])), float(resolution), np.asarray(passable, dtype=bool), seen_free, unknown)
 

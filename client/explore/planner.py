@@ -194,8 +194,8 @@ class Planner:
             lo_xy, hi_xy = np.minimum(lo_xy, c - 1), np.maximum(hi_xy, c + 2)
         else:
             lo_xy, hi_xy = np.asarray(box[0]), np.asarray(box[1])
-        lo = (int(lo_xy[0]), int(lo_xy[1]), floor)
-        shape = (top - floor + 1, int(hi_xy[0] - lo_xy[0]), int(hi_xy[1] - lo_xy[1]))
+        lo = (int(lo_xy[0]), int(lo_xy[1]), floor - 1)
+        shape = (top - floor + 2, int(hi_xy[0] - lo_xy[0]), int(hi_xy[1] - lo_xy[1]))
         slab = occupancy_map.cut_box(lo, shape, "sensor")
         return nav_grid(slab, lo, res, sensor, floor, cfg.clearance)
 
