@@ -82,7 +82,9 @@ def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[s
     from occdiff.eval.explore.report import write_report
 
     command = "occdiff " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
-    return write_report(out, worlds, variants, settings=vars(args) | {"out": str(out), "model": str(args.model)},
+    keep = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+            if not k.startswith("_") and isinstance(v, str | int | float | bool | Path | None)}
+    return write_report(out, worlds, variants, settings=keep,
                         server=server_desc, command=command, wall_s=time.monotonic() - t0)
 
 

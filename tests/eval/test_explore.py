@@ -1,0 +1,75 @@
+"""The exploration comparison: the paired statistic, the report, and both commands end to end (sensor only)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from occdiff.eval.explore.report import paired, write_report
+from occdiff.eval.explore.runs import dead_end_entries, path_to
+from occdiff.eval.explore.world import HELDOUT_SEEDS, world_names
+
+
+def _run(world, variant, p80, *, cov=(0.2, 0.6, 0.85, 0.9)):
+    path = [0.0, 10.0, float(p80), float(p80) + 10]
+    return {"world": world, "variant": variant, "stop_reason": "coverage target", "poses": 4, "path_m": path[-1],
+            "coverage_final": cov[-1], "path_to": {"50": path[1], "80": float(p80), "90": path[-1]},
+            "time_to_s": {"50": 1.0, "80": 2.0, "90": 3.0}, "collisions": 0, "dead_end_entries": 1, "replans": 3,
+            "blocked_replans": 0, "goals": {"local": 3, "global": 1, "none": 0}, "prediction_requests": 5,
+            "predictions_merged": 5, "plan_ms": {"median": 50.0, "p90": 60.0, "max": 70.0, "n": 4},
+            "wall_s": 4.0, "explorable_m3": 100.0,
+            "series": {"path_m": path, "wall_s": [0.0, 1.0, 2.0, 3.0], "coverage": list(cov),
+                       "observed_m3": [20.0, 60.0, 85.0, 90.0]},
+            "trajectory": [[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]}
+
+
+def test_path_to_and_turnarounds():
+    assert path_to([0.1, 0.5, 0.8], [0.0, 2.0, 5.0], 0.5) == 2.0
+    assert path_to([0.1, 0.5], [0.0, 2.0], 0.8) is None
+    poses = [[0, 0, 0, 0.0], [1, 0, 0, 0.0], [0.5, 0, 0, 3.1], [0, 0, 0, 3.1], [0, 1, 0, 1.57]]
+    assert dead_end_entries(poses) == 1
+
+
+def test_world_names_expand_heldout():
+    assert world_names("heldout3,env1") == [str(s) for s in HELDOUT_SEEDS[:3]] + ["env1"]
+
+
+def test_paired_saving_and_its_interval():
+    runs = {("a", "sensor"): _run("a", "sensor", 100), ("a", "blocked"): _run("a", "blocked", 80),
+            ("b", "sensor"): _run("b", "sensor", 100), ("b", "blocked"): _run("b", "blocked", 90),
+            ("c", "sensor"): _run("c", "sensor", 100), ("c", "blocked"): _run("c", "blocked", 103)}
+    c = paired(runs, ["a", "b", "c"], "blocked")
+    assert c["n"] == 3 and c["mean_saving"] == pytest.approx((0.2 + 0.1 - 0.03) / 3)
+    assert c["ci95"][0] < c["mean_saving"] < c["ci95"][1]
+    assert c["worst_world"] == "c" and c["never_worse_than_5_percent"] and not c["meets_10_percent"]
+
+
+def test_report_states_the_result_first(tmp_path):
+    (tmp_path / "runs").mkdir()
+    for w, v, p in (("a", "sensor", 100), ("a", "blocked", 70), ("b", "sensor", 100), ("b", "blocked", 80)):
+        (tmp_path / "runs" / f"{w}-{v}.json").write_text(json.dumps(_run(w, v, p)))
+    res = write_report(tmp_path, ["a", "b", "c"], ["sensor", "blocked"], settings={}, server={"server": "fake"},
+                       command="occdiff eval explore", wall_s=1.0, pictures=False)
+    assert res["best"]["variant"] == "blocked" and res["worlds_complete"] == ["a", "b"]
+    first = (tmp_path / "README.md").read_text().splitlines()[2]
+    assert first.startswith("**Result: the best prediction-aware variant, `blocked`") and "+25.0 %" in first
+    assert "does not meet" in first  # two worlds are not the issue's ten
+    assert json.loads((tmp_path / "results.json").read_text())["aggregate"]["sensor"]["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_occdiff_explore_and_eval_explore_sensor_only(tmp_path, capsys):
+    from occdiff.cli import main
+
+    seed = str(HELDOUT_SEEDS[0])
+    assert main(["explore", "--world", seed, "--budget", "6", "--out", str(tmp_path / "one")]) == 0
+    out = capsys.readouterr().out
+    assert "sensor" in out and "collisions 0" in out
+    assert (tmp_path / "one" / f"proc-{seed}-sensor.png").is_file()
+    assert main(["eval", "explore", "--worlds", seed, "--variants", "sensor", "--budget", "6", "--server", "none",
+                 "--out", str(tmp_path / "cmp")]) == 0
+    assert (tmp_path / "cmp" / "runs" / f"{seed}-sensor.json").is_file()
+    assert (tmp_path / "cmp" / "coverage_vs_path.png").is_file()
+    assert (tmp_path / "cmp" / "trajectories" / f"{seed}.png").is_file()
+    assert main(["explore", "--world", seed, "--variant", "blocked", "--out", str(tmp_path / "x")]) == 2
