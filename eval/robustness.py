@@ -12,9 +12,12 @@ occupied-only observations, coarser source maps, see :mod:`occdiff.sim.variants`
   the paired per-cube difference model-minus-geometric with its interval;
 - diversity where nothing was observed: the share of unobserved in-world voxels on which the ``K``
   samples disagree, and the IoU between every pair of samples there (the paper's Fig. 7);
-- calibration on unobserved in-world voxels of the per-voxel sample frequency read as a probability:
+- calibration on unobserved in-world voxels of the per-voxel sample frequency read as a probability, and
+  of the model's probability cube (its first-step clean estimate, what the server returns on request):
   expected calibration error over 10 equal-width bins and the Brier score, beside the geometric
-  completion's Brier score (its 0/1 guess read as a probability); and a reliability diagram.
+  completion's Brier score (its 0/1 guess read as a probability); and a reliability diagram. With the
+  probability cube, PMM of one prediction (``pmm_probability``: one update by the voxel's probability)
+  leaves a voxel occupied where that probability exceeds 0.5.
 
 Pure scoring functions (:func:`score_cube`, :class:`Calibration`) take arrays; :func:`run` loads data,
 runs the engine (torch, imported there) and writes JSON + PNGs.
@@ -91,9 +94,11 @@ class Calibration:
 
 def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], samples: BoolArray,
                geometric: BoolArray, frequency_cal: Calibration | None = None,
-               geometric_cal: Calibration | None = None) -> dict[str, Any]:
+               geometric_cal: Calibration | None = None, probability: npt.NDArray[np.floating[Any]] | None = None,
+               probability_cal: Calibration | None = None) -> dict[str, Any]:
     """Scores of one cube (see the module docstring); ``samples`` ``(K, z, x, y)`` bool, ``geometric`` the
-    geometric completion ``(z, x, y)``. Calibration accumulators, when given, get the unobserved voxels."""
+    geometric completion ``(z, x, y)``, ``probability`` the model's probability cube or None. Calibration
+    accumulators, when given, get the unobserved voxels."""
     inside = truth != UNKNOWN
     occ = truth == OCCUPIED
     unobserved = inside & (observed == UNKNOWN)
@@ -105,6 +110,9 @@ def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], sa
         "iou_pmm": _iou(pmm_vote(observed, samples), occ, inside),
         "unobserved_share": float(np.count_nonzero(unobserved) / max(1, np.count_nonzero(inside))),
     }
+    if probability is not None:
+        prob_occ = np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, probability > 0.5))
+        out["iou_pmm_probability"] = _iou(prob_occ, occ, inside)
     n_un = int(np.count_nonzero(unobserved))
     if k >= 2 and n_un:
         s = samples[:, unobserved]
@@ -117,6 +125,8 @@ def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], sa
             frequency_cal.add(freq, occ[unobserved])
         if geometric_cal is not None:
             geometric_cal.add(geometric[unobserved].astype(np.float64), occ[unobserved])
+        if probability is not None and probability_cal is not None:
+            probability_cal.add(probability[unobserved], occ[unobserved])
     return out
 
 
@@ -130,10 +140,12 @@ def interval(values: list[float]) -> dict[str, float | int | None]:
     return {"n": int(len(v)), "mean": round(m, 4), "lo": round(m - half, 4), "hi": round(m + half, 4)}
 
 
-def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calibration) -> dict[str, Any]:
+def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calibration,
+              prob_cal: Calibration | None = None) -> dict[str, Any]:
     """Per-kind summary of :func:`score_cube` results."""
     out: dict[str, Any] = {"cubes": len(cubes)}
-    for key in ("iou_sensor", "iou_geometric", "iou_sample", "iou_pmm", "disagree", "unobserved_share"):
+    for key in ("iou_sensor", "iou_geometric", "iou_sample", "iou_pmm", "iou_pmm_probability", "disagree",
+                "unobserved_share"):
         out[key] = interval([c.get(key) for c in cubes])
     out["pmm_minus_geometric"] = interval([c["iou_pmm"] - c["iou_geometric"] for c in cubes])
     out["pmm_minus_sensor"] = interval([c["iou_pmm"] - c["iou_sensor"] for c in cubes])
@@ -143,6 +155,8 @@ def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calib
                            "q90": float(np.quantile(pairs, 0.9)) if pairs else None, "values": pairs}
     out["calibration_frequency"] = freq_cal.result()
     out["calibration_geometric"] = {k: v for k, v in geo_cal.result().items() if k != "bins"}
+    if prob_cal is not None:
+        out["calibration_probability"] = prob_cal.result()
     return out
 
 
@@ -197,25 +211,30 @@ def run(args: argparse.Namespace) -> int:
             per_kind: dict[str, Any] = {}
             for kind in ("rc", "fc"):
                 cubes = load_cubes(path, "test", kinds=(kind,), limit=args.limit)
-                freq_cal, geo_cal = Calibration(), Calibration()
+                freq_cal, geo_cal, prob_cal = Calibration(), Calibration(), Calibration()
                 scores = []
                 t0 = time.monotonic()
                 for lo in range(0, len(cubes["truth"]), 4):
                     obs = cubes["observed"][lo:lo + 4]
                     jobs = [Job(occupied=o == OCCUPIED, free=o == FREE, n_samples=args.samples, steps=steps,
-                                sampler=sampler, seed=args.seed + lo + i) for i, o in enumerate(obs)]
-                    preds = engine.run(jobs)
+                                sampler=sampler, seed=args.seed + lo + i, probability=True)
+                            for i, o in enumerate(obs)]
+                    preds = engine.run_with_probability(jobs)
                     geo = geometric_completion(obs)
                     for i, o in enumerate(obs):
-                        scores.append(score_cube(cubes["truth"][lo + i], o, preds[i], geo[i], freq_cal, geo_cal))
-                per_kind[kind] = summarise(scores, freq_cal, geo_cal)
+                        masks, prob = preds[i]
+                        scores.append(score_cube(cubes["truth"][lo + i], o, masks, geo[i], freq_cal, geo_cal,
+                                                 prob, prob_cal))
+                per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal)
                 per_kind[kind]["seconds"] = round(time.monotonic() - t0, 1)
                 s = per_kind[kind]
                 print(f"{engine.model_id} {name} {kind}: sensor {s['iou_sensor']['mean']:.3f} geo "
                       f"{s['iou_geometric']['mean']:.3f} sample {s['iou_sample']['mean']:.3f} pmm{args.samples} "
                       f"{s['iou_pmm']['mean']:.3f} [{s['pmm_minus_geometric']['lo']:+.3f}, "
                       f"{s['pmm_minus_geometric']['hi']:+.3f}] disagree {s['disagree']['mean'] or 0:.3f} "
-                      f"ECE {s['calibration_frequency']['ece'] or 0:.3f}", flush=True)
+                      f"ECE {s['calibration_frequency']['ece'] or 0:.3f} / p-cube ECE "
+                      f"{s['calibration_probability']['ece'] or 0:.3f} pmm-p {s['iou_pmm_probability']['mean']:.3f}",
+                      flush=True)
             entry["variants"][name] = per_kind
         report["models"][str(model_dir)] = entry
     report["seconds"] = round(time.monotonic() - t_start, 1)

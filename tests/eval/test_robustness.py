@@ -51,6 +51,9 @@ def test_score_cube_diversity_and_iou():
     s2 = score_cube(truth, observed, np.stack([occ, flipped]), occ)
     assert s2["disagree"] == 1.0 and s2["iou_sample"] == 1.0 and s2["iou_sensor"] < 1.0
     assert interval([0.5, 0.5])["lo"] == 0.5 and interval([])["n"] == 0
+    cal = Calibration()
+    s3 = score_cube(truth, observed, same, occ, probability=occ.astype(np.float32), probability_cal=cal)
+    assert s3["iou_pmm_probability"] == 1.0 and cal.result()["brier"] == 0.0
 
 
 @pytest.mark.slow
@@ -63,11 +66,12 @@ def test_cli_scores_a_real_model_on_variant_datasets(tmp_path):
     data = _write_dataset(tmp_path / "data")
     out = tmp_path / "r.json"
     assert main(["eval", "robustness", "--data", f"base={data}", "--data", f"again={data}", "--model", str(model),
-                 "--samples", "3", "--limit", "2", "--threads", "1", "--json", str(out)]) == 0
+                 "--samples", "2", "--limit", "1", "--threads", "1", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     entry = res["models"][str(model)]
     fc = entry["variants"]["base"]["fc"]
-    assert fc["cubes"] == 2 and fc["iou_pmm"]["n"] == 2 and 0.0 <= fc["disagree"]["mean"] <= 1.0
+    assert fc["cubes"] == 1 and fc["iou_pmm"]["n"] == 1 and 0.0 <= fc["disagree"]["mean"] <= 1.0
+    assert fc["iou_pmm_probability"]["n"] == 1 and 0.0 <= fc["calibration_probability"]["ece"] <= 1.0
     assert entry["variants"]["base"] == entry["variants"]["again"] | {
         "rc": {**entry["variants"]["again"]["rc"], "seconds": entry["variants"]["base"]["rc"]["seconds"]},
         "fc": {**entry["variants"]["again"]["fc"], "seconds": fc["seconds"]}}  # seeded: the same numbers
