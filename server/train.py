@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "lr_at", "prior_identity_init",
-           "run", "train"]
+           "run", "train", "training_ranges"]
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 NUM_TRAIN_TIMESTEPS = 1000
@@ -360,10 +360,32 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         condition=cfg.condition,
         prior_skip=cfg.prior_skip,
         default_steps=cfg.default_steps,
+        training_ranges=state.get("training_ranges") or {},
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_model(cfg.out, shipped, card)
     _plot(cfg.out / "loss_curve.png", losses, state["evals"])
+
+
+# What datasets made before a parameter existed were generated with (occdiff.sim.dataset.DatasetParams's
+# defaults; the server may not import the simulator).
+_DATASET_DEFAULTS: dict[str, tuple[float, float]] = {
+    "sensor_height": (0.9, 1.1), "yaw_deg": (0.0, 0.0), "source_voxel": (0.1, 0.1), "dropout": (0.0, 0.0)}
+_RANGE_NAMES = {"sensor_height": "sensor_height_m", "yaw_deg": "yaw_deg", "source_voxel": "source_voxel_m",
+                "dropout": "dropout"}
+
+
+def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:
+    """The span of the robustness parameters over the training datasets' manifests, for the card's
+    ``training_ranges`` (robots compare their sensor height with ``sensor_height_m``). Yaw spans a
+    quarter turn at most in the data; training's 90° rotations and flips cover the rest of the circle."""
+    out: dict[str, list[float]] = {}
+    for key, name in _RANGE_NAMES.items():
+        spans = [tuple(m.get("params", {}).get(key, _DATASET_DEFAULTS[key])) for m in manifests]
+        out[name] = [float(min(a for a, _ in spans)), float(max(b for _, b in spans))]
+    share = [float(m.get("params", {}).get("occupied_only", 0.0)) for m in manifests]
+    out["occupied_only_share"] = [min(share), max(share)]
+    return out
 
 
 def _save_checkpoint(cfg: TrainConfig, unet: Any, ema: _EMA, opt: Any, state: dict[str, Any],
@@ -413,6 +435,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
 
         resolve_precision(device, "bf16")  # refuses a CPU without bfloat16 convolutions (ConfigError)
     manifest = read_manifest(cfg.data)
+    ranges = training_ranges([manifest] + [read_manifest(extra) for extra in cfg.extra_data])
     data = load_cubes(cfg.data, "train", kinds=cfg.kinds, limit=cfg.limit)
     for extra in cfg.extra_data:
         data = data.concat(load_cubes(extra, "train", kinds=cfg.kinds, limit=cfg.limit))
@@ -437,7 +460,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
     state: dict[str, Any] = {"train_cubes": len(data), "step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
                              "manifest_summary": {k: manifest[k] for k in ("generator", "version", "counts")
-                                                  if k in manifest}}
+                                                  if k in manifest}, "training_ranges": ranges}
     ema: _EMA
     ckpt = cfg.checkpoint_path
     if cfg.resume and ckpt.exists():
@@ -487,6 +510,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     hardware = _hardware(device)
     state["train_cubes"] = len(data)
     state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
+    state["training_ranges"] = ranges  # this segment's data (a resumed or continued run keeps training on it)
 
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
                 else torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"))

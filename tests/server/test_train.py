@@ -217,3 +217,20 @@ def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset
     assert -1.0 < res["threshold"] < 1.0 and 0.0 <= res["fc"] <= 1.0
     with pytest.raises(FieldValueError, match="eval_sampler"):
         TrainConfig(data=Path("."), out=Path("m"), eval_sampler="euler")
+
+
+def test_the_card_records_the_training_data_ranges() -> None:
+    from occdiff.server.train import training_ranges
+
+    old = {"params": {}}  # a dataset made before the robustness parameters existed
+    mixed = {"params": {"sensor_height": [0.3, 1.6], "yaw_deg": [0.0, 90.0], "source_voxel": [0.05, 0.2],
+                        "dropout": [0.0, 0.2], "occupied_only": 0.2}}
+    r = training_ranges([mixed, old])
+    assert r["sensor_height_m"] == [0.3, 1.6] and r["yaw_deg"] == [0.0, 90.0]
+    assert r["source_voxel_m"] == [0.05, 0.2] and r["occupied_only_share"] == [0.0, 0.2]
+    assert training_ranges([old])["sensor_height_m"] == [0.9, 1.1]
+    from occdiff.server.train import _DATASET_DEFAULTS
+    from occdiff.sim.dataset import DatasetParams
+
+    # what the trainer assumes for old datasets is what the simulator generated them with
+    assert {k: tuple(getattr(DatasetParams(), k)) for k in _DATASET_DEFAULTS} == _DATASET_DEFAULTS
