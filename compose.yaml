@@ -28,9 +28,10 @@ x-server-environment: &server-environment
   # room for every robot's outstanding samples: when a replica dies, the survivors take its queue
   # instead of shedding it (raise with the number of robots; beyond this the server sheds, by design)
   OCCDIFF_MAX_QUEUE_SAMPLES: ${OCCDIFF_DEPLOY_MAX_QUEUE_SAMPLES:-32}
-  # off by default; on a CPU-only workstation e.g. 4.5 with max batch 2 (docs/server.md, --latency-budget-s)
-  OCCDIFF_LATENCY_BUDGET_S: ${OCCDIFF_DEPLOY_LATENCY_BUDGET_S:-off}
-  # auto: bf16 on CUDA, float32 on CPU; bf16 on a CPU with AMX ran the shipped model 1.35-1.7x faster
+  # off by default; on a CPU-only workstation 4x with max batch 2 (docs/server.md, --latency-budget):
+  # Nx = N full-batch compute times, measured by each server at start, so it fits any CPU
+  OCCDIFF_LATENCY_BUDGET: ${OCCDIFF_DEPLOY_LATENCY_BUDGET:-off}
+  # auto: bf16 on a CUDA device that has it, else float32; bf16 on a CPU only where it is probed to run
   OCCDIFF_PRECISION: ${OCCDIFF_DEPLOY_PRECISION:-auto}
   OCCDIFF_DRAIN_TIMEOUT_S: "30"
   OCCDIFF_LOG_LEVEL: ${OCCDIFF_DEPLOY_LOG_LEVEL:-info}

@@ -251,7 +251,7 @@ def test_server_environment_is_what_occdiff_serve_reads(compose, service):
 
     from occdiff.server.settings import ENV_PREFIX, Settings, add_arguments
 
-    known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)}
+    known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)} | {ENV_PREFIX + "LATENCY_BUDGET"}  # --latency-budget, no field of its own
     env = _settings_env(interpolate(compose, {})["services"][service]["environment"])
     assert set(env) <= known, f"{service}: occdiff serve ignores {sorted(set(env) - known)}"
     parser = argparse.ArgumentParser()
@@ -266,9 +266,12 @@ def test_server_environment_is_what_occdiff_serve_reads(compose, service):
                                ["environment"])
     assert Settings.from_args(parser.parse_args([]), with_token).api_token == "t0k"
     assert settings.latency_budget_s is None and settings.precision == "auto"  # compose's defaults
-    budget = _settings_env(interpolate(compose, {"OCCDIFF_DEPLOY_LATENCY_BUDGET_S": "4"})["services"][service]
-                           ["environment"])
-    assert Settings.from_args(parser.parse_args([]), budget).latency_budget_s == 4.0
+    assert settings.latency_budget_batches is None
+    for value, seconds, batches in (("4", 4.0, None), ("4x", None, 4.0)):
+        budget = _settings_env(interpolate(compose, {"OCCDIFF_DEPLOY_LATENCY_BUDGET": value})["services"][service]
+                               ["environment"])
+        s = Settings.from_args(parser.parse_args([]), budget)
+        assert (s.latency_budget_s, s.latency_budget_batches) == (seconds, batches)
 
 
 def test_server_image_environment_is_what_occdiff_serve_reads():
@@ -277,7 +280,7 @@ def test_server_image_environment_is_what_occdiff_serve_reads():
 
     from occdiff.server.settings import ENV_PREFIX, Settings
 
-    known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)}
+    known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)} | {ENV_PREFIX + "LATENCY_BUDGET"}
     text = (ROOT / "docker" / "server.Dockerfile").read_text()
     used = set(re.findall(r"\b(OCCDIFF_[A-Z_]+)=", text))
     assert {"OCCDIFF_MODEL", "OCCDIFF_HTTP", "OCCDIFF_ZENOH", "OCCDIFF_ZENOH_MODE"} <= used
