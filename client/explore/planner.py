@@ -8,7 +8,8 @@
    passable cell within ``snap_radius`` becomes the goal.
 3. **Global goal**, when no local frontier is reachable (GBPlanner's global planner, simplified): the
    nearest passable cell (by path) within ``snap_radius`` of a cluster of classic frontier cells; for the
-   prediction-aware variants an unknown cell the merged map calls occupied opens no frontier.
+   prediction-aware variants an unknown cell the merged map calls occupied opens no frontier, unless no
+   other frontier is left (a wrong prediction must not end the exploration).
 4. **Path**: the shortest 8-connected path on the plan grid, as cell centres in metres.
 
 Goals the robot has already reached ``max_goal_visits`` times are passed over (frontiers that no view
@@ -298,14 +299,17 @@ class Planner:
             if c is not None and c != start:
                 goal, kind = c, "local"
                 break
-        # ---- global: the nearest cluster of classic frontier cells
-        if goal is None:
-            blocked = None
-            if cfg.uses_predictions:
-                _, sensor_layer, _ = self.layers(occupancy_map, p)
-                ring = occupancy_map.cut_box((grid.lo[0], grid.lo[1], sensor_layer), (1, *grid.passable.shape),
-                                             "merged")[0]
-                blocked = (ring == OCCUPIED) & grid.unknown_at_sensor
+        # ---- global: the nearest cluster of classic frontier cells; with predictions, first those that do
+        # not open onto a predicted wall, then (a prediction may be wrong) any
+        blocked_options: list[npt.NDArray[np.bool_] | None] = [None]
+        if goal is None and cfg.uses_predictions:
+            _, sensor_layer, _ = self.layers(occupancy_map, p)
+            ring = occupancy_map.cut_box((grid.lo[0], grid.lo[1], sensor_layer), (1, *grid.passable.shape),
+                                         "merged")[0]
+            blocked_options.insert(0, (ring == OCCUPIED) & grid.unknown_at_sensor)
+        for blocked in blocked_options:
+            if goal is not None:
+                break
             cells = frontier_cells(grid, blocked)
             k = 2 * snap + 1
             density = ndimage.uniform_filter(cells.astype(np.float32), size=k, mode="constant") * k * k

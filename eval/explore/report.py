@@ -36,6 +36,7 @@ def paired(runs: dict[tuple[str, str], dict[str, Any]], worlds: list[str], varia
     A world counts only where both runs reached the level."""
     per: dict[str, Any] = {}
     savings = []
+    failed = []  # worlds where sensor-only reached the level and the variant did not
     for w in worlds:
         a, b = runs.get((w, "sensor")), runs.get((w, variant))
         if a is None or b is None:
@@ -44,13 +45,16 @@ def paired(runs: dict[tuple[str, str], dict[str, Any]], worlds: list[str], varia
         per[w] = {"sensor_m": pa, "variant_m": pb, "saving": None if pa is None or pb is None else 1 - pb / pa}
         if pa is not None and pb is not None:
             savings.append(1 - pb / pa)
+        elif pa is not None:
+            failed.append(w)
     out: dict[str, Any] = {"variant": variant, "level_percent": int(level), "per_world": per, "n": len(savings),
-                           "worlds_compared": len(per)}
+                           "worlds_compared": len(per), "failed_worlds": failed}
     if savings:
         m, lo, hi = _ci(savings)
-        worst = min(per, key=lambda w: per[w]["saving"] if per[w]["saving"] is not None else math.inf)
+        worst = min((w for w in per if per[w]["saving"] is not None), key=lambda w: per[w]["saving"])
         out.update(mean_saving=m, ci95=[lo, hi], worst_world=worst, worst_saving=per[worst]["saving"],
-                   meets_10_percent=bool(m >= 0.10), never_worse_than_5_percent=bool(min(savings) >= -0.05))
+                   meets_10_percent=bool(m >= 0.10 and not failed),
+                   never_worse_than_5_percent=bool(min(savings) >= -0.05 and not failed))
     return out
 
 
@@ -169,7 +173,8 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
         agg["plan_ms_median"] = float(np.median([r["plan_ms"]["median"] for r in rs]))
         aggregate[v] = agg
     comparisons = {v: paired(runs, worlds, v) for v in variants if v != "sensor" and by_variant.get(v)}
-    best = max((c for c in comparisons.values() if "mean_saving" in c), key=lambda c: c["mean_saving"], default=None)
+    best = max((c for c in comparisons.values() if "mean_saving" in c),
+               key=lambda c: (not c["failed_worlds"], c["mean_saving"]), default=None)
     complete = [w for w in worlds if all((w, v) in runs for v in variants)]
     results = {"worlds": worlds, "worlds_complete": complete, "variants": variants, "settings": settings,
                "server": server, "command": command, "machine": {"platform": platform.platform(),
@@ -206,7 +211,9 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
             f"**Result: the best prediction-aware variant, `{best['variant']}`, reaches {LEVEL} % coverage with a "
             f"path {_fmt(best['mean_saving'], pct=True)} shorter than sensor-only on average (95 % CI "
             f"{_fmt(best['ci95'][0], pct=True)} to {_fmt(best['ci95'][1], pct=True)}, paired over {best['n']} "
-            f"world(s)); worst world {best['worst_world']} at {_fmt(best['worst_saving'], pct=True)}. "
+            f"world(s)); worst world {best['worst_world']} at {_fmt(best['worst_saving'], pct=True)}"
+            + (f"; it never reached {LEVEL} % on {', '.join(best['failed_worlds'])}, where sensor-only did"
+               if best["failed_worlds"] else "") + ". "
             f"Collisions: {collisions}. This {verdict} the issue's target (at least 10 % shorter on average, never "
             f"more than 5 % longer on any building, 0 collisions, 8 held-out buildings + env1 + env2).**")
     lines += ["", f"Worlds run with every variant: {len(complete)} of {len(worlds)} "
@@ -214,11 +221,13 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               + ("" if len(complete) == len(worlds) else " The rest did not fit the time this comparison had: "
                  "the numbers above are partial."), ""]
     lines += ["## Paired comparison (path to 80 % coverage, saving = 1 - variant / sensor)", "",
-              "| variant | worlds | mean saving | 95 % CI | worst world |", "|---|---|---|---|---|"]
+              "| variant | worlds paired | mean saving | 95 % CI | worst world | did not reach 80 % (sensor did) |",
+              "|---|---|---|---|---|---|"]
     for v, c in res["comparisons"].items():
         lines.append(f"| {v} | {c['n']} | {_fmt(c.get('mean_saving'), pct=True)} | "
                      f"{_fmt((c.get('ci95') or [None])[0], pct=True)} .. {_fmt((c.get('ci95') or [None, None])[1], pct=True)} | "
-                     f"{c.get('worst_world', '-')} {_fmt(c.get('worst_saving'), pct=True)} |")
+                     f"{c.get('worst_world', '-')} {_fmt(c.get('worst_saving'), pct=True)} | "
+                     f"{', '.join(c['failed_worlds']) or 'none'} |")
     lines += ["", "## Per variant (means over worlds)", "",
               "| variant | runs | path to 50 / 80 / 90 % (m; runs reaching) | final coverage | dead-end entries | "
               "replans | prediction requests | collisions | planner step median / max (ms) |",

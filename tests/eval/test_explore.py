@@ -43,6 +43,10 @@ def test_paired_saving_and_its_interval():
     assert c["n"] == 3 and c["mean_saving"] == pytest.approx((0.2 + 0.1 - 0.03) / 3)
     assert c["ci95"][0] < c["mean_saving"] < c["ci95"][1]
     assert c["worst_world"] == "c" and c["never_worse_than_5_percent"] and not c["meets_10_percent"]
+    failed = dict(runs)
+    failed[("c", "blocked")] = dict(runs[("c", "blocked")], path_to={"50": 10.0, "80": None, "90": None})
+    c = paired(failed, ["a", "b", "c"], "blocked")
+    assert c["n"] == 2 and c["failed_worlds"] == ["c"] and not c["never_worse_than_5_percent"]
 
 
 def test_report_states_the_result_first(tmp_path):
