@@ -130,7 +130,7 @@ def _plot_trajectories(world: str, runs: list[dict[str, Any]], path: Path) -> No
         ax.set_xticks([])
         ax.set_yticks([])
     fig.suptitle(f"{world}: trajectories (start green, end blue)", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
@@ -209,7 +209,8 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
                    and collisions == 0 and len(complete) >= 10 else "does not meet")
         lines.append(
             f"**Result: the best prediction-aware variant, `{best['variant']}`, reaches {LEVEL} % coverage with a "
-            f"path {_fmt(best['mean_saving'], pct=True)} shorter than sensor-only on average (95 % CI "
+            f"path {abs(100 * best['mean_saving']):.1f} % {'shorter' if best['mean_saving'] >= 0 else 'longer'} "
+            f"than sensor-only on average (saving {_fmt(best['mean_saving'], pct=True)}, 95 % CI "
             f"{_fmt(best['ci95'][0], pct=True)} to {_fmt(best['ci95'][1], pct=True)}, paired over {best['n']} "
             f"world(s)); worst world {best['worst_world']} at {_fmt(best['worst_saving'], pct=True)}"
             + (f"; it never reached {LEVEL} % on {', '.join(best['failed_worlds'])}, where sensor-only did"

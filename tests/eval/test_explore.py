@@ -57,7 +57,7 @@ def test_report_states_the_result_first(tmp_path):
                        command="occdiff eval explore", wall_s=1.0, pictures=False)
     assert res["best"]["variant"] == "blocked" and res["worlds_complete"] == ["a", "b"]
     first = (tmp_path / "README.md").read_text().splitlines()[2]
-    assert first.startswith("**Result: the best prediction-aware variant, `blocked`") and "+25.0 %" in first
+    assert first.startswith("**Result: the best prediction-aware variant, `blocked`") and "25.0 % shorter" in first
     assert "does not meet" in first  # two worlds are not the ten
     assert json.loads((tmp_path / "results.json").read_text())["aggregate"]["sensor"]["collisions"] == 0
 
