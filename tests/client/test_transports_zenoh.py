@@ -203,7 +203,9 @@ def test_a_reply_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_sta
             handle(payload, origin)
 
         zp._handle_reply = stuck_handle
-        for i in range(40):
+        session.put(keys.predictions_key("rob1"), b"not msgpack 0")
+        assert busy.wait(5)  # the dispatcher holds the first reply before the flood starts
+        for i in range(1, 40):
             session.put(keys.predictions_key("rob1"), f"not msgpack {i}".encode())
         # the callback took every sample though the dispatcher took only one: it never waited
         assert wait_until(lambda: zp._replies.received == 40) and busy.is_set()
