@@ -55,6 +55,8 @@ class ExploreConfig:
         frontier: the local frontier search (GBPlanner's settings; ``n_max`` candidates are tried in turn).
         clearance: metres a passable cell keeps from obstacles and unseen space (footprint radius plus a
             margin).
+        min_clearance: the clearance of a second try when no goal is left at ``clearance`` (at most
+            ``clearance``; just over the footprint radius).
         mount_height: the sensor above the floor, metres.
         body_above_sensor: metres; the robot's body reaches this far above the sensor.
         step_m: metres between poses (one scan each).
@@ -77,6 +79,7 @@ class ExploreConfig:
     variant: GainVariant = "sensor"
     frontier: FrontierConfig = field(default_factory=lambda: FrontierConfig(n_max=6, min_unknown_fraction=0.1))
     clearance: float = 0.4
+    min_clearance: float = 0.32
     mount_height: float = 1.0
     body_above_sensor: float = 0.3
     step_m: float = 0.5
@@ -98,8 +101,12 @@ class ExploreConfig:
             raise ConfigError(f"variant must be one of {list(GAIN_VARIANTS)}, got {self.variant!r}", field="variant")
         if not isinstance(self.frontier, FrontierConfig):
             raise ConfigError("frontier must be a FrontierConfig", field="frontier")
-        for name in ("clearance", "mount_height", "step_m", "snap_radius", "max_extent", "path_budget_m"):
+        for name in ("clearance", "min_clearance", "mount_height", "step_m", "snap_radius", "max_extent",
+                     "path_budget_m"):
             _positive(name, getattr(self, name))
+        if self.min_clearance > self.clearance:
+            raise ConfigError(f"min_clearance {self.min_clearance!r} must not exceed clearance {self.clearance!r}",
+                              field="min_clearance")
         for name in ("body_above_sensor", "disagreement_weight", "keep_goal"):
             _positive(name, getattr(self, name), zero=True)
         for name in ("replan_every", "min_frontier_cells", "max_goal_visits", "max_poses"):
@@ -147,6 +154,7 @@ class Planner:
         self.config = config if config is not None else ExploreConfig()
         self.visits: list[tuple[float, float, int]] = []  # goals reached: (x, y, times)
         self.steps = 0
+        self.clearance = self.config.clearance  # of the last step (and of the drive along its path)
         self.goal: F64 | None = None  # the goal being driven to
         self.last_grid: NavGrid | None = None
 
@@ -198,13 +206,13 @@ class Planner:
         lo = (int(lo_xy[0]), int(lo_xy[1]), floor - 1)
         shape = (top - floor + 2, int(hi_xy[0] - lo_xy[0]), int(hi_xy[1] - lo_xy[1]))
         slab = occupancy_map.cut_box(lo, shape, "sensor")
-        return nav_grid(slab, lo, res, sensor, floor, cfg.clearance)
+        return nav_grid(slab, lo, res, sensor, floor, self.clearance)
 
     def local_grid(self, occupancy_map: OccupancyMap, pose: npt.ArrayLike, radius: float) -> NavGrid:
         """The plan grid of the square ``radius`` metres (plus the clearance) around ``pose``, as the map is now."""
         res = occupancy_map.resolution
         a = np.asarray(pose, dtype=np.float64).reshape(-1)[:2]
-        pad = radius + self.config.clearance + 4 * res
+        pad = radius + self.clearance + 4 * res
         lo = np.floor((a - pad) / res).astype(np.int64)
         hi = np.floor((a + pad) / res).astype(np.int64) + 1
         return self.grid(occupancy_map, pose, box=((int(lo[0]), int(lo[1])), (int(hi[0]), int(hi[1]))))
@@ -226,7 +234,19 @@ class Planner:
     # ------------------------------------------------------------------ one step
     def plan(self, occupancy_map: OccupancyMap, pose: npt.ArrayLike,
              layer: PredictionLayer | None = None) -> PlanStep:
-        """Goal and path from ``pose`` ``(x, y, z, yaw)`` (z: the floor under the robot)."""
+        """Goal and path from ``pose`` ``(x, y, z, yaw)`` (z: the floor under the robot); when none is left
+        at ``clearance``, once more at ``min_clearance`` (a door that noise narrowed must not trap the robot)."""
+        self.clearance = self.config.clearance
+        step = self._plan(occupancy_map, pose, layer)
+        if step.goal is None and self.config.min_clearance < self.config.clearance:
+            first_ms = step.timings_ms["total"]
+            self.clearance = self.config.min_clearance
+            self.steps -= 1  # the same step, sampled alike
+            step = self._plan(occupancy_map, pose, layer)
+            step.timings_ms["total"] += first_ms
+        return step
+
+    def _plan(self, occupancy_map: OccupancyMap, pose: npt.ArrayLike, layer: PredictionLayer | None) -> PlanStep:
         cfg = self.config
         t0 = time.perf_counter()
         p = np.asarray(pose, dtype=np.float64).reshape(-1)
