@@ -172,6 +172,16 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
         agg["plan_ms_max"] = max(r["plan_ms"]["max"] for r in rs)
         agg["plan_ms_median"] = float(np.median([r["plan_ms"]["median"] for r in rs]))
         aggregate[v] = agg
+    servers = []  # as each prediction-aware run recorded it (a report rewritten from runs/ starts no server)
+    for (_, v), r in runs.items():
+        desc = dict(r.get("server") or {})
+        if v != "sensor" and desc.get("model"):
+            m = Path(str(desc["model"]))
+            desc["model"] = str(m.relative_to(Path.cwd())) if m.is_absolute() and m.is_relative_to(Path.cwd()) else str(m)
+        if v != "sensor" and desc and desc not in servers:
+            servers.append(desc)
+    if servers:
+        server = servers[0] if len(servers) == 1 else {"servers": servers}
     comparisons = {v: paired(runs, worlds, v) for v in variants if v != "sensor" and by_variant.get(v)}
     best = max((c for c in comparisons.values() if "mean_saving" in c),
                key=lambda c: (not c["failed_worlds"], c["mean_saving"]), default=None)
@@ -247,6 +257,22 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
             cells.append("not run" if r is None else _fmt(r["path_to"]["80"]) + f" ({r['stop_reason']})")
         lines.append(f"| {w} | " + " | ".join(cells) + " |")
     s = res["settings"]
+    same = {v: sum(1 for w in worlds if (w, v) in runs and (w, "blocked") in runs
+                   and runs[(w, v)]["trajectory"] == runs[(w, "blocked")]["trajectory"])
+            for v in variants if v not in ("sensor", "blocked")}
+    lines += ["", "## Caveats", "",
+              f"- One seed per world ({len(worlds)} worlds): the interval is over worlds, not over seeds.",
+              "- The planner step's time inside these runs (table above) includes buildings larger than a "
+              "40 m x 15 m floor, the in-process server's engine thread competing for the same CPU and, when no "
+              "goal was left, a second try at a smaller clearance; the 200 ms target is measured on its own by "
+              "`bench/bench_explore.py` (`bench/results/explore-planner-cpu.json`)."]
+    if same:
+        lines.append("- Runs that drove exactly the path of `blocked`: " + ", ".join(
+            f"`{v}` {n} of {len(worlds)}" for v, n in same.items()) + " (with the model card's one step the "
+            "samples of a cube rarely disagree, and most unknown voxels are predicted free alike, so the "
+            "weighting seldom changes which frontier ranks first).")
+    lines += ["- Settings of the planner and what the variants do are in [docs/explore.md](../../docs/explore.md), "
+              "with how they were chosen."]
     lines += ["", "## Pictures", "", "- `coverage_vs_path.png`, `coverage_vs_time.png`: coverage curves, mean "
               "over worlds with a 95 % band (a run that stopped keeps its last coverage).",
               "- `trajectories/<world>.png`: each run's path, top down, over the truth's walls (for the picture only).",

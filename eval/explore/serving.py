@@ -42,7 +42,8 @@ def predictor(server: str, *, model: Path | None = None, threads: int = 1,
             ccfg = ClientConfig(robot_id=robot_id, http=(srv.http_url,), deadline_s=600.0, max_attempts=2)
             with PredictionClient(ccfg) as client:
                 card = srv.engine.card
-                yield client, {"server": "inprocess", "model": str(model_dir), "model_id": card.model_id,
+                shown = os.path.relpath(model_dir) if Path(model_dir).resolve().is_relative_to(Path.cwd()) else model_dir
+                yield client, {"server": "inprocess", "model": str(shown), "model_id": card.model_id,
                                "default_steps": card.default_steps, "threads": threads}
         return
     if server.startswith(("http://", "https://")):
