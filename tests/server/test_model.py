@@ -206,9 +206,11 @@ def test_card_training_ranges_are_read_and_checked():
     from occdiff.shared.errors import ModelError
     from occdiff.sim.dataset import DatasetParams
 
-    shipped = read_card(Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu")
-    # the shipped model was trained on cubes of the generator's default sensor heights
-    assert shipped.training_ranges == {"sensor_height_m": list(DatasetParams().sensor_height)}
+    models = Path(__file__).resolve().parents[2] / "models"
+    # v1 was trained on cubes of the generator's default sensor heights; the shipped model on 0.3-1.6 m
+    assert read_card(models / "occdiff-cpu-v1").training_ranges == {"sensor_height_m": list(DatasetParams().sensor_height)}
+    shipped = read_card(models / "occdiff-cpu")
+    assert shipped.training_ranges["sensor_height_m"] == [0.3, 1.6] and shipped.default_steps == 4
     card = make_card("t", "tiny", training_ranges={"sensor_height_m": (0.4, 0.6)})
     assert ModelCard.from_dict(card.to_dict()).training_ranges == {"sensor_height_m": [0.4, 0.6]}
     for bad in ({"sensor_height_m": [1.1, 0.9]}, {"sensor_height_m": [0.9]}, {"sensor_height_m": "1 m"}):
