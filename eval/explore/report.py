@@ -225,7 +225,7 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
             f"world(s)); worst world {best['worst_world']} at {_fmt(best['worst_saving'], pct=True)}"
             + (f"; it never reached {LEVEL} % on {', '.join(best['failed_worlds'])}, where sensor-only did"
                if best["failed_worlds"] else "") + ". "
-            f"Collisions: {collisions}. This {verdict} the issue's target (at least 10 % shorter on average, never "
+            f"Collisions: {collisions}. This {verdict} the target (at least 10 % shorter on average, never "
             f"more than 5 % longer on any building, 0 collisions, 8 held-out buildings + env1 + env2).**")
     lines += ["", f"Worlds run with every variant: {len(complete)} of {len(worlds)} "
               f"({', '.join(complete) or 'none'})."
