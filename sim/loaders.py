@@ -35,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from occdiff.shared.errors import DataError
-from occdiff.sim.world import CHUNK, ChunkedGrid, World
+from occdiff.sim.world import ChunkedGrid, World
 
 __all__ = ["RESAMPLE_RULES", "OctoMapLeaves", "derive_plan", "leaf_boxes", "load_world", "octomap_world",
            "read_octomap", "read_octomap_leaves", "read_pcd", "read_ply", "write_pcd", "write_ply",
@@ -374,16 +374,7 @@ def _paint(grid: ChunkedGrid, boxes: npt.NDArray[np.int64]) -> None:
     """Mark ``boxes`` in ``grid``: small ones voxel by voxel at once, large ones box by box."""
     vol = np.prod(boxes[:, 1] - boxes[:, 0], axis=1)
     small = vol <= 64
-    v = _box_voxels(boxes[small]) - grid.lo
-    v = v[np.all((v >= 0) & (v < grid.shape), axis=1)]
-    if len(v):
-        c = v // CHUNK
-        order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
-        c, v = c[order], v[order]
-        keys, starts = np.unique(c, axis=0, return_index=True)
-        for key, s0, s1 in zip(keys, starts, np.append(starts[1:], len(c)), strict=True):
-            rel = v[s0:s1] - key * CHUNK
-            grid._chunk((int(key[0]), int(key[1]), int(key[2])))[rel[:, 0], rel[:, 1], rel[:, 2]] = 1
+    grid.paint_voxels(_box_voxels(boxes[small]))
     for b in boxes[~small]:
         grid.paint_box(int(b[0, 0]), int(b[1, 0]), int(b[0, 1]), int(b[1, 1]), int(b[0, 2]), int(b[1, 2]))
 

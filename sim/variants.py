@@ -29,7 +29,7 @@ from scipy import ndimage
 from occdiff.shared.cube import FREE, UNKNOWN
 from occdiff.shared.errors import DataError
 from occdiff.sim.lidar import Scan
-from occdiff.sim.world import CHUNK, ChunkedGrid, World
+from occdiff.sim.world import ChunkedGrid, World
 
 __all__ = ["drop_returns", "occupied_only", "resample_world", "rotate_world"]
 
@@ -115,16 +115,8 @@ def resample_world(world: World, source_voxel: float) -> World:
     ijk = np.unique(np.concatenate(out), axis=0)
     meta = {**world.meta, "source_voxel": float(source_voxel)}
     # the original box and plan: resampling moves surfaces by less than a source cell
-    inside = np.all((ijk >= np.asarray(world.lo)) & (ijk < np.asarray(world.hi)), axis=1)
     grid = ChunkedGrid(world.lo, tuple(int(h - lo) for h, lo in zip(world.hi, world.lo, strict=True)))
-    local = ijk[inside] - np.asarray(world.lo)
-    keys = local // CHUNK
-    order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-    keys, local = keys[order], local[order]
-    uniq, starts = np.unique(keys, axis=0, return_index=True)
-    for key, a0, a1 in zip(uniq, starts, np.append(starts[1:], len(local)), strict=True):
-        sel = local[a0:a1] - key * CHUNK
-        grid._chunk((int(key[0]), int(key[1]), int(key[2])))[sel[:, 0], sel[:, 1], sel[:, 2]] = 1
+    grid.paint_voxels(ijk)
     return World.from_grid(world.name, grid, voxel_size=vs, free_2d=world.free_2d, floor_z=world.floor_z,
                            meta=meta)
 

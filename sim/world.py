@@ -113,6 +113,20 @@ class ChunkedGrid:
                     view = ch[li0:li0 + m.shape[0], lj0:lj0 + m.shape[1], :]
                     view |= block.astype(np.uint8)
 
+    def paint_voxels(self, ijk: npt.ArrayLike) -> None:
+        """Mark the global lattice voxels ``ijk`` ``(N, 3)`` int occupied (those outside the box are dropped)."""
+        v = np.asarray(ijk, dtype=np.int64).reshape(-1, 3) - self.lo
+        v = v[np.all((v >= 0) & (v < self.shape), axis=1)]
+        if not len(v):
+            return
+        c = v // CHUNK
+        order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
+        c, v = c[order], v[order]
+        keys, starts = np.unique(c, axis=0, return_index=True)
+        for key, s0, s1 in zip(keys, starts, np.append(starts[1:], len(c)), strict=True):
+            rel = v[s0:s1] - key * CHUNK
+            self._chunk((int(key[0]), int(key[1]), int(key[2])))[rel[:, 0], rel[:, 1], rel[:, 2]] = 1
+
     def freeze(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.uint8]]:
         """``(index, pool)``: drops chunks that ended up empty."""
         keep = [c for c in self._chunks if c.any()]
@@ -177,16 +191,7 @@ class World:
         lo = v.min(0) - margin
         hi = v.max(0) + 1 + margin
         grid = ChunkedGrid(tuple(int(x) for x in lo), tuple(int(x) for x in hi - lo))  # type: ignore[arg-type]
-        local = v - lo
-        c = local // CHUNK
-        order = np.lexsort((c[:, 2], c[:, 1], c[:, 0]))
-        c, local = c[order], local[order]
-        keys, starts = np.unique(c, axis=0, return_index=True)
-        ends = np.append(starts[1:], len(c))
-        for key, s, e in zip(keys, starts, ends, strict=True):
-            ch = grid._chunk((int(key[0]), int(key[1]), int(key[2])))
-            rel = local[s:e] - key * CHUNK
-            ch[rel[:, 0], rel[:, 1], rel[:, 2]] = 1
+        grid.paint_voxels(v)
         return cls.from_grid(name, grid, voxel_size=voxel_size, **kw)
 
     # ---- queries -------------------------------------------------------------------------------

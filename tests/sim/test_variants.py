@@ -108,3 +108,13 @@ def test_dataset_variants_are_drawn_per_world():
 
 def test_lidar_mount_height_is_what_the_dataset_draws():
     assert Lidar(mount_height=0.35).mount_height == 0.35
+
+
+def test_paint_voxels_marks_the_voxels_inside_the_box_only():
+    from occdiff.sim.world import ChunkedGrid
+
+    grid = ChunkedGrid((-5, -5, 0), (40, 40, 20))
+    grid.paint_voxels(np.array([[0, 0, 0], [17, 33, 19], [-5, -5, 0], [40, 0, 0], [0, 0, -1]]))
+    w = World.from_grid("g", grid)
+    assert sorted(map(tuple, w.occupied_voxels().tolist())) == [(-5, -5, 0), (0, 0, 0), (17, 33, 19)]
+    assert World.from_voxels("v", w.occupied_voxels()).n_occupied == 3
