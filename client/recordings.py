@@ -403,12 +403,9 @@ class _TfBuffer:
         s = 0.0 if t1 <= t0 else (stamp - t0) / (t1 - t0)
         return Transform(e.t[j - 1] + s * (e.t[j] - e.t[j - 1]), _slerp(e.q[j - 1], e.q[j], s))
 
-    def lookup(self, target: str, source: str, stamp: float) -> Transform | None:
-        """``target <- source`` at ``stamp`` seconds, or None when not known there."""
-        target, source = _frame_id(target), _frame_id(source)
-        if target == source:
-            return Transform.identity()
-        # chains up to the root from both ends; they meet at the lowest common ancestor
+    def _branches(self, target: str, source: str) -> tuple[list[str], list[str]] | None:
+        """The frames from ``target`` and from ``source`` up to (not including) their lowest common
+        ancestor, or None when they share no root (both ids already normalised)."""
         up_s, up_t = [source], [target]
         while up_s[-1] in self.parent_of and len(up_s) < 256:
             up_s.append(self.parent_of[up_s[-1]])
@@ -417,8 +414,18 @@ class _TfBuffer:
         common = next((f for f in up_s if f in set(up_t)), None)
         if common is None:
             return None
-        common_to_source = self._chain(up_s[:up_s.index(common)], stamp)
-        common_to_target = self._chain(up_t[:up_t.index(common)], stamp)
+        return up_t[:up_t.index(common)], up_s[:up_s.index(common)]
+
+    def lookup(self, target: str, source: str, stamp: float) -> Transform | None:
+        """``target <- source`` at ``stamp`` seconds, or None when not known there."""
+        target, source = _frame_id(target), _frame_id(source)
+        if target == source:
+            return Transform.identity()
+        branches = self._branches(target, source)
+        if branches is None:
+            return None
+        common_to_source = self._chain(branches[1], stamp)
+        common_to_target = self._chain(branches[0], stamp)
         if common_to_source is None or common_to_target is None:
             return None
         return common_to_target.inverse() @ common_to_source

@@ -87,17 +87,10 @@ class TfBuffer(_TfBuffer):  # type: ignore[misc]
             return min(times) if times else float("inf")
 
     def _edges_between(self, target: str, source: str) -> list[tuple[str, str]] | None:
-        target, source = _frame_id(target), _frame_id(source)
-        up_s, up_t = [source], [target]
-        while up_s[-1] in self.parent_of and len(up_s) < 256:
-            up_s.append(self.parent_of[up_s[-1]])
-        while up_t[-1] in self.parent_of and len(up_t) < 256:
-            up_t.append(self.parent_of[up_t[-1]])
-        common = next((f for f in up_s if f in set(up_t)), None)
-        if common is None:
+        branches = self._branches(_frame_id(target), _frame_id(source))
+        if branches is None:
             return None
-        frames = up_s[:up_s.index(common)] + up_t[:up_t.index(common)]
-        return [(self.parent_of[f], f) for f in frames]
+        return [(self.parent_of[f], f) for f in branches[1] + branches[0]]
 
     def explain(self, target: str, source: str, stamp: float) -> LookupFailure:
         """Why :meth:`lookup` found nothing: a frame no transform names, frames in two trees, a
