@@ -111,7 +111,14 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     from occdiff.eval.paper_report import write_readme
     from occdiff.eval.paper_runs import build_world, run_world
     from occdiff.eval.paper_steps import pick_sweep_cubes, step_sweep
-    from occdiff.eval.paper_tables import fid_cells, paired_differences, pmm_vs_osmm, table_ii, unknown_shares
+    from occdiff.eval.paper_tables import (
+        calibration_cells,
+        fid_cells,
+        paired_differences,
+        pmm_vs_osmm,
+        table_ii,
+        unknown_shares,
+    )
     from occdiff.eval.paper_timing import time_table_i
     from occdiff.server.devices import describe_machine
     from occdiff.server.engine import Engine
@@ -189,6 +196,7 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
         "paired": paired_differences(cubes, plan.worlds, seed=seed),
         "unknown_share": unknown_shares(cubes, plan.worlds),
         "fig7": _fig7(cubes, plan.pmf_world),
+        "calibration": calibration_cells(cubes, plan.worlds),
         "map_metrics": {r.kind: r.history for r in runs},
         "sweep": sweep,
         "transport_stats": transport_stats,
@@ -201,6 +209,7 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
         "unknown": figs.fig_unknown_share(results["unknown_share"], out / "unknown_share.png", worlds=plan.worlds),
         "map": figs.fig_map_metrics(results["map_metrics"], out / "map_metrics.png"),
         "steps": figs.fig_steps(sweep, out / "steps.png"),
+        "reliability": figs.fig_reliability(results["calibration"]["all"], out / "reliability.png"),
         "table_ii": figs.fig_table_ii(table, out / "table_ii.png"),
         "examples": figs.fig_examples(_pick_examples(runs, plan.examples), out / "fig6_examples.png"),
     }

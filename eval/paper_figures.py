@@ -19,7 +19,8 @@ import numpy as np
 
 from occdiff.eval.paper_reference import FIG7_PMF, UNKNOWN_SHARE
 
-__all__ = ["fig_examples", "fig_map_metrics", "fig_pairwise_iou", "fig_steps", "fig_table_ii", "fig_unknown_share"]
+__all__ = ["fig_examples", "fig_map_metrics", "fig_pairwise_iou", "fig_reliability", "fig_steps", "fig_table_ii",
+           "fig_unknown_share"]
 
 COLOURS = {"bl": "black", "geo": "#7f7f7f", "osmm": "#2b83ba", "pmm": "#d7191c"}
 LABELS = {"bl": "BL (sensor only)", "geo": "GEO (geometric completion)", "osmm": "SS-OSMM", "pmm": "SS-PMM"}
@@ -138,6 +139,33 @@ def fig_steps(sweep: dict[str, Any], path: Path) -> Path:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
     fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.15, wspace=0.25)
+    return _save(fig, path)
+
+
+def fig_reliability(cells: dict[str, Any], path: Path) -> Path:
+    """Reliability diagram of the samples' per-voxel frequency on unobserved voxels, RC and FC pooled over
+    the worlds (``cells``: one world's entry of :func:`~occdiff.eval.paper_tables.calibration_cells`)."""
+    fig, ax = _figure(1, 2, 9.0, 3.8)
+    for kind, colour in (("rc", "tab:blue"), ("fc", "tab:red")):
+        cal = cells[kind]["samples"]
+        bins = [b for b in cal["bins"] if b["voxels"]]
+        if bins:
+            ax[0][0].plot([b["mean_p"] for b in bins], [b["freq"] for b in bins], "o-", color=colour,
+                          label=f"{kind.upper()} (ECE {cal['ece']:.3f})")
+            ax[0][1].bar([b["lo"] + (0.02 if kind == "fc" else -0.02) + 0.05 for b in bins],
+                         [b["voxels"] for b in bins], width=0.04, color=colour, label=kind.upper())
+    ax[0][0].plot([0, 1], [0, 1], "k:", lw=1)
+    ax[0][0].set_xlabel("share of samples occupied (predicted probability)")
+    ax[0][0].set_ylabel("observed frequency of occupied")
+    ax[0][0].set_title("reliability on unobserved voxels", fontsize=9)
+    ax[0][1].set_yscale("log")
+    ax[0][1].set_xlabel("share of samples occupied")
+    ax[0][1].set_ylabel("voxels")
+    ax[0][1].set_title("voxels per bin", fontsize=9)
+    for a in ax[0]:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.subplots_adjust(left=0.08, right=0.99, top=0.9, bottom=0.15, wspace=0.3)
     return _save(fig, path)
 
 

@@ -306,6 +306,28 @@ def _fig7(r: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _calibration(r: dict[str, Any]) -> list[str]:
+    cal = r.get("calibration")
+    if not cal:
+        return []
+    lines = ["## Calibration of the samples", "",
+             "On the unobserved in-world voxels of each cube, the share of a request's samples that predict a voxel "
+             "occupied, read as a probability: expected calibration error over 10 bins (ECE) and Brier score, beside "
+             "the Brier score of the geometric completion (a 0/1 forecast) on the same voxels. Lower is better.", ""]
+    rows = []
+    for w, cells in cal.items():
+        for kind in ("rc", "fc"):
+            c = cells[kind]
+            if not c["cubes"]:
+                continue
+            rows.append([w, kind.upper(), str(c["cubes"]), _f(c["samples"]["ece"]), _f(c["samples"]["brier"]),
+                         _f(c["geometric"]["brier"])])
+    lines += _table(["world", "cubes", "n", "samples: ECE", "samples: Brier", "geometric: Brier"], rows)
+    if "reliability" in r.get("figures", {}):
+        lines += ["![reliability](reliability.png)", ""]
+    return lines
+
+
 def _map_metrics(r: dict[str, Any]) -> list[str]:
     lines = ["## Map metrics over the run", "",
              "The online loop's own evaluation (`occdiff.client.robot.RobotLoop.evaluate`) after every round: IoU, "
@@ -588,7 +610,7 @@ def _reproduce(r: dict[str, Any]) -> list[str]:
 def render_readme(results: dict[str, Any]) -> str:
     """The whole README.md text."""
     parts = [_header(results), _verdict(results), _table_i(results), _table_ii(results), _unknown(results),
-             _fig7(results), _map_metrics(results), _steps(results), _examples(results), _discussion(results),
+             _fig7(results), _calibration(results), _map_metrics(results), _steps(results), _examples(results), _discussion(results),
              _sizes(results), _reproduce(results)]
     return "\n".join(line for part in parts for line in part).rstrip() + "\n"
 

@@ -22,11 +22,13 @@ import numpy.typing as npt
 
 from occdiff.eval.metrics import counts_to_metrics, occupancy_features, polynomial_mmd
 from occdiff.eval.paper_runs import METHODS, CubeRecord
+from occdiff.eval.robustness import Calibration
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 
 __all__ = [
     "HIGHER_IS_BETTER",
     "LOWER_IS_BETTER",
+    "calibration_cells",
     "fid_cells",
     "paired_differences",
     "pairwise_iou",
@@ -244,3 +246,29 @@ def pmf(values: Sequence[float], edges: Sequence[float]) -> list[float]:
     counts, _ = np.histogram(v, bins=np.asarray(edges, dtype=np.float64))
     probs: list[float] = (counts / counts.sum()).tolist()
     return probs
+
+
+def calibration_cells(cubes: Iterable[CubeRecord], worlds: Sequence[str]) -> dict[str, Any]:
+    """Calibration of the samples' per-voxel frequency on the unobserved in-world voxels, per world and
+    kind (and pooled, ``"all"``): ECE over 10 bins, Brier score and the reliability bins, beside the
+    Brier score of the geometric completion (a 0/1 forecast) on the same voxels."""
+    allc = list(cubes)
+    out: dict[str, Any] = {}
+    for w in [*worlds, "all"]:
+        out[w] = {}
+        for kind in KINDS:
+            freq, geo = Calibration(), Calibration()
+            n = 0
+            for c in allc:
+                if c.kind != kind or (w != "all" and c.world != w):
+                    continue
+                region = (c.observed == UNKNOWN) & (c.truth != UNKNOWN)
+                if not region.any():
+                    continue
+                n += 1
+                truth = c.truth[region] == OCCUPIED
+                freq.add(c.sample_cubes()[:, region].mean(axis=0), truth)
+                geo.add(c.pred("geo")[region].astype(np.float64), truth)
+            out[w][kind] = {"cubes": n, "samples": freq.result(),
+                            "geometric": {k: v for k, v in geo.result().items() if k != "bins"}}
+    return out

@@ -19,6 +19,7 @@ from occdiff.eval.paper_reference import FIG7_PMF, fc_gain_pmm_over_osmm
 from occdiff.eval.paper_report import _fastest_near_best, render_readme
 from occdiff.eval.paper_runs import METHODS, CubeRecord, _CapturingClient, score_cube, write_world_octomap
 from occdiff.eval.paper_tables import (
+    calibration_cells,
     fid_cells,
     paired_differences,
     pairwise_iou,
@@ -174,6 +175,26 @@ def test_unknown_shares(cubes):
     assert u["all"]["rc"]["n"] == 1
 
 
+def test_calibration_cells_known_answers(cubes):
+    truth, observed, true, samples = cubes
+    recs = [_record("env2", "fc", observed, truth, samples, truth, "a")]
+    cal = calibration_cells(recs, ["env2"])
+    region = (observed == UNKNOWN) & (truth != UNKNOWN)
+    occ = true[region]
+    # one empty and one perfect sample: occupied voxels are forecast at 0.5 (bin 5, all occupied), free ones at
+    # 0 (bin 0, none occupied)
+    c = cal["env2"]["fc"]
+    assert c["cubes"] == 1 and c["samples"]["voxels"] == int(region.sum())
+    assert c["samples"]["brier"] == pytest.approx(0.25 * occ.mean())
+    assert c["samples"]["ece"] == pytest.approx(0.5 * occ.mean())
+    assert c["samples"]["bins"][5]["voxels"] == int(occ.sum()) and c["samples"]["bins"][5]["freq"] == 1.0
+    assert c["samples"]["bins"][0]["voxels"] == int((~occ).sum()) and c["samples"]["bins"][0]["freq"] == 0.0
+    geo = recs[0].pred("geo")[region]
+    assert c["geometric"]["brier"] == pytest.approx(float(np.mean(geo != occ)))
+    assert cal["env2"]["rc"]["cubes"] == 0 and cal["env2"]["rc"]["samples"]["ece"] is None
+    assert cal["all"]["fc"] == c
+
+
 def test_plan_validation():
     with pytest.raises(ConfigError):
         PaperPlan(**{**QUICK.to_dict(), "worlds": ("env3",), "max_poses": {"env3": 4}})
@@ -251,12 +272,12 @@ def test_quick_report_end_to_end_and_rerun_gives_the_same_tables(tiny_model, tmp
     out1, out2 = tmp_path / "a", tmp_path / "b"
     assert main(["eval", "paper", "--model", str(tiny_model), "--out", str(out1), "--quick", "--no-progress"]) == 0
     files = {"README.md", "results.json", "tables.json", "fig6_examples.png", "fig7_pairwise_iou.png",
-             "map_metrics.png", "steps.png", "table_ii.png", "unknown_share.png"}
+             "map_metrics.png", "steps.png", "table_ii.png", "unknown_share.png", "reliability.png"}
     assert files <= {p.name for p in out1.iterdir()}
     res = json.loads((out1 / "results.json").read_text())
     readme = (out1 / "README.md").read_text()
     for heading in ("## Verdict: does PMM beat OSMM at the frontiers?", "## Table I", "## Table II",
-                    "## Fig. 7", "## Map metrics over the run", "## Quality against step count",
+                    "## Fig. 7", "## Calibration of the samples", "## Map metrics over the run", "## Quality against step count",
                     "## Where we differ from the paper"):
         assert heading in readme
     assert "FID/KID skipped" in readme  # no --inception: said plainly
@@ -270,6 +291,9 @@ def test_quick_report_end_to_end_and_rerun_gives_the_same_tables(tiny_model, tmp
     fc = res["table_ii"]["all"]["fc"]
     assert set(fc) == set(METHODS) and 0.0 <= fc["pmm"]["iou"] <= 1.0
     assert res["pmm_vs_osmm"]["all"]["fc"]["iou"]["gain"] is not None
+    for kind in ("rc", "fc"):
+        cal = res["calibration"]["all"][kind]
+        assert cal["cubes"] >= 1 and 0.0 <= cal["samples"]["ece"] <= 1.0 and 0.0 <= cal["geometric"]["brier"] <= 1.0
     rows = res["table_i"]["rows"]
     assert rows[0]["params"] > 0 and rows[0]["inference_s"] > 0 and rows[0]["end_to_end"]["total_s"] > 0
     assert rows[0]["end_to_end_default"]["steps"] == 1 and rows[0]["default_steps_inference_s"] > 0
