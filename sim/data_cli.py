@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--range-noise", type=float, default=0.02, help="LiDAR range noise std, metres")
     g.add_argument("--yaw-deg", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
                    help="rotate each building by a yaw drawn from [LO, HI] degrees before scanning (default 0)")
+    g.add_argument("--shear-deg", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
+                   help="lean each building's walls along y by a shear drawn from [LO, HI] degrees, so corners meet "
+                        "at other angles than 90 (non-Manhattan; |shear| <= 35; default 0)")
     g.add_argument("--sensor-height", type=_range, default=(0.9, 1.1), metavar="LO[,HI]",
                    help="LiDAR height above the floor per world, metres (default 0.9,1.1)")
     g.add_argument("--source-voxel", type=_range, default=(0.1, 0.1), metavar="LO[,HI]",
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     if args.data_command == "generate":
         params = dataset.DatasetParams(cubes_per_world=args.cubes_per_world, rc_fraction=args.rc_fraction,
                                        fc_fraction=args.fc_fraction, max_poses=args.max_poses,
-                                       range_noise=args.range_noise, yaw_deg=args.yaw_deg,
+                                       range_noise=args.range_noise, yaw_deg=args.yaw_deg, shear_deg=args.shear_deg,
                                        sensor_height=args.sensor_height, source_voxel=args.source_voxel,
                                        dropout=args.dropout, occupied_only=args.occupied_only)
         m = dataset.generate(args.out, args.worlds, seed=args.seed, params=params, workers=args.workers,

@@ -51,7 +51,14 @@ from occdiff.sim.buildings import GENERATOR_VERSION, make_world
 from occdiff.sim.lidar import Lidar
 from occdiff.sim.observe import Observer
 from occdiff.sim.trajectory import trajectory
-from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world
+from occdiff.sim.variants import (
+    MAX_SHEAR_DEG,
+    drop_returns,
+    occupied_only,
+    resample_world,
+    rotate_world,
+    shear_world,
+)
 
 __all__ = [
     "ARRAYS",
@@ -94,6 +101,7 @@ class DatasetParams:
     range_noise: float = 0.02
     # robustness by construction (occdiff.sim.variants); each (lo, hi) is drawn uniformly per world
     yaw_deg: tuple[float, float] = (0.0, 0.0)
+    shear_deg: tuple[float, float] = (0.0, 0.0)  # non-Manhattan corners (occdiff.sim.variants.shear_world)
     sensor_height: tuple[float, float] = (0.9, 1.1)
     source_voxel: tuple[float, float] = (0.1, 0.1)
     dropout: tuple[float, float] = (0.0, 0.0)
@@ -110,7 +118,8 @@ class DatasetParams:
             raise DataError(f"max_poses must be >= 2, got {self.max_poses}")
         if not (0 < self.fc_min_dist <= self.fc_max_dist):
             raise DataError(f"need 0 < fc_min_dist <= fc_max_dist, got {self.fc_min_dist}, {self.fc_max_dist}")
-        for name, lo, hi in (("yaw_deg", -360.0, 360.0), ("sensor_height", 0.1, 2.5), ("source_voxel", 0.025, 0.4),
+        for name, lo, hi in (("yaw_deg", -360.0, 360.0), ("shear_deg", -MAX_SHEAR_DEG, MAX_SHEAR_DEG),
+                             ("sensor_height", 0.1, 2.5), ("source_voxel", 0.025, 0.4),
                              ("dropout", 0.0, 0.95)):
             a, b = getattr(self, name)
             if not (lo <= a <= b <= hi):
@@ -165,6 +174,9 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     yaw = float(vrng.uniform(*params.yaw_deg))
     source_voxel = float(vrng.uniform(*params.source_voxel))
     dropout = float(vrng.uniform(*params.dropout))
+    # (its own stream too: datasets made before shearing existed reproduce)
+    shear = float(np.random.default_rng([int(seed), int(world_id), 13]).uniform(*params.shear_deg))
+    world = shear_world(world, shear) if shear else world
     world = rotate_world(world, yaw) if yaw else world
     world = resample_world(world, source_voxel) if abs(source_voxel - world.voxel_size) > 1e-9 else world
     poses = trajectory(world, seed=wseed)[: params.max_poses]

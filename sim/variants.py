@@ -10,6 +10,8 @@ on purpose, so that a model trained on them does not learn the procedural genera
   occupied voxel is supersampled (2 x 2 points across x-y) and rotated, so a thin wall at any angle stays
   closed to rays (no diagonal gaps); the navigable plan is rotated with it (nearest cell, eroded by one
   cell so that robots keep clear of the slightly thicker rotated walls).
+- :func:`shear_world`: walls that meet at other angles than 90 degrees (a sheared building), the
+  non-Manhattan plans of real buildings; with :func:`rotate_world`, walls at any pair of angles.
 - :func:`resample_world`: the world as a map of another resolution (``source_voxel`` metres) would give it
   after being read back into the 0.1 m lattice.
 - :func:`drop_returns`: a fraction of a scan's rays return nothing: no endpoint, nothing carved.
@@ -21,6 +23,7 @@ Sensor height is a :class:`~occdiff.sim.lidar.Lidar` parameter, drawn per world 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -31,7 +34,9 @@ from occdiff.shared.errors import DataError
 from occdiff.sim.lidar import Scan
 from occdiff.sim.world import ChunkedGrid, World
 
-__all__ = ["drop_returns", "occupied_only", "resample_world", "rotate_world"]
+__all__ = ["MAX_SHEAR_DEG", "drop_returns", "occupied_only", "resample_world", "rotate_world", "shear_world"]
+
+MAX_SHEAR_DEG = 35.0
 
 _SUPERSAMPLE = np.array([[-0.25, -0.25], [-0.25, 0.25], [0.25, -0.25], [0.25, 0.25]])
 
@@ -41,6 +46,48 @@ def _plan_centre(world: World) -> npt.NDArray[np.float64]:
     so that quarter turns map voxels exactly onto voxels."""
     lo, hi = np.asarray(world.lo[:2], dtype=np.float64), np.asarray(world.hi[:2], dtype=np.float64)
     return np.floor((lo + hi) / 2.0)
+
+
+def _apply(m: npt.NDArray[np.float64], x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]
+           ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    return m[0, 0] * x + m[0, 1] * y, m[1, 0] * x + m[1, 1] * y
+
+
+def _affine_world(world: World, m: npt.NDArray[np.float64], m_inv: npt.NDArray[np.float64],
+                  meta: dict[str, Any]) -> World:
+    """``world`` under the x-y linear map ``m`` (2 x 2, voxel units; ``m_inv`` its inverse) about the centre of its x-y box; z
+    unchanged. Every occupied voxel is supersampled (2 x 2 points across x-y) and mapped, so a thin wall at
+    any angle stays closed to rays; the plan maps with it (each new cell looks up the old cell its centre
+    came from, eroded by one cell); ``waypoints`` in ``meta`` are mapped too; rectangle metadata (doors,
+    regions, stairwells) that no longer describes axis-aligned boxes is dropped."""
+    centre = _plan_centre(world)
+    vox = world.occupied_voxels()
+    pts = (vox[:, None, :2] + 0.5 + _SUPERSAMPLE[None]).reshape(-1, 2) - centre
+    ij = np.floor(np.stack(_apply(m, pts[:, 0], pts[:, 1]), axis=1) + centre).astype(np.int64)
+    k = np.repeat(vox[:, 2], len(_SUPERSAMPLE))
+    ijk = np.unique(np.concatenate([ij, k[:, None]], axis=1), axis=0)
+    meta = {key: v for key, v in meta.items() if key not in ("doors", "regions", "stairwells")}
+    vs = world.voxel_size
+    if meta.get("waypoints"):
+        w = np.asarray(meta["waypoints"], dtype=np.float64)
+        xy = w[:, :2] / vs - centre
+        w[:, :2] = (np.stack(_apply(m, xy[:, 0], xy[:, 1]), axis=1) + centre) * vs
+        meta["waypoints"] = w.tolist()
+    out = World.from_voxels(world.name, ijk, voxel_size=vs, margin=2, floor_z=world.floor_z, meta=meta)
+    if world.free_2d is None:
+        return out
+    shape = (out.hi[0] - out.lo[0], out.hi[1] - out.lo[1])
+    gi, gj = np.meshgrid(np.arange(shape[0]) + out.lo[0] + 0.5, np.arange(shape[1]) + out.lo[1] + 0.5,
+                         indexing="ij")
+    bx, by = _apply(m_inv, gi - centre[0], gj - centre[1])
+    src_i = np.floor(bx + centre[0]).astype(np.int64) - world.lo[0]
+    src_j = np.floor(by + centre[1]).astype(np.int64) - world.lo[1]
+    ok = (src_i >= 0) & (src_i < world.free_2d.shape[0]) & (src_j >= 0) & (src_j < world.free_2d.shape[1])
+    plan = np.zeros(shape, dtype=bool)
+    plan[ok] = world.free_2d[src_i[ok], src_j[ok]]
+    plan = ndimage.binary_erosion(plan, structure=np.ones((3, 3), dtype=bool))
+    return World(name=out.name, lo=out.lo, hi=out.hi, index=out.index, pool=out.pool, voxel_size=vs,
+                 free_2d=plan, floor_z=out.floor_z, meta=out.meta)
 
 
 def rotate_world(world: World, yaw_deg: float) -> World:
@@ -53,38 +100,22 @@ def rotate_world(world: World, yaw_deg: float) -> World:
         return world
     th = math.radians(yaw_deg)
     c, s = math.cos(th), math.sin(th)
-    centre = _plan_centre(world)
-    vox = world.occupied_voxels()
-    # 4 points per voxel, rotated, binned: the rotated footprint covers the voxel's whole square
-    pts = (vox[:, None, :2] + 0.5 + _SUPERSAMPLE[None]).reshape(-1, 2) - centre
-    rot = np.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], axis=1) + centre
-    ij = np.floor(rot).astype(np.int64)
-    k = np.repeat(vox[:, 2], len(_SUPERSAMPLE))
-    ijk = np.unique(np.concatenate([ij, k[:, None]], axis=1), axis=0)
-    meta = {key: v for key, v in world.meta.items() if key not in ("doors", "regions", "stairwells")}
-    meta["yaw_deg"] = float(world.meta.get("yaw_deg", 0.0)) + float(yaw_deg)
-    vs = world.voxel_size
-    if world.meta.get("waypoints"):
-        w = np.asarray(world.meta["waypoints"], dtype=np.float64)
-        xy = w[:, :2] / vs - centre
-        w[:, :2] = (np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], axis=1) + centre) * vs
-        meta["waypoints"] = w.tolist()
-    out = World.from_voxels(world.name, ijk, voxel_size=vs, margin=2, floor_z=world.floor_z, meta=meta)
-    if world.free_2d is None:
-        return out
-    # the plan: each new cell looks up the old cell its centre came from
-    shape = (out.hi[0] - out.lo[0], out.hi[1] - out.lo[1])
-    gi, gj = np.meshgrid(np.arange(shape[0]) + out.lo[0] + 0.5, np.arange(shape[1]) + out.lo[1] + 0.5,
-                         indexing="ij")
-    x, y = gi - centre[0], gj - centre[1]
-    src_i = np.floor(c * x + s * y + centre[0]).astype(np.int64) - world.lo[0]
-    src_j = np.floor(-s * x + c * y + centre[1]).astype(np.int64) - world.lo[1]
-    ok = (src_i >= 0) & (src_i < world.free_2d.shape[0]) & (src_j >= 0) & (src_j < world.free_2d.shape[1])
-    plan = np.zeros(shape, dtype=bool)
-    plan[ok] = world.free_2d[src_i[ok], src_j[ok]]
-    plan = ndimage.binary_erosion(plan, structure=np.ones((3, 3), dtype=bool))
-    return World(name=out.name, lo=out.lo, hi=out.hi, index=out.index, pool=out.pool, voxel_size=vs,
-                 free_2d=plan, floor_z=out.floor_z, meta=out.meta)
+    meta = {**world.meta, "yaw_deg": float(world.meta.get("yaw_deg", 0.0)) + float(yaw_deg)}
+    return _affine_world(world, np.array([[c, -s], [s, c]]), np.array([[c, s], [-s, c]]), meta)
+
+
+def shear_world(world: World, shear_deg: float) -> World:
+    """``world`` with the walls that ran along y leaned by ``shear_deg`` degrees (x' = x + tan(shear) y),
+    so corners meet at 90 +- ``shear_deg`` degrees: a non-Manhattan building. Walls along x keep their
+    direction and length; distances along y grow by up to 1 / cos(shear). ``|shear_deg| <= 35``."""
+    if not (math.isfinite(shear_deg) and abs(shear_deg) <= MAX_SHEAR_DEG):
+        raise DataError(f"shear must be a number of degrees in [-{MAX_SHEAR_DEG:g}, {MAX_SHEAR_DEG:g}], got "
+                        f"{shear_deg!r}")
+    if shear_deg == 0.0:
+        return world
+    meta = {**world.meta, "shear_deg": float(world.meta.get("shear_deg", 0.0)) + float(shear_deg)}
+    t = math.tan(math.radians(shear_deg))
+    return _affine_world(world, np.array([[1.0, t], [0.0, 1.0]]), np.array([[1.0, -t], [0.0, 1.0]]), meta)
 
 
 def resample_world(world: World, source_voxel: float) -> World:

@@ -15,7 +15,7 @@ from occdiff.sim.dataset import DatasetParams, world_cubes
 from occdiff.sim.lidar import Lidar, Scan
 from occdiff.sim.raycast import cast
 from occdiff.sim.trajectory import is_collision_free, trajectory
-from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world
+from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world, shear_world
 from occdiff.sim.world import World
 
 
@@ -66,6 +66,37 @@ def test_a_rotated_building_keeps_a_collision_free_tour():
         rotate_world(w, float("nan"))
 
 
+@pytest.mark.parametrize("shear", [15.0, -30.0])
+def test_a_sheared_wall_leans_and_stops_every_ray(shear):
+    w = wall_world()  # a wall along y at x = 0
+    r = shear_world(w, shear)
+    occ = r.occupied_voxels()
+    # the wall now runs at `shear` degrees to the y axis: a line fit of x against y has slope tan(shear)
+    slope = np.polyfit(occ[:, 1].astype(float), occ[:, 0].astype(float), 1)[0]
+    assert slope == pytest.approx(math.tan(math.radians(shear)), abs=0.03)
+    assert r.meta["shear_deg"] == shear
+    centre = (np.asarray(w.lo[:2]) + np.asarray(w.hi[:2])) / 2 * w.voxel_size
+    t = math.tan(math.radians(shear))
+    hits = 0
+    for y in np.linspace(-1.5, 1.5, 61):  # rays along +x through the leaning wall, 1 m in front of it
+        origin = np.array([centre[0] + t * y - 1.0, centre[1] + y, 1.0])
+        hits += bool(np.isfinite(cast(r, origin, np.array([[1.0, 0.0, 0.0]]), 3.0)[0, 1]))
+    assert hits == 61
+
+
+def test_a_sheared_building_keeps_a_collision_free_tour_and_bad_shears_are_refused():
+    w = make_world(3)
+    r = shear_world(w, 20.0)
+    poses = trajectory(r, seed=3)
+    assert len(poses) > 50 and is_collision_free(r, poses)
+    assert shear_world(w, 0.0) is w
+    for bad in (40.0, float("nan")):
+        with pytest.raises(DataError, match="shear"):
+            shear_world(w, bad)
+    with pytest.raises(DataError, match="shear_deg"):
+        DatasetParams(shear_deg=(0.0, 50.0))
+
+
 def test_resampling_a_coarse_source_thickens_surfaces_in_the_same_box():
     w = wall_world()
     assert resample_world(w, 0.1) is w
@@ -100,6 +131,9 @@ def test_dataset_variants_are_drawn_per_world():
     lidar_z = float(low["center"][rc][0, 2])
     assert lidar_z == pytest.approx(0.4, abs=1e-6)  # the sensor 0.4 m above the floor (floor_z = 0)
     assert not np.array_equal(base["truth"], low["truth"])
+    sheared = world_cubes(0, 5, DatasetParams(**small, shear_deg=(25.0, 25.0)))
+    assert not np.array_equal(base["truth"], sheared["truth"])
+    assert np.array_equal(base["truth"], world_cubes(0, 5, DatasetParams(**small, shear_deg=(0.0, 0.0)))["truth"])
     with pytest.raises(DataError, match="sensor_height"):
         DatasetParams(sensor_height=(1.5, 1.0))
     with pytest.raises(DataError, match="occupied_only"):
