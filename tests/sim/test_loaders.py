@@ -128,11 +128,13 @@ def test_octomap_coarse_leaf_fills_its_voxels(tmp_path):
 
 
 @pytest.mark.parametrize("content,suffix,match", [
-    (b"hello", ".pcd", "DATA"),
-    (_pcd_header(10, "binary") + b"\0" * 5, ".pcd", "binary data"),
+    (b"hello", ".pcd", "not a readable PCD file .*fields: Field required"),
+    (_pcd_header(10, "binary") + b"\0" * 5, ".pcd", "truncated"),
     (_pcd_header(1, "ascii", "a b c") + b"1 2 3\n", ".pcd", "no 'x'"),
-    (_pcd_header(1, "weird") + b"1 2 3\n", ".pcd", "DATA mode"),
-    (b"not a ply", ".ply", "magic"),
+    (_pcd_header(1, "weird") + b"1 2 3\n", ".pcd", "data: Input should be 'ascii'"),
+    (b"not a ply", ".ply", "not a readable PLY file .*expected .ply."),
+    (b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\n"
+     b"property float z\nend_header\n" + b"\0" * 7, ".ply", "early end-of-file"),
     (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n", ".ply", "no 'y'"),
     (b"xyz", ".xyz", "unknown map format"),
     (b"garbage", ".bt", "OctoMap|could not read"),
