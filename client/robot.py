@@ -425,6 +425,9 @@ class RobotLoop:
         self._fetch_thread: threading.Thread | None = None
         self._fetched: Any = None  # ModelInfo or OccdiffError, handed over by the fetch thread
         self._next_fetch = 0.0
+        # told after each pose (``on_pose(loop, record)``) and each round whose requests have all ended
+        # (``on_round(loop, round)``), on the loop's thread: a live view (occdiff.client.view)
+        self.observers: list[Any] = []
         self._event(self.status, "no prediction client" if self.status == "disabled" else "fetching the model")
         if self.status == "waiting":
             self._start_fetch()
@@ -524,6 +527,8 @@ class RobotLoop:
         rec = PoseRecord(self._pose, float(frame.stamp), self.trajectory[-1], len(frame.points), self.status,
                          self.in_flight(), {k: round(v, 3) for k, v in tm.items()})
         self.poses.append(rec)
+        for o in self.observers:
+            o.on_pose(self, rec)
         return rec
 
     def _submit_round(self, frame: Frame, tm: dict[str, float]) -> None:
@@ -714,6 +719,8 @@ class RobotLoop:
             del self._rounds[round_id]
             if rnd.ok:
                 self._maybe_snapshot(rnd)
+            for o in self.observers:
+                o.on_round(self, rnd)
 
     # ------------------------------------------------------------------ snapshots
     def _maybe_snapshot(self, rnd: _Round | None, *, final: bool = False) -> None:

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from occdiff.client.view import add_view_argument
+
 __all__ = ["add_arguments", "parse_servers", "run"]
 
 
@@ -94,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--save-map", action="store_true", help="also write the primary map (map.npz) and map.ply")
     out.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_view_argument(out)
 
 
 def parse_servers(values: list[str] | None) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -191,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.client.report import write_report
     from occdiff.client.robot import RobotConfig, RobotLoop
     from occdiff.client.scans import LidarSettings
+    from occdiff.client.view import open_view
     from occdiff.shared.errors import ConfigError
 
     t0 = time.monotonic()
@@ -229,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
         source = open_recording(args.recording, **kw)
     else:
         source = world
+    view = open_view(args.view, command="occdiff robot", linger=True)
     client = None
     if zenoh or http:
         from occdiff.client.transports import ClientConfig, PredictionClient
@@ -239,14 +244,16 @@ def run(args: argparse.Namespace) -> int:
                                                deadline_s=args.deadline_s, zenoh_config=zcfg))
     try:
         with RobotLoop(source, client, cfg, truth=truth) as loop:
+            view.attach(loop)
             loop.run(progress=not args.no_progress)
     finally:
+        view.close()
         if client is not None:
             client.close()
     files = write_report(loop, args.out, title=f"occdiff robot: {loop.source.name}", pictures=not args.no_pictures,
                          wall_s=time.monotonic() - t0,
                          notes=[f"servers: Zenoh {list(zenoh) or '-'}, HTTP {list(http) or '-'}",
-                                f"pacing: {_describe_pacing(loop.pacing_summary())}"])
+                                f"pacing: {_describe_pacing(loop.pacing_summary())}", view.describe()])
     if args.save_map:
         files["map"] = loop.primary.save(args.out / "map.npz")
         files["ply"] = loop.primary.export_ply(args.out / "map.ply")
@@ -256,6 +263,7 @@ def run(args: argparse.Namespace) -> int:
     line = " ".join(f"{k} IoU {v['iou']:.3f}" for k, v in ex.items() if v.get("iou") is not None)
     print(f"occdiff robot: {len(loop.poses)} poses, predictions {loop.status}; {line}; report in {args.out}/",
           flush=True)
+    view.linger()
     return _prediction_outcome(summary["predictions"])
 
 

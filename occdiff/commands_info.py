@@ -18,7 +18,8 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.shared.cube import DEFAULT_GEOMETRY
 
     extras = {name: importlib.util.find_spec(mod) is not None
-              for name, mod in (("server", "torch"), ("client", "httpx"), ("zenoh", "zenoh"), ("maps", "pyoctomap"))}
+              for name, mod in (("server", "torch"), ("client", "httpx"), ("zenoh", "zenoh"), ("maps", "pyoctomap"),
+                                ("view", "rerun"))}
     info = {"version": __version__, "extras": extras, "default_geometry": DEFAULT_GEOMETRY.to_dict()}
     if args.json:
         print(json.dumps(info, indent=2))

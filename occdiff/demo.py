@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from occdiff.client.view import add_view_argument
+
 __all__ = ["FULL", "QUICK", "DemoPlan", "InProcessServer", "add_arguments", "default_model_dir", "run"]
 
 
@@ -104,6 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="server CPU threads (default 1: the robot needs one)")
     parser.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_view_argument(parser)
 
 
 class InProcessServer:
@@ -189,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.client.robot import RobotConfig, RobotLoop
     from occdiff.client.scans import LidarSettings
     from occdiff.client.transports import ClientConfig, PredictionClient
+    from occdiff.client.view import open_view
     from occdiff.shared.errors import ConfigError
     from occdiff.sim.buildings import make_world
 
@@ -199,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {args.threads}", field="threads")
     model_dir = args.model if args.model is not None else default_model_dir()
+    view = open_view(args.view, command="occdiff demo", linger=True)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never reach for a model hub
     # the engine thread holds the CPU: switch often so the front-ends and the robot loop still get the GIL
     sys.setswitchinterval(0.0005)
@@ -217,13 +222,14 @@ def run(args: argparse.Namespace) -> int:
                       sampler=sampler, deadline_s=plan.deadline_s, metrics_every=plan.metrics_every,
                       drain_s=plan.drain_s, snapshots=plan.snapshots, region_geometry=card.cube_geometry,
                       lidar=LidarSettings(columns=plan.columns), max_poses=plan.max_poses, pace_s=plan.pace_s)
-    with server:
+    with view, server:
         t_ready = time.monotonic() - t_start
         print(f"occdiff demo: server ready in {t_ready:.1f} s (HTTP {server.http_url}, Zenoh {server.zenoh_endpoint},"
               f" model {card.model_id}); driving {world.name}", flush=True)
         ccfg = ClientConfig(robot_id="demo-robot", zenoh=(server.zenoh_endpoint,), http=(server.http_url,),
                             deadline_s=plan.deadline_s)
         with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            view.attach(loop)
             t_loop = time.monotonic()
             loop.run(progress=not args.no_progress, description=f"demo {world.name}")
             loop_s = time.monotonic() - t_loop
@@ -235,10 +241,11 @@ def run(args: argparse.Namespace) -> int:
              f"{plan.columns}, a round every {plan.predict_every} poses = 1 RC cube x {plan.rc_samples} samples + "
              f"up to {plan.n_frontiers} FC cubes x {plan.fc_samples} samples, {steps} {sampler or 'default'} steps"
              + (f", at most one pose every {plan.pace_s} s" if plan.pace_s else ""),
-             f"robot loop: {loop_s:.1f} s; client transport counters: {stats}"]
+             f"robot loop: {loop_s:.1f} s; client transport counters: {stats}", view.describe()]
     files = write_report(loop, args.out, title=f"occdiff demo: {world.name}", notes=notes,
                          pictures=not args.no_pictures, wall_s=time.monotonic() - t_start)
     print(f"occdiff demo: report in {args.out}/ ({', '.join(p.name for p in files.values())}); "
           f"total {time.monotonic() - t_start:.1f} s", flush=True)
+    view.linger()
     return 0
 

@@ -15,6 +15,8 @@ import argparse
 import os
 import time
 
+from occdiff.client.view import add_view_argument
+
 __all__ = ["add_arguments", "run"]
 
 TOPICS_HELP = """\
@@ -85,6 +87,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run_ = parser.add_argument_group("run")
     run_.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
     run_.add_argument("--stats-every-s", type=float, default=10.0, help="seconds between status lines")
+    add_view_argument(run_)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.client.robot import RobotConfig
     from occdiff.client.robot_cli import parse_servers
     from occdiff.client.ros2.node import RosConfig, RosRobot
+    from occdiff.client.view import open_view
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     domain = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID") or 0)
@@ -118,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     t0 = time.monotonic()
     try:
-        with RosRobot(cfg, robot, client) as ros:
+        with open_view(args.view, command="occdiff ros") as view, RosRobot(cfg, robot, client) as ros:
+            view.attach(ros.loop)
             print(f"occdiff ros: node {cfg.namespace.rstrip('/')}/{cfg.node} on {list(cfg.endpoints)} (domain "
                   f"{domain}, {cfg.distro}); reading {cfg.cloud_topic}, publishing {cfg.map_topic}, "
                   f"{cfg.octomap_topic}, {cfg.frontier_topic} in {cfg.map_frame}", flush=True)
