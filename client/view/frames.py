@@ -120,7 +120,8 @@ class FrameBuilder:
         return int(loop.poses[-1].index) if loop.poses else 0
 
     def _map_entries(self, loop: Any) -> list[Entry]:
-        layers = map_layers(loop.primary, max_points=self.max_points)
+        merged = loop.counts["ok_rc"] + loop.counts["ok_fc"] > 0  # else the map holds no prediction
+        layers = map_layers(loop.primary, max_points=self.max_points, predicted=merged)
         if layers.observed.shown < layers.observed.total or layers.predicted.shown < layers.predicted.total:
             self.thinned += 1
         r = layers.resolution / 2

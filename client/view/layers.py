@@ -81,9 +81,21 @@ def thin(n: int, max_points: int) -> npt.NDArray[np.int64] | None:
     return np.unique(np.linspace(0, n - 1, max_points).round().astype(np.int64))
 
 
-def _lerp(a: F64, b: F64, t: F64) -> U8:
-    t = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0)[:, None]
+def _ramp(a: F64, b: F64) -> U8:
+    """256 colours from ``a`` to ``b``."""
+    t = np.linspace(0.0, 1.0, 256)[:, None]
     return np.rint(a[None, :] * (1.0 - t) + b[None, :] * t).astype(np.uint8)
+
+
+GREENS = _ramp(DARK_GREEN, LIGHT_GREEN)
+REDS = _ramp(LIGHT_RED, DEEP_RED)
+
+
+def _shade(ramp: U8, t: Any) -> U8:
+    """``ramp``'s colour at each ``t`` in [0, 1] (clipped; 256 levels: a table lookup, not arithmetic per voxel)."""
+    t = np.asarray(t, dtype=np.float64)
+    out: U8 = ramp[np.rint(np.clip(t, 0.0, 1.0) * 255.0).astype(np.intp)]
+    return out
 
 
 def observed_colors(z: Any) -> U8:
@@ -93,24 +105,25 @@ def observed_colors(z: Any) -> U8:
         return np.zeros((0, 3), dtype=np.uint8)
     span = float(z.max() - z.min())
     t = (z - z.min()) / span if span > 0 else np.zeros_like(z)
-    return _lerp(DARK_GREEN, LIGHT_GREEN, t)
+    return _shade(GREENS, t)
 
 
 def predicted_colors(probability: Any, threshold: float = 0.5) -> U8:
     """Reds by occupancy probability: light at ``threshold``, deep red at 1."""
     p = np.asarray(probability, dtype=np.float64).reshape(-1)
     t = (p - threshold) / (1.0 - threshold) if threshold < 1.0 else np.ones_like(p)
-    return _lerp(LIGHT_RED, DEEP_RED, t)
+    return _shade(REDS, t)
 
 
 def _points(centres: F64, total: int, colors: U8, values: F64) -> Layer:
     return Layer(np.ascontiguousarray(centres, dtype=np.float64), np.ascontiguousarray(colors), total, values)
 
 
-def map_layers(occupancy_map: Any, *, max_points: int) -> MapLayers:
+def map_layers(occupancy_map: Any, *, max_points: int, predicted: bool = True) -> MapLayers:
     """The observed and predicted layers of an :class:`~occdiff.client.mapping.map.OccupancyMap`:
     observed voxels from the sensor view, predicted ones (never observed, occupied in the merged view)
-    shaded by their merged probability. Each layer is thinned to ``max_points``."""
+    shaded by their merged probability. Each layer is thinned to ``max_points``. ``predicted=False``
+    skips the predicted layer's search (a map nothing was merged into has none)."""
     m = occupancy_map
     threshold = float(m.sensor.occupancy_threshold)
     obs = m.occupied_voxels("sensor")
@@ -119,7 +132,7 @@ def map_layers(occupancy_map: Any, *, max_points: int) -> MapLayers:
     if keep is not None:
         obs = obs[keep]
     oc = m.voxel_center(obs) if len(obs) else np.zeros((0, 3))
-    pred = m.predicted_voxels()
+    pred = m.predicted_voxels() if predicted else np.zeros((0, 3), dtype=np.int64)
     total_pred = len(pred)
     keep = thin(total_pred, max_points)
     if keep is not None:

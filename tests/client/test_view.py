@@ -4,6 +4,7 @@ headless, read back with rerun's own reader; a served view bound to loopback; a 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import socket
@@ -197,7 +198,7 @@ def test_a_view_without_the_rerun_sdk_is_one_clear_error(monkeypatch, tmp_path, 
 
 # ------------------------------------------------------------------------------------ the real SDK
 
-rr = pytest.importorskip("rerun")
+needs_rerun = pytest.mark.skipif(importlib.util.find_spec("rerun") is None, reason="needs occdiff[view] (rerun-sdk)")
 
 
 def _read_rrd(path):
@@ -224,6 +225,7 @@ def _read_rrd(path):
     return rows
 
 
+@needs_rerun
 def test_a_headless_sensor_only_run_writes_an_rrd(tmp_path, capsys):
     rrd = tmp_path / "view" / "run.rrd"
     out = tmp_path / "out"
@@ -268,6 +270,7 @@ def tiny_server(tmp_path_factory):
         yield srv
 
 
+@needs_rerun
 @pytest.mark.integration
 @pytest.mark.slow
 def test_the_rrd_of_a_run_against_a_real_server_holds_each_round(tiny_server, tmp_path):
@@ -338,6 +341,7 @@ def _other_address() -> str | None:
     return None if addr.startswith("127.") else addr
 
 
+@needs_rerun
 @pytest.mark.integration
 def test_a_served_view_listens_on_loopback_only_and_stops_at_the_end(capsys):
     from occdiff.client.view.rerun_sink import RerunSink
@@ -366,6 +370,7 @@ def test_a_served_view_listens_on_loopback_only_and_stops_at_the_end(capsys):
         sink.linger()
 
 
+@needs_rerun
 def test_a_full_queue_drops_its_oldest_frames():
     from occdiff.client.view.rerun_sink import RerunSink
 
@@ -375,6 +380,7 @@ def test_a_full_queue_drops_its_oldest_frames():
     assert sink.dropped == 3 and [f.times["pose"] for f in sink._q] == [3, 4]
 
 
+@needs_rerun
 def test_the_viewer_needs_a_display(monkeypatch, tmp_path, capsys):
     from occdiff.client.view import DEFAULT_GRPC_PORT
 
@@ -388,3 +394,61 @@ def test_the_viewer_needs_a_display(monkeypatch, tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "needs a display" in err and "rerun+save:PATH.rrd" in err
+
+
+# ------------------------------------------------------------------------------------ occdiff ros
+
+@needs_rerun
+@pytest.mark.integration
+def test_occdiff_ros_records_the_live_map(tmp_path, capsys):
+    """``occdiff ros --view rerun+save:`` on real Zenoh: a fake robot writing what rmw_zenoh writes
+    replays a short simulated drive; the recording holds every mapped cloud's pose and the map."""
+    import threading
+
+    import zenoh
+    from bag_writers import write_bag
+    from rmw_zenoh_writer import FakeRobot, zconfig
+    from rosbags.rosbag2 import Reader
+
+    from occdiff.client.scans import LidarSettings, SimulatedSource
+    from occdiff.server.testing import free_port
+    from occdiff.sim.buildings import make_world
+
+    frames = list(SimulatedSource(make_world("env2"), LidarSettings(columns=128), max_frames=3))
+    bag = write_bag(tmp_path / "bag", frames, ros1=False, poses="tf")
+    with Reader(bag) as r:
+        msgs = [(c.topic, bytes(raw)) for c, _t, raw in r.messages()]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rrd = tmp_path / "ros.rrd"
+    with zenoh.open(zconfig("router", endpoint)):
+        robot = FakeRobot(endpoint, {"/points": "sensor_msgs/msg/PointCloud2", "/tf": "tf2_msgs/msg/TFMessage",
+                                     "/tf_static": "tf2_msgs/msg/TFMessage"})
+        for topic, raw in msgs:
+            if topic == "/tf_static":
+                robot.put(topic, raw)
+
+        def replay() -> None:
+            end = time.monotonic() + 20
+            while not robot.matched() and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(0.5)  # occdiff's /tf_static history query answered
+            for topic, raw in msgs:
+                if topic != "/tf_static":
+                    robot.put(topic, raw)
+                    time.sleep(0.05)
+
+        feeder = threading.Thread(target=replay, daemon=True)
+        feeder.start()
+        try:
+            rc = cli_main(["ros", "--router", endpoint, "--cloud-topic", "/points", "--map-frame", "odom",
+                           "--queue-depth", "10", "--duration-s", "8", "--stats-every-s", "2",
+                           "--view", f"rerun+save:{rrd}"])
+        finally:
+            feeder.join(20)
+            robot.close()
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert f"open it with `rerun {rrd}`" in out and '"clouds_mapped": 3' in out
+    rows = _read_rrd(rrd)
+    assert [r["pose"] for r in rows["world/robot"]] == [0, 1, 2]
+    assert rows["world/map/observed"] and len(rows["world/map/observed"][-1]["points"]) > 1000

@@ -66,6 +66,7 @@ def test_demo_quick_writes_the_report(model_dir, tmp_path):
     assert len(timings["poses"]) == 24 and timings["summary_ms"]["insert"]["median"] > 0
     readme = (out / "README.md").read_text()
     assert "| explored | merged (PMM) |" in readme and "![overview](overview.png)" in readme
+    assert "live 3D view: none; `--view rerun+save:run.rrd` records one (open it with `rerun run.rrd`)" in readme
 
 
 def test_demo_without_a_model_says_what_to_do(tmp_path, capsys):
