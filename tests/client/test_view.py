@@ -8,6 +8,7 @@ import importlib.util
 import json
 import os
 import socket
+import subprocess
 import sys
 import time
 import urllib.request
@@ -246,6 +247,11 @@ def test_a_headless_sensor_only_run_writes_an_rrd(tmp_path, capsys):
     assert len(rows["metrics/iou/explored/bl"]) == sum(1 for h in m["history"] if "explored" in h)
     assert "round" not in {k for r in obs for k in r}  # no round without a server
     assert rows["world"] and "pose" not in rows["world"][0]  # the static axes
+    # the viewer's own loader reads it (`rerun PATH.rrd` opens what `rerun rrd verify` accepts)
+    from occdiff.client.view.rerun_sink import rerun_binary
+
+    verify = subprocess.run([rerun_binary(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0 and "verified without error" in verify.stdout + verify.stderr
 
 
 def _rgb(packed: int) -> tuple[int, int, int]:
