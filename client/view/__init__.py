@@ -3,8 +3,9 @@ drawn by the rerun viewer (the ``rerun-sdk`` package: ``pip install "occdiff[vie
 
 ``--view`` takes one of:
 
-- ``rerun``: start the rerun viewer on this machine (it needs a display) and stream to it; a viewer
-  already listening on 127.0.0.1:9876 is used instead of a new one;
+- ``rerun[:PORT]``: start the rerun viewer on this machine (it needs a display), listening on
+  127.0.0.1:PORT (default 9876), and stream to it; a viewer already listening there is used instead
+  of a new one;
 - ``rerun+save:PATH.rrd``: write the recording to ``PATH.rrd`` (no display needed); ``rerun PATH.rrd``
   opens it afterwards;
 - ``rerun+serve[:WEB_PORT[:GRPC_PORT]]``: serve it for a browser (web viewer on ``WEB_PORT``, default
@@ -33,7 +34,8 @@ __all__ = ["DEFAULT_GRPC_PORT", "DEFAULT_WEB_PORT", "VIEW_HELP", "NullView", "Vi
 DEFAULT_WEB_PORT = 9090  # rerun's own defaults
 DEFAULT_GRPC_PORT = 9876
 
-VIEW_HELP = ("a live 3D view (needs occdiff[view], the rerun SDK): 'rerun' starts the rerun viewer here; "
+VIEW_HELP = ("a live 3D view (needs occdiff[view], the rerun SDK): 'rerun[:PORT]' starts the rerun viewer here "
+             f"(or streams to one already listening on 127.0.0.1:PORT, default {DEFAULT_GRPC_PORT}); "
              "'rerun+save:PATH.rrd' writes a recording headless, opened later with `rerun PATH.rrd`; "
              "'rerun+serve[:WEB_PORT[:GRPC_PORT]]' serves it to a browser on 127.0.0.1 (default ports "
              f"{DEFAULT_WEB_PORT} and {DEFAULT_GRPC_PORT}; forward both over SSH from a workstation)")
@@ -62,6 +64,11 @@ def parse_view(value: str) -> ViewSpec:
     v = value.strip()
     if v == "rerun":
         return ViewSpec("spawn")
+    if v.startswith("rerun:"):
+        port = _port(v[len("rerun:"):], "PORT", value)
+        if port == 0:
+            raise ConfigError(f"--view {value}: the viewer listens on a port of its own: 1-65535", field="view")
+        return ViewSpec("spawn", grpc_port=port)
     if v.startswith("rerun+save:"):
         path = v[len("rerun+save:"):]
         if not path.endswith(".rrd") or path == ".rrd":
@@ -76,7 +83,8 @@ def parse_view(value: str) -> ViewSpec:
         if web == grpc and web != 0:
             raise ConfigError(f"--view {value}: the web and gRPC ports must differ", field="view")
         return ViewSpec("serve", web_port=web, grpc_port=grpc)
-    raise ConfigError(f"--view {value!r}: expected rerun, rerun+save:PATH.rrd or rerun+serve[:WEB_PORT[:GRPC_PORT]]",
+    raise ConfigError(f"--view {value!r}: expected rerun[:PORT], rerun+save:PATH.rrd or "
+                      "rerun+serve[:WEB_PORT[:GRPC_PORT]]",
                       field="view")
 
 

@@ -33,13 +33,14 @@ ORIGIN = np.array([4.3, 3.6, 1.0])
 
 def test_parse_view():
     assert parse_view("rerun") == ViewSpec("spawn")
+    assert parse_view("rerun:9999") == ViewSpec("spawn", grpc_port=9999)
     assert parse_view("rerun+save:out/run.rrd").path is not None
     assert str(parse_view("rerun+save:out/run.rrd").path) == "out/run.rrd"
     assert parse_view("rerun+serve") == ViewSpec("serve", web_port=9090, grpc_port=9876)
     assert parse_view("rerun+serve:8000") == ViewSpec("serve", web_port=8000, grpc_port=9876)
     assert parse_view("rerun+serve:0:0") == ViewSpec("serve", web_port=0, grpc_port=0)
     for bad in ("rerun+save:run.txt", "rerun+save:", "rerun+serve:http", "rerun+serve:1:2:3", "rerun+serve:70000",
-                "rerun+serve:9000:9000", "foxglove", "rerun+spawn"):
+                "rerun+serve:9000:9000", "foxglove", "rerun+spawn", "rerun:x", "rerun:", "rerun:0"):
         with pytest.raises(ConfigError) as exc:
             parse_view(bad)
         assert exc.value.field == "view", bad
@@ -202,11 +203,18 @@ def test_a_view_without_the_rerun_sdk_is_one_clear_error(monkeypatch, tmp_path, 
 needs_rerun = pytest.mark.skipif(importlib.util.find_spec("rerun") is None, reason="needs occdiff[view] (rerun-sdk)")
 
 
-def _read_rrd(path):
-    """Rows per entity from rerun's own reader: ``{entity: [{"pose", "round", "n", "value", ...}]}``."""
+def _read_rrd(path, *, footer: bool = True):
+    """Rows per entity from rerun's own reader: ``{entity: [{"pose", "round", "n", "value", ...}]}``
+    (``footer=False``: a stream saved by a rerun process stopped with SIGINT, which has no footer and
+    makes the reader warn)."""
+    import warnings
+
     from rerun.chunk import RrdReader
 
-    reader = RrdReader(path)
+    with warnings.catch_warnings():
+        if not footer:
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = RrdReader(path)
     assert len(reader.recordings()) == 1
     rows: dict[str, list[dict]] = defaultdict(list)
     for chunk in reader.stream():
@@ -458,3 +466,34 @@ def test_occdiff_ros_records_the_live_map(tmp_path, capsys):
     rows = _read_rrd(rrd)
     assert [r["pose"] for r in rows["world/robot"]] == [0, 1, 2]
     assert rows["world/map/observed"] and len(rows["world/map/observed"][-1]["points"]) > 1000
+
+
+@needs_rerun
+@pytest.mark.integration
+def test_rerun_mode_streams_to_a_viewer_already_listening(tmp_path, capsys):
+    """``--view rerun:PORT`` with a viewer already there streams to it over gRPC; a rerun process
+    saving what it receives (``rerun --port PORT --save``) stands in for the viewer's window."""
+    import signal
+
+    from occdiff.client.view.rerun_sink import rerun_binary
+    from occdiff.server.testing import free_port
+
+    port, got = free_port(), tmp_path / "received.rrd"
+    viewer = subprocess.Popen([rerun_binary(), "--bind", "127.0.0.1", "--port", str(port), "--save", str(got)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        end = time.monotonic() + 20
+        while not _listening("127.0.0.1", port):
+            assert viewer.poll() is None and time.monotonic() < end, "the stand-in viewer did not start"
+            time.sleep(0.1)
+        rc = cli_main(["robot", "--world", "env2", "--server", "none", "--out", str(tmp_path / "out"), "--max-poses",
+                       "3", "--columns", "64", "--no-pictures", "--no-progress", "--view", f"rerun:{port}"])
+        assert rc == 0
+        assert f"streaming to the viewer already listening on 127.0.0.1:{port}" in capsys.readouterr().out
+        time.sleep(0.5)
+    finally:
+        viewer.send_signal(signal.SIGINT)
+        viewer.wait(20)
+    rows = _read_rrd(got, footer=False)
+    assert [r["pose"] for r in rows["world/robot"]] == [0, 1, 2]
+    assert rows["world/map/observed"] and len(rows["world/map/observed"][-1]["points"]) > 0
