@@ -26,6 +26,7 @@ import atexit
 import importlib.util
 import logging
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -53,6 +54,7 @@ log = logging.getLogger(__name__)
 QUEUE_DEPTH = 8  # frames waiting for the logging thread at most (each at most 2 layers of max_points voxels)
 START_TIMEOUT_S = 20.0
 SERVER_MEMORY_LIMIT = "1GiB"
+VIEWER_SETTLE_S = 2.0  # a viewer that cannot open its window quits within a fraction of a second of binding
 
 
 def rerun_binary() -> str:
@@ -166,7 +168,9 @@ class RerunSink:
                       f"{spec.web_port} -L {spec.grpc_port}:127.0.0.1:{spec.grpc_port} THIS_HOST, then open that URL)")
         return self
 
-    def _launch(self, args: list[str], what: str, ports: tuple[int, ...]) -> None:
+    def _launch(self, args: list[str], what: str, ports: tuple[int, ...], *, settle_s: float = 0.0) -> None:
+        """Start the rerun binary and wait until it listens on ``ports``, then ``settle_s`` more while it
+        stays up (the viewer binds its port before it opens its window, and can fail at that)."""
         fd, name = tempfile.mkstemp(prefix="occdiff-rerun-", suffix=".log")
         self._proc_log = Path(name)
         with os.fdopen(fd, "wb") as out:
@@ -182,9 +186,15 @@ class RerunSink:
                 raise ConfigError(f"{what} did not listen on 127.0.0.1:{ports} within {START_TIMEOUT_S:g} s",
                                   field="view")
             time.sleep(0.1)
+        end = time.monotonic() + settle_s
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise ConfigError(f"{what} did not start: {self._last_error()}", field="view")
+            time.sleep(0.1)
 
     def _last_error(self) -> str:
         text = self._proc_log.read_text(errors="replace") if self._proc_log is not None else ""
+        text = re.sub(r"\x1b\[[0-9;]*m", "", text)  # the binary colours its log
         lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
         errors = [ln for ln in lines if "error" in ln.lower()]
         return (errors or lines or ["no output"])[-1][-400:]
@@ -200,7 +210,8 @@ class RerunSink:
                               "WAYLAND_DISPLAY is set): record with --view rerun+save:PATH.rrd and open it where "
                               "there is one (`rerun PATH.rrd`), or serve it to a browser with --view rerun+serve",
                               field="view")
-        self._launch(["--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"], "the rerun viewer", (port,))
+        self._launch(["--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"], "the rerun viewer", (port,),
+                     settle_s=VIEWER_SETTLE_S)
         self._say(f"live view: the rerun viewer started (pid {self.proc.pid if self.proc else '?'}); it stays open "
                   "after the run")
         atexit.unregister(self._stop_proc)

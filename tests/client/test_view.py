@@ -497,3 +497,20 @@ def test_rerun_mode_streams_to_a_viewer_already_listening(tmp_path, capsys):
     rows = _read_rrd(got, footer=False)
     assert [r["pose"] for r in rows["world/robot"]] == [0, 1, 2]
     assert rows["world/map/observed"] and len(rows["world/map/observed"][-1]["points"]) > 0
+
+
+@needs_rerun
+@pytest.mark.integration
+def test_a_viewer_that_cannot_open_its_window_is_one_clear_error(monkeypatch, tmp_path, capsys):
+    from occdiff.server.testing import free_port
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("an X display name is a Linux notion here")
+    monkeypatch.setenv("DISPLAY", ":987")  # no X server there
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    rc = cli_main(["robot", "--world", "env2", "--server", "none", "--out", str(tmp_path / "out"), "--max-poses", "1",
+                   "--columns", "64", "--no-pictures", "--no-progress", "--view", f"rerun:{free_port()}"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the rerun viewer did not start" in err[0] and "X server" in err[0]
+    assert "\x1b[" not in err[0]  # the binary's colours are taken out
