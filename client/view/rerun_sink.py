@@ -174,8 +174,10 @@ class RerunSink:
         fd, name = tempfile.mkstemp(prefix="occdiff-rerun-", suffix=".log")
         self._proc_log = Path(name)
         with os.fdopen(fd, "wb") as out:
+            # RERUN_APP_ONLY: what the SDK's own spawn sets (the process skips its analytics opt-in)
             self.proc = subprocess.Popen([rerun_binary(), *args], stdin=subprocess.DEVNULL, stdout=out,
-                                         stderr=subprocess.STDOUT, start_new_session=True)
+                                         stderr=subprocess.STDOUT, start_new_session=True,
+                                         env={**os.environ, "RERUN_APP_ONLY": "true"})
         atexit.register(self._stop_proc)
         end = time.monotonic() + START_TIMEOUT_S
         while not all(_listening(p) for p in ports):
