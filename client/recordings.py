@@ -17,8 +17,9 @@ so the loop cannot tell a recording from the simulator.
 Points are in the sensor frame (the pose moves them into the map frame) unless the JSON's
 ``frame`` or the ``points_frame`` argument says ``"map"``.
 
-**Bag** (:class:`BagRecording`, read with rosbags, pure Python): a ROS 1 ``.bag`` file or a ROS 2
-bag folder (sqlite3 or mcap). Clouds are ``sensor_msgs/PointCloud2`` (fields x, y, z of any
+**Bag** (:class:`BagRecording`, read with rosbags, pure Python): a ROS 1 ``.bag`` file, a ROS 2
+bag folder (``metadata.yaml`` beside sqlite3 ``.db3`` or MCAP ``.mcap`` files) or a bare ``.mcap``
+file (the schemas it embeds describe its messages; ``ros2 bag record -s mcap`` writes one). Clouds are ``sensor_msgs/PointCloud2`` (fields x, y, z of any
 numeric type, either byte order, padded rows); the sensor's pose at each cloud's stamp comes from
 the TF tree: ``tf2_msgs/TFMessage`` on ``/tf`` and ``/tf_static`` plus ``nav_msgs/Odometry``
 (which adds the edge ``header.frame_id -> child_frame_id``). Dynamic transforms are interpolated
@@ -28,7 +29,9 @@ the transforms it needs, or whose frame is not connected to the map frame, is sk
 ``header.frame_id``, else the root of the cloud frame's tree.
 
 Errors: :class:`~occdiff.shared.errors.DataError` for anything that cannot be read, naming the
-file, topic or field.
+file, topic or field: a truncated or corrupt bag (an MCAP file cut short, as a killed recorder
+leaves it, has no footer: ``mcap recover`` from the MCAP command line tools rewrites what it holds)
+is reported when it is opened or at the message that cannot be read.
 """
 
 from __future__ import annotations
@@ -447,10 +450,10 @@ TF = ("tf2_msgs/msg/TFMessage", "tf2_msgs/TFMessage")
 
 
 class BagRecording:
-    """A ROS 1 ``.bag`` or ROS 2 bag folder as frames (see the module docstring).
+    """A ROS 1 ``.bag``, a ROS 2 bag folder or an ``.mcap`` file as frames (see the module docstring).
 
     Args:
-        path: the ``.bag`` file or the ROS 2 bag folder.
+        path: the ``.bag`` file, the ROS 2 bag folder or the ``.mcap`` file.
         cloud_topic: the PointCloud2 topic (None: the only one in the bag).
         odom_topic: an Odometry topic to use (None: every Odometry topic; ``""``: none, TF only).
         map_frame: the frame the map is built in (see the module docstring for the default).
@@ -490,7 +493,7 @@ class BagRecording:
             elif odom_topic == "":
                 odoms = []
             tfs = [c for c in conns if c.msgtype in TF]
-            for conn, _t, raw in reader.messages(connections=odoms + tfs):
+            for conn, _t, raw in self._messages(reader, odoms + tfs):
                 msg = self._decode(reader, raw, conn)
                 if conn.msgtype in ODOM:
                     p = msg.pose.pose
@@ -505,11 +508,19 @@ class BagRecording:
                         self._tf.add(ts.header.frame_id, ts.child_frame_id, _stamp(ts.header),
                                      [tr.x, tr.y, tr.z], [rot.x, rot.y, rot.z, rot.w], static=static)
             self.n_frames = sum(int(c.msgcount) for c in clouds)
+            if self.n_frames == 0:
+                raise DataError(f"{self.path}: the PointCloud2 topic {self.cloud_topic!r} holds no messages",
+                                field="cloud_topic")
         self._tf.finish()
         if not self._tf.edges:
             raise DataError(f"{self.path}: the bag holds no poses (no nav_msgs/Odometry and no /tf transforms)",
                             field="odom_topic")
         self.map_frame = _frame_id(map_frame) if map_frame else (odom_frames[0] if odom_frames else None)
+
+    def _what(self) -> str:
+        if self.path.suffix == ".mcap" or (self.path.is_dir() and any(self.path.glob("*.mcap"))):
+            return "ROS 2 MCAP bag (truncated or corrupt?)"
+        return "ROS 1 / ROS 2 bag"
 
     def _reader(self) -> Any:
         from rosbags.highlevel import AnyReader
@@ -519,9 +530,26 @@ class BagRecording:
             reader = AnyReader([self.path], default_typestore=get_typestore(Stores.LATEST))
             reader.open()
         except Exception as exc:  # rosbags raises its own tree (ReaderError, ...); translate at the edge
-            raise DataError(f"{self.path}: not a readable ROS 1 / ROS 2 bag: {type(exc).__name__}: {exc}",
+            raise DataError(f"{self.path}: not a readable {self._what()}: {type(exc).__name__}: {exc}",
                             field="path") from None
         return _Closing(reader)
+
+    def _messages(self, reader: Any, connections: list[Any]) -> Iterator[tuple[Any, int, bytes]]:
+        """``reader.messages`` with the storage's own failures (a chunk cut short, a bad record
+        length) as a :class:`DataError`; the caller's exceptions pass through untouched."""
+        it = iter(reader.messages(connections=connections))
+        n = 0
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # rosbags' storage readers raise anything from struct to zstd errors
+                raise DataError(f"{self.path}: not a readable {self._what()}: reading "
+                                f"{', '.join(sorted({c.topic for c in connections}))} failed after {n} message(s): "
+                                f"{type(exc).__name__}: {exc}", field="path") from None
+            n += 1
+            yield item
 
     def _decode(self, reader: Any, raw: bytes, conn: Any) -> Any:
         try:
@@ -538,7 +566,7 @@ class BagRecording:
         with self._reader() as reader:
             # connections belong to the reader that listed them: select this reader's own by topic
             clouds = [c for c in reader.connections if c.topic == self.cloud_topic and c.msgtype in PC2]
-            for i, (conn, _t, raw) in enumerate(reader.messages(connections=clouds)):
+            for i, (conn, _t, raw) in enumerate(self._messages(reader, clouds)):
                 msg = self._decode(reader, raw, conn)
                 stamp = _stamp(msg.header)
                 frame = _frame_id(msg.header.frame_id)
@@ -565,16 +593,16 @@ class _Closing:
 def open_recording(path: str | Path, **kwargs: Any) -> ScanSource:
     """A :class:`FolderRecording` (a folder with ``poses.csv``/``poses.json``) or a
     :class:`BagRecording` (a ``.bag`` file, a ROS 2 bag folder with ``metadata.yaml``, an ``.mcap``
-    or ``.db3`` file's folder); ``kwargs`` go to the class chosen."""
+    or ``.db3`` file of such a folder, a bare ``.mcap`` file); ``kwargs`` go to the class chosen."""
     p = Path(path)
     if p.is_dir() and ((p / "poses.csv").is_file() or (p / "poses.json").is_file()):
         return FolderRecording(p, **kwargs)
     if p.is_file() and p.suffix in (".db3", ".mcap") and (p.parent / "metadata.yaml").is_file():
         p = p.parent
-    if (p.is_file() and p.suffix == ".bag") or (p.is_dir() and (p / "metadata.yaml").is_file()):
+    if (p.is_file() and p.suffix in (".bag", ".mcap")) or (p.is_dir() and (p / "metadata.yaml").is_file()):
         return BagRecording(p, **kwargs)
     if not p.exists():
         raise DataError(f"no recording at {p}", field="recording")
-    raise DataError(f"{p} is neither a folder of point clouds with poses.csv/poses.json, a ROS 1 .bag nor a "
-                    "ROS 2 bag folder (metadata.yaml)", field="recording")
+    raise DataError(f"{p} is neither a folder of point clouds with poses.csv/poses.json, a ROS 1 .bag, a "
+                    "ROS 2 bag folder (metadata.yaml) nor an .mcap file", field="recording")
 

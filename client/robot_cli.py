@@ -28,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           "simulated robot drives, on a tour planned on it, and the ground truth (default env2); "
                           "with --recording, only the ground truth to score it against")
     src.add_argument("--recording", type=Path, default=None,
-                     help="recorded input: a folder of PCD/PLY/npy clouds with poses.csv/poses.json, a ROS 1 .bag "
-                          "or a ROS 2 bag folder")
+                     help="recorded input: a folder of PCD/PLY/npy clouds with poses.csv/poses.json, a ROS 1 .bag, "
+                          "a ROS 2 bag folder (sqlite3 or MCAP) or a bare .mcap file")
     src.add_argument("--truth", type=Path, default=None,
                      help="ground-truth map file for --recording (.bt/.ot/.pcd/.ply/.npy); an OctoMap's free "
                           "leaves are free, voxels it has no leaf for are unknown and not scored")

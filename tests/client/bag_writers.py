@@ -101,9 +101,11 @@ def _odom(ts, t: float, xyz, q, *, ros1: bool):
 MOUNT = 0.4  # base_link -> lidar, metres up (a static transform)
 
 
-def write_bag(path: Path, frames: list[Frame], *, ros1: bool, poses: str = "odom", padded: bool = False) -> Path:
+def write_bag(path: Path, frames: list[Frame], *, ros1: bool, poses: str = "odom", padded: bool = False,
+              storage: str = "sqlite3") -> Path:
     """A bag with ``/points`` (frame ``lidar``), ``/tf_static`` (base_link -> lidar) and the robot's
-    pose as ``/odom`` (odom -> base_link) or as ``/tf``; poses at every cloud stamp and between."""
+    pose as ``/odom`` (odom -> base_link) or as ``/tf``; poses at every cloud stamp and between.
+    ROS 2 bags are stored as ``storage`` (``sqlite3`` or ``mcap``)."""
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.LATEST)
@@ -117,9 +119,9 @@ def write_bag(path: Path, frames: list[Frame], *, ros1: bool, poses: str = "odom
         writer = Writer(path)
         ser = ts.serialize_ros1
     else:
-        from rosbags.rosbag2 import Writer
+        from rosbags.rosbag2 import StoragePlugin, Writer
 
-        writer = Writer(path, version=9)
+        writer = Writer(path, version=9, storage_plugin=StoragePlugin[storage.upper()])
         ser = ts.serialize_cdr
     with writer:
         kw = {"typestore": ts}

@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+import struct
 
 import numpy as np
 import pytest
@@ -212,3 +214,122 @@ def test_loop_on_a_recording_matches_the_simulated_run(tmp_path, world, frames, 
         assert len(a ^ b) <= 0.001 * len(a)  # sensor-frame float32 round trips move the odd point by a hair
     assert summary["final"]["explored"]["bl"]["iou"] == pytest.approx(
         direct.summary()["final"]["explored"]["bl"]["iou"], abs=0.002)
+
+
+# ------------------------------------------------------------------------------------ MCAP
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory, frames):
+    """The same drive as a sqlite3 bag, an MCAP bag folder and a bare ``.mcap`` file."""
+    d = tmp_path_factory.mktemp("bags")
+    sqlite = write_bag(d / "sqlite", frames, ros1=False, poses="tf")
+    mcap = write_bag(d / "mcap", frames, ros1=False, poses="tf", storage="mcap")
+    bare = d / "drive.mcap"
+    shutil.copy(next(mcap.glob("*.mcap")), bare)
+    assert "storage_identifier: mcap" in (mcap / "metadata.yaml").read_text()
+    assert "storage_identifier: sqlite3" in (sqlite / "metadata.yaml").read_text()
+    assert bare.read_bytes()[:8] == MCAP_MAGIC and not (d / "metadata.yaml").exists()
+    return {"sqlite3": sqlite, "mcap": mcap, "mcap file of the folder": next(mcap.glob("*.mcap")), "bare": bare}
+
+
+@pytest.mark.parametrize("kind", ["mcap", "mcap file of the folder", "bare"])
+def test_mcap_bags_give_the_frames_of_the_sqlite3_bag(bags, frames, kind):
+    rec = open_recording(bags[kind])
+    assert isinstance(rec, BagRecording) and len(rec) == N_FRAMES and rec.cloud_topic == "/points"
+    got = list(rec)
+    assert rec.skipped == 0
+    ref = list(open_recording(bags["sqlite3"]))
+    for g, r in zip(got, ref, strict=True):  # the same bytes in another container: the very same frames
+        assert g.stamp == r.stamp and g.yaw == r.yaw
+        np.testing.assert_array_equal(g.points, r.points)
+        np.testing.assert_array_equal(g.origin, r.origin)
+    _same_frames(got, frames)
+
+
+def test_occdiff_robot_on_mcap_builds_the_sqlite3_map(bags, tmp_path, capsys):
+    from occdiff.cli import main as cli_main
+    from occdiff.client.mapping.map import OccupancyMap
+
+    maps = {}
+    for kind in ("sqlite3", "mcap", "bare"):
+        out = tmp_path / kind.replace(" ", "-")
+        assert cli_main(["robot", "--recording", str(bags[kind]), "--server", "none", "--out", str(out),
+                         "--no-pictures", "--no-progress", "--metrics-every", "0", "--save-map"]) == 0
+        assert f"occdiff robot: {N_FRAMES} poses" in capsys.readouterr().out
+        assert json.loads((out / "metrics.json").read_text())["poses"] == N_FRAMES
+        m = OccupancyMap.load(out / "map.npz")
+        maps[kind] = ({tuple(v) for v in m.occupied_voxels()}, {tuple(v) for v in m.free_voxels()}, m.scans)
+    occ, free, scans = maps["sqlite3"]
+    assert len(occ) > 1000 and len(free) > 5 * len(occ) and scans == N_FRAMES
+    assert maps["mcap"] == maps["sqlite3"] and maps["bare"] == maps["sqlite3"]
+
+
+def _mcap_chunk_records(data: bytes) -> list[tuple[int, int]]:
+    """``(opcode, offset)`` of the records inside an uncompressed MCAP file's first chunk."""
+    off = 8
+    while data[off] != 0x06:  # top-level records up to the first Chunk
+        off += 9 + struct.unpack_from("<Q", data, off + 1)[0]
+    end = off + 9 + struct.unpack_from("<Q", data, off + 1)[0]
+    compression_len = struct.unpack_from("<I", data, off + 9 + 28)[0]
+    assert compression_len == 0, "the test bag's chunks are not compressed"
+    inner = off + 9 + 28 + 4 + 8
+    out = []
+    while inner < end:
+        out.append((data[inner], inner))
+        inner += 9 + struct.unpack_from("<Q", data, inner + 1)[0]
+    return out
+
+
+def _bad_record_length(data: bytes) -> bytes:
+    """The last message record of the chunk (a cloud) claims more bytes than the file holds."""
+    _op, at = [r for r in _mcap_chunk_records(data) if r[0] == 0x05][-1]
+    bad = bytearray(data)
+    struct.pack_into("<Q", bad, at + 1, 2**62)
+    return bytes(bad)
+
+
+@pytest.mark.parametrize(("case", "says"), [
+    ("empty", "not a readable ROS 2 MCAP bag (truncated or corrupt?): AnyReaderError: File '"),
+    ("not mcap", "not a readable ROS 2 MCAP bag (truncated or corrupt?): AnyReaderError: File magic is invalid"),
+    ("cut in half", "not a readable ROS 2 MCAP bag (truncated or corrupt?): AnyReaderError: File end magic is invalid"),
+    ("last 10 bytes lost", "File end magic is invalid"),
+    ("cut in half, in its folder", "not a readable ROS 2 MCAP bag (truncated or corrupt?)"),
+    ("bad record length", "reading /tf, /tf_static failed after 0 message(s): ReaderError: Truncated record"),
+    ("no clouds", "the PointCloud2 topic '/points' holds no messages"),
+    ("other topic", "no PointCloud2 topic '/lidar' (PointCloud2 topics: ['/points'])"),
+])
+def test_bad_mcap_is_one_error_line_and_exit_2(bags, frames, tmp_path, capsys, case, says):
+    from occdiff.cli import main as cli_main
+
+    data = bags["bare"].read_bytes()
+    path, extra = tmp_path / "bad.mcap", []
+    if case == "empty":
+        path.write_bytes(b"")
+    elif case == "not mcap":
+        path.write_bytes(b"#ROSBAG V2.0\n" + bytes(100))
+    elif case == "cut in half":
+        path.write_bytes(data[:len(data) // 2])
+    elif case == "last 10 bytes lost":
+        path.write_bytes(data[:-10])
+    elif case == "cut in half, in its folder":
+        path = tmp_path / "bag"
+        shutil.copytree(bags["mcap"], path)
+        f = next(path.glob("*.mcap"))
+        f.write_bytes(data[:len(data) // 2])
+    elif case == "bad record length":
+        path.write_bytes(_bad_record_length(data))
+    elif case == "no clouds":
+        path = write_bag(tmp_path / "noclouds", [], ros1=False, poses="tf", storage="mcap")
+    else:
+        shutil.copy(bags["bare"], path)
+        extra = ["--cloud-topic", "/lidar"]
+    rc = cli_main(["robot", "--recording", str(path), "--server", "none", "--out", str(tmp_path / "out"),
+                   "--no-pictures", "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and err.count("\n") == 1, err
+    assert err.startswith("occdiff robot: error: ") and says in err, err
+    assert f"error: {path}: " in err, err  # names the bag
