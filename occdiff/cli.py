@@ -41,9 +41,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-# commands that open Zenoh sessions: Zenoh's own log (a refused certificate or password, an unreachable
-# router) is printed at warning level (Zenoh writes it to stdout); RUST_LOG overrides the level
-_ZENOH_COMMANDS = frozenset({"router", "serve", "robot", "loadtest"})
+# commands that open Zenoh sessions (the ROS 2 node, the clients of a prediction server, an in-process
+# server's): Zenoh's own log (a refused certificate or password, an unreachable router) is printed at
+# warning level (Zenoh writes it to stdout); RUST_LOG overrides the level
+_ZENOH_COMMANDS = frozenset({"router", "serve", "robot", "loadtest", "ros", "explore", "demo"})
 
 
 def _zenoh_log() -> None:

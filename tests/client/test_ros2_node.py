@@ -257,3 +257,21 @@ def test_occdiff_ros_command_runs_and_documents_topics(router, capsys):
                  "--stats-every-s", "0.5"]) == 0
     out = capsys.readouterr().out
     assert "occdiff ros: node /occdiff on" in out and "no cloud mapped yet" in out and '"clouds_received": 0' in out
+
+
+def test_occdiff_ros_prints_zenohs_own_log_when_the_router_refuses(tmp_path):
+    """Zenoh's log (its reason for a refused link, a bad certificate) is switched on for `occdiff ros`,
+    as for the other commands that open sessions: a fresh process, so no other test has set it up."""
+    import os
+    import subprocess
+    import sys
+
+    port = free_port()  # nothing listens there
+    env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
+    proc = subprocess.run([sys.executable, "-m", "occdiff", "ros", "--router", f"tcp/127.0.0.1:{port}",
+                           "--duration-s", "0.5"], capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert f"occdiff ros: error: cannot open a Zenoh session to ['tcp/127.0.0.1:{port}']" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    said = proc.stdout + proc.stderr
+    assert "WARN" in said and f"Unable to connect to tcp/127.0.0.1:{port}!" in said, said  # Zenoh's own line
