@@ -195,7 +195,7 @@ class RosRobot:
         self._stamp = 0.0
         self._waiting: Received | None = None
         self._pub_cv = threading.Condition()
-        self._pub_next: tuple[dict[str, Any], threading.Event] | None = None
+        self._pub_next: tuple[dict[str, Any], list[threading.Event]] | None = None
         self._pub_stop = False
         self._pub_thread = threading.Thread(target=self._publish_loop, name="occdiff-ros-publish", daemon=True)
         self._pub_thread.start()
@@ -323,9 +323,11 @@ class RosRobot:
                               else np.zeros((0, 3)))}
         done = threading.Event()
         with self._pub_cv:
+            waiting = [done]
             if self._pub_next is not None:
                 self.counts["publish_skipped"] += 1  # the previous one is still being sent: send the newest
-            self._pub_next = (snap, done)
+                waiting += self._pub_next[1]  # whoever waited for the one replaced waits for this one
+            self._pub_next = (snap, waiting)
             self._pub_cv.notify()
         if wait:
             done.wait(30)
@@ -345,7 +347,8 @@ class RosRobot:
                 self.counts["publish_errors"] += 1
                 log.exception("publishing the map failed")
             finally:
-                done.set()
+                for event in done:
+                    event.set()
 
     def _send(self, snap: dict[str, Any]) -> None:
         t = time.perf_counter()

@@ -38,8 +38,17 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+# batches of 64 kB a link may queue (Zenoh's default: 2, less than one 190 kB test cloud; the most: 16)
+QUEUE_BATCHES = 16
+
+
 def zconfig(mode: str, endpoint: str) -> zenoh.Config:
+    """A session of the stand-ins (router, robot, observers). Their links may queue a few clouds: with
+    congestion control *drop* (rmw_zenoh's), a sample that finds the queue full is dropped once the
+    link's sender has not drained it within 1 ms (50 ms for a fragmented one), which a loaded CPU
+    can stall for; the tests that count losses make them on purpose (sequence numbers skipped)."""
     cfg = zenoh.Config()
+    cfg.insert_json5("transport/link/tx/queue/size/data", str(QUEUE_BATCHES))
     cfg.insert_json5("mode", json.dumps(mode))
     if mode == "router":
         cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))

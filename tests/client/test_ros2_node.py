@@ -61,10 +61,43 @@ def wait_for(pred, timeout_s=20.0):
     return False
 
 
+def taken(ros, topic):
+    """How many samples of ``topic`` occdiff's callbacks have taken in."""
+    return ros.clouds.received if topic == "/points" else ros.counts["tf_messages"]
+
+
+def replay(robot, ros, msgs):
+    """Publish the drive's messages (not ``/tf_static``) one at a time: each goes out once occdiff has
+    taken the one before, so no sample meets a queue that a loaded CPU has not drained (with congestion
+    control *drop*, Zenoh would drop it: this test checks the map, the counting of losses is tested
+    with sequence numbers skipped on purpose)."""
+    for i, (topic, raw) in enumerate(msgs):
+        if topic == "/tf_static":
+            continue
+        n = taken(ros, topic)
+        robot.put(topic, raw)
+        assert wait_for(lambda t=topic, n=n: taken(ros, t) > n), f"message {i} ({topic}) never came: {ros.stats()}"
+
+
+def publish_all(ros, out):
+    """Have occdiff publish its outputs until one of each has arrived after this call (occdiff's own
+    publishers drop on congestion, as rmw_zenoh's do; a missed round is resent, a few times at most)."""
+    for _ in range(5):
+        before = {t: len(out.got.get(t, [])) for t in OUTPUT_TOPICS}
+        ros.publish(wait=True)
+        if wait_for(lambda b=before: all(len(out.got.get(t, [])) > b[t] for t in OUTPUT_TOPICS), 5.0):
+            return
+    raise AssertionError(f"occdiff's outputs never all arrived: {ros.stats()}")
+
+
 def subscribed(robot, zid):
     """Whether the robot's session sees occdiff's three subscriptions (their liveliness tokens)."""
     got = [str(r.ok.key_expr) for r in robot.session.liveliness().get(f"@ros2_lv/0/{zid}/**", timeout=2)]
     return sum("/MS/" in k for k in got) == 3
+
+
+OUTPUT_TOPICS = {"occdiff/map": "sensor_msgs/msg/PointCloud2", "occdiff/octomap": "octomap_msgs/msg/Octomap",
+                 "occdiff/frontiers": "visualization_msgs/msg/MarkerArray"}
 
 
 class Outputs:
@@ -74,9 +107,7 @@ class Outputs:
         self.session = zenoh.open(zconfig("client", endpoint))
         self.got: dict[str, list[tuple[bytes, bytes]]] = {}
         self.subs = []
-        for topic, msgtype in (("occdiff/map", "sensor_msgs/msg/PointCloud2"),
-                               ("occdiff/octomap", "octomap_msgs/msg/Octomap"),
-                               ("occdiff/frontiers", "visualization_msgs/msg/MarkerArray")):
+        for topic, msgtype in OUTPUT_TOPICS.items():
             key = f"0/{topic}/{DDS[msgtype]}/{HASHES[msgtype]}"
             self.subs.append(self.session.declare_subscriber(key, self._on(topic)))
 
@@ -110,10 +141,7 @@ def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
             assert wait_for(lambda: ros.counts["tf_static_messages"] == 1), "no /tf_static from the cache"
             assert wait_for(lambda: subscribed(robot, ros.graph.zid)), "occdiff's subscriptions never showed"
             assert wait_for(robot.matched), "the robot's publishers never matched occdiff's subscriptions"
-            for topic, raw in msgs:
-                if topic != "/tf_static":
-                    robot.put(topic, raw)
-                    time.sleep(0.01)
+            replay(robot, ros, msgs)
             assert wait_for(lambda: ros.counts["clouds_mapped"] == N_FRAMES), ros.stats()
             # the graph: occdiff's node, subscriptions and publishers as `ros2 node/topic list` reads them
             zid = ros.graph.zid
@@ -124,10 +152,7 @@ def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
             assert any(f"/MS/%/%/occdiff/%tf_static/{DDS['tf2_msgs/msg/TFMessage']}/" in t and t.endswith("/:1:,1:,:,:,,")
                        for t in tokens)
             assert sum("/MP/%/%/occdiff/%occdiff%" in t for t in tokens) == 3
-            time.sleep(0.2)
-            n0 = len(out.got.get("occdiff/octomap", []))
-            ros.publish(wait=True)
-            assert wait_for(lambda: len(out.got.get("occdiff/octomap", [])) > n0)
+            publish_all(ros, out)
         finally:
             stop.set()
             worker.join(10)
