@@ -6,9 +6,11 @@ topics; bad input is a log line and a counter."""
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +23,7 @@ from occdiff.client.robot import RobotConfig, RobotLoop
 from occdiff.client.ros2.node import RosConfig, RosRobot
 from occdiff.client.ros2.octree import read_binary_octree
 from occdiff.client.scans import LidarSettings, SimulatedSource
+from occdiff.server.testing import start_test_server
 
 pytestmark = pytest.mark.integration
 
@@ -66,17 +69,19 @@ def taken(ros, topic):
     return ros.clouds.received if topic == "/points" else ros.counts["tf_messages"]
 
 
-def replay(robot, ros, msgs):
+def replay(robot, ros, msgs, after_cloud=None):
     """Publish the drive's messages (not ``/tf_static``) one at a time: each goes out once occdiff has
     taken the one before, so no sample meets a queue that a loaded CPU has not drained (with congestion
     control *drop*, Zenoh would drop it: this test checks the map, the counting of losses is tested
-    with sequence numbers skipped on purpose)."""
+    with sequence numbers skipped on purpose). ``after_cloud()`` runs after each cloud is taken."""
     for i, (topic, raw) in enumerate(msgs):
         if topic == "/tf_static":
             continue
         n = taken(ros, topic)
         robot.put(topic, raw)
         assert wait_for(lambda t=topic, n=n: taken(ros, t) > n), f"message {i} ({topic}) never came: {ros.stats()}"
+        if topic == "/points" and after_cloud is not None:
+            after_cloud()
 
 
 def publish_all(ros, out):
@@ -123,8 +128,6 @@ class Outputs:
 
 
 def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
     msgs = bag_messages(bag)
     robot = FakeRobot(router, TOPICS)
     out = Outputs(router)
@@ -175,16 +178,11 @@ def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
     assert len(a) > 1000
 
     # what a ROS 2 tool would read, decoded with rosbags' own typestore
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    ts.register(get_types_from_msg("std_msgs/Header header\nbool binary\nstring id\nfloat64 resolution\nint8[] data\n",
-                                   "octomap_msgs/msg/Octomap"))
+    ts = octomap_typestore()
     payload, att = out.got["occdiff/map"][-1]
     assert len(att) == 33 and att[16] == 16
-    cloud = ts.deserialize_cdr(payload, "sensor_msgs/msg/PointCloud2")
-    assert cloud.header.frame_id == "odom" and [f.name for f in cloud.fields] == ["x", "y", "z", "probability", "observed"]
-    rec = np.frombuffer(cloud.data.tobytes(), dtype=np.dtype({"names": ["x", "y", "z", "p", "o"],
-                                                              "formats": ["<f4"] * 4 + ["u1"],
-                                                              "offsets": [0, 4, 8, 12, 16], "itemsize": 20}))
+    header, rec = map_cloud_records(ts, payload)
+    assert header.frame_id == "odom"
     res = live.resolution
     got = {tuple(v) for v in np.floor(np.stack([rec["x"], rec["y"], rec["z"]], 1) / res).astype(int)}
     assert got == {tuple(v) for v in ref.primary.occupied_voxels("merged")}
@@ -196,6 +194,151 @@ def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
     assert {tuple(v) for v in free} == {tuple(v) for v in ref.primary.free_voxels("merged")}
     markers = ts.deserialize_cdr(out.got["occdiff/frontiers"][-1][0], "visualization_msgs/msg/MarkerArray")
     assert markers.markers[0].action == 3 and markers.markers[0].header.frame_id == "odom"
+
+
+def octomap_typestore():
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts.register(get_types_from_msg("std_msgs/Header header\nbool binary\nstring id\nfloat64 resolution\nint8[] data\n",
+                                   "octomap_msgs/msg/Octomap"))
+    return ts
+
+
+def map_cloud_records(ts, payload):
+    """The published map PointCloud2 as ``(header, records x y z probability observed)``."""
+    cloud = ts.deserialize_cdr(payload, "sensor_msgs/msg/PointCloud2")
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "probability", "observed"]
+    rec = np.frombuffer(cloud.data.tobytes(), dtype=np.dtype({"names": ["x", "y", "z", "p", "o"],
+                                                              "formats": ["<f4"] * 4 + ["u1"],
+                                                              "offsets": [0, 4, 8, 12, 16], "itemsize": 20}))
+    return cloud.header, rec
+
+
+def voxel_set(a):
+    return {tuple(int(x) for x in v) for v in a}
+
+
+SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu"
+
+
+@pytest.fixture(scope="module")
+def prediction_server(tmp_path_factory):
+    """A real ``occdiff serve`` (Zenoh, loopback) with the shipped CPU model, one sample per engine
+    batch so that a request's answer does not depend on what it was batched with."""
+    pytest.importorskip("torch")
+    if (SHIPPED_MODEL / "occdiff_model.json").is_file():
+        model = SHIPPED_MODEL
+    else:
+        import torch
+
+        from occdiff.server.model import build_unet, make_card, save_model
+
+        torch.manual_seed(0)
+        model = tmp_path_factory.mktemp("models") / "tiny"
+        save_model(model, build_unet("tiny"), make_card("tiny-ros", "tiny"))
+    srv = start_test_server(model, zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}", server_id="ros-it",
+                            extra_args=["--max-batch-samples", "1"], log_dir=tmp_path_factory.mktemp("serve"))
+    yield srv
+    srv.kill()
+
+
+PREDICT = ["--merge", "pmm", "--predict-every", "2", "--rc-samples", "1", "--fc-samples", "1", "--frontiers", "1",
+           "--steps", "2", "--deadline-s", "60"]
+
+
+@pytest.mark.slow
+def test_live_against_a_real_server_merges_and_publishes_the_predictions_occdiff_robot_makes(
+        bag, router, prediction_server, tmp_path):
+    """The drive replayed on the ROS graph, each cloud's round answered and merged before the next
+    cloud (as ``occdiff robot``'s lockstep pacing does): the merged map (sensor and predictions) is
+    voxel for voxel the one ``occdiff robot --recording`` builds against the same server, and the
+    published cloud marks the predicted voxels (observed = 0)."""
+    from occdiff.cli import main as cli_main
+    from occdiff.client.frontiers import FrontierConfig
+    from occdiff.client.mapping.map import OccupancyMap
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    srv = prediction_server
+    msgs = bag_messages(bag)
+    robot = FakeRobot(router, TOPICS)
+    out = Outputs(router)
+    client = PredictionClient(ClientConfig(robot_id="ros-robot", zenoh=(srv.zenoh_endpoint,), deadline_s=60.0))
+    rcfg = RobotConfig(merge=("pmm",), predict_every=2, rc_samples=1, fc_samples=1, frontier=FrontierConfig(n_max=1),
+                       steps=2, deadline_s=60.0)
+    stop = threading.Event()
+    try:
+        for topic, raw in msgs:
+            if topic == "/tf_static":
+                robot.put(topic, raw)
+        ros = RosRobot(RosConfig(endpoints=(router,), cloud_topic="/points", map_frame="odom", queue_depth=100),
+                       rcfg, client)
+        loop = ros.loop
+        # the model's description first, as occdiff robot's lockstep waits for it (a round needs its cube size)
+        assert wait_for(lambda: loop._fetched is not None or loop.geometry is not None, 60), loop.status
+        worker = threading.Thread(target=ros.spin, kwargs={"stop": stop})
+        worker.start()
+
+        def answered():  # the cloud mapped, and every round sent so far merged (or failed), before the next one
+            # (the first round compiles the frontier kernels: tens of seconds on a loaded CPU)
+            assert wait_for(lambda: ros.counts["clouds_mapped"] == taken(ros, "/points"), 120), ros.stats()
+            assert wait_for(lambda: all(r.ok is not None for r in list(loop.predictions.values())), 120), loop.status
+
+        try:
+            assert wait_for(lambda: ros.counts["tf_static_messages"] == 1) and wait_for(robot.matched)
+            assert wait_for(lambda: subscribed(robot, ros.graph.zid))
+            replay(robot, ros, msgs, after_cloud=answered)
+            assert ros.counts["clouds_mapped"] == N_FRAMES, ros.stats()
+            publish_all(ros, out)
+        finally:
+            stop.set()
+            worker.join(30)
+        stats = ros.stats()
+        live = loop.primary
+        preds = dict(loop.predictions)
+        ros.close()
+    finally:
+        out.close()
+        robot.close()
+        client.close()
+    assert stats["sequence_gaps"] == 0 and stats["clouds_dropped_queue"] == 0, stats
+    assert not any(k.startswith("dropped_") for k in stats["counts"]), stats
+    kinds = [r.kind for r in preds.values()]
+    assert all(r.ok for r in preds.values()), [(r.error, r.message) for r in preds.values()]
+    assert kinds.count("rc") == 3 and kinds.count("fc") >= 1, kinds  # rounds at clouds 0, 2 and 4
+
+    # occdiff robot on the same bag against the same server
+    ref_out = tmp_path / "robot"
+    assert cli_main(["robot", "--recording", str(bag), "--server", srv.zenoh_endpoint, "--out", str(ref_out),
+                     "--robot-id", "bag-robot", "--no-pictures", "--no-progress", "--metrics-every", "0",
+                     "--save-map", *PREDICT]) == 0
+    ref = OccupancyMap.load(ref_out / "map.npz")
+    ref_preds = json.loads((ref_out / "predictions.json").read_text())
+    assert [r["kind"] for r in ref_preds] == kinds and all(r["ok"] for r in ref_preds)
+    assert ref.scans == live.scans == N_FRAMES
+    for view in ("sensor", "merged"):
+        assert voxel_set(ref.occupied_voxels(view)) == voxel_set(live.occupied_voxels(view)), view
+        assert voxel_set(ref.free_voxels(view)) == voxel_set(live.free_voxels(view)), view
+    merged, sensed = voxel_set(live.occupied_voxels("merged")), voxel_set(live.occupied_voxels("sensor"))
+    assert len(merged - sensed) > 100  # the predictions added occupied voxels
+
+    # what RViz / Foxglove get: the merged map, the predicted voxels marked
+    ts = octomap_typestore()
+    header, rec = map_cloud_records(ts, out.got["occdiff/map"][-1][0])
+    assert header.frame_id == "odom"
+    res = live.resolution
+    keys = np.floor(np.stack([rec["x"], rec["y"], rec["z"]], 1) / res).astype(np.int64)
+    assert voxel_set(keys) == merged
+    unseen = ~live.is_observed(live.voxel_center(keys))
+    np.testing.assert_array_equal(rec["o"], (~unseen).astype(np.uint8))
+    assert int((rec["o"] == 0).sum()) > 100  # predicted voxels, published as such
+    np.testing.assert_allclose(rec["p"], live.probability(live.voxel_center(keys), "merged"), rtol=1e-6)
+    assert np.all(rec["p"] >= 0.5) and np.all(rec["p"] <= 1.0)
+    octo = ts.deserialize_cdr(out.got["occdiff/octomap"][-1][0], "octomap_msgs/msg/Octomap")
+    occ, free = read_binary_octree(octo.data.tobytes())
+    assert voxel_set(occ) == merged and voxel_set(free) == voxel_set(live.free_voxels("merged"))
+    markers = ts.deserialize_cdr(out.got["occdiff/frontiers"][-1][0], "visualization_msgs/msg/MarkerArray")
+    assert markers.markers[0].action == 3 and len(markers.markers) == 2 and len(markers.markers[1].points) >= 1
 
 
 def _tf_msg(c, stamp, parent, child, xyz=(0.0, 0.0, 0.0)):
