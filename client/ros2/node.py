@@ -17,6 +17,7 @@ frame is unknown, it is dropped with an error in the log and a count in :attr:`R
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import Counter, deque
@@ -106,21 +107,31 @@ class RosConfig:
 
 class CloudQueue:
     """A bounded FIFO between a Zenoh thread and the loop: putting into a full queue drops the
-    oldest item (counted in :attr:`dropped`), so a slow map never blocks the session."""
+    oldest item (counted in :attr:`dropped`, logged at most every ``log_every_s``), so a slow map
+    never blocks the session."""
 
-    def __init__(self, depth: int) -> None:
+    def __init__(self, depth: int, *, log_every_s: float = 5.0) -> None:
         self._q: deque[Received] = deque()
         self.depth = depth
         self.dropped = 0
         self.received = 0
+        self.log_every_s = log_every_s
+        self._logged_at = -math.inf
+        self._logged_dropped = 0
         self._cv = threading.Condition()
 
     def put(self, item: Received) -> None:
         with self._cv:
             self.received += 1
             if len(self._q) >= self.depth:
-                self._q.popleft()
+                old = self._q.popleft()
                 self.dropped += 1
+                now = time.monotonic()
+                if now - self._logged_at >= self.log_every_s:
+                    log.warning("%s: cloud queue full (depth %d): the oldest cloud dropped unmapped, %d since the "
+                                "last report, %d in all (clouds come faster than the map takes them)", old.topic,
+                                self.depth, self.dropped - self._logged_dropped, self.dropped)
+                    self._logged_at, self._logged_dropped = now, self.dropped
             self._q.append(item)
             self._cv.notify()
 

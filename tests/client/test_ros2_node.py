@@ -341,6 +341,27 @@ def test_live_against_a_real_server_merges_and_publishes_the_predictions_occdiff
     assert markers.markers[0].action == 3 and len(markers.markers) == 2 and len(markers.markers[1].points) >= 1
 
 
+def test_cloud_queue_drops_the_oldest_counts_and_logs_at_a_bounded_rate(caplog):
+    from occdiff.client.ros2.graph import Received
+    from occdiff.client.ros2.node import CloudQueue
+
+    q = CloudQueue(2, log_every_s=3600)
+    caplog.set_level(logging.WARNING)
+    for i in range(20):  # a burst at ten times the rate the loop takes them
+        q.put(Received("/points", bytes([i]), None, float(i)))
+    assert (q.received, q.dropped, len(q)) == (20, 18, 2)
+    assert [q.get(0).payload, q.get(0).payload, q.get(0.01)] == [b"\x12", b"\x13", None]  # the newest two kept
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines == ["/points: cloud queue full (depth 2): the oldest cloud dropped unmapped, 1 since the last "
+                     "report, 1 in all (clouds come faster than the map takes them)"]
+    q.log_every_s = 0.0
+    q.put(Received("/points", b"a", None, 0.0))
+    q.put(Received("/points", b"b", None, 0.0))
+    q.put(Received("/points", b"c", None, 0.0))
+    assert len(caplog.records) == 2  # the 17 drops the rate limit kept quiet are in the next report
+    assert "dropped unmapped, 18 since the last report, 19 in all" in caplog.records[-1].getMessage()
+
+
 def _tf_msg(c, stamp, parent, child, xyz=(0.0, 0.0, 0.0)):
     t = c.types
     tr = t["geometry_msgs/msg/Transform"](t["geometry_msgs/msg/Vector3"](*xyz),
@@ -407,7 +428,8 @@ def test_bad_input_is_a_log_line_and_a_counter(router, caplog, robot_distro, lab
         robot.close()
     text = caplog.text
     for line in ("malformed CDR payload", "dropped: no transform odom <- camera (unknown frame)",
-                 "(tf not yet)", "(tf stale)", "3 sample(s) lost before sequence number", "unreadable attachment"):
+                 "(tf not yet)", "(tf stale)", "3 sample(s) lost before sequence number", "unreadable attachment",
+                 "/points: cloud queue full (depth 2): the oldest cloud dropped unmapped"):
         assert line in text, line
     assert ("another ROS 2 distro" in text) == (robot_distro == "humble")
 

@@ -23,6 +23,33 @@ def test_type_hashes_are_pinned(distro, msgtype):
         assert dds_type_name(msgtype) == DDS[msgtype]
 
 
+PC2_JAZZY = "RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5"
+OCTOMAP_JAZZY = "RIHS01_9891a19a05b70ec20aa8f45db3f8300b9ab80afff32c61c549d25087da9625b0"
+MARKERS_JAZZY = "RIHS01_86cb8800b6fb05b5eff1abd7a56f62a5641d3ae9a1c29e78e67e704f1d067dcf"
+TF_JAZZY = "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087"
+
+
+@pytest.mark.parametrize(("distro", "pc2", "octomap", "markers", "tf"), [
+    ("humble",) + ("TypeHashNotSupported",) * 4,
+    ("jazzy", PC2_JAZZY, OCTOMAP_JAZZY, MARKERS_JAZZY, TF_JAZZY),
+    ("kilted", PC2_JAZZY, OCTOMAP_JAZZY, MARKERS_JAZZY, TF_JAZZY),
+    ("rolling", PC2_JAZZY, OCTOMAP_JAZZY, MARKERS_JAZZY, TF_JAZZY),
+])
+def test_golden_keys_of_occdiffs_topics_per_distro(distro, pc2, octomap, markers, tf):
+    """The exact data keys ``occdiff ros`` reads and writes with its default topics, written out."""
+    c = codec(distro)
+    assert topic_key(0, "/ouster/points", POINTCLOUD2, c.type_hash(POINTCLOUD2)) == (
+        f"0/ouster/points/sensor_msgs::msg::dds_::PointCloud2_/{pc2}")
+    assert topic_key(0, "/tf_static", "tf2_msgs/msg/TFMessage", c.type_hash("tf2_msgs/msg/TFMessage")) == (
+        f"0/tf_static/tf2_msgs::msg::dds_::TFMessage_/{tf}")
+    assert topic_key(0, "/occdiff/map", POINTCLOUD2, c.type_hash(POINTCLOUD2)) == (
+        f"0/occdiff/map/sensor_msgs::msg::dds_::PointCloud2_/{pc2}")
+    assert topic_key(0, "/occdiff/octomap", OCTOMAP, c.type_hash(OCTOMAP)) == (
+        f"0/occdiff/octomap/octomap_msgs::msg::dds_::Octomap_/{octomap}")
+    assert topic_key(0, "/occdiff/frontiers", MARKER_ARRAY, c.type_hash(MARKER_ARRAY)) == (
+        f"0/occdiff/frontiers/visualization_msgs::msg::dds_::MarkerArray_/{markers}")
+
+
 def test_humble_has_no_type_hashes():
     assert codec("humble").type_hash(POINTCLOUD2) == "TypeHashNotSupported"
 
