@@ -93,9 +93,13 @@ class Transform:
                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
     def apply(self, points: Any) -> F64:
-        """``(N, 3)`` points of the child frame in the parent frame."""
+        """``(N, 3)`` points of the child frame in the parent frame (float64)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return p @ self.matrix().T + self.t
+        r = self.matrix()
+        x, y, z = p.T
+        # column by column: a BLAS product of an (N, 3) array is several times slower (and its
+        # threads fight over a small CPU)
+        return np.stack([x * r[i, 0] + y * r[i, 1] + z * r[i, 2] + self.t[i] for i in range(3)], axis=1)
 
     def __matmul__(self, other: Transform) -> Transform:
         """``self @ other``: ``a <- b`` composed with ``b <- c`` gives ``a <- c``."""
@@ -320,6 +324,15 @@ def pointcloud2_xyz(msg: Any) -> F32:
     for name in ("x", "y", "z"):
         if int(fields[name].offset) + np.dtype(_PC2_TYPES[fields[name].datatype]).itemsize > step:
             raise DataError(f"PointCloud2 field {name!r} lies past point_step {step}", field=name)
+    if (order == "<" and step % 4 == 0 and (height == 1 or row_step == width * step)
+            and [(int(fields[n].offset), fields[n].datatype) for n in ("x", "y", "z")] == [(0, 7), (4, 7), (8, 7)]):
+        # the usual layout (float32 x y z first, rows unpadded): one view, one copy of the valid points
+        n = width * height
+        flat = data[:n * step].view("<f4").reshape(n, step // 4)[:, :3]
+        ok = np.isfinite(flat[:, 0])
+        ok &= np.isfinite(flat[:, 1])
+        ok &= np.isfinite(flat[:, 2])
+        return np.compress(ok, flat, axis=0)  # (boolean indexing of rows is ten times slower)
     dtype = np.dtype({"names": ["x", "y", "z"],
                       "formats": [order + _PC2_TYPES[fields[n].datatype] for n in ("x", "y", "z")],
                       "offsets": [int(fields[n].offset) for n in ("x", "y", "z")], "itemsize": step})

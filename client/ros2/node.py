@@ -5,11 +5,11 @@ Threads and queues::
     Zenoh thread ── cloud sample ──> CloudQueue (bounded: the oldest is dropped, counted)
     Zenoh thread ── /tf, /tf_static, odometry ──> TfBuffer (decoded at once: small)
     loop thread: take a cloud -> decode -> transform at its stamp -> RobotLoop.process (map,
-                 merge, predict) -> every 1 / publish_hz s take the map's voxel sets
-    publishing thread: encode them (map cloud, octomap, frontiers) and put them on Zenoh
-                 (one snapshot waiting at most: a newer one replaces it)
+                 merge, predict) -> every 1 / publish_hz s copy the map (its pools: a few ms)
+    publishing thread: from that copy, the voxel sets, then encode them (map cloud, octomap,
+                 frontiers) and put them on Zenoh (one copy waiting at most: a newer one replaces it)
 
-The loop thread is the only one that touches the map. A cloud whose transform is not there yet
+The loop thread is the only one that touches the live map. A cloud whose transform is not there yet
 waits up to ``tf_wait_s`` (transforms often arrive just after the cloud); past that, or when its
 frame is unknown, it is dropped with an error in the log and a count in :attr:`RosRobot.counts`.
 """
@@ -186,6 +186,7 @@ class RosRobot:
         self.counts: Counter[str] = Counter()
         self.latency_ms: list[float] = []
         self.publish_ms: list[float] = []
+        self.snapshot_ms: list[float] = []
         self._own_graph = graph is None
         self.graph = graph if graph is not None else RosGraph(cfg.endpoints, self.codec, domain_id=cfg.domain_id,
                                                                node=cfg.node, namespace=cfg.namespace,
@@ -321,17 +322,15 @@ class RosRobot:
 
     # ------------------------------------------------------------------ outputs
     def publish(self, *, wait: bool = False) -> None:
-        """Publish the merged map (cloud and octomap) and the latest frontiers: the voxel sets are
-        taken here (on the loop thread, between clouds), encoded and sent by the publishing thread
-        so that the next cloud does not wait for them (``wait``: block until sent)."""
-        m = self.loop.primary
-        occ = m.occupied_voxels("merged")
-        free = m.free_voxels("merged")
-        centres = m.voxel_center(occ)
-        snap = {"occ": occ, "free": free, "centres": centres, "observed": m.is_observed(centres),
-                "prob": m.probability(centres, "merged"), "stamp": self._stamp, "resolution": m.resolution,
-                "frontiers": (self.loop._last_frontiers.positions if self.loop._last_frontiers is not None
-                              else np.zeros((0, 3)))}
+        """Publish the merged map (cloud and octomap) and the latest frontiers: the map is copied
+        here (on the loop thread, between clouds; a copy of its pools), its voxel sets taken,
+        encoded and sent by the publishing thread so that the next cloud does not wait for them
+        (``wait``: block until sent)."""
+        t = time.perf_counter()
+        frontiers = self.loop._last_frontiers
+        snap = {"map": self.loop.primary.copy(), "stamp": self._stamp,
+                "frontiers": frontiers.positions.copy() if frontiers is not None else np.zeros((0, 3))}
+        self.snapshot_ms.append((time.perf_counter() - t) * 1e3)
         done = threading.Event()
         with self._pub_cv:
             waiting = [done]
@@ -363,9 +362,12 @@ class RosRobot:
 
     def _send(self, snap: dict[str, Any]) -> None:
         t = time.perf_counter()
-        cfg, c, stamp = self.config, self.codec, snap["stamp"]
-        self.pub_map.publish(c.map_cloud(snap["centres"], snap["prob"], snap["observed"], cfg.map_frame, stamp), c)
-        self.pub_octomap.publish(c.octomap(binary_octree(snap["occ"], snap["free"]), snap["resolution"],
+        cfg, c, stamp, m = self.config, self.codec, snap["stamp"], snap["map"]
+        occ = m.occupied_voxels("merged")
+        centres = m.voxel_center(occ)
+        self.pub_map.publish(c.map_cloud(centres, m.probability(centres, "merged"), m.is_observed(centres),
+                                         cfg.map_frame, stamp), c)
+        self.pub_octomap.publish(c.octomap(binary_octree(occ, m.free_voxels("merged")), m.resolution,
                                            cfg.map_frame, stamp), c)
         self.pub_frontiers.publish(c.frontier_markers(snap["frontiers"], cfg.map_frame, stamp), c)
         self.counts["published"] += 1
@@ -384,6 +386,9 @@ class RosRobot:
                                                     "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
             "publish_ms": None if pub is None else {"n": len(pub), "median": float(np.median(pub)),
                                                     "max": float(pub.max())},
+            "snapshot_ms": None if not self.snapshot_ms else {"n": len(self.snapshot_ms),
+                                                              "median": float(np.median(self.snapshot_ms)),
+                                                              "max": float(np.max(self.snapshot_ms))},
             "map": {"observed_voxels": self.loop.primary.n_observed, "scans": self.loop.primary.scans},
             "predictions": self.loop.status,
         }

@@ -25,13 +25,32 @@ _MAX_KEY = 1 << 15
 FREE, OCCUPIED, INNER = 1, 2, 3
 
 
+def _spread_table() -> npt.NDArray[np.uint64]:
+    """Bit ``b`` of a 16-bit key moved to bit ``3 b``, for every key."""
+    v = np.arange(1 << TREE_DEPTH, dtype=np.uint64)
+    out = np.zeros(len(v), dtype=np.uint64)
+    for b in range(TREE_DEPTH):
+        out |= ((v >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b)
+    return out
+
+
+_SPREAD = _spread_table()
+
+
 def _morton(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.uint64]:
     """48-bit codes, three bits per level from the root: (z, y, x) bits of each level."""
-    code = np.zeros(len(keys), dtype=np.uint64)
-    for b in range(TREE_DEPTH - 1, -1, -1):
-        digit = ((keys[:, 0] >> b) & 1) | (((keys[:, 1] >> b) & 1) << 1) | (((keys[:, 2] >> b) & 1) << 2)
-        code = (code << np.uint64(3)) | digit.astype(np.uint64)
-    return code
+    return _SPREAD[keys[:, 0]] | (_SPREAD[keys[:, 1]] << np.uint64(1)) | (_SPREAD[keys[:, 2]] << np.uint64(2))
+
+
+def _runs(sorted_codes: npt.NDArray[np.uint64]) -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.int64],
+                                                          npt.NDArray[np.int64]]:
+    """``np.unique(.., return_index, return_counts)`` of an already sorted array, without sorting."""
+    n = len(sorted_codes)
+    first = np.empty(n, dtype=bool)
+    first[:1] = True
+    np.not_equal(sorted_codes[1:], sorted_codes[:-1], out=first[1:])
+    start = np.flatnonzero(first)
+    return sorted_codes[start], start, np.diff(np.append(start, n))
 
 
 def binary_octree(occupied: Any, free: Any) -> bytes:
@@ -52,12 +71,10 @@ def binary_octree(occupied: Any, free: Any) -> bytes:
     inner_levels: list[npt.NDArray[np.int64]] = []
     inner_bytes: list[npt.NDArray[np.uint16]] = []
     for level in range(TREE_DEPTH - 1, -1, -1):  # nodes at `level` are parents of (codes, state)
-        parent = codes >> np.uint64(3)
-        digit = (codes & np.uint64(7)).astype(np.int64)
-        uniq, start, count = np.unique(parent, return_index=True, return_counts=True)
-        bits = np.zeros(len(uniq), dtype=np.uint16)
-        group = np.repeat(np.arange(len(uniq)), count)
-        np.bitwise_or.at(bits, group, (state.astype(np.uint16) << (2 * digit).astype(np.uint16)))
+        parent = codes >> np.uint64(3)  # sorted, as codes are: siblings are runs
+        digit = (codes & np.uint64(7)).astype(np.uint16)
+        uniq, start, count = _runs(parent)
+        bits = np.bitwise_or.reduceat(state.astype(np.uint16) << (2 * digit), start)
         same = np.zeros(len(uniq), dtype=bool)
         if level > 0:  # the root stays an inner node
             s0 = state[start]
