@@ -4,6 +4,9 @@ octomap and frontiers published at 2 Hz. Measures cloud-to-map-update latency (s
 -> scan in the map) and counts every cloud not mapped (queue drops, sequence gaps).
 
     python bench/bench_ros.py --json bench/results/ros-cpu.json [--seconds 30]
+
+``--label`` names the code measured in the JSON (e.g. ``before`` / ``after`` when two versions are
+run one after the other on the same machine, which is the only fair comparison on a shared CPU).
 """
 
 from __future__ import annotations
@@ -42,7 +45,18 @@ def sensor_points(f: Any) -> np.ndarray:
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
 
 
-def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int) -> dict[str, Any]:
+def cpu_model() -> dict[str, Any]:
+    """The CPU's name and its widest vector extensions, from /proc/cpuinfo where there is one."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    name = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), None)
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    return {"cpu_model": name, "avx2": "avx2" in flags, "avx512f": "avx512f" in flags}
+
+
+def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int, label: str | None = None) -> dict[str, Any]:
     import zenoh
 
     from occdiff.client.bench_map import machine
@@ -62,7 +76,8 @@ def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int) -> d
         pts[:len(sp)] = sp
         clouds.append(pts)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    rec: dict[str, Any] = {"benchmark": "ros", "machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    rec: dict[str, Any] = {"benchmark": "ros", "label": label, "machine": machine() | cpu_model(),
+                           "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
                            "settings": {"seconds": seconds, "cloud_hz": rate_hz, "publish_hz": publish_hz,
                                         "points_per_cloud": int(clouds[0].shape[0]), "poses": n_frames,
                                         "max_range_m": 7.0}}
@@ -107,6 +122,7 @@ def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int) -> d
                      "dropped_queue": stats["clouds_dropped_queue"], "sequence_gaps": stats["sequence_gaps"],
                      "other_drops": {k: v for k, v in stats["counts"].items() if k.startswith("dropped_")},
                      "latency_ms": lat, "publish_ms": stats["publish_ms"], "published": stats["counts"].get("published"),
+                     "snapshot_on_loop_thread_ms": stats.get("snapshot_ms"),
                      "map_observed_voxels": stats["map"]["observed_voxels"],
                      "insert_ms": stats["insert_ms"]}
     accounted = mapped + stats["clouds_dropped_queue"] + stats["sequence_gaps"] + sum(
@@ -123,8 +139,9 @@ def main() -> int:
     ap.add_argument("--publish-hz", type=float, default=2.0)
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--label", default=None, help="names the code measured (e.g. a commit) in the JSON")
     a = ap.parse_args()
-    rec = bench(a.seconds, a.rate_hz, a.publish_hz, a.poses)
+    rec = bench(a.seconds, a.rate_hz, a.publish_hz, a.poses, a.label)
     print(json.dumps(rec["result"], indent=1), json.dumps(rec["targets"]))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
