@@ -46,6 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial.transform import Rotation, Slerp
 
 from occdiff.client.scans import Frame, ScanSource, yaw_of_quaternion
 from occdiff.shared.errors import DataError, OccdiffError
@@ -87,10 +88,7 @@ class Transform:
 
     def matrix(self) -> F64:
         """``(3, 3)`` rotation matrix."""
-        x, y, z, w = self.q
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return np.asarray(Rotation.from_quat(self.q).as_matrix(), dtype=np.float64)
 
     def apply(self, points: Any) -> F64:
         """``(N, 3)`` points of the child frame in the parent frame (float64)."""
@@ -103,34 +101,21 @@ class Transform:
 
     def __matmul__(self, other: Transform) -> Transform:
         """``self @ other``: ``a <- b`` composed with ``b <- c`` gives ``a <- c``."""
-        return Transform(self.matrix() @ other.t + self.t, _qmul(self.q, other.q))
+        q = (Rotation.from_quat(self.q) * Rotation.from_quat(other.q)).as_quat()
+        return Transform(self.matrix() @ other.t + self.t, np.asarray(q, dtype=np.float64))
 
     def inverse(self) -> Transform:
-        qi = np.array([-self.q[0], -self.q[1], -self.q[2], self.q[3]])
-        inv = Transform(np.zeros(3), qi)
-        return Transform(-(inv.matrix() @ self.t), qi)
+        inv = Rotation.from_quat(self.q).inv()
+        return Transform(-np.asarray(inv.apply(self.t), dtype=np.float64), np.asarray(inv.as_quat(), dtype=np.float64))
 
     @property
     def yaw(self) -> float:
         return float(yaw_of_quaternion(self.q))
 
 
-def _qmul(a: F64, b: F64) -> F64:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
-
-
 def _slerp(a: F64, b: F64, s: float) -> F64:
-    d = float(np.dot(a, b))
-    if d < 0:  # the shorter way round
-        b, d = -b, -d
-    if d > 0.9995:
-        q = a + s * (b - a)
-        return q / np.linalg.norm(q)
-    th = math.acos(min(1.0, d))
-    return (math.sin((1 - s) * th) * a + math.sin(s * th) * b) / math.sin(th)
+    """The rotation ``s`` of the way from ``a`` to ``b`` (quaternions ``(x, y, z, w)``), the shorter way round."""
+    return np.asarray(Slerp([0.0, 1.0], Rotation.from_quat(np.stack([a, b])))(s).as_quat(), dtype=np.float64)
 
 
 def _yaw_quaternion(yaw: float) -> F64:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import struct
 
@@ -193,6 +194,20 @@ def test_transform_algebra():
     p = rng.normal(size=(5, 3))
     np.testing.assert_allclose((a @ b).apply(p), a.apply(b.apply(p)), atol=1e-12)
     np.testing.assert_allclose(a.inverse().apply(a.apply(p)), p, atol=1e-12)
+
+
+def test_slerp_takes_the_shorter_way_at_constant_rate():
+    from occdiff.client.recordings import _slerp
+
+    def yaw_q(deg):
+        return np.array([0.0, 0.0, math.sin(math.radians(deg) / 2), math.cos(math.radians(deg) / 2)])
+
+    for s, want in ((0.0, 10.0), (0.25, 30.0), (0.5, 50.0), (1.0, 90.0)):
+        got = Transform(np.zeros(3), _slerp(yaw_q(10.0), yaw_q(90.0), s)).yaw
+        assert math.degrees(got) == pytest.approx(want, abs=1e-9)
+    # -q is the same rotation: still the 80 degrees between them, not the long way round
+    mid = Transform(np.zeros(3), _slerp(yaw_q(10.0), -yaw_q(90.0), 0.5)).yaw
+    assert math.degrees(mid) == pytest.approx(50.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("kind", ["folder", "ros2"])
