@@ -19,7 +19,6 @@ from typing import Any
 from occdiff.server.batcher import Batcher, BatchResult
 from occdiff.server.jobs import EngineProtocol, Job
 from occdiff.server.metrics import ServerMetrics
-from occdiff.shared.cube import unpack_mask
 from occdiff.shared.errors import (
     FieldValueError,
     GeometryError,
@@ -166,14 +165,12 @@ class PredictionService:
                                   "(GET /v1/model says \"probability\": false)", field="probability")
 
     def to_job(self, req: PredictRequest) -> Job:
-        shape = req.geometry.shape
-        return Job(occupied=unpack_mask(req.occupied, shape, field="occupied"),
-                   free=unpack_mask(req.free, shape, field="free"),
-                   n_samples=req.n_samples,
+        occupied, free = req.masks()  # the one unpacking of the request's planes on this side
+        return Job(occupied=occupied, free=free, n_samples=req.n_samples,
                    steps=req.steps if req.steps is not None else int(self.engine.default_steps),
                    sampler=req.sampler if req.sampler is not None else self.default_sampler,
                    seed=req.seed if req.seed is not None else derive_seed(req.request_id),
-                   probability=req.probability)
+                   probability=bool(req.probability))
 
     def to_response(self, req: PredictRequest, result: BatchResult) -> PredictResponse:
         return PredictResponse.from_masks(

@@ -1,4 +1,4 @@
-"""occdiff.shared: the cube contract and wire protocol both sides speak (numpy and msgpack only)."""
+"""occdiff.shared: the cube contract and wire protocol both sides speak (numpy and msgspec only)."""
 
 from occdiff.shared.cube import (
     DEFAULT_GEOMETRY,

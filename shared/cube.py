@@ -27,7 +27,10 @@ __all__ = [
     "OCCUPIED",
     "UNKNOWN",
     "CubeGeometry",
+    "check_bitplanes",
+    "check_plane_length",
     "from_bitplanes",
+    "from_masks",
     "pack_mask",
     "packed_length",
     "to_bitplanes",
@@ -73,6 +76,10 @@ class CubeGeometry:
         if not (isinstance(self.z_below, float | int) and math.isfinite(self.z_below)
                 and 0 <= self.z_below <= height):
             raise GeometryError(f"z_below must lie in [0, {height:g}] m, got {self.z_below!r}", field="z_below")
+        # one form for every equal geometry: a tuple of ints and floats, so it encodes the same bytes
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+        object.__setattr__(self, "voxel_size", float(self.voxel_size))
+        object.__setattr__(self, "z_below", float(self.z_below))
 
     @property
     def nz(self) -> int:
@@ -146,15 +153,19 @@ def pack_mask(mask: npt.ArrayLike) -> bytes:
     return np.packbits(np.asarray(mask, dtype=bool).reshape(-1)).tobytes()
 
 
-def unpack_mask(data: bytes, shape: tuple[int, int, int], *, field: str = "mask") -> BoolArray:
-    """Unpack a bit-plane made by :func:`pack_mask`; raises :class:`ShapeMismatch` on a wrong length."""
-    n = math.prod(shape)
-    expected = (n + 7) // 8
+def check_plane_length(data: bytes, shape: tuple[int, int, int], *, field: str = "mask") -> None:
+    """Raise :class:`ShapeMismatch` unless ``data`` is one bit-plane of an array of ``shape``."""
+    expected = packed_length(shape)
     if len(data) != expected:
         raise ShapeMismatch(
             f"{field}: bit-plane has {len(data)} bytes, shape {tuple(shape)} needs {expected}", field=field
         )
-    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), count=n)
+
+
+def unpack_mask(data: bytes, shape: tuple[int, int, int], *, field: str = "mask") -> BoolArray:
+    """Unpack a bit-plane made by :func:`pack_mask`; raises :class:`ShapeMismatch` on a wrong length."""
+    check_plane_length(data, shape, field=field)
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), count=math.prod(shape))
     return bits.view(bool).reshape(shape)
 
 
@@ -170,18 +181,34 @@ def to_bitplanes(cube: npt.ArrayLike) -> tuple[bytes, bytes]:
     return pack_mask(arr == OCCUPIED), pack_mask(arr == FREE)
 
 
-def from_bitplanes(occupied: bytes, free: bytes, shape: tuple[int, int, int]) -> TernaryArray:
-    """Inverse of :func:`to_bitplanes`; raises on a wrong length or a voxel both occupied and free."""
-    occ = unpack_mask(occupied, shape, field="occupied")
-    fre = unpack_mask(free, shape, field="free")
-    both = occ & fre
+def check_bitplanes(occupied: bytes, free: bytes, shape: tuple[int, int, int]) -> None:
+    """Raise unless ``occupied`` and ``free`` are bit-planes of ``shape`` (:class:`ShapeMismatch`) with
+    no voxel in both (:class:`ConflictingVoxels`). Works on the packed bytes: nothing is unpacked
+    unless they conflict."""
+    check_plane_length(occupied, shape, field="occupied")
+    check_plane_length(free, shape, field="free")
+    both = np.bitwise_and(np.frombuffer(occupied, dtype=np.uint8), np.frombuffer(free, dtype=np.uint8))
+    n = math.prod(shape)
+    if n % 8:
+        both[-1] &= (0xFF << (8 - n % 8)) & 0xFF  # the padding bits of the last byte are no voxels
     if both.any():
-        idx = tuple(int(i) for i in np.argwhere(both)[0])
+        bits = np.unpackbits(both, count=n).view(bool).reshape(shape)
+        idx = tuple(int(i) for i in np.argwhere(bits)[0])
         raise ConflictingVoxels(
-            f"{int(both.sum())} voxel(s) marked both occupied and free, first at [z, x, y] = {idx}",
+            f"{int(bits.sum())} voxel(s) marked both occupied and free, first at [z, x, y] = {idx}",
             field="occupied",
         )
-    cube = np.zeros(shape, dtype=np.uint8)
-    cube[fre] = FREE
-    cube[occ] = OCCUPIED
+
+
+def from_masks(occupied: BoolArray, free: BoolArray) -> TernaryArray:
+    """The ternary cube of an observed-occupied and an observed-free mask that do not overlap."""
+    cube = np.zeros(occupied.shape, dtype=np.uint8)
+    cube[free] = FREE
+    cube[occupied] = OCCUPIED
     return cube
+
+
+def from_bitplanes(occupied: bytes, free: bytes, shape: tuple[int, int, int]) -> TernaryArray:
+    """Inverse of :func:`to_bitplanes`; raises on a wrong length or a voxel both occupied and free."""
+    check_bitplanes(occupied, free, shape)
+    return from_masks(unpack_mask(occupied, shape, field="occupied"), unpack_mask(free, shape, field="free"))

@@ -13,7 +13,6 @@ import json
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import replace
 from typing import Any
 
 import httpx
@@ -189,9 +188,7 @@ class HttpPredictor:
         remaining = (deadline - now) if deadline is not None else self.timeout_s
         if remaining <= 0:
             raise DeadlineExceeded(f"request {request.request_id} ran out of time before it was sent to {self.url}")
-        if request.deadline_s is None or request.deadline_s > remaining:
-            # let the server drop it (never computed) once this side stops waiting
-            request = replace(request, deadline_s=max(0.0, min(remaining, 3600.0)))
+        request = request.within(remaining)  # the server drops it (never computed) once this side stops waiting
         body = encode(request)
         data = self._exchange("POST", "/v1/predict", remaining, content=body,
                               headers={"content-type": CONTENT_TYPE}, what=f"request {request.request_id}")

@@ -35,7 +35,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -222,18 +222,11 @@ class ZenohPredictor:
         now = time.monotonic()
         fut: Future[PredictResponse] = Future()
         fut.set_running_or_notify_cancel()
-        if request.deadline_s is None or request.deadline_s > budget:
-            # the server drops it unanswered once this side has stopped waiting
-            request = replace(request, deadline_s=max(0.0, min(budget, 3600.0)))
+        # a request is valid once built (the server's decoder checked it then): the server can always
+        # decode it and answer with its request id
+        request = request.within(budget)  # the server drops it unanswered once this side stopped waiting
+        payload = encode(request)
         error: OccdiffError | None = None
-        try:
-            payload = encode(request)
-            # the server's decoder, run here: a request it cannot decode would be answered without
-            # its request id (unmatchable), so it fails now with the server's precise error (cheap next to a put)
-            decode(payload, expect=PredictRequest)
-        except (OccdiffError, TypeError, ValueError) as exc:
-            fail_future(fut, exc if isinstance(exc, OccdiffError) else FieldValueError(str(exc)))
-            return fut
         with self._lock:
             if self._closed.is_set():
                 error = TransportError("Zenoh predictor is closed")

@@ -4,11 +4,11 @@ echo server (the real server's load tests are in tests/integration/test_client_s
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
 import zenoh
+from msgspec.structs import replace
 from transport_fakes import GEOMETRY, EchoServer, echo_response, free_port, make_request, router_config
 
 from occdiff.cli import main

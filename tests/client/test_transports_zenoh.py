@@ -16,10 +16,8 @@ from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config
 from occdiff.shared import keys
 from occdiff.shared.errors import (
     DeadlineExceeded,
-    FieldValueError,
     NoServerAvailable,
     Overloaded,
-    ShapeMismatch,
     TransportError,
 )
 from occdiff.shared.protocol import ErrorReply
@@ -170,19 +168,6 @@ def test_reconnects_after_a_router_restart():
                 assert zp.submit(make_request(0), timeout_s=3).result(4).request_id == "rob1-r0"
     finally:
         router.close()
-
-
-def test_requests_the_server_could_not_decode_fail_before_sending(router):
-    endpoint, _ = router
-    with EchoServer(endpoint, "s1") as server, ZenohPredictor([endpoint]) as zp:
-        zp.wait_for_servers(1)
-        from dataclasses import replace
-
-        exc = zp.submit(replace(make_request(0), steps=5000)).exception(1)
-        assert isinstance(exc, FieldValueError) and exc.field == "steps"
-        exc = zp.submit(replace(make_request(1), occupied=b"\x00")).exception(1)
-        assert isinstance(exc, ShapeMismatch)
-        assert server.received == [] and zp.outstanding() == {}
 
 
 def test_a_reply_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_stats(router):

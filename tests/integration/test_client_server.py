@@ -27,7 +27,7 @@ from occdiff.shared.errors import (  # noqa: E402
     OccdiffError,
     Unauthorized,
 )
-from occdiff.shared.protocol import PredictRequest  # noqa: E402
+from occdiff.shared.protocol import MAX_STEPS, PredictRequest  # noqa: E402
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -93,8 +93,10 @@ def test_http_predictor_against_uvicorn(server):
         bad_geo = CubeGeometry(shape=(23, 32, 32))
         exc = http.submit(request_for(1, bad_geo, steps=STEPS)).exception(30)
         assert isinstance(exc, GeometryError) and exc.field == "geometry" and "GET /v1/model" in exc.message
-        exc = http.submit(request_for(2, info.geometry, steps=info.max_steps + 1)).exception(30)
-        assert isinstance(exc, FieldValueError) and exc.field == "steps"
+        # past the protocol's own limits a request cannot be built (the error the server's decoder raises)
+        with pytest.raises(FieldValueError) as built:
+            request_for(2, info.geometry, steps=MAX_STEPS + 1)
+        assert built.value.field == "steps"
     with HttpPredictor(server.url, token="wrong") as http:
         assert isinstance(http.submit(request_for(3, CubeGeometry(), steps=STEPS)).exception(30), Unauthorized)
 
@@ -109,9 +111,9 @@ def test_zenoh_predictor_against_the_server(server):
         futs = [zp.submit(r) for r in reqs]
         for r, f in zip(reqs, futs, strict=True):
             assert verify_response(r, f.result(30)) == []
-        # decodes, but more samples than this server takes: the server's own error comes back
-        exc = zp.submit(request_for(9, info.geometry, n_samples=info.max_samples + 1, steps=STEPS)).exception(30)
-        assert isinstance(exc, FieldValueError) and exc.field == "n_samples", exc
+        # decodes, but not this server's cube: the server's own error comes back
+        exc = zp.submit(request_for(9, CubeGeometry(shape=(23, 32, 32)), steps=STEPS)).exception(30)
+        assert isinstance(exc, GeometryError) and exc.field == "geometry" and "GET /v1/model" in exc.message, exc
 
 
 def test_prediction_client_prefers_zenoh_and_reads_the_geometry(server):
@@ -227,7 +229,7 @@ def test_probability_cube_over_http_and_zenoh(server):
             cube = req.cube()
             assert np.all(p[cube == OCCUPIED] == 1.0) and np.all(p[cube == FREE] == 0.0)
             plain = predictor.submit(request_for(50 + i, info.geometry, steps=STEPS)).result(30)
-            assert plain.probability is None
+            assert plain.probability_cube() is None and not plain.probability
         fut = client.submit_cube(room_cube(np.random.default_rng(7), info.geometry), (0, 0, 0), steps=STEPS,
                                  probability=True)
         assert fut.result(30).probability_cube() is not None

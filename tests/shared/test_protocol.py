@@ -1,10 +1,12 @@
 import math
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from msgspec import UNSET
 
 from occdiff.shared import errors as E
 from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry, pack_mask
@@ -221,7 +223,7 @@ def test_messages_without_probability_encode_as_before():
     assert encode(req).hex() == _GOLDEN_REQUEST
     assert encode(_golden_response()).hex() == _GOLDEN_RESPONSE
     assert decode(bytes.fromhex(_GOLDEN_REQUEST)) == req  # and old bytes decode to probability off
-    assert decode(bytes.fromhex(_GOLDEN_RESPONSE)).probability is None
+    assert decode(bytes.fromhex(_GOLDEN_RESPONSE)).probability is UNSET  # unset: never written
 
 
 def test_probability_roundtrip():
@@ -268,3 +270,66 @@ def test_probability_values_must_be_probabilities():
     for bad in (np.full(SMALL.shape, 1.5), np.full(SMALL.shape, -0.1), np.full(SMALL.shape, np.nan)):
         with pytest.raises(E.FieldValueError, match=r"\[0, 1\]"):
             _golden_response(probability=bad)
+
+
+# ------------------------------------------------------------------------------------------ built messages
+
+
+BAD_BUILT = [
+    (dict(steps=5000), E.FieldValueError, "steps", "out of range [1, 1000]"),
+    (dict(n_samples=0), E.FieldValueError, "n_samples", "out of range [1, 16]"),
+    (dict(sampler="euler"), E.FieldValueError, "sampler", "is not one of"),
+    (dict(robot_id="a/b"), E.FieldValueError, "robot_id", "must be 1-128 characters"),
+    (dict(deadline_s=float("inf")), E.FieldValueError, "deadline_s", "must be finite"),
+    (dict(occupied=b"\x00"), E.ShapeMismatch, "occupied", "has 1 bytes"),
+    (dict(occupied=_conflict, free=_conflict), E.ConflictingVoxels, "occupied", "marked both"),
+    (dict(seed=1.5), E.FieldTypeError, "seed", "must be an int"),
+]
+
+
+@pytest.mark.parametrize(("changes", "exc", "field", "text"), BAD_BUILT, ids=[str(b[0])[:30] for b in BAD_BUILT])
+def test_a_message_cannot_be_built_invalid(changes, exc, field, text):
+    # the same error the far side's decoder would raise: a built message needs no further check
+    with pytest.raises(exc) as info:
+        msgspec.structs.replace(_request(), **changes)
+    assert type(info.value) is exc and info.value.field == field and text in info.value.message
+    with pytest.raises(exc):
+        decode(_mutate(**{k: v for k, v in changes.items()}))
+
+
+def test_built_responses_and_errors_are_checked_too():
+    with pytest.raises(E.ShapeMismatch, match=r"samples\[1\]"):
+        msgspec.structs.replace(_golden_response(), samples=(bytes(6), bytes(5)))
+    with pytest.raises(E.FieldValueError, match="limit is 16"):
+        msgspec.structs.replace(_golden_response(), samples=(bytes(6),) * 17)
+    with pytest.raises(E.FieldValueError, match="queued_s"):
+        Timings(queued_s=-1.0, compute_s=0.0, batch_size=1, steps=1)
+    with pytest.raises(E.FieldValueError, match="retry_after_s"):
+        ErrorReply(code="overloaded", message="m", retry_after_s=-2.0)
+    long = error_reply_from_exception(E.ServerInternal("x" * 5000, field="f" * 300))  # cut to fit, never refused
+    assert len(long.message) == 4096 and len(long.field) == 256 and decode(encode(long)) == long
+
+
+def test_within_cuts_the_deadline_to_the_budget_and_the_protocol_limit():
+    req = _request()
+    assert req.within(2.0).deadline_s == 2.0
+    assert req.within(1e9).deadline_s == 3600.0 and req.within(-1.0).deadline_s == 0.0
+    short = _request(deadline_s=0.5)
+    assert short.within(2.0) is short
+    assert _request(deadline_s=3.0).within(2.0).deadline_s == 2.0
+
+
+def test_decoding_unpacks_no_plane(monkeypatch):
+    # the planes are checked packed; only masks()/cube()/occupied() unpack them, once per call
+    import numpy
+
+    calls = []
+    real = numpy.unpackbits
+    monkeypatch.setattr(numpy, "unpackbits", lambda *a, **k: calls.append(1) or real(*a, **k))
+    req = decode(encode(_request()))
+    resp = decode(encode(_golden_response()))
+    assert calls == []
+    req.masks()
+    assert len(calls) == 2  # occupied and free
+    resp.occupied()
+    assert len(calls) == 3  # every sample in one call
