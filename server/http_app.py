@@ -44,10 +44,12 @@ from occdiff.shared.protocol import (
     MAX_BATCH_ITEMS,
     MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
+    PredictRequest,
     decode_batch,
     encode,
     encode_batch,
     error_reply_from_exception,
+    json_schemas,
 )
 
 __all__ = ["create_app", "retry_after_header"]
@@ -261,8 +263,8 @@ def create_app(service: PredictionService, *, max_body_bytes: int = MAX_MESSAGE_
 
 # --------------------------------------------------------------------------------------------- JSON form
 
-_JSON_FIELDS = ("request_id", "robot_id", "geometry", "origin", "occupied", "free", "n_samples", "steps",
-                "sampler", "seed", "deadline_s")
+# the fields of PredictRequest the JSON debug form takes (no optional probability cube here)
+_JSON_FIELDS = tuple(f for f in PredictRequest.__struct_encode_fields__ if f not in ("probability", "v"))
 
 
 def _json_to_request_bytes(body: bytes, service: PredictionService) -> bytes:
@@ -308,76 +310,22 @@ msgpack maps (`format: binary` fields are msgpack bin). Errors: 400 malformed re
 the error tree), 401 bearer token, 408 body too slow to arrive, 413 body too large, 503 shed (`Retry-After`) or draining, 504 deadline.
 """
 
-_BIN = {"type": "string", "format": "binary"}
-_GEOMETRY = {
-    "type": "object", "additionalProperties": False, "required": ["shape", "voxel_size", "z_below"],
-    "properties": {"shape": {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": 4096},
-                             "minItems": 3,
-                             "maxItems": 3, "description": "(nz, nx, ny) voxels, array order [z, x, y]"},
-                   "voxel_size": {"type": "number", "description": "metres"},
-                   "z_below": {"type": "number", "description": "metres from the bottom face to the centre height"}},
-}
-_ID = {"type": "string", "pattern": "^[A-Za-z0-9_.\\-]{1,128}$"}
+def _msgpack_form(schema: Any) -> Any:
+    """msgspec's JSON Schema with each bytes field (JSON: a base64 string) as a msgpack ``bin``."""
+    if isinstance(schema, dict):
+        if schema.get("contentEncoding") == "base64":
+            return {**{k: v for k, v in schema.items() if k != "contentEncoding"}, "format": "binary"}
+        return {k: _msgpack_form(v) for k, v in schema.items()}
+    if isinstance(schema, list):
+        return [_msgpack_form(v) for v in schema]
+    return schema
+
+
+_WIRE = json_schemas()  # generated from the types the codec decodes with: the limits are written once
 _SCHEMAS: dict[str, Any] = {
-    "CubeGeometry": _GEOMETRY,
-    "PredictRequest": {
-        "type": "object", "additionalProperties": False,
-        "required": ["type", "v", "request_id", "robot_id", "geometry", "origin", "occupied", "free", "n_samples"],
-        "properties": {
-            "type": {"const": "predict_request"}, "v": {"const": PROTOCOL_VERSION},
-            "request_id": _ID, "robot_id": _ID, "geometry": {"$ref": "#/components/schemas/CubeGeometry"},
-            "origin": {"type": "array", "items": {"type": "integer", "minimum": -(2 ** 31), "maximum": 2 ** 31 - 1},
-                       "minItems": 3, "maxItems": 3,
-                       "description": "lattice index (ix, iy, iz) of the cube's min corner, map frame"},
-            "occupied": {**_BIN, "description": "numpy.packbits of the observed-occupied mask, C order [z, x, y]"},
-            "free": {**_BIN, "description": "numpy.packbits of the observed-free mask"},
-            "n_samples": {"type": "integer", "minimum": 1, "maximum": 16},
-            "steps": {"type": ["integer", "null"], "minimum": 1, "maximum": 1000},
-            "sampler": {"enum": ["ddpm", "ddim", "dpmsolver", None]},
-            "seed": {"type": ["integer", "null"], "minimum": 0, "maximum": 2 ** 63 - 1},
-            "deadline_s": {"type": ["number", "null"], "minimum": 0, "maximum": 3600,
-                           "description": "budget in seconds from the server's receipt"},
-        },
-    },
-    "PredictResponse": {
-        "type": "object",
-        "properties": {
-            "type": {"const": "predict_response"}, "v": {"const": PROTOCOL_VERSION},
-            "request_id": _ID, "robot_id": _ID, "model_id": {"type": "string"},
-            "geometry": {"$ref": "#/components/schemas/CubeGeometry"},
-            "origin": {"type": "array", "items": {"type": "integer"}},
-            "samples": {"type": "array", "items": _BIN, "description": "one packed predicted-occupancy plane per sample"},
-            "timings": {"type": "object", "properties": {"queued_s": {"type": "number"},
-                                                         "compute_s": {"type": "number"},
-                                                         "batch_size": {"type": "integer"},
-                                                         "steps": {"type": "integer"}}},
-            "sampler": {"type": "string"},
-        },
-    },
-    "ErrorReply": {
-        "type": "object",
-        "properties": {"type": {"const": "error"}, "v": {"const": PROTOCOL_VERSION},
-                       "code": {"type": "string"}, "message": {"type": "string"},
-                       "request_id": {"type": ["string", "null"]}, "robot_id": {"type": ["string", "null"]},
-                       "field": {"type": ["string", "null"]}, "retry_after_s": {"type": ["number", "null"]}},
-    },
-    "PredictBatch": {
-        "type": "object", "additionalProperties": False, "required": ["type", "v", "items"],
-        "properties": {"type": {"const": "predict_batch"}, "v": {"const": PROTOCOL_VERSION},
-                       "items": {"type": "array", "items": _BIN, "maxItems": MAX_BATCH_ITEMS,
-                                 "description": "each the bytes of one encoded PredictRequest"}},
-    },
-    "PredictBatchReply": {
-        "type": "object",
-        "properties": {"type": {"const": "predict_batch_reply"}, "v": {"const": PROTOCOL_VERSION},
-                       "items": {"type": "array", "items": _BIN,
-                                 "description": "in request order, each an encoded PredictResponse or ErrorReply"}},
-    },
-    "JsonError": {
-        "type": "object",
-        "properties": {"code": {"type": "string"}, "message": {"type": "string"},
-                       "field": {"type": ["string", "null"]}, "retry_after_s": {"type": ["number", "null"]}},
-    },
+    **_msgpack_form(_WIRE),
+    "JsonError": {"type": "object", "properties": {k: v for k, v in _WIRE["ErrorReply"]["properties"].items()
+                                                   if k in ("code", "message", "field", "retry_after_s")}},
 }
 
 
@@ -403,9 +351,10 @@ def _msgpack_responses(ok_schema: str) -> dict[int | str, dict[str, Any]]:
 
 
 def _json_route() -> dict[str, Any]:
-    props = {k: v for k, v in _SCHEMAS["PredictRequest"]["properties"].items() if k not in ("type", "v")}
-    props["occupied"] = {"type": "string", "description": "base64 bit-plane (omitted: all unknown)"}
-    props["free"] = {"type": "string", "description": "base64 bit-plane (omitted: all unknown)"}
+    # the JSON form of PredictRequest (bit-planes base64), less what the server fills in or does not take here
+    props = {k: v for k, v in _WIRE["PredictRequest"]["properties"].items() if k in _JSON_FIELDS}
+    for plane in ("occupied", "free"):
+        props[plane] = {**props[plane], "description": "base64 bit-plane (omitted: all unknown)"}
     schema = {"type": "object", "additionalProperties": False, "required": ["robot_id", "origin"],
               "properties": props}
     return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema}}}}

@@ -405,3 +405,23 @@ def test_a_server_without_probability_says_so_and_refuses_to_fake_it(stack):
     assert resp.status_code == 400
     err = error_of(resp)
     assert err.field == "probability" and "no probability" in err.message
+
+
+def test_openapi_schemas_are_the_protocols_own(stack):
+    # generated from the codec's types: a limit changed in shared/protocol.py shows here with no second edit
+    from occdiff.shared import protocol
+
+    spec = call(create_app(stack[2]), "GET", "/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    req = schemas["PredictRequest"]
+    assert req["additionalProperties"] is False and {"request_id", "robot_id", "n_samples"} <= set(req["required"])
+    assert req["properties"]["n_samples"]["maximum"] == protocol.MAX_SAMPLES
+    steps = next(s for s in req["properties"]["steps"]["anyOf"] if s.get("type") == "integer")
+    assert steps["maximum"] == protocol.MAX_STEPS
+    assert req["properties"]["occupied"]["format"] == "binary" and "contentEncoding" not in req["properties"]["occupied"]
+    assert schemas["PredictBatch"]["properties"]["items"]["maxItems"] == protocol.MAX_BATCH_ITEMS
+    geometry = schemas[req["properties"]["geometry"]["$ref"].rsplit("/", 1)[1]]
+    assert geometry["additionalProperties"] is False and set(geometry["required"]) == {"shape", "voxel_size", "z_below"}
+    debug = spec["paths"]["/v1/debug/predict"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert debug["properties"]["free"]["contentEncoding"] == "base64"  # JSON: the planes as base64 strings
+    assert "probability" not in debug["properties"] and "type" not in debug["properties"]
