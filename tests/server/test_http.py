@@ -425,3 +425,12 @@ def test_openapi_schemas_are_the_protocols_own(stack):
     debug = spec["paths"]["/v1/debug/predict"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     assert debug["properties"]["free"]["contentEncoding"] == "base64"  # JSON: the planes as base64 strings
     assert "probability" not in debug["properties"] and "type" not in debug["properties"]
+
+
+def test_a_batch_limit_past_the_protocols_is_a_config_error(stack):
+    from occdiff.shared.errors import ConfigError
+    from occdiff.shared.protocol import MAX_BATCH_ITEMS
+
+    with pytest.raises(ConfigError, match="max_batch_items") as info:
+        create_app(stack[2], max_batch_items=MAX_BATCH_ITEMS + 1)
+    assert info.value.field == "max_batch_items"
