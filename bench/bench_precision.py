@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     from occdiff.eval.heldout import evaluate_predictor, model_predictor
-    from occdiff.server.model import read_card
+    from occdiff.model.unet import read_card
 
     card = read_card(args.model)
     settings = [(card.default_steps, "ddim", None), (30, "ddpm", args.limit_30)]  # as the card measures; as served

@@ -52,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from occdiff.client.loadtest import LoadConfig, run_loadtest
+    from occdiff.model.devices import describe_machine
+    from occdiff.model.unet import build_unet, make_card, save_model
     from occdiff.security import FleetSpec, Identity, write_fleet
-    from occdiff.server.devices import describe_machine
-    from occdiff.server.model import build_unet, make_card, save_model
     from occdiff.server.testing import free_port, start_test_server
 
     work = Path(tempfile.mkdtemp(prefix="occdiff-bench-security-"))

@@ -55,7 +55,7 @@ def model_dir(args: argparse.Namespace, tmp: Path) -> tuple[Path, str]:
         return SHIPPED, f"shipped: {SHIPPED.relative_to(SHIPPED.parents[1])}"
     import torch
 
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     path = tmp / f"untrained-{args.preset}"

@@ -48,6 +48,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY occdiff/ occdiff/
 COPY shared/ shared/
+COPY model/ model/
 COPY server/ server/
 COPY client/ client/
 COPY sim/ sim/

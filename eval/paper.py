@@ -113,9 +113,9 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     from occdiff.eval.paper_steps import pick_sweep_cubes, step_sweep
     from occdiff.eval.paper_tables import fid_cells, paired_differences, pmm_vs_osmm, table_ii, unknown_shares
     from occdiff.eval.paper_timing import time_table_i
-    from occdiff.server.devices import describe_machine
+    from occdiff.model.devices import describe_machine
+    from occdiff.model.unet import WEIGHTS_FILE, read_card
     from occdiff.server.engine import Engine
-    from occdiff.server.model import WEIGHTS_FILE, read_card
     from occdiff.shared.errors import ConfigError
 
     t_start = time.monotonic()

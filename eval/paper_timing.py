@@ -48,7 +48,7 @@ def resolve_timing_model(entry: str, model_dir: Path, workdir: Path, *, seed: in
     """
     import torch
 
-    from occdiff.server.model import build_unet, make_card, read_card, save_model
+    from occdiff.model.unet import build_unet, make_card, read_card, save_model
 
     card = read_card(model_dir)
     if entry == "model" or entry == card.preset:
@@ -190,8 +190,8 @@ def time_table_i(plan: PaperPlan, model_dir: Path, *, threads: int, seed: int, s
     """
     from occdiff.client.transports import ClientConfig, PredictionClient
     from occdiff.demo import InProcessServer
+    from occdiff.model.unet import count_parameters, load_model
     from occdiff.server.engine import Engine
-    from occdiff.server.model import count_parameters, load_model
 
     card_geo = shared_server.engine.geometry
     m, origins = timing_map(card_geo, seed=seed)

@@ -191,7 +191,7 @@ def _parse_data(items: list[str]) -> list[tuple[str, Path]]:
 def run(args: argparse.Namespace) -> int:
     from occdiff.eval.baselines import geometric_completion
     from occdiff.eval.heldout import load_cubes
-    from occdiff.server.devices import describe_machine
+    from occdiff.model.devices import describe_machine
     from occdiff.server.engine import Engine
     from occdiff.server.jobs import Job
 

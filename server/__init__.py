@@ -1,2 +1,3 @@
-"""occdiff.server: the GPU-side half: model loading, sampler, batcher, engine, HTTP app, Zenoh service,
-training. Imports shared, torch and diffusers; never the client."""
+"""occdiff.server: serving only: engine, batcher, HTTP app, Zenoh service, settings, metrics and the ``serve``
+composition root. The model it serves is :mod:`occdiff.model`. Imports shared, model, torch and diffusers;
+never the client."""

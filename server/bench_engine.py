@@ -129,9 +129,9 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
 
     import torch
 
-    from occdiff.server.devices import configure_threads, describe_machine, resolve_precision, select_device
+    from occdiff.model.devices import configure_threads, describe_machine, resolve_precision, select_device
+    from occdiff.model.unet import build_unet, count_parameters, load_model, make_card
     from occdiff.server.engine import Engine
-    from occdiff.server.model import build_unet, count_parameters, load_model, make_card
     from occdiff.shared.progress import progress_bar
 
     dev = select_device(device)

@@ -4,7 +4,7 @@
 :class:`~occdiff.server.jobs.Job` (all with the same steps and sampler); each job contributes
 ``n_samples`` rows, each row with its job's masks and its own generator seeded from ``(job.seed,
 sample index)``. Rows are cut into chunks of at most ``max_batch_samples`` and each chunk runs as one
-batch through :func:`occdiff.server.sampler.sample_inpainting`. Since a row's result depends only on
+batch through :func:`occdiff.model.sampler.sample_inpainting`. Since a row's result depends only on
 its masks and seed, how jobs are grouped never changes what they get back.
 """
 
@@ -17,10 +17,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.server.devices import DeviceSettings, Precision, configure_threads, prepare_unet, select_device
+from occdiff.model.devices import DeviceSettings, Precision, configure_threads, prepare_unet, select_device
+from occdiff.model.sampler import row_generators, sample_inpainting
+from occdiff.model.unet import ModelCard, load_model
 from occdiff.server.jobs import Job
-from occdiff.server.model import ModelCard, load_model
-from occdiff.server.sampler import row_generators, sample_inpainting
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConflictingVoxels, FieldValueError, GeometryError, ShapeMismatch
 

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     # (docs/architecture.md, "Why the threads")
     sys.setswitchinterval(cfg.switch_interval_s)
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from occdiff.server.devices import resolve_precision, select_device
+    from occdiff.model.devices import resolve_precision, select_device
     from occdiff.server.engine import Engine  # torch: only now
 
     log.info("settings: %s", cfg.describe())

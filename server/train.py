@@ -44,7 +44,7 @@ class TrainConfig:
     decay to ``lr_min`` at ``steps``. ``observed_weight`` is the loss weight of observed voxels
     (unobserved ones weigh 1). ``hide_prob``: chance per cube of forgetting its observation
     beyond a random plane. ``checkpoint`` defaults to ``runs/<out name>/checkpoint.pt``.
-    ``condition``: a conditioned model's input blocks (``occdiff.server.model.CONDITIONS``; None: the
+    ``condition``: a conditioned model's input blocks (``occdiff.model.unet.CONDITIONS``; None: the
     two observed masks). ``crop``: train on random ``crop x crop`` windows in x-y of each cube (the U-Net
     is convolutional; a 32 crop costs a quarter of a full cube), the condition computed on the whole
     cube first. ``timestep_spacing``: the card's inference spacing ("trailing" starts at t = 999, so
@@ -52,7 +52,7 @@ class TrainConfig:
     ``extra_data``: more dataset dirs whose train splits join ``data``'s (validation uses ``data``).
     ``t_min``: training timesteps are drawn from ``[t_min, 1000)``; a model sampled with one or two
     trailing DDIM steps only ever sees t = 999 (and 499), so its capacity need not go to small t.
-    ``prior_skip``: the card's :attr:`~occdiff.server.model.ModelCard.prior_skip`; a fresh model then starts
+    ``prior_skip``: the card's :attr:`~occdiff.model.unet.ModelCard.prior_skip`; a fresh model then starts
     with a zeroed output convolution, i.e. exactly at its prior skip term.
     ``precision``: ``bf16`` trains under bf16 autocast on the CPU too (its speed-up on a CPU: docs/training.md);
     CUDA always uses bf16 autocast.
@@ -302,7 +302,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
     import torch
     from diffusers.utils import logging as dlogging
 
-    from occdiff.server.model import ModelCard, save_model
+    from occdiff.model.unet import ModelCard, save_model
 
     shipped = copy.deepcopy(unet).to("cpu")
     ema.copy_to(shipped)
@@ -411,7 +411,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     import torch
     from diffusers import DDPMScheduler
 
-    from occdiff.server.model import (
+    from occdiff.model.unet import (
         DEFAULT_SCHEDULER,
         build_unet,
         condition_channels,
@@ -431,7 +431,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     device = torch.device("cuda" if cfg.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if cfg.device == "auto" else cfg.device))
     if cfg.precision == "bf16" and device.type == "cpu":
-        from occdiff.server.devices import resolve_precision
+        from occdiff.model.devices import resolve_precision
 
         resolve_precision(device, "bf16")  # refuses a CPU without bfloat16 convolutions (ConfigError)
     manifest = read_manifest(cfg.data)

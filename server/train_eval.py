@@ -59,7 +59,7 @@ def inpaint(unet: Any, scheduler_config: dict[str, Any], model_type: str, occupi
     import torch
     from diffusers import DDIMScheduler, DDPMScheduler
 
-    from occdiff.server.model import condition_channels, denoise, model_input, prior_skip_term
+    from occdiff.model.unet import condition_channels, denoise, model_input, prior_skip_term
 
     param = next(unet.parameters())
     device, dtype = param.device, param.dtype

@@ -11,7 +11,7 @@ def requires_cpu_bf16() -> None:
     ``OCCDIFF_CPU_BF16=0``)."""
     import torch
 
-    from occdiff.server.devices import bf16_support
+    from occdiff.model.devices import bf16_support
 
     ok, why = bf16_support(torch.device("cpu"))
     if not ok:

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGE_DIRS = {"occdiff": "occdiff", "occdiff.shared": "shared", "occdiff.server": "server",
+PACKAGE_DIRS = {"occdiff": "occdiff", "occdiff.shared": "shared", "occdiff.model": "model",
+                "occdiff.server": "server",
                 "occdiff.client": "client", "occdiff.sim": "sim", "occdiff.eval": "eval"}
 
 

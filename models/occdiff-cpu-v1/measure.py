@@ -44,7 +44,7 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     from occdiff.eval.baselines import GeoParams, geometric_completion, sensor_only
     from occdiff.eval.heldout import evaluate_predictor, model_predictor
-    from occdiff.server.model import CARD_FILE, read_card
+    from occdiff.model.unet import CARD_FILE, read_card
 
     card = read_card(args.model)
     steps = args.steps or card.default_steps

@@ -27,7 +27,7 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from occdiff.server.model import CARD_FILE, load_model
+    from occdiff.model.unet import CARD_FILE, load_model
     from occdiff.server.train_data import load_cubes
     from occdiff.server.train_eval import inpaint, iou
 

@@ -158,7 +158,7 @@ def tiny_model(tmp_path_factory):
     pytest.importorskip("torch")
     import torch
 
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("models") / "tiny"

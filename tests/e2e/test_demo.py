@@ -29,7 +29,7 @@ def model_dir(tmp_path_factory):
         return SHIPPED
     import torch
 
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("models") / "tiny"

@@ -140,7 +140,7 @@ def test_on_a_dataset_the_simulator_wrote(tmp_path):
 def test_cli_heldout_scores_a_real_model_dir(dataset, tmp_path):
     """A tiny untrained U-Net saved as a model dir, through `occdiff eval heldout --model` (real engine)."""
     torch = pytest.importorskip("torch")
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     model = save_model(tmp_path / "tiny", build_unet("tiny"), make_card("tiny-eval", "tiny", default_steps=2))

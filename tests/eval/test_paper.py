@@ -232,7 +232,7 @@ def test_capturing_client_hands_results_over_in_submission_order():
 def tiny_model(tmp_path_factory):
     import torch
 
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("model") / "tiny"

@@ -59,7 +59,7 @@ def test_score_cube_diversity_and_iou():
 @pytest.mark.slow
 def test_cli_scores_a_real_model_on_variant_datasets(tmp_path):
     torch = pytest.importorskip("torch")
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     model = save_model(tmp_path / "tiny", build_unet("tiny"), make_card("tiny-robust", "tiny", default_steps=2))

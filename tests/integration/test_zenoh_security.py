@@ -23,8 +23,8 @@ from occdiff.client.loadtest import room_cube, verify_response  # noqa: E402
 from occdiff.client.transports import ClientConfig, PredictionClient  # noqa: E402
 from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config  # noqa: E402
 from occdiff.commands_router import RouterSettings, router_config  # noqa: E402
+from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
 from occdiff.security import FleetSpec, Identity, issue_certificate, make_ca, write_fleet  # noqa: E402
-from occdiff.server.model import build_unet, make_card, save_model  # noqa: E402
 from occdiff.server.testing import free_port, start_test_server  # noqa: E402
 from occdiff.shared import keys  # noqa: E402
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode  # noqa: E402

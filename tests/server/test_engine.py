@@ -9,10 +9,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from occdiff.server.devices import configure_threads, describe_machine, select_device  # noqa: E402
+from occdiff.model.devices import configure_threads, describe_machine, select_device  # noqa: E402
+from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
 from occdiff.server.engine import Engine  # noqa: E402
 from occdiff.server.jobs import EngineProtocol, Job  # noqa: E402
-from occdiff.server.model import build_unet, make_card, save_model  # noqa: E402
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
 from occdiff.shared.errors import (  # noqa: E402
     ConflictingVoxels,
@@ -199,7 +199,7 @@ def test_bench_engine_cli_refuses_bf16_on_a_cpu_without_it(tmp_path: Path, monke
 def test_run_with_probability(engine: Engine) -> None:
     from dataclasses import replace
 
-    from occdiff.server.sampler import row_generators, sample_inpainting
+    from occdiff.model.sampler import row_generators, sample_inpainting
 
     asking = replace(job(1, 2), probability=True)
     jobs = [asking, job(2, 2), replace(job(3, 1), probability=True)]  # 5 rows: two chunks of at most 3

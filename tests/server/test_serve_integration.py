@@ -27,7 +27,7 @@ MSGPACK = {"content-type": CONTENT_TYPE}
 def model_dir(tmp_path_factory):
     import torch
 
-    from occdiff.server.model import build_unet, make_card, save_model
+    from occdiff.model.unet import build_unet, make_card, save_model
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("model") / "tiny"
@@ -129,7 +129,7 @@ def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
 def _cpu_precision() -> str:
     import torch
 
-    from occdiff.server.devices import bf16_support
+    from occdiff.model.devices import bf16_support
 
     return "bf16" if bf16_support(torch.device("cpu"))[0] else "fp32"
 

@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from occdiff.cli import main  # noqa: E402
-from occdiff.server.model import CARD_FILE, load_model  # noqa: E402
+from occdiff.model.unet import CARD_FILE, load_model  # noqa: E402
 from occdiff.server.train import TrainConfig, lr_at, train  # noqa: E402
 from occdiff.server.train_data import augment_batch, hide_observations, load_cubes  # noqa: E402
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
@@ -199,7 +199,7 @@ def test_cli_refuses_bf16_training_on_a_cpu_without_it(dataset: Path, tmp_path: 
 
 
 def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset: Path) -> None:
-    from occdiff.server.model import build_unet, make_card, make_scheduler
+    from occdiff.model.unet import build_unet, make_card, make_scheduler
     from occdiff.server.train_eval import ValidationSet, inpaint, validate
 
     torch.manual_seed(0)

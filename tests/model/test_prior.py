@@ -8,14 +8,14 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from occdiff.eval.baselines import GeoParams, geometric_completion  # noqa: E402
-from occdiff.server.model import (  # noqa: E402
+from occdiff.model.prior import PriorParams, geometric_prior  # noqa: E402
+from occdiff.model.unet import (  # noqa: E402
     build_unet,
     condition_channels,
     in_channels_for,
     make_card,
     model_input,
 )
-from occdiff.server.prior import PriorParams, geometric_prior  # noqa: E402
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
 from occdiff.shared.errors import ModelError  # noqa: E402
 

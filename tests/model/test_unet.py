@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from occdiff.server.model import (  # noqa: E402
+from occdiff.model.unet import (  # noqa: E402
     CARD_FILE,
     WEIGHTS_FILE,
     ModelCard,
@@ -202,7 +202,7 @@ def test_save_rejects_card_mismatch(tmp_path: Path) -> None:
 def test_card_training_ranges_are_read_and_checked():
     from pathlib import Path
 
-    from occdiff.server.model import ModelCard, make_card, read_card
+    from occdiff.model.unet import ModelCard, make_card, read_card
     from occdiff.shared.errors import ModelError
     from occdiff.sim.dataset import DatasetParams
 

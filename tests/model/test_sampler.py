@@ -8,9 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from occdiff.server.devices import DeviceSettings, prepare_unet  # noqa: E402
-from occdiff.server.model import build_unet, make_card  # noqa: E402
-from occdiff.server.sampler import row_generators, row_seed, sample_inpainting  # noqa: E402
+from occdiff.model.devices import DeviceSettings, prepare_unet  # noqa: E402
+from occdiff.model.sampler import row_generators, row_seed, sample_inpainting  # noqa: E402
+from occdiff.model.unet import build_unet, make_card  # noqa: E402
 from occdiff.shared.cube import CubeGeometry  # noqa: E402
 from occdiff.shared.errors import FieldValueError  # noqa: E402
 
@@ -164,7 +164,7 @@ def test_observations_noised_to_the_current_level(sampler: str) -> None:
 
 
 def make_scheduler_abar(card: object, t: int) -> float:
-    from occdiff.server.model import make_scheduler
+    from occdiff.model.unet import make_scheduler
 
     return float(make_scheduler("ddpm", card).alphas_cumprod[t])
 
@@ -222,8 +222,8 @@ def test_bf16_cpu_precision_is_batch_invariant_and_keeps_observations(requires_c
 
 def test_prior_skip_adds_the_geometric_prior_to_the_output() -> None:
     """A U-Net whose output is zero, with prior_skip, predicts exactly the geometric prior in unknown space."""
-    from occdiff.server.model import condition_channels, prior_skip_term
-    from occdiff.server.prior import geometric_prior
+    from occdiff.model.prior import geometric_prior
+    from occdiff.model.unet import condition_channels, prior_skip_term
 
     blocks = ("observed_occupied", "observed_free", "geometric_prior")
     geo = CubeGeometry(shape=(12, 16, 16), voxel_size=0.1, z_below=0.3)
@@ -273,7 +273,7 @@ class RandomOutUNet:
 
 @pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
 def test_on_x0_is_the_schedulers_clean_estimate_with_observations_pasted(prediction_type: str) -> None:
-    from occdiff.server.model import make_scheduler
+    from occdiff.model.unet import make_scheduler
 
     base = make_card("t", "tiny", geometry=GEO, prediction_type=prediction_type)
     card = make_card("t", "tiny", geometry=GEO, prediction_type=prediction_type,

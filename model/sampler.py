@@ -6,7 +6,7 @@ cube keeps every observed voxel exactly. Unknown voxels are what the model predi
 
 Each row of a batch has its own ``torch.Generator``, from which all of its noise is drawn in a fixed
 order (initial noise, then per step the inpainting noise and, for DDPM, the variance noise). With the
-kernel choices of :func:`occdiff.server.devices.prepare_unet`, a row's result depends on its masks
+kernel choices of :func:`occdiff.model.devices.prepare_unet`, a row's result depends on its masks
 and generator only, never on its batch companions.
 
 The loop makes no host-device synchronisation: the scheduler's bookkeeping runs on host tensors,
@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from occdiff.server.devices import DeviceSettings
-from occdiff.server.model import (
+from occdiff.model.devices import DeviceSettings
+from occdiff.model.unet import (
     ModelCard,
     condition_channels,
     denoise,

@@ -9,7 +9,7 @@ layers as image channels and ``(nx, ny)`` as the image (paper, section IV). Two 
   masks as 0/1 floats, ``nz`` out); inpainting still applies, so observations persist exactly.
   The card's ``condition`` list names the extra input blocks (:data:`CONDITIONS`, ``nz`` channels each)
   in order; ``None`` means the default ``["observed_occupied", "observed_free"]``. Adding
-  ``"geometric_prior"`` feeds :func:`occdiff.server.prior.geometric_prior` of the masks as 0/1 floats
+  ``"geometric_prior"`` feeds :func:`occdiff.model.prior.geometric_prior` of the masks as 0/1 floats
   (a learned residual over a hand-made completion).
 
 Value encoding in diffusion space: occupied = +1.0, free = -1.0 (:data:`OCCUPIED_VALUE`,
@@ -187,7 +187,7 @@ def condition_channels(occupied: torch.Tensor, free: torch.Tensor, model_type: s
         elif name == "observed_free":
             blocks.append(free.to(torch.float32))
         else:
-            from occdiff.server.prior import geometric_prior
+            from occdiff.model.prior import geometric_prior
 
             blocks.append(geometric_prior(occupied, free).to(torch.float32))
     return torch.cat(blocks, dim=1)
