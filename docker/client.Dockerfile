@@ -14,6 +14,7 @@ COPY occdiff/ occdiff/
 COPY shared/ shared/
 COPY model/ model/
 COPY server/ server/
+COPY train/ train/
 COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/

@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("occdiff.sim.data_cli", "generate and inspect simulated training/evaluation datasets"),
     "router": ("occdiff.commands_router", "run a standalone Zenoh router for servers and robots"),
     "security": ("occdiff.commands_security", "make a fleet's Zenoh credentials and access control (security init)"),
-    "train": ("occdiff.server.train", "train the occupancy diffusion U-Net on a dataset of cubes"),
+    "train": ("occdiff.train.trainer", "train the occupancy diffusion U-Net on a dataset of cubes"),
     "serve": ("occdiff.server.serve", "run the prediction server (HTTP and Zenoh, batched diffusion)"),
     "loadtest": ("occdiff.client.loadtest", "drive a prediction server with simulated robots and report latency"),
     "robot": ("occdiff.client.robot_cli", "run the online robot loop (simulated world or recording) against a server"),

@@ -28,8 +28,8 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     from occdiff.model.unet import CARD_FILE, load_model
-    from occdiff.server.train_data import load_cubes
-    from occdiff.server.train_eval import inpaint, iou
+    from occdiff.train.data import load_cubes
+    from occdiff.train.validation import inpaint, iou
 
     unet, card = load_model(args.model)
     thresholds = [round(float(t), 2) for t in np.arange(-0.95, 0.951, 0.05)]

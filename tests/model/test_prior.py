@@ -77,7 +77,7 @@ def test_geometric_prior_condition_is_a_model_input() -> None:
 
 
 def test_prior_identity_init_reproduces_the_prior_whatever_the_noise() -> None:
-    from occdiff.server.train import prior_identity_init
+    from occdiff.train.trainer import prior_identity_init
 
     cond = ("observed_occupied", "observed_free", "geometric_prior")
     unet = build_unet("cpu", model_type="conditioned", geometry=GEO, condition=cond)

@@ -31,7 +31,7 @@ class ValidationSet:
     @classmethod
     def load(cls, data_dir: str | Path, per_kind: int, *, split: str = "val") -> ValidationSet:
         """Up to ``per_kind`` cubes of each of rc and fc, spread evenly over the split (deterministic)."""
-        from occdiff.server.train_data import load_cubes
+        from occdiff.train.data import load_cubes
 
         out = {}
         for kind in ("rc", "fc"):

@@ -420,11 +420,11 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         model_input,
         prior_skip_term,
     )
-    from occdiff.server.train_data import augment_batch, hide_observations, load_cubes, read_manifest
-    from occdiff.server.train_eval import ValidationSet, validate
     from occdiff.shared.cube import CubeGeometry
     from occdiff.shared.errors import ModelError
     from occdiff.shared.progress import progress_bar
+    from occdiff.train.data import augment_batch, hide_observations, load_cubes, read_manifest
+    from occdiff.train.validation import ValidationSet, validate
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

@@ -12,10 +12,10 @@ torch = pytest.importorskip("torch")
 
 from occdiff.cli import main  # noqa: E402
 from occdiff.model.unet import CARD_FILE, load_model  # noqa: E402
-from occdiff.server.train import TrainConfig, lr_at, train  # noqa: E402
-from occdiff.server.train_data import augment_batch, hide_observations, load_cubes  # noqa: E402
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
 from occdiff.shared.errors import DataError, FieldValueError, ModelError  # noqa: E402
+from occdiff.train.data import augment_batch, hide_observations, load_cubes  # noqa: E402
+from occdiff.train.trainer import TrainConfig, lr_at, train  # noqa: E402
 
 GEO = CubeGeometry(shape=(5, 16, 16), voxel_size=0.1, z_below=0.3)
 
@@ -200,7 +200,7 @@ def test_cli_refuses_bf16_training_on_a_cpu_without_it(dataset: Path, tmp_path: 
 
 def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset: Path) -> None:
     from occdiff.model.unet import build_unet, make_card, make_scheduler
-    from occdiff.server.train_eval import ValidationSet, inpaint, validate
+    from occdiff.train.validation import ValidationSet, inpaint, validate
 
     torch.manual_seed(0)
     unet = build_unet("tiny", geometry=GEO)
@@ -220,7 +220,7 @@ def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset
 
 
 def test_the_card_records_the_training_data_ranges() -> None:
-    from occdiff.server.train import training_ranges
+    from occdiff.train.trainer import training_ranges
 
     old = {"params": {}}  # a dataset made before the robustness parameters existed
     mixed = {"params": {"sensor_height": [0.3, 1.6], "yaw_deg": [0.0, 90.0], "source_voxel": [0.05, 0.2],
@@ -229,8 +229,8 @@ def test_the_card_records_the_training_data_ranges() -> None:
     assert r["sensor_height_m"] == [0.3, 1.6] and r["yaw_deg"] == [0.0, 90.0]
     assert r["source_voxel_m"] == [0.05, 0.2] and r["occupied_only_share"] == [0.0, 0.2]
     assert training_ranges([old])["sensor_height_m"] == [0.9, 1.1]
-    from occdiff.server.train import _DATASET_DEFAULTS
     from occdiff.sim.dataset import DatasetParams
+    from occdiff.train.trainer import _DATASET_DEFAULTS
 
     # what the trainer assumes for old datasets is what the simulator generated them with
     assert {k: tuple(getattr(DatasetParams(), k)) for k in _DATASET_DEFAULTS} == _DATASET_DEFAULTS
