@@ -12,7 +12,6 @@ import argparse
 import json
 import math
 import os
-import socket
 import threading
 import time
 from pathlib import Path
@@ -20,13 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.testing import free_port
+
 TARGET_P99_MS = 100.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def frames(n: int) -> list[Any]:

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     from occdiff.model.devices import describe_machine
     from occdiff.model.unet import build_unet, make_card, save_model
     from occdiff.security import FleetSpec, Identity, write_fleet
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.testing import free_port, start_test_server
 
     work = Path(tempfile.mkdtemp(prefix="occdiff-bench-security-"))
     model = args.model

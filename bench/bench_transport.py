@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     from occdiff.client.transports import HttpPredictor
     from occdiff.client.transports.zenoh import ZenohPredictor
     from occdiff.server.engine import Engine
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.testing import free_port, start_test_server
 
     report: dict[str, Any] = {"bench": "transport", "machine": machine(args.threads), "args": {
         k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}

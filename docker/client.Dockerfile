@@ -18,6 +18,7 @@ COPY train/ train/
 COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/
+COPY testing/ testing/
 # the robot image must never carry torch (checked here, at build time)
 RUN pip install --no-cache-dir "./[client,sim]" \
     && occdiff --version \

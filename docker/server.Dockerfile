@@ -54,6 +54,7 @@ COPY train/ train/
 COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/
+COPY testing/ testing/
 # a regular (not editable) install: the image holds no source tree at run time
 RUN pip install --no-cache-dir "./[server]" && occdiff --version
 

@@ -105,7 +105,6 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     import torch
 
     from occdiff.client.transports import ClientConfig, PredictionClient
-    from occdiff.demo import InProcessServer
     from occdiff.eval import paper_figures as figs
     from occdiff.eval.paper_plan import FULL, QUICK
     from occdiff.eval.paper_report import write_readme
@@ -117,6 +116,7 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     from occdiff.model.unet import WEIGHTS_FILE, read_card
     from occdiff.server.engine import Engine
     from occdiff.shared.errors import ConfigError
+    from occdiff.testing import InProcessServer
 
     t_start = time.monotonic()
     if threads < 1:
@@ -236,7 +236,7 @@ def _pick_examples(runs: list[Any], n: int) -> list[Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from occdiff.demo import default_model_dir
+    from occdiff.model.unet import default_model_dir
 
     model_dir = args.model if args.model is not None else default_model_dir()
     command = (f"occdiff eval paper --model {model_dir} --out {args.out}" + (" --quick" if args.quick else "")

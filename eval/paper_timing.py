@@ -189,9 +189,9 @@ def time_table_i(plan: PaperPlan, model_dir: Path, *, threads: int, seed: int, s
     (reused for the model's row; other rows start their own in-process server).
     """
     from occdiff.client.transports import ClientConfig, PredictionClient
-    from occdiff.demo import InProcessServer
     from occdiff.model.unet import count_parameters, load_model
     from occdiff.server.engine import Engine
+    from occdiff.testing import InProcessServer
 
     card_geo = shared_server.engine.geometry
     m, origins = timing_map(card_geo, seed=seed)

@@ -58,6 +58,7 @@ __all__ = [
     "build_unet",
     "condition_channels",
     "count_parameters",
+    "default_model_dir",
     "encode_occupancy",
     "in_channels_for",
     "load_model",
@@ -71,6 +72,18 @@ __all__ = [
 CARD_FILE = "occdiff_model.json"
 WEIGHTS_FILE = "diffusion_pytorch_model.safetensors"
 CARD_VERSION = 1
+SHIPPED_MODEL = Path("models") / "occdiff-cpu"
+
+
+def default_model_dir() -> Path:
+    """The shipped cpu model: ``models/occdiff-cpu`` under the working directory or the source checkout."""
+    here = Path(__file__).resolve().parents[1]
+    candidates = [Path.cwd() / SHIPPED_MODEL, here / SHIPPED_MODEL]
+    for c in candidates:
+        if (c / CARD_FILE).is_file():
+            return c
+    raise ModelError("the shipped model is not there (looked in " + ", ".join(str(c) for c in candidates)
+                     + "); pass --model DIR (a model directory written by `occdiff train`)", field="model")
 
 ModelType = Literal["unconditional", "conditioned"]
 PredictionType = Literal["epsilon", "v_prediction", "sample"]

@@ -23,12 +23,11 @@ import argparse
 import dataclasses
 import os
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["FULL", "QUICK", "DemoPlan", "InProcessServer", "add_arguments", "default_model_dir", "run"]
+__all__ = ["FULL", "QUICK", "DemoPlan", "add_arguments", "run"]
 
 
 @dataclass(frozen=True)
@@ -75,22 +74,6 @@ FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_
 QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=None,
                  metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=0.3)
 
-SHIPPED_MODEL = Path("models") / "occdiff-cpu"
-
-
-def default_model_dir() -> Path:
-    """The shipped cpu model: ``models/occdiff-cpu`` under the working directory or the source checkout."""
-    from occdiff.shared.errors import ModelError
-
-    here = Path(__file__).resolve().parents[1]
-    candidates = [Path.cwd() / SHIPPED_MODEL, here / SHIPPED_MODEL]
-    for c in candidates:
-        if (c / "occdiff_model.json").is_file():
-            return c
-    raise ModelError("the shipped model is not there (looked in " + ", ".join(str(c) for c in candidates)
-                     + "); pass --model DIR (a model directory written by `occdiff train`)", field="model")
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo-report"), help="report folder (default demo-report/)")
     parser.add_argument("--model", type=Path, default=None, help="model dir (default: the shipped models/occdiff-cpu)")
@@ -104,74 +87,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="server CPU threads (default 1: the robot needs one)")
     parser.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-class InProcessServer:
-    """``occdiff serve`` in a thread of this process: engine, batcher, HTTP (uvicorn) and a
-    Zenoh router-mode session, on 127.0.0.1 at free ports.
-
-    Use as a context manager; :attr:`http_url` and :attr:`zenoh_endpoint` say where it listens.
-    """
-
-    def __init__(self, model_dir: Path, *, threads: int | None = 1, max_batch_samples: int = 8,
-                 max_queue_samples: int = 64, server_id: str = "demo-server", log_level: str = "warning") -> None:
-        from occdiff.server.engine import Engine
-        from occdiff.server.settings import Settings
-        from occdiff.server.testing import free_port
-
-        self.engine = Engine.from_dir(model_dir, device="cpu", threads=threads, max_batch_samples=max_batch_samples)
-        self.settings = Settings(model=model_dir, device="cpu", http=("127.0.0.1", free_port()),
-                                 zenoh=f"tcp/127.0.0.1:{free_port()}", zenoh_mode="router", server_id=server_id,
-                                 max_batch_samples=max_batch_samples, max_queue_samples=max_queue_samples,
-                                 # one robot sends a round of cubes at once: gather them into one batch
-                                 early_start=False, max_wait_ms=50.0,
-                                 drain_timeout_s=10.0, threads=threads, log_level=log_level)
-        self._stop = threading.Event()
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self._thread: threading.Thread | None = None
-
-    @property
-    def http_url(self) -> str:
-        url = self.settings.http_url
-        assert url is not None
-        return str(url)
-
-    @property
-    def zenoh_endpoint(self) -> str:
-        assert self.settings.zenoh is not None
-        return str(self.settings.zenoh)
-
-    def start(self, timeout_s: float = 120.0) -> InProcessServer:
-        from occdiff.server.serve import serve
-        from occdiff.shared.errors import TransportError
-
-        def main() -> None:
-            try:
-                serve(self.engine, self.settings, stop=self._stop, on_ready=lambda _w: self._ready.set())
-            except BaseException as exc:  # handed to the main thread
-                self._error = exc
-                self._ready.set()
-
-        self._thread = threading.Thread(target=main, name="occdiff-demo-server", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout_s):
-            self.stop()
-            raise TransportError(f"the in-process server was not ready within {timeout_s:g} s")
-        if self._error is not None:
-            raise self._error
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=self.settings.drain_timeout_s + 15)
-
-    def __enter__(self) -> InProcessServer:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
 
 def _plan(args: argparse.Namespace) -> DemoPlan:
@@ -189,8 +104,10 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.client.robot import RobotConfig, RobotLoop
     from occdiff.client.scans import LidarSettings
     from occdiff.client.transports import ClientConfig, PredictionClient
+    from occdiff.model.unet import default_model_dir
     from occdiff.shared.errors import ConfigError
     from occdiff.sim.buildings import make_world
+    from occdiff.testing import InProcessServer
 
     t_start = time.monotonic()
     plan = _plan(args)

@@ -14,7 +14,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"occdiff": "occdiff", "occdiff.shared": "shared", "occdiff.model": "model",
                 "occdiff.server": "server", "occdiff.train": "train",
-                "occdiff.client": "client", "occdiff.sim": "sim", "occdiff.eval": "eval"}
+                "occdiff.client": "client", "occdiff.sim": "sim", "occdiff.eval": "eval",
+                "occdiff.testing": "testing"}
 
 
 def _pyproject():

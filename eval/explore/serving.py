@@ -30,7 +30,8 @@ def predictor(server: str, *, model: Path | None = None, threads: int = 1,
     if server == "inprocess":
         import torch
 
-        from occdiff.demo import InProcessServer, default_model_dir
+        from occdiff.model.unet import default_model_dir
+        from occdiff.testing import InProcessServer
 
         model_dir = model if model is not None else default_model_dir()
         os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -7,7 +7,6 @@ cached (advanced) publisher that late subscribers query."""
 from __future__ import annotations
 
 import json
-import socket
 import struct
 import time
 
@@ -30,12 +29,6 @@ DDS = {
     "visualization_msgs/msg/MarkerArray": "visualization_msgs::msg::dds_::MarkerArray_",
     "octomap_msgs/msg/Octomap": "octomap_msgs::msg::dds_::Octomap_",
 }
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def zconfig(mode: str, endpoint: str) -> zenoh.Config:

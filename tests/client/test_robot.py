@@ -168,7 +168,7 @@ def tiny_model(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(tiny_model, tmp_path_factory):
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.testing import free_port, start_test_server
 
     srv = start_test_server(tiny_model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
                             server_id="robot-it", extra_args=["--max-queue-samples", "32"],
@@ -391,7 +391,7 @@ def test_a_run_where_every_prediction_fails_exits_1_with_the_whole_reason(tmp_pa
 def small_batch_server(tiny_model, tmp_path_factory):
     """2 samples per batch and per request (a queue of 2), a 4.5 s latency budget: the setting every
     default robot request once failed against (``bad_value``: 3 samples asked for)."""
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.testing import free_port, start_test_server
 
     with start_test_server(tiny_model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
                            server_id="robot-b2", extra_args=["--max-batch-samples", "2", "--max-queue-samples", "2",

@@ -14,13 +14,14 @@ import numpy as np
 import pytest
 import zenoh
 from bag_writers import write_bag
-from rmw_zenoh_writer import DDS, HASHES, FakeRobot, free_port, zconfig
+from rmw_zenoh_writer import DDS, HASHES, FakeRobot, zconfig
 
 from occdiff.client.recordings import open_recording
 from occdiff.client.robot import RobotConfig, RobotLoop
 from occdiff.client.ros2.node import RosConfig, RosRobot
 from occdiff.client.ros2.octree import read_binary_octree
 from occdiff.client.scans import LidarSettings, SimulatedSource
+from occdiff.testing import free_port
 
 pytestmark = pytest.mark.integration
 

@@ -8,7 +8,6 @@ exercised in ``tests/integration/test_client_server.py``.
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -20,16 +19,11 @@ import zenoh
 from occdiff.shared import keys
 from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, Timings, decode, encode
+from occdiff.testing import free_port
 
 __all__ = ["GEOMETRY", "EchoServer", "echo_response", "free_port", "make_request", "router_config"]
 
 GEOMETRY = CubeGeometry(shape=(4, 8, 8), voxel_size=0.1, z_below=0.2)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_request(i: int = 0, *, robot_id: str = "rob1", n_samples: int = 1, seed: int = 0,

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from occdiff.testing import free_port
 
 __all__ = [
     "ROOT",
@@ -99,13 +100,6 @@ def documented_security_init(doc: Path = DEPLOYMENT_DOC) -> list[str]:
                 text = text[:-1] + " " + lines[i].strip()
             return text.split("#", 1)[0].split()
     raise AssertionError(f"{doc} shows no `occdiff security init` command")
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def service_process(compose: Mapping[str, Any], service: str, *, rewrite: Mapping[str, str],

@@ -19,7 +19,6 @@ from occdiff.client.loadtest import LoadConfig, room_cube, run_loadtest, verify_
 from occdiff.client.transports import ClientConfig, HttpPredictor, PredictionClient  # noqa: E402
 from occdiff.client.transports.zenoh import ZenohPredictor  # noqa: E402
 from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
-from occdiff.server.testing import free_port, start_test_server  # noqa: E402
 from occdiff.shared.cube import CubeGeometry  # noqa: E402
 from occdiff.shared.errors import (  # noqa: E402
     FieldValueError,
@@ -28,6 +27,7 @@ from occdiff.shared.errors import (  # noqa: E402
     Unauthorized,
 )
 from occdiff.shared.protocol import PredictRequest  # noqa: E402
+from occdiff.testing import free_port, start_test_server  # noqa: E402
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -25,9 +25,9 @@ from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config  # noqa
 from occdiff.commands_router import RouterSettings, router_config  # noqa: E402
 from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
 from occdiff.security import FleetSpec, Identity, issue_certificate, make_ca, write_fleet  # noqa: E402
-from occdiff.server.testing import free_port, start_test_server  # noqa: E402
 from occdiff.shared import keys  # noqa: E402
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode  # noqa: E402
+from occdiff.testing import free_port, start_test_server  # noqa: E402
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

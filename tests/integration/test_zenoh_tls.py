@@ -18,9 +18,9 @@ from occdiff.client.loadtest import room_cube, verify_response  # noqa: E402
 from occdiff.client.transports import ClientConfig, PredictionClient  # noqa: E402
 from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config  # noqa: E402
 from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
-from occdiff.server.testing import free_port, start_test_server  # noqa: E402
 from occdiff.shared.errors import ConfigError  # noqa: E402
 from occdiff.shared.protocol import PredictRequest  # noqa: E402
+from occdiff.testing import free_port, start_test_server  # noqa: E402
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -318,7 +318,7 @@ def test_real_uvicorn_on_loopback_serves_and_drains(free_port):
 
 @pytest.fixture
 def free_port() -> int:
-    from occdiff.server.testing import free_port as pick
+    from occdiff.testing import free_port as pick
 
     return pick()
 

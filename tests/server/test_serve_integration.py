@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from occdiff.server.testing import free_port, start_test_server
 from occdiff.shared import keys
 from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED
 from occdiff.shared.protocol import CONTENT_TYPE, ErrorReply, PredictRequest, PredictResponse, decode, encode
+from occdiff.testing import free_port, start_test_server
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -12,10 +12,10 @@ import pytest
 import zenoh
 from server_fakes import make_request, make_stack
 
-from occdiff.server.testing import free_port
 from occdiff.server.zenoh_service import ZenohService, server_config
 from occdiff.shared import keys
 from occdiff.shared.protocol import ErrorReply, PredictResponse, decode, encode
+from occdiff.testing import free_port
 
 pytestmark = pytest.mark.integration
 

@@ -1,0 +1,8 @@
+"""occdiff.testing: servers for tests, the demo, the paper's experiments and the benchmarks: a real
+``occdiff serve`` in a child process (``process``) or in a thread of this process (``inprocess``), and
+``free_port``. Importing it is light (the server is imported when one starts)."""
+
+from occdiff.testing.inprocess import InProcessServer
+from occdiff.testing.process import TestServer, free_port, start_test_server
+
+__all__ = ["InProcessServer", "TestServer", "free_port", "start_test_server"]
