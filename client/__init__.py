@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from occdiff.client.frontiers import FrontierConfig, select_frontiers
     from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
-    from occdiff.client.merge import merge_osmm, merge_pmm
+    from occdiff.client.mapping.merge import merge_osmm, merge_pmm
     from occdiff.client.robot import RobotConfig, RobotLoop
     from occdiff.client.transports import ClientConfig, ModelInfo, PredictionClient, PredictionResult
     from occdiff.shared.errors import (
@@ -70,8 +70,8 @@ _HOMES: dict[str, str] = {
     "RobotConfig": "occdiff.client.robot",
     "RobotLoop": "occdiff.client.robot",
     "SensorModel": "occdiff.client.mapping",
-    "merge_osmm": "occdiff.client.merge",
-    "merge_pmm": "occdiff.client.merge",
+    "merge_osmm": "occdiff.client.mapping.merge",
+    "merge_pmm": "occdiff.client.mapping.merge",
     "select_frontiers": "occdiff.client.frontiers",
     **{name: "occdiff.shared.errors" for name in _ERRORS},
 }

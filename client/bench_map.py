@@ -205,7 +205,7 @@ def _bench_frontiers(n: int, bar: Any) -> dict[str, Any]:
 
 def _bench_import(n: int) -> dict[str, Any]:
     code = ("import sys, time; t = time.perf_counter(); c = time.process_time(); import occdiff.client; "
-            "import occdiff.client.mapping, occdiff.client.merge, occdiff.client.frontiers; "
+            "import occdiff.client.mapping, occdiff.client.mapping.merge, occdiff.client.frontiers; "
             "print(time.perf_counter() - t, time.process_time() - c, 'torch' in sys.modules, 'numba' in sys.modules)")
     wall, cpu, torch, numba = [], [], False, False
     for _ in range(n):

@@ -48,7 +48,7 @@ import numpy.typing as npt
 
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, select_frontiers
 from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
-from occdiff.client.merge import sample_frequency
+from occdiff.client.mapping.merge import sample_frequency
 from occdiff.client.render import MapSnapshot, take_snapshot
 from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
 from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry

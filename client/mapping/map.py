@@ -28,7 +28,7 @@ from typing import Any, Concatenate, Literal, NamedTuple, ParamSpec, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.client import merge as _merge
+from occdiff.client.mapping import merge as _merge
 from occdiff.client.mapping.log_odds import probability as _probability
 from occdiff.client.mapping.sensor_model import PredictionModel, SensorModel
 from occdiff.client.mapping.storage import CHUNK, OBSERVED, OSMM, PREDICTED, SHIFT, ChunkStore
@@ -287,14 +287,14 @@ class OccupancyMap:
 
         ``predicted_occupied``: ``(S, nz, nx, ny)`` or ``(nz, nx, ny)`` bool, ``S`` samples of one
         prediction. ``"pmm"``: Eq. 2 for each sample in turn, on never-observed voxels only
-        (:func:`occdiff.client.merge.merge_pmm`). ``"osmm"``: the cube's never-observed voxels of the
+        (:func:`occdiff.client.mapping.merge.merge_pmm`). ``"osmm"``: the cube's never-observed voxels of the
         one-shot layer become the last sample's occupied ones; the layer outside the cube is kept
-        (:func:`occdiff.client.merge.merge_osmm`); returns how many of the cube's voxels are in the layer.
+        (:func:`occdiff.client.mapping.merge.merge_osmm`); returns how many of the cube's voxels are in the layer.
 
         ``probability``: ``(nz, nx, ny)`` per-voxel probability of occupancy in [0, 1] of this
-        prediction (the server's probability cube, or :func:`occdiff.client.merge.sample_frequency` of
+        prediction (the server's probability cube, or :func:`occdiff.client.mapping.merge.sample_frequency` of
         the samples); with ``"pmm"`` it is ``P(m | d)`` of one update in place of the fixed
-        per-sample pair (:func:`occdiff.client.merge.pmm_probability_update`). ``"osmm"`` takes none.
+        per-sample pair (:func:`occdiff.client.mapping.merge.pmm_probability_update`). ``"osmm"`` takes none.
         """
         self._check_geometry(geometry)
         o = self._origin(origin)

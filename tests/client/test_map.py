@@ -287,7 +287,7 @@ def test_import_is_light():
     """``occdiff.client`` and the map, merge and frontier modules import without numba, scipy or torch,
     in well under half a second of CPU time (the kernels compile or load on first use)."""
     code = ("import sys, time; t = time.process_time(); "
-            "import occdiff.client, occdiff.client.mapping, occdiff.client.merge, occdiff.client.frontiers; "
+            "import occdiff.client, occdiff.client.mapping, occdiff.client.mapping.merge, occdiff.client.frontiers; "
             "dt = time.process_time() - t; "
             "print(dt, *[m in sys.modules for m in ('numba', 'scipy', 'torch', 'occdiff.server', 'pyoctomap')])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()

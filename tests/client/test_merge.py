@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from occdiff.client.mapping import OccupancyMap, PredictionModel
 from occdiff.client.mapping.log_odds import log_odds
-from occdiff.client.merge import (
+from occdiff.client.mapping.merge import (
     PROBABILITY_BOUNDS,
     as_samples,
     osmm_layer,
