@@ -17,7 +17,7 @@ TARGETS: dict[str, tuple[str, str]] = {
                 "held-out metrics (IoU, precision, recall, F1, Chamfer, kernel distance) of the baselines "
                 "and optionally a model, per cube kind"),
     "tune-geo": ("occdiff.eval.tune", "tune the geometric-completion baseline on a validation split"),
-    "paper": ("occdiff.eval.paper", "the paper's experiments (Table I, Table II, Fig. 6, Fig. 7) as a report"),
+    "paper": ("occdiff.eval.paper.command", "the paper's experiments (Table I, Table II, Fig. 6, Fig. 7) as a report"),
     "robustness": ("occdiff.eval.robustness",
                    "IoU, sample diversity and calibration of models on held-out variant datasets (rotated, "
                    "other sensor heights, occupied-only, coarser maps), side by side"),

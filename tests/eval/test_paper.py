@@ -14,11 +14,11 @@ from eval_cubes import corridor_observed, corridor_truth
 from test_fid import fake_inception  # noqa: F401  (fixture: a torchscript stand-in for Inception)
 
 from occdiff.eval.baselines import GeoParams
-from occdiff.eval.paper_plan import QUICK, PaperPlan
-from occdiff.eval.paper_reference import FIG7_PMF, fc_gain_pmm_over_osmm
-from occdiff.eval.paper_report import _fastest_near_best, render_readme
-from occdiff.eval.paper_runs import METHODS, CubeRecord, _CapturingClient, score_cube, write_world_octomap
-from occdiff.eval.paper_tables import (
+from occdiff.eval.paper.plan import QUICK, PaperPlan
+from occdiff.eval.paper.reference import FIG7_PMF, fc_gain_pmm_over_osmm
+from occdiff.eval.paper.report import _fastest_near_best, render_readme
+from occdiff.eval.paper.runs import METHODS, CubeRecord, _CapturingClient, score_cube, write_world_octomap
+from occdiff.eval.paper.tables import (
     fid_cells,
     paired_differences,
     pairwise_iou,
@@ -246,7 +246,7 @@ def tiny_model(tmp_path_factory):
 @pytest.mark.integration
 def test_quick_report_end_to_end_and_rerun_gives_the_same_tables(tiny_model, tmp_path):
     from occdiff.cli import main
-    from occdiff.eval.paper import run_paper
+    from occdiff.eval.paper.command import run_paper
 
     out1, out2 = tmp_path / "a", tmp_path / "b"
     assert main(["eval", "paper", "--model", str(tiny_model), "--out", str(out1), "--quick", "--no-progress"]) == 0

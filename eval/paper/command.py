@@ -6,13 +6,13 @@ Steps, each in its own module:
 
 1. Start a real prediction server for ``--model`` on loopback (in-process ``occdiff serve``: engine,
    batcher, HTTP on uvicorn, a Zenoh router session) and a robot client of it (Zenoh, HTTP fallback).
-2. Table I (:mod:`~occdiff.eval.paper_timing`): parameters, one step, full inference, end to end, for
+2. Table I (:mod:`~occdiff.eval.paper.timing`): parameters, one step, full inference, end to end, for
    the ``paper`` preset (random weights: timing only) and the model; the wire cost beside the prototype's.
-3. The runs (:mod:`~occdiff.eval.paper_runs`): env1, env2, a held-out procedural building and one loaded
+3. The runs (:mod:`~occdiff.eval.paper.runs`): env1, env2, a held-out procedural building and one loaded
    from an OctoMap file, driven in lock-step through the online robot loop with PMM and OSMM maps.
-4. The step-count sweep (:mod:`~occdiff.eval.paper_steps`) on cubes of the runs.
-5. Tables (:mod:`~occdiff.eval.paper_tables`), figures (:mod:`~occdiff.eval.paper_figures`), and the
-   report (:mod:`~occdiff.eval.paper_report`): ``README.md``, ``*.png``, ``results.json`` (every number,
+4. The step-count sweep (:mod:`~occdiff.eval.paper.steps`) on cubes of the runs.
+5. Tables (:mod:`~occdiff.eval.paper.tables`), figures (:mod:`~occdiff.eval.paper.figures`), and the
+   report (:mod:`~occdiff.eval.paper.report`): ``README.md``, ``*.png``, ``results.json`` (every number,
    timings included) and ``tables.json`` (the deterministic part: what a rerun reproduces exactly).
 
 Reproducibility: every seed derives from ``--seed``; torch runs deterministic algorithms on
@@ -80,8 +80,8 @@ def deterministic_part(results: dict[str, Any]) -> dict[str, Any]:
 def _fig7(cubes: list[Any], world: str) -> dict[str, Any]:
     import numpy as np
 
-    from occdiff.eval.paper_reference import FIG7_PMF
-    from occdiff.eval.paper_tables import pairwise_iou, pmf
+    from occdiff.eval.paper.reference import FIG7_PMF
+    from occdiff.eval.paper.tables import pairwise_iou, pmf
 
     out: dict[str, Any] = {"world": world}
     for kind in ("rc", "fc"):
@@ -105,13 +105,13 @@ def run_paper(model_dir: Path, out: Path, *, quick: bool = False, seed: int = 0,
     import torch
 
     from occdiff.client.transports import ClientConfig, PredictionClient
-    from occdiff.eval import paper_figures as figs
-    from occdiff.eval.paper_plan import FULL, QUICK
-    from occdiff.eval.paper_report import write_readme
-    from occdiff.eval.paper_runs import build_world, run_world
-    from occdiff.eval.paper_steps import pick_sweep_cubes, step_sweep
-    from occdiff.eval.paper_tables import fid_cells, paired_differences, pmm_vs_osmm, table_ii, unknown_shares
-    from occdiff.eval.paper_timing import time_table_i
+    from occdiff.eval.paper import figures as figs
+    from occdiff.eval.paper.plan import FULL, QUICK
+    from occdiff.eval.paper.report import write_readme
+    from occdiff.eval.paper.runs import build_world, run_world
+    from occdiff.eval.paper.steps import pick_sweep_cubes, step_sweep
+    from occdiff.eval.paper.tables import fid_cells, paired_differences, pmm_vs_osmm, table_ii, unknown_shares
+    from occdiff.eval.paper.timing import time_table_i
     from occdiff.model.devices import describe_machine
     from occdiff.model.unet import WEIGHTS_FILE, read_card
     from occdiff.server.engine import Engine

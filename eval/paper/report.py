@@ -1,7 +1,7 @@
 """``README.md`` of the paper report: every table beside the paper's numbers, the figures, the verdict
 on PMM vs OSMM, and a discussion of the differences, all written from the results of one run.
 
-Every sentence that states a number takes it from ``results`` (the dict :func:`occdiff.eval.paper.run_paper`
+Every sentence that states a number takes it from ``results`` (the dict :func:`occdiff.eval.paper.command.run_paper`
 writes to ``results.json``); the fixed paragraphs explain the set-up and the known causes of the
 differences, and say so where they are a reading rather than a measurement.
 """
@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from occdiff.eval.paper_reference import (
+from occdiff.eval.paper.reference import (
     PAPER_GPU,
     PROTOTYPE_TRANSPORT,
     TABLE_I,
@@ -561,7 +561,7 @@ def _sizes(r: dict[str, Any]) -> list[str]:
     plan = r["plan"]
     worlds = r["worlds"]
     lines = ["## Sizes and run time", "",
-             f"Plan `{plan['name']}` (`occdiff.eval.paper_plan`): per world the first poses of its tour "
+             f"Plan `{plan['name']}` (`occdiff.eval.paper.plan`): per world the first poses of its tour "
              f"(0.5 m apart; at most {', '.join(f'{k} {v}' for k, v in plan['max_poses'].items())}, within a budget "
              f"of {plan['sample_step_budget']:,} diffusion "
              f"sample-steps for all runs), a prediction round every {plan['predict_every']} poses = 1 RC cube x {plan['rc_samples']} "

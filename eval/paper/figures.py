@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.eval.paper_reference import FIG7_PMF, UNKNOWN_SHARE
+from occdiff.eval.paper.reference import FIG7_PMF, UNKNOWN_SHARE
 
 __all__ = ["fig_examples", "fig_map_metrics", "fig_pairwise_iou", "fig_steps", "fig_table_ii", "fig_unknown_share"]
 

@@ -6,7 +6,7 @@ Reconciliation".
 Nothing here is measured by occdiff: these are constants transcribed from the paper's Table I,
 Table II, Fig. 7 (the tikz bars of its two IoU probability mass functions) and text, and the
 measurements of the authors' prototype in docs/architecture.md ("Wire protocol v1").
-:mod:`occdiff.eval.paper_report` prints them in the column "paper" beside the columns this machine measured.
+:mod:`occdiff.eval.paper.report` prints them in the column "paper" beside the columns this machine measured.
 """
 
 from __future__ import annotations

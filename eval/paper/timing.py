@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.eval.paper_plan import PaperPlan
+from occdiff.eval.paper.plan import PaperPlan
 
 __all__ = ["resolve_timing_model", "time_engine", "time_end_to_end", "time_table_i", "time_wire", "timing_map"]
 

@@ -1,6 +1,6 @@
 """Table II, the PMM-vs-OSMM verdict, the unknown shares and Fig. 7's pairwise IoU, from scored cubes.
 
-Input: the :class:`~occdiff.eval.paper_runs.CubeRecord` lists of the runs. Every function here is
+Input: the :class:`~occdiff.eval.paper.runs.CubeRecord` lists of the runs. Every function here is
 pure and deterministic (the kernel distance's subset draws are seeded), so a rerun over the same
 cubes gives the same numbers.
 
@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from occdiff.eval.metrics import counts_to_metrics, occupancy_features, polynomial_mmd
-from occdiff.eval.paper_runs import METHODS, CubeRecord
+from occdiff.eval.paper.runs import METHODS, CubeRecord
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 
 __all__ = [

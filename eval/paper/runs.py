@@ -1,7 +1,7 @@
 """The robot runs behind Table II, Fig. 6, Fig. 7 and the map metrics: the online loop driven in lock-step.
 
 Per world the simulated robot drives the first ``max_poses`` poses of the world's tour
-(:meth:`occdiff.eval.paper_plan.PaperPlan.poses_for`)
+(:meth:`occdiff.eval.paper.plan.PaperPlan.poses_for`)
 through :class:`occdiff.client.robot.RobotLoop` with two maps fed the same scans and the same
 predictions: PMM (Eq. 2, the primary map) and OSMM. Predictions come from a real prediction server
 over loopback (Zenoh, HTTP as the fallback). The loop never waits on the network; here, to make
@@ -35,7 +35,7 @@ import numpy.typing as npt
 
 from occdiff.eval.baselines import GeoParams, geometric_completion
 from occdiff.eval.metrics import chamfer_distance, occupancy_counts
-from occdiff.eval.paper_plan import PaperPlan, heldout_world_seed
+from occdiff.eval.paper.plan import PaperPlan, heldout_world_seed
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError, TransportError
 
@@ -134,7 +134,7 @@ def write_world_octomap(world: Any, path: str | Path) -> Path:
 
 
 def build_world(kind: str, seed: int, workdir: Path) -> tuple[Any, dict[str, Any]]:
-    """The world of ``kind`` (see :mod:`occdiff.eval.paper_plan`) and a description of where it came from.
+    """The world of ``kind`` (see :mod:`occdiff.eval.paper.plan`) and a description of where it came from.
 
     ``"file"`` writes ``workdir/heldout-<seed>.bt`` and loads it back through the map loaders.
     """

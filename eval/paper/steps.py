@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from occdiff.eval.metrics import counts_to_metrics, occupancy_counts
-from occdiff.eval.paper_runs import CubeRecord
+from occdiff.eval.paper.runs import CubeRecord
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
 __all__ = ["pick_sweep_cubes", "step_sweep"]
