@@ -19,6 +19,7 @@ COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/
 COPY testing/ testing/
+COPY bench/ bench/
 # the robot image must never carry torch (checked here, at build time)
 RUN pip install --no-cache-dir "./[client,sim]" \
     && occdiff --version \

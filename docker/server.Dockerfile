@@ -55,6 +55,7 @@ COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/
 COPY testing/ testing/
+COPY bench/ bench/
 # a regular (not editable) install: the image holds no source tree at run time
 RUN pip install --no-cache-dir "./[server]" && occdiff --version
 

@@ -13,9 +13,9 @@ __all__ = ["TARGETS", "add_arguments", "run"]
 
 # target -> (module, one-line help)
 TARGETS: dict[str, tuple[str, str]] = {
-    "engine": ("occdiff.server.bench_engine",
+    "engine": ("occdiff.bench.engine",
                "diffusion engine: per-step latency, per-sample throughput and GFLOP/s by batch size"),
-    "map": ("occdiff.client.bench_map",
+    "map": ("occdiff.bench.map",
             "robot map vs OctoMap: scan insertion, cube cut, merge, frontier selection, client import time"),
 }
 

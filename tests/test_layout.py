@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"occdiff": "occdiff", "occdiff.shared": "shared", "occdiff.model": "model",
                 "occdiff.server": "server", "occdiff.train": "train",
                 "occdiff.client": "client", "occdiff.sim": "sim", "occdiff.eval": "eval",
-                "occdiff.testing": "testing"}
+                "occdiff.testing": "testing", "occdiff.bench": "bench"}
 
 
 def _pyproject():

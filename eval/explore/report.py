@@ -265,7 +265,7 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               "- The planner step's time inside these runs (table above) includes buildings larger than a "
               "40 m x 15 m floor, the in-process server's engine thread competing for the same CPU and, when no "
               "goal was left, a second try at a smaller clearance; the 200 ms target is measured on its own by "
-              "`bench/bench_explore.py` (`bench/results/explore-planner-cpu.json`)."]
+              "`bench/explore.py` (`bench/results/explore-planner-cpu.json`)."]
     if same:
         lines.append("- Runs that drove exactly the path of `blocked`: " + ", ".join(
             f"`{v}` {n} of {len(worlds)}" for v, n in same.items()) + " (with the model card's one step the "

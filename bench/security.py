@@ -7,7 +7,7 @@ Closed-loop load (``--robots`` robots, one request each in flight) goes to one f
 alternating open / secure for ``--rounds`` rounds of ``--seconds`` each, so drift on a shared machine hits
 both alike. Target (issue 18): secure throughput >= 95 % of open throughput.
 
-    python bench/bench_security.py --json bench/results/security-cpu.json
+    python -m occdiff.bench.security --json bench/results/security-cpu.json
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 side in one run (pooled IoU / precision / recall per cube kind, whole cube and unobserved part, and the
 seconds each took). Writes JSON with the machine's description.
 
-    python bench/bench_precision.py --model models/occdiff-cpu --data data/v1 --json bench/results/precision-cpu.json
+    python -m occdiff.bench.precision --model models/occdiff-cpu --data data/v1 --json bench/results/precision-cpu.json
 
 Two settings: the card's default steps with DDIM (how its card measures it) on every test cube, and 30 DDPM steps (what the
 transport benchmark times) on the first ``--limit-30`` cubes of each kind. Each cube gets the same seed

@@ -1,6 +1,6 @@
 """Pick the card's threshold and default steps on the validation split (never on test).
 
-    python models/occdiff-cpu/tune_val.py --model models/occdiff-cpu --data data/v1 --steps 1,2,4
+    python -m occdiff.bench.card_threshold --model models/occdiff-cpu --data data/v1 --steps 1,2,4
 
 Inpaints every val RC and FC cube (DDIM, the card's schedule) for each step count, scores whole-cube IoU of
 occupied voxels at thresholds -0.95 ... 0.95 on the final clean sample, keeps the best mean of RC and FC, and
@@ -53,7 +53,7 @@ def main() -> int:
     raw.setdefault("metrics", {})["val_tuning"] = {
         "data": str(args.data), "split": "val", "sampler": "ddim", "n_cubes": {k: len(c[0]) for k, c in cubes.items()},
         "chosen": {"steps": steps, "threshold": th, **table[best]}, "table": table,
-        "command": f"python models/occdiff-cpu/tune_val.py --model {args.model} --data {args.data} --steps {args.steps}"}
+        "command": f"python -m occdiff.bench.card_threshold --model {args.model} --data {args.data} --steps {args.steps}"}
     (args.model / CARD_FILE).write_text(json.dumps(raw, indent=2, sort_keys=True) + "\n")
     print("chosen:", steps, "steps, threshold", th, table[best])
     return 0

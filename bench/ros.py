@@ -3,7 +3,7 @@ published over a real Zenoh router in rmw_zenoh's format, mapped by :class:`RosR
 octomap and frontiers published at 2 Hz. Measures cloud-to-map-update latency (sample received
 -> scan in the map) and counts every cloud not mapped (queue drops, sequence gaps).
 
-    python bench/bench_ros.py --json bench/results/ros-cpu.json [--seconds 30]
+    python -m occdiff.bench.ros --json bench/results/ros-cpu.json [--seconds 30]
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def sensor_points(f: Any) -> np.ndarray:
 def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int) -> dict[str, Any]:
     import zenoh
 
-    from occdiff.client.bench_map import machine
+    from occdiff.bench.map import machine
     from occdiff.client.robot import RobotConfig
     from occdiff.client.ros2.graph import RosGraph
     from occdiff.client.ros2.keys import Qos

@@ -3,7 +3,7 @@
 variant, at poses spread over the floor after the robot has mapped it from the corridor. Medians and
 maxima over the poses and ``--repeats`` rounds, in one run on this machine.
 
-    python bench/bench_explore.py --json bench/results/explore-planner-cpu.json
+    python -m occdiff.bench.explore --json bench/results/explore-planner-cpu.json
 """
 
 from __future__ import annotations

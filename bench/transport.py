@@ -17,8 +17,8 @@ The server runs as a real ``occdiff serve`` subprocess (uvicorn + a Zenoh router
 process); the engine baseline runs in this process while the server is idle. Both use
 ``--threads`` torch threads.
 
-    python bench/bench_transport.py --json bench/results/transport-cpu.json
-    python bench/bench_transport.py --preset tiny --quick --json /tmp/transport-tiny.json
+    python -m occdiff.bench.transport --json bench/results/transport-cpu.json
+    python -m occdiff.bench.transport --preset tiny --quick --json /tmp/transport-tiny.json
 """
 
 from __future__ import annotations

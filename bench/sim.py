@@ -3,7 +3,7 @@ pure-Python Amanatides-Woo traversal of the same rays (timed on a subsample and 
 steps a dataset world costs: building a world, a trajectory, inserting a scan into the observer, cutting
 cubes. Medians over ``--repeats`` rounds, in one run on this machine.
 
-    python bench/bench_sim.py --json bench/results/sim-cpu.json
+    python -m occdiff.bench.sim --json bench/results/sim-cpu.json
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Held-out metrics for this model card: the model and the two baselines on a dataset split.
 
-    python models/occdiff-cpu/measure.py --model models/occdiff-cpu --data data/v1 --split test \
+    python -m occdiff.bench.card_heldout --model models/occdiff-cpu --data data/v1 --split test \
         --sampler ddim --steps 2
 
 Scores with ``occdiff.eval.heldout.evaluate_predictor`` (the model through the server's Engine), prints a
@@ -77,7 +77,7 @@ def main() -> int:
         "threshold": card.threshold, "weights_step": card.training.get("steps"), "limit": args.limit,
         "geo_params": asdict(GeoParams()), "methods": summary,
         "model_minus_geometric_whole_iou": margin, "eval_seconds": seconds,
-        "command": f"python models/occdiff-cpu/measure.py --model {args.model} --data {args.data} --split "
+        "command": f"python -m occdiff.bench.card_heldout --model {args.model} --data {args.data} --split "
                    f"{args.split} --sampler {args.sampler} --steps {steps}",
     }
     tmp = args.model / (CARD_FILE + ".tmp")

@@ -20,6 +20,7 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -258,3 +259,9 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    add_arguments(_parser)
+    sys.exit(run(_parser.parse_args()))

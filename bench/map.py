@@ -289,7 +289,7 @@ def summary(rec: dict[str, Any]) -> str:
         "", "Frontier parts (median ms): " + ", ".join(f"{k} {v:.1f}" for k, v in f["parts_median_ms"].items()), "",
         "Targets: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in rec["targets"].items()), "",
         "Reproduce: `occdiff bench map --json bench/results/map-cpu.json` "
-        "(or `python bench/bench_map.py --json ...`).", "",
+        "(or `python -m occdiff.bench.map --json ...`).", "",
     ]
     return "\n".join(lines)
 
@@ -304,3 +304,9 @@ def run(args: argparse.Namespace) -> int:
     print(summary(rec))
     print(f"wrote {path} and {md}")
     return 0 if all(rec["targets"].values()) else 1
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    add_arguments(_parser)
+    sys.exit(run(_parser.parse_args()))
