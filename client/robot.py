@@ -19,8 +19,8 @@ One pose of :meth:`RobotLoop.process`:
    (``max_queue_samples``; one request is always allowed). A due round that finds the server
    busy goes out at the first pose with room; after a shed request (``overloaded``) no round
    goes out until its ``Retry-After`` has passed.
-4. **Evaluate** every ``metrics_every`` poses: IoU / precision / recall of occupied voxels against
-   the ground truth, for the sensor-only map (BL) and each merged map, in the *explored region*
+4. **Evaluate** every ``metrics_every`` poses (:mod:`occdiff.client.scoring`): IoU / precision /
+   recall of occupied voxels against the ground truth, for the sensor-only map (BL) and each merged map, in the *explored region*
    (the union of the RC cube boxes at every pose so far) and the *frontier region* (the union of
    the FC cubes requested), each also restricted to its still-unobserved voxels.
 
@@ -51,6 +51,8 @@ from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
 from occdiff.client.mapping.merge import sample_frequency
 from occdiff.client.render import MapSnapshot, take_snapshot
 from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
+from occdiff.client.scoring import RegionTracker, TruthScorer
+from occdiff.client.summary import PoseRecord, PredictionRecord, run_summary
 from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError, Overloaded
 from occdiff.shared.protocol import PredictRequest
@@ -58,8 +60,7 @@ from occdiff.shared.protocol import PredictRequest
 if TYPE_CHECKING:
     from occdiff.client.transports.client import PredictionClient, PredictionResult
 
-__all__ = ["PoseRecord", "PredictionRecord", "RegionTracker", "RobotConfig", "RobotLoop", "floor_below",
-           "occupancy_scores", "split_samples"]
+__all__ = ["RobotConfig", "RobotLoop", "floor_below", "split_samples"]
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +69,6 @@ MAX_HOLD_S = 30.0  # the longest a Retry-After holds the next round back
 MergeMethod = Literal["pmm", "osmm"]
 Status = Literal["disabled", "waiting", "available", "unavailable"]
 Pacing = Literal["unpaced", "realtime", "lockstep"]
-B = npt.NDArray[np.bool_]
 
 
 def _positive_int(name: str, v: Any, *, zero: bool = False) -> None:
@@ -225,112 +225,6 @@ def floor_below(column_box: npt.NDArray[np.uint8], *, min_voxels: int = 30) -> i
     return k
 
 
-# ------------------------------------------------------------------------------------ metrics
-
-def occupancy_scores(pred: B, true: B, region: B | None = None) -> dict[str, Any]:
-    """IoU, precision, recall and F1 of occupied voxels (``None`` where a ratio is 0/0), with the
-    counts behind them. All arrays share one shape; ``region`` restricts the comparison."""
-    if region is not None:
-        pred, true = pred & region, true & region
-    tp = int(np.count_nonzero(pred & true))
-    n_pred, n_true = int(np.count_nonzero(pred)), int(np.count_nonzero(true))
-    fp, fn = n_pred - tp, n_true - tp
-
-    def ratio(a: int, b: int) -> float | None:
-        return a / b if b else None
-
-    p, r = ratio(tp, n_pred), ratio(tp, n_true)
-    f1 = 2 * p * r / (p + r) if p is not None and r is not None and p + r > 0 else None
-    return {"iou": ratio(tp, tp + fp + fn), "precision": p, "recall": r, "f1": f1, "predicted": n_pred,
-            "true": n_true, "tp": tp}
-
-
-class RegionTracker:
-    """A growing union of lattice boxes, as a dense ``[z, x, y]`` bool mask over its bounding box.
-
-    The mask is reallocated with ``margin`` voxels (``margin_z`` vertically) to spare when a box
-    falls outside it, so adding the box of every pose is mostly a slice assignment.
-    """
-
-    def __init__(self, margin: int = 64, margin_z: int = 4) -> None:
-        self.margin = np.array([margin, margin, margin_z], dtype=np.int64)  # (x, y, z): robots roam in x, y
-        self.lo: npt.NDArray[np.int64] | None = None  # (ix, iy, iz) of mask[0, 0, 0]
-        self.mask: B = np.zeros((0, 0, 0), dtype=bool)
-        self.boxes = 0
-
-    def add(self, origin: tuple[int, int, int], shape: tuple[int, int, int]) -> None:
-        """Add the box of ``shape = (nz, nx, ny)`` voxels at lattice ``origin = (ix, iy, iz)``."""
-        o = np.asarray(origin, dtype=np.int64)
-        ext = np.array([shape[1], shape[2], shape[0]], dtype=np.int64)  # (x, y, z)
-        if self.lo is None:
-            self.lo = o - self.margin
-            nx, ny, nz = (ext + 2 * self.margin).tolist()
-            self.mask = np.zeros((nz, nx, ny), dtype=bool)
-        size = np.array([self.mask.shape[1], self.mask.shape[2], self.mask.shape[0]])
-        if np.any(o < self.lo) or np.any(o + ext > self.lo + size):
-            new_lo = np.minimum(self.lo, o - self.margin)
-            new_hi = np.maximum(self.lo + size, o + ext + self.margin)
-            nsz = new_hi - new_lo
-            grown = np.zeros((nsz[2], nsz[0], nsz[1]), dtype=bool)
-            d = self.lo - new_lo
-            grown[d[2]:d[2] + size[2], d[0]:d[0] + size[0], d[1]:d[1] + size[1]] = self.mask
-            self.lo, self.mask = new_lo, grown
-        a = o - self.lo
-        self.mask[a[2]:a[2] + ext[2], a[0]:a[0] + ext[0], a[1]:a[1] + ext[1]] = True
-        self.boxes += 1
-
-    @property
-    def box(self) -> tuple[tuple[int, int, int], tuple[int, int, int]] | None:
-        """``(lo (ix, iy, iz), shape (nz, nx, ny))`` of the mask, or None before the first box."""
-        if self.lo is None:
-            return None
-        return (tuple(int(v) for v in self.lo), tuple(int(v) for v in self.mask.shape))  # type: ignore[return-value]
-
-
-# ------------------------------------------------------------------------------------ records
-
-@dataclass
-class PredictionRecord:
-    """One request of a round and how it ended.
-
-    Times in seconds; ``submitted_pose`` / ``merged_pose`` are pose indices.
-    """
-
-    request_id: str
-    round: int
-    kind: str  # "rc" | "fc"
-    origin: tuple[int, int, int]
-    n_samples: int
-    submitted_pose: int
-    unknown_fraction: float
-    ok: bool | None = None
-    error: str | None = None
-    message: str | None = None  # the failure's full message
-    transport: str | None = None
-    server: str | None = None
-    attempts: int = 0
-    latency_s: float | None = None
-    queued_s: float | None = None
-    compute_s: float | None = None
-    batch_size: int | None = None
-    merged_pose: int | None = None
-    merged_voxels: dict[str, int] = field(default_factory=dict)
-    merge_ms: float | None = None
-
-
-@dataclass
-class PoseRecord:
-    """What one pose did. Times in milliseconds."""
-
-    index: int
-    stamp: float
-    origin: tuple[float, float, float]
-    points: int
-    status: str
-    in_flight: int  # requests submitted and not finished after this pose
-    timings_ms: dict[str, float]
-
-
 @dataclass
 class _Round:
     id: int
@@ -340,14 +234,6 @@ class _Round:
     cubes: list[tuple[tuple[int, int, int], tuple[int, int, int], str]]
     ok: int = 0
     failed: int = 0
-
-
-def _median_p90(values: list[float]) -> dict[str, float | int | None]:
-    if not values:
-        return {"n": 0, "median": None, "p90": None, "max": None, "mean": None}
-    a = np.asarray(values, dtype=np.float64)
-    return {"n": len(a), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
-            "max": float(a.max()), "mean": float(a.mean())}
 
 
 # ------------------------------------------------------------------------------------ the loop
@@ -420,7 +306,7 @@ class RobotLoop:
         self._last_frontiers: FrontierResult | None = None
         self._snapshot_every = 0
         self._next_snapshot_pose = 0
-        self._truth_cache: dict[str, tuple[Any, tuple[B, B]]] = {}
+        self._scorer = TruthScorer(truth) if truth is not None else None
         self._fetch_lock = threading.Lock()
         self._fetch_thread: threading.Thread | None = None
         self._fetched: Any = None  # ModelInfo or OccdiffError, handed over by the fetch thread
@@ -749,45 +635,13 @@ class RobotLoop:
                              cubes=list(rnd.cubes) if rnd is not None else [])
 
     # ------------------------------------------------------------------ evaluation
-    def _truth_block(self, region: str, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> tuple[B, B]:
-        """``(occupied, known)`` ``[z, x, y]`` of the truth in a box; known: where the truth says
-        occupied or free (a loaded OctoMap knows only its leaves; truths without ``known_block``
-        know every voxel)."""
-        key = (lo, shape)
-        cached = self._truth_cache.get(region)
-        if cached is not None and cached[0] == key:
-            return cached[1]  # the truth is static: only a grown region box needs a new cut
-        nz, nx, ny = shape
-        occ = np.asarray(self.truth.occupied_block(lo, (nx, ny, nz)), dtype=bool)  # [i, j, k]
-        known_block = getattr(self.truth, "known_block", None)
-        known = np.asarray(known_block(lo, (nx, ny, nz)), dtype=bool) if known_block is not None else None
-        block = np.ascontiguousarray(occ.transpose(2, 0, 1))
-        kblock = np.ascontiguousarray(known.transpose(2, 0, 1)) if known is not None else np.ones_like(block)
-        self._truth_cache[region] = (key, (block, kblock))
-        return block, kblock
-
     def evaluate(self) -> dict[str, Any]:
-        """Map quality now: per region (``explored``, ``explored_unobserved``, ``frontier``,
-        ``frontier_unobserved``) the :func:`occupancy_scores` of BL and each merged map. Voxels whose
-        truth is unknown count as neither (``truth_unknown_voxels`` says how many were left out)."""
+        """Map quality now (:meth:`TruthScorer.score <occdiff.client.scoring.TruthScorer.score>` over the
+        ``explored`` and ``frontier`` regions), stamped with the pose and the run's time."""
         out: dict[str, Any] = {"pose": self._pose, "t_s": round(time.monotonic() - self._t0, 3)}
-        if self.truth is None:
-            return out
-        for region_name, tracker in (("explored", self.explored), ("frontier", self.frontier_region)):
-            box = tracker.box
-            if box is None:
-                continue
-            lo, shape = box
-            true, known = self._truth_block(region_name, lo, shape)
-            region = tracker.mask & known
-            out.setdefault("truth_unknown_voxels", {})[region_name] = int(np.count_nonzero(tracker.mask & ~known))
-            sensor = self.primary.cut_box(lo, shape, "sensor")
-            unobserved = region & (sensor == UNKNOWN)
-            views = {"bl": sensor == OCCUPIED}
-            for name, m in self.maps.items():
-                views[name] = m.cut_box(lo, shape, "merged") == OCCUPIED
-            out[region_name] = {k: occupancy_scores(v, true, region) for k, v in views.items()}
-            out[f"{region_name}_unobserved"] = {k: occupancy_scores(v, true, unobserved) for k, v in views.items()}
+        if self._scorer is not None:
+            out.update(self._scorer.score({"explored": self.explored, "frontier": self.frontier_region},
+                                          self.primary, self.maps))
         return out
 
     # ------------------------------------------------------------------ whole runs
@@ -923,43 +777,8 @@ class RobotLoop:
         return s
 
     def summary(self) -> dict[str, Any]:
-        """Everything a report needs, JSON-ready."""
-        recs = list(self.predictions.values())
-        done = [r for r in recs if r.ok is not None]
-        ok = [r for r in done if r.ok]
-        failed = Counter(r.error for r in done if not r.ok)
-        by_kind: dict[str, Any] = {}
-        for kind in ("rc", "fc"):
-            rs = [r for r in recs if r.kind == kind]
-            by_kind[kind] = {"submitted": len(rs), "ok": sum(1 for r in rs if r.ok),
-                             "unknown_fraction_mean": float(np.mean([r.unknown_fraction for r in rs])) if rs else None}
-        return {
-            "source": self.source.name,
-            "poses": len(self.poses),
-            "model_id": self.model_id,
-            "geometry": self.geometry.to_dict() if self.geometry is not None else None,
-            "merge": list(self.config.merge),
-            "pacing": self.pacing_summary(),
-            "sensor_height": self.sensor_height,
-            "final": self.history[-1] if self.history else None,
-            "predictions": {
-                "rounds": self.counts["rounds"], "rounds_deferred_busy": self.counts["rounds_deferred_busy"],
-                "submitted": len(recs), "ok": len(ok), "failed": dict(failed),
-                "unfinished": len(recs) - len(done), "by_kind": by_kind,
-                "latency_s": _median_p90([r.latency_s for r in ok if r.latency_s is not None]),
-                "compute_s": _median_p90([r.compute_s for r in ok if r.compute_s is not None]),
-                "queued_s": _median_p90([r.queued_s for r in ok if r.queued_s is not None]),
-                "transports": dict(Counter(r.transport for r in ok)),
-                "first_failure": self.first_failure,
-                "server_limits": {"max_samples": self.max_samples, "max_queue_samples": self.max_in_flight_samples},
-            },
-            "status": self.status,
-            "availability": list(self.events),
-            "map": {name: {"observed_voxels": m.n_observed, "predicted_voxels": int(len(m.predicted_voxels())),
-                           "scans": m.scans} for name, m in self.maps.items()},
-            "timings_ms": {k: _median_p90(v) for k, v in self.timings.items()},
-            "history": self.history,
-        }
+        """Everything a report needs, JSON-ready (:func:`~occdiff.client.summary.run_summary`)."""
+        return run_summary(self)
 
     def close(self) -> None:
         """Stop the background model fetch (the client is the caller's to close)."""

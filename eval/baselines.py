@@ -263,7 +263,7 @@ def geometric_completion(observed: npt.ArrayLike, params: GeoParams | None = Non
 
 
 def _score(params: GeoParams, groups: Sequence[tuple[TernaryArray, BoolArray, BoolArray]]) -> float:
-    from occdiff.eval.metrics import occupancy_metrics
+    from occdiff.shared.metrics import occupancy_metrics
 
     return float(np.mean([occupancy_metrics(geometric_completion(obs, params), true, region=inside)["iou"]
                           for obs, true, inside in groups]))

@@ -32,15 +32,10 @@ import numpy.typing as npt
 
 from occdiff.eval.baselines import GeoParams, geometric_completion, sensor_only
 from occdiff.eval.fid import SKIP_MESSAGE
-from occdiff.eval.metrics import (
-    chamfer_distance,
-    counts_to_metrics,
-    occupancy_features,
-    per_cube_metrics,
-    polynomial_mmd,
-)
+from occdiff.eval.metrics import chamfer_distance, occupancy_features, polynomial_mmd
 from occdiff.shared.cube import OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError, GeometryError
+from occdiff.shared.metrics import counts_to_metrics, per_cube_metrics
 
 __all__ = [
     "KIND_CODES",

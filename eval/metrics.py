@@ -5,8 +5,8 @@ batch ``(N, nz, nx, ny)``; ground truth holds only FREE / OCCUPIED inside the wo
 is the negative class. A ``region`` mask (same shape) restricts a metric to some voxels, e.g. the part
 of the cube the robot had not observed (``observed == UNKNOWN``).
 
-- :func:`occupancy_metrics`: IoU, precision, recall and F1 of occupied voxels, with the counts, pooled
-  over every voxel given (a batch is pooled, not averaged; see :func:`per_cube_metrics`).
+- IoU, precision, recall and F1 of occupied voxels are :mod:`occdiff.shared.metrics` (one definition for
+  the robot's online scores, validation during training and evaluation).
 - :func:`chamfer_distance`: symmetric Chamfer distance between occupied voxel centres, metres.
 - :func:`occupancy_features` + :func:`polynomial_mmd`: a KID-style kernel distance between two *sets*
   of cubes (cubic polynomial kernel MMD, unbiased, on pooled occupancy features).
@@ -25,116 +25,22 @@ Empty sets are defined, never NaN, so every result is JSON-able:
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from occdiff.shared.errors import GeometryError
+from occdiff.shared.metrics import check_pair, occupied_mask
 
 __all__ = [
     "chamfer_distance",
-    "counts_to_metrics",
     "height_slice_images",
-    "occupancy_counts",
     "occupancy_features",
-    "occupancy_metrics",
-    "per_cube_metrics",
     "polynomial_mmd",
 ]
 
-BoolArray = npt.NDArray[np.bool_]
 _MAX_GRAM = 6000  # rows of the shared kernel matrix in polynomial_mmd: 6000^2 float64 = 288 MB
 FloatArray = npt.NDArray[np.float64]
-
-
-def _as_bool(name: str, a: npt.ArrayLike) -> BoolArray:
-    arr = np.asarray(a)
-    if arr.dtype != np.bool_:
-        raise GeometryError(f"{name} must be a boolean occupied mask, got dtype {arr.dtype}", field=name)
-    return arr
-
-
-def _check_pair(pred: npt.ArrayLike, true: npt.ArrayLike,
-                region: npt.ArrayLike | None) -> tuple[BoolArray, BoolArray, BoolArray | None]:
-    p, t = _as_bool("pred", pred), _as_bool("true", true)
-    if p.shape != t.shape:
-        raise GeometryError(f"pred shape {p.shape} differs from true shape {t.shape}", field="pred")
-    r = None
-    if region is not None:
-        r = _as_bool("region", region)
-        if r.shape != p.shape:
-            raise GeometryError(f"region shape {r.shape} differs from cube shape {p.shape}", field="region")
-    return p, t, r
-
-
-def occupancy_counts(pred_occ: npt.ArrayLike, true_occ: npt.ArrayLike, *,
-                     region: npt.ArrayLike | None = None) -> dict[str, int]:
-    """True positives, false positives and false negatives of occupied voxels (inside ``region``)."""
-    p, t, r = _check_pair(pred_occ, true_occ, region)
-    if r is not None:
-        p, t = p & r, t & r
-    tp = int(np.count_nonzero(p & t))
-    return {"tp": tp, "fp": int(np.count_nonzero(p)) - tp, "fn": int(np.count_nonzero(t)) - tp}
-
-
-def _ratio(num: int, den: int, both_empty: bool) -> float:
-    if den == 0:
-        return 1.0 if both_empty else 0.0
-    return num / den
-
-
-def counts_to_metrics(tp: int, fp: int, fn: int) -> dict[str, float]:
-    """IoU, precision, recall and F1 from counts, with the empty-set convention of this module."""
-    both_empty = tp == 0 and fp == 0 and fn == 0
-    precision = _ratio(tp, tp + fp, both_empty)
-    recall = _ratio(tp, tp + fn, both_empty)
-    return {
-        "iou": _ratio(tp, tp + fp + fn, both_empty),
-        "precision": precision,
-        "recall": recall,
-        "f1": _ratio(2 * tp, 2 * tp + fp + fn, both_empty),
-    }
-
-
-def occupancy_metrics(pred_occ: npt.ArrayLike, true_occ: npt.ArrayLike, *,
-                      region: npt.ArrayLike | None = None) -> dict[str, Any]:
-    """IoU, precision, recall, F1 of occupied voxels, pooled over every voxel given.
-
-    Args:
-        pred_occ: bool, any shape (one cube ``(nz, nx, ny)`` or a batch ``(N, nz, nx, ny)``).
-        true_occ: bool, same shape.
-        region: optional bool mask, same shape: only voxels where it is True count.
-
-    Returns:
-        ``{"iou", "precision", "recall", "f1"}`` floats in [0, 1] and the counts ``{"tp", "fp", "fn"}``.
-    """
-    c = occupancy_counts(pred_occ, true_occ, region=region)
-    return {**counts_to_metrics(c["tp"], c["fp"], c["fn"]), **c}
-
-
-def per_cube_metrics(pred_occ: npt.ArrayLike, true_occ: npt.ArrayLike, *,
-                     region: npt.ArrayLike | None = None) -> dict[str, FloatArray]:
-    """Metrics of each cube of a batch ``(N, nz, nx, ny)`` separately: ``{"iou": (N,) float64, ...}``."""
-    p, t, r = _check_pair(pred_occ, true_occ, region)
-    if p.ndim != 4:
-        raise GeometryError(f"per_cube_metrics needs a batch (N, nz, nx, ny), got shape {p.shape}", field="pred")
-    if r is not None:
-        p, t = p & r, t & r
-    axes = (1, 2, 3)
-    tp = np.count_nonzero(p & t, axis=axes)
-    fp = np.count_nonzero(p, axis=axes) - tp
-    fn = np.count_nonzero(t, axis=axes) - tp
-    both_empty = (tp + fp + fn) == 0
-
-    def ratio(num: npt.NDArray[Any], den: npt.NDArray[Any]) -> FloatArray:
-        out = np.where(both_empty, 1.0, 0.0)
-        ok = den > 0
-        out[ok] = num[ok] / den[ok]
-        return out
-
-    return {"iou": ratio(tp, tp + fp + fn), "precision": ratio(tp, tp + fp), "recall": ratio(tp, tp + fn),
-            "f1": ratio(2 * tp, 2 * tp + fp + fn)}
 
 
 def chamfer_distance(pred_occ: npt.ArrayLike, true_occ: npt.ArrayLike, *, voxel_size: float = 0.1,
@@ -153,7 +59,7 @@ def chamfer_distance(pred_occ: npt.ArrayLike, true_occ: npt.ArrayLike, *, voxel_
     """
     from scipy.spatial import cKDTree
 
-    p, t, r = _check_pair(pred_occ, true_occ, region)
+    p, t, r = check_pair(pred_occ, true_occ, region)
     if p.ndim != 3:
         raise GeometryError(f"chamfer_distance takes one cube (nz, nx, ny), got shape {p.shape}", field="pred")
     if r is not None:
@@ -194,7 +100,7 @@ def occupancy_features(occ: npt.ArrayLike, *, z_bands: int = 4, block_xy: int = 
     Returns:
         float32 ``(N, z_bands * (nx / block_xy) * (ny / block_xy) + nz)``.
     """
-    a = _as_bool("occ", occ)
+    a = occupied_mask("occ", occ)
     if a.ndim != 4:
         raise GeometryError(f"occupancy_features needs a batch (N, nz, nx, ny), got shape {a.shape}", field="occ")
     f = a.astype(np.float32)
@@ -264,7 +170,7 @@ def height_slice_images(occ: npt.ArrayLike) -> npt.NDArray[np.uint8]:
     Returns:
         uint8 ``(N * nz, nx, ny)``, cube-major (all layers of cube 0 first).
     """
-    a = _as_bool("occ", occ)
+    a = occupied_mask("occ", occ)
     if a.ndim == 3:
         a = a[None]
     if a.ndim != 4:

@@ -17,9 +17,9 @@ import numpy as np
 
 from occdiff.eval.baselines import GeoParams, geometric_completion, sensor_only, tune_geometric
 from occdiff.eval.heldout import KIND_CODES, load_cubes
-from occdiff.eval.metrics import occupancy_metrics
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 from occdiff.shared.errors import DataError
+from occdiff.shared.metrics import occupancy_metrics
 
 __all__ = ["add_arguments", "run"]
 

@@ -34,10 +34,11 @@ import numpy as np
 import numpy.typing as npt
 
 from occdiff.eval.baselines import GeoParams, geometric_completion
-from occdiff.eval.metrics import chamfer_distance, occupancy_counts
+from occdiff.eval.metrics import chamfer_distance
 from occdiff.eval.paper.plan import PaperPlan, heldout_world_seed
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError, TransportError
+from occdiff.shared.metrics import occupancy_counts
 
 __all__ = ["METHODS", "CubeRecord", "WorldRun", "build_world", "run_world", "write_world_octomap"]
 

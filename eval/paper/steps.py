@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.eval.metrics import counts_to_metrics, occupancy_counts
 from occdiff.eval.paper.runs import CubeRecord
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+from occdiff.shared.metrics import counts_to_metrics, occupancy_counts
 
 __all__ = ["pick_sweep_cubes", "step_sweep"]
 

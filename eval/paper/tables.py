@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.eval.metrics import counts_to_metrics, occupancy_features, polynomial_mmd
+from occdiff.eval.metrics import occupancy_features, polynomial_mmd
 from occdiff.eval.paper.runs import METHODS, CubeRecord
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
+from occdiff.shared.metrics import counts_to_metrics
 
 __all__ = [
     "HIGHER_IS_BETTER",

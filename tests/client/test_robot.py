@@ -13,7 +13,8 @@ import pytest
 
 from occdiff.cli import main as cli_main
 from occdiff.client.frontiers import FrontierConfig
-from occdiff.client.robot import RegionTracker, RobotConfig, RobotLoop, occupancy_scores
+from occdiff.client.robot import RobotConfig, RobotLoop
+from occdiff.client.scoring import RegionTracker, occupancy_scores
 from occdiff.client.robot_cli import parse_servers
 from occdiff.client.scans import Frame, LidarSettings, SimulatedSource
 from occdiff.shared.errors import ConfigError, GeometryError

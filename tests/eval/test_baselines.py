@@ -9,9 +9,9 @@ import pytest
 from eval_cubes import FLOOR, SEEN_Y, corridor_observed, corridor_truth
 
 from occdiff.eval.baselines import GeoParams, geometric_completion, sensor_only, tune_geometric
-from occdiff.eval.metrics import occupancy_metrics
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 from occdiff.shared.errors import DataError, GeometryError
+from occdiff.shared.metrics import occupancy_metrics
 
 # everything off but the vertical wall fill: the simplest completion
 PLAIN = GeoParams(floor_grow=0, floor_thickness=1, ceiling=False, wall_extend=0, wall_thicken=0)

@@ -8,16 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from occdiff.eval.metrics import (
-    chamfer_distance,
-    counts_to_metrics,
-    height_slice_images,
-    occupancy_features,
-    occupancy_metrics,
-    per_cube_metrics,
-    polynomial_mmd,
-)
+from occdiff.eval.metrics import chamfer_distance, height_slice_images, occupancy_features, polynomial_mmd
 from occdiff.shared.errors import GeometryError
+from occdiff.shared.metrics import counts_to_metrics, occupancy_metrics, per_cube_metrics
 
 
 def _cube(*voxels, shape=(4, 5, 6)):
