@@ -1,40 +1,5 @@
-"""The dynamic batcher: one bounded queue in front of one engine, run by one worker thread.
-
-Both front-ends (HTTP and Zenoh) :meth:`Batcher.submit` a :class:`~occdiff.server.jobs.Job` and get a
-:class:`concurrent.futures.Future` of a :class:`BatchResult`. The worker forms a batch and runs
-``engine.run`` on it:
-
-- **grouping**: a batch holds jobs of one ``(sampler, steps)`` group, since one scheduler steps them all;
-- **size or wait**: it starts as soon as it holds ``max_batch_samples`` samples, or ``max_wait_s`` after
-  its oldest request was queued, whichever comes first, or at once when every recently active robot
-  already has a request waiting (``early_start``: more waiting would only add latency); while robots are
-  still expected, a batch also waits until ``wait_fraction`` of a batch's compute time has passed since the
-  engine became free, so robots just answered can rejoin (closed-loop robots stay in one batch), unless
-  the latency budget has no room for one more sample in it;
-- **fairness**: requests queue per robot and a batch is filled round-robin, one request per robot per pass;
-  the group is chosen by the robot whose turn it is, and served robots move to the back of the rotation;
-- **deadlines**: a request whose deadline passes while it waits is answered
-  :class:`~occdiff.shared.errors.DeadlineExceeded` and never computed;
-- **shedding**: the queue holds at most ``max_queue_samples`` samples (one request always fits an empty
-  queue); past that, :meth:`submit` raises :class:`~occdiff.shared.errors.Overloaded` at once with a
-  ``retry_after_s`` estimate, unless the submitting robot holds less of the queue than the biggest holder,
-  whose newest request is then evicted (answered ``Overloaded``) to make room;
-- **latency budget** (optional, ``latency_budget_s`` seconds, or ``latency_budget_batches`` times the cost
-  model's time for one full batch at the request's steps, which carries over between machines and step
-  counts): a request is admitted only if the batcher expects to
-  answer it, and every request already queued, within the budget of its arrival. The expectation comes from
-  a cost model fitted online to the batches computed so far (seconds per step at each batch size, ``a + b
-  m`` between sizes seen): the time left in the running batch plus the next batch with this request in it.
-  Under overload this sheds at once what would have waited too long and keeps batches at the size whose
-  wait + compute fits, instead of holding every admitted request for a full batch and then another;
-- **isolation**: a batch the engine raises on runs again job by job (:func:`~occdiff.server.jobs.run_isolated`),
-  so one job it cannot run fails alone (:class:`~occdiff.shared.errors.ServerInternal`) and its companions
-  get their answers;
-- **drain**: :meth:`close` refuses new work (:class:`~occdiff.shared.errors.ShuttingDown`), finishes what
-  is queued and running, then stops the worker.
-
-No I/O, no metrics library: the caller passes a clock and an ``observer`` to learn about batches.
-"""
+"""The batcher's queue and worker: per-robot queues, fair batch forming, deadlines, shedding, latency-budget
+admission, isolation and drain (see :mod:`occdiff.server.batcher`)."""
 
 from __future__ import annotations
 
@@ -47,172 +12,18 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import numpy.typing as npt
 
+from occdiff.server.batcher.cost_model import BatchCostModel
+from occdiff.server.batcher.policy import BatchPolicy
+from occdiff.server.batcher.results import BatchObserver, BatchReport, BatchResult
 from occdiff.server.jobs import EngineProtocol, Job, run_isolated
 from occdiff.shared.errors import DeadlineExceeded, Overloaded, ServerInternal, ShuttingDown
 
-__all__ = ["BatchCostModel", "BatchObserver", "BatchPolicy", "BatchReport", "BatchResult", "Batcher"]
+__all__ = ["Batcher"]
 
 log = logging.getLogger(__name__)
 
 Group = tuple[str, int]  # (sampler, steps)
-
-
-@dataclass(frozen=True)
-class BatchPolicy:
-    """How the batcher trades latency for throughput.
-
-    Attributes:
-        max_batch_samples: samples per engine batch (a single bigger request still runs, alone).
-        max_wait_s: longest wait, seconds from the oldest queued request, for a batch to fill.
-        max_queue_samples: queued (not yet running) samples before new work is shed.
-        early_start: start at once, without waiting, when every active robot (one that sent at least two
-            requests, the last within ``active_window_s`` or 3 batch durations) has a request queued.
-        active_window_s: seconds a robot counts as active after its last request.
-        wait_fraction: with early start, while active robots have nothing queued, a batch starts no
-            sooner than this fraction of the recent batch compute time after the engine became free.
-        latency_budget_s: if set, shed (:class:`Overloaded`) a request that the cost model expects could
-            not be answered within this many seconds of its arrival, or whose admission would push an
-            already queued request past its own budget. None: admit by ``max_queue_samples`` alone.
-        latency_budget_batches: the budget instead as a multiple of the cost model's time for one full
-            batch (``max_batch_samples``) at the request's steps; give at most one of the two.
-    """
-
-    max_batch_samples: int = 8
-    max_wait_s: float = 0.010
-    max_queue_samples: int = 8
-    early_start: bool = True
-    active_window_s: float = 5.0
-    wait_fraction: float = 0.05
-    latency_budget_s: float | None = None
-    latency_budget_batches: float | None = None
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
-            raise ValueError(f"max_batch_samples must be an int >= 1, got {self.max_batch_samples!r}")
-        if not (isinstance(self.max_wait_s, int | float) and 0 <= self.max_wait_s <= 60):
-            raise ValueError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}")
-        if not (isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1):
-            raise ValueError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}")
-        if not (isinstance(self.wait_fraction, int | float) and 0 <= self.wait_fraction <= 1):
-            raise ValueError(f"wait_fraction must lie in [0, 1], got {self.wait_fraction!r}")
-        if not (isinstance(self.active_window_s, int | float) and 0 <= self.active_window_s <= 3600):
-            raise ValueError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}")
-        if self.latency_budget_s is not None and not (
-                isinstance(self.latency_budget_s, int | float) and 0 < self.latency_budget_s <= 3600):
-            raise ValueError(f"latency_budget_s must lie in (0, 3600] s, got {self.latency_budget_s!r}")
-        if self.latency_budget_batches is not None and not (
-                isinstance(self.latency_budget_batches, int | float) and 1 <= self.latency_budget_batches <= 1000):
-            raise ValueError(f"latency_budget_batches must lie in [1, 1000], got {self.latency_budget_batches!r}")
-        if self.latency_budget_s is not None and self.latency_budget_batches is not None:
-            raise ValueError("give latency_budget_s or latency_budget_batches, not both")
-
-    @property
-    def has_budget(self) -> bool:
-        return self.latency_budget_s is not None or self.latency_budget_batches is not None
-
-
-class BatchCostModel:
-    """Seconds an engine batch takes, learned from the batches computed so far.
-
-    Keeps an exponential moving average of seconds per diffusion step for each batch size (samples)
-    seen. :meth:`estimate` interpolates linearly between the sizes seen, holds the smallest size's time
-    below it and scales the largest size's time in proportion above it (an upper bound: batching never
-    makes a sample dearer), then multiplies by the steps. Not thread-safe; the batcher calls it under
-    its lock.
-    """
-
-    def __init__(self, smoothing: float = 0.3) -> None:
-        if not 0 < smoothing <= 1:
-            raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
-        self._alpha = smoothing
-        self._per_step: dict[int, float] = {}
-
-    def observe(self, samples: int, steps: int, compute_s: float) -> None:
-        """Record one batch of ``samples`` samples and ``steps`` steps that took ``compute_s`` seconds."""
-        if samples < 1 or steps < 1 or not (compute_s >= 0 and compute_s < float("inf")):
-            return
-        per = compute_s / steps
-        old = self._per_step.get(samples)
-        self._per_step[samples] = per if old is None else (1 - self._alpha) * old + self._alpha * per
-
-    @property
-    def ready(self) -> bool:
-        return bool(self._per_step)
-
-    def estimate(self, samples: int, steps: int) -> float | None:
-        """Expected seconds for a batch of ``samples`` samples at ``steps`` steps; None before any batch."""
-        if not self._per_step or samples < 1:
-            return None
-        sizes = sorted(self._per_step)
-        if samples in self._per_step:
-            per = self._per_step[samples]
-        elif samples < sizes[0]:
-            per = self._per_step[sizes[0]]
-        elif samples > sizes[-1]:
-            per = self._per_step[sizes[-1]] * samples / sizes[-1]
-        else:
-            hi = next(m for m in sizes if m > samples)
-            lo = max(m for m in sizes if m < samples)
-            w = (samples - lo) / (hi - lo)
-            per = (1 - w) * self._per_step[lo] + w * self._per_step[hi]
-        return per * steps
-
-    def batches_s(self, samples: int, steps: int, cap: int) -> float | None:
-        """Expected seconds to compute ``samples`` queued samples of one group in batches of ``cap``."""
-        if samples <= 0:
-            return 0.0
-        full, rest = divmod(samples, cap)
-        t_full = self.estimate(cap, steps) if full else 0.0
-        t_rest = self.estimate(rest, steps) if rest else 0.0
-        if t_full is None or t_rest is None:
-            return None
-        return full * t_full + t_rest
-
-
-@dataclass(frozen=True)
-class BatchResult:
-    """One request's answer. ``occupied`` is ``(n_samples, z, x, y)`` bool; times in seconds;
-    ``probability`` ``(z, x, y)`` float32 when the job asked for it."""
-
-    occupied: npt.NDArray[np.bool_]
-    queued_s: float
-    compute_s: float
-    batch_samples: int
-    batch_requests: int
-    steps: int
-    sampler: str
-    probability: npt.NDArray[np.float32] | None = None
-
-
-@dataclass(frozen=True)
-class BatchReport:
-    """What the observer hears after each engine batch (times in seconds)."""
-
-    requests: int
-    samples: int
-    compute_s: float
-    queued_s: tuple[float, ...]
-    sampler: str
-    steps: int
-    failed: bool
-
-
-class BatchObserver:
-    """Hooks for metrics; the default does nothing. Called from the worker thread, outside the lock."""
-
-    def on_batch(self, report: BatchReport) -> None:
-        pass
-
-    def on_queue(self, requests: int, samples: int) -> None:
-        pass
-
-    def on_batch_start(self, requests: int, samples: int) -> None:
-        """A batch of ``requests`` / ``samples`` entered the engine (``on_batch`` follows when it ends)."""
-
-    def on_dropped(self, reason: str, count: int) -> None:
-        """``reason``: ``"deadline_exceeded"``, ``"overloaded"`` (evicted) or ``"shutting_down"``."""
 
 
 @dataclass(eq=False)
