@@ -16,7 +16,6 @@ closes its session.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import sys
@@ -87,18 +86,10 @@ def settings_from(args: argparse.Namespace, environ: Mapping[str, str]) -> Route
 
 def router_config(settings: RouterSettings) -> Any:
     """The ``zenoh.Config`` of a router session: base file, then mode, endpoints, scouting off."""
-    import zenoh
+    from occdiff.shared.zenoh_config import zenoh_config
 
-    try:
-        config = zenoh.Config.from_file(str(settings.config_file)) if settings.config_file else zenoh.Config()
-        config.insert_json5("mode", json.dumps("router"))
-        config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-        # found only through explicit endpoints: no UDP multicast on the robots' Wi-Fi, no gossip
-        config.insert_json5("scouting/multicast/enabled", "false")
-        config.insert_json5("scouting/gossip/enabled", "false")
-    except zenoh.ZError as exc:
-        raise ConfigError(f"bad Zenoh router config: {exc}", field="config") from None
-    return config
+    # found only through explicit endpoints: no UDP multicast on the robots' Wi-Fi, no gossip
+    return zenoh_config("router", listen=settings.listen, config_file=settings.config_file, field="config")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -34,6 +34,7 @@ from occdiff.shared import keys
 from occdiff.shared.errors import ConfigError, FieldValueError, MessageTooLarge, OccdiffError
 from occdiff.shared.handoff import HandoffClosed, HandoffQueue
 from occdiff.shared.protocol import CONTENT_TYPE, PredictRequest, encode, error_reply_from_exception
+from occdiff.shared.zenoh_config import zenoh_config
 
 __all__ = ["MODEL_SUFFIX", "ZenohService", "server_config"]
 
@@ -52,20 +53,9 @@ def server_config(endpoint: str, mode: Literal["router", "client"], config_file:
     """
     if mode not in ("router", "client"):
         raise ConfigError(f"zenoh mode must be 'router' or 'client', got {mode!r}", field="zenoh_mode")
-    try:
-        cfg = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
-    except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
-        raise ConfigError(f"cannot load the Zenoh config {config_file}: {exc}", field="zenoh_config") from None
-    cfg.insert_json5("mode", json.dumps(mode))
     if mode == "router":
-        cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-        cfg.insert_json5("connect/endpoints", "[]")
-    else:
-        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    return cfg
+        return zenoh_config("router", listen=[endpoint], connect=[], config_file=config_file)
+    return zenoh_config("client", connect=[endpoint], listen=[], config_file=config_file)
 
 
 class ZenohService:

@@ -22,21 +22,20 @@ def _pyproject():
     return tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 
-def _imports(folder: str) -> set[str]:
-    """Every module name imported anywhere under ``folder`` (absolute imports only)."""
+def _all_imports(path: Path) -> set[str]:
+    """Every module name one file imports, at module level or inside functions (absolute imports only)."""
     names: set[str] = set()
-    for path in (ROOT / folder).rglob("*.py"):
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                names.update(a.name for a in node.names)
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names.add(node.module)
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
     return names
 
 
-def _ours(names: set[str], pkg: str) -> set[str]:
-    return {n for n in names if n == pkg or n.startswith(pkg + ".")}
+def _imports(folder: str) -> set[str]:
+    """Every module name imported anywhere under ``folder``."""
+    return set().union(*(_all_imports(p) for p in (ROOT / folder).rglob("*.py")))
 
 
 def test_every_package_folder_is_in_the_build_config():
@@ -53,30 +52,71 @@ def test_every_package_folder_is_in_the_build_config():
             assert (sub.parent / "__init__.py").exists(), f"{sub.parent} holds modules but no __init__.py"
 
 
-def test_shared_imports_nothing_of_ours():
-    names = _imports("shared")
-    bad = {n for n in names if n.startswith("occdiff.") and not n.startswith("occdiff.shared")}
-    assert not bad, f"occdiff.shared must import only itself, found {sorted(bad)}"
-    assert not ({"torch", "diffusers", "zenoh", "httpx", "fastapi"} & {n.split(".")[0] for n in names})
+# Which of occdiff's parts each part may import (besides itself): the layers of docs/architecture.md. Nothing
+# imports upward; ``occdiff`` (the command line and its glue) and ``bench`` sit on top and may import every part.
+MAY_IMPORT = {
+    "shared": set(),
+    "sim": {"shared"},
+    "model": {"shared"},
+    "client": {"shared", "sim"},
+    "server": {"shared", "model"},
+    "train": {"shared", "model", "sim"},
+    "testing": {"shared", "model", "server"},
+    "eval": {"shared", "sim", "model", "server", "client", "train", "testing"},
+}
+HEAVY = {"torch", "diffusers", "zenoh", "httpx", "fastapi"}
 
 
-def test_client_and_server_never_import_each_other():
-    assert not _ours(_imports("client"), "occdiff.server"), "client imports server"
-    assert not _ours(_imports("server"), "occdiff.client"), "server imports client"
-    assert "torch" not in {n.split(".")[0] for n in _imports("client")}, "client imports torch"
+def _part(name: str) -> str | None:
+    """The part (folder) an absolute module name of ours belongs to; ``occdiff`` for the glue modules."""
+    parts = name.split(".")
+    if parts[0] != "occdiff":
+        return None
+    return parts[1] if len(parts) > 1 and parts[1] in {*MAY_IMPORT, "bench"} else "occdiff"
 
 
-def test_sim_imports_only_shared():
-    names = _imports("sim")
-    bad = {n for n in names if n.startswith("occdiff.") and not n.startswith(("occdiff.shared", "occdiff.sim"))}
-    assert not bad, f"occdiff.sim may import only occdiff.shared, found {sorted(bad)}"
-    assert "torch" not in {n.split(".")[0] for n in names}
+def _module_level_imports(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.parse(path.read_text(), filename=str(path)).body:
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+    return names
+
+
+@pytest.mark.parametrize("part", sorted(MAY_IMPORT))
+def test_no_part_imports_upward(part):
+    used = {_part(n) for n in _imports(part)} - {None, part}
+    bad = used - MAY_IMPORT[part]
+    assert not bad, f"occdiff.{part} may import only {sorted(MAY_IMPORT[part])} of occdiff, found {sorted(bad)}"
+
+
+def test_only_the_command_line_imports_bench():
+    for part in MAY_IMPORT:
+        assert "bench" not in {_part(n) for n in _imports(part)}, f"occdiff.{part} imports occdiff.bench"
+
+
+def test_shared_imports_no_heavy_library():
+    for path in (ROOT / "shared").rglob("*.py"):
+        tops = {n.split(".")[0] for n in _module_level_imports(path)}
+        assert not tops & HEAVY, f"{path.name} imports {sorted(tops & HEAVY)} at module level"
+    # inside a function: zenoh only, and only where the one Zenoh config is built
+    for path in (ROOT / "shared").rglob("*.py"):
+        lazy = {n.split(".")[0] for n in _all_imports(path)} & HEAVY
+        assert lazy <= ({"zenoh"} if path.name == "zenoh_config.py" else set()), f"{path.name} imports {sorted(lazy)}"
+
+
+def test_client_and_sim_never_import_torch():
+    for part in ("client", "sim"):
+        assert "torch" not in {n.split(".")[0] for n in _imports(part)}, f"occdiff.{part} imports torch"
 
 
 def test_import_client_never_imports_torch():
-    code = "import sys; import occdiff.client; print('torch' in sys.modules, 'occdiff.server' in sys.modules)"
+    code = ("import sys; import occdiff.client, occdiff.shared; "
+            "print(*(m in sys.modules for m in ('torch', 'occdiff.server', 'occdiff.model', 'zenoh')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "False"]
+    assert out == ["False", "False", "False", "False"]
 
 
 @pytest.mark.slow
@@ -86,9 +126,9 @@ def test_wheel_holds_only_namespaced_packages(tmp_path):
     wheel = next(tmp_path.glob("occdiff-*.whl"))
     tops = {name.split("/")[0] for name in zipfile.ZipFile(wheel).namelist()}
     assert "occdiff" in tops
-    assert not tops & {"server", "client", "shared", "sim", "eval", "tests"}, tops
+    assert not tops & {*PACKAGE_DIRS.values(), "tests"} - {"occdiff"}, tops
     names = zipfile.ZipFile(wheel).namelist()
-    for pkg in ("shared", "server", "client", "sim", "eval"):
+    for pkg in ("shared", "model", "server", "train", "client", "sim", "eval", "testing", "bench"):
         assert f"occdiff/{pkg}/__init__.py" in names
 
 

@@ -52,6 +52,7 @@ from occdiff.shared.errors import (
 )
 from occdiff.shared.handoff import HandoffQueue
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode
+from occdiff.shared.zenoh_config import zenoh_config as shared_zenoh_config
 
 from .base import ModelInfo, check_response, fail_future, resolve_future
 
@@ -81,16 +82,7 @@ def zenoh_config(endpoints: Sequence[str], *, mode: str = "client", config_file:
         raise ConfigError(f"endpoints must be Zenoh locators like 'tcp/127.0.0.1:7447', got {endpoints!r}")
     if mode not in ("client", "peer"):
         raise ConfigError(f"mode must be 'client' or 'peer', got {mode!r}")
-    try:
-        cfg = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
-    except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
-        raise ConfigError(f"cannot load the Zenoh config {config_file}: {exc}", field="zenoh_config") from None
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("connect/endpoints", json.dumps(eps))
-    cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    return cfg
+    return shared_zenoh_config(mode, connect=eps, listen=[], config_file=config_file)  # type: ignore[arg-type]
 
 
 @dataclass(eq=False)

@@ -6,12 +6,13 @@ cached (advanced) publisher that late subscribers query."""
 
 from __future__ import annotations
 
-import json
 import struct
 import time
 
 import zenoh
 import zenoh.ext
+
+from occdiff.shared.zenoh_config import zenoh_config
 
 # golden strings: rmw_zenoh on Jazzy / Kilted / Rolling (RIHS01) and Humble (no type hashes)
 HASHES = {
@@ -32,15 +33,10 @@ DDS = {
 
 
 def zconfig(mode: str, endpoint: str) -> zenoh.Config:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
     if mode == "router":
-        cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        cfg = zenoh_config("router", listen=[endpoint])
     else:
-        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
+        cfg = zenoh_config(mode, connect=[endpoint], listen=[])  # type: ignore[arg-type]
     cfg.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     return cfg
 

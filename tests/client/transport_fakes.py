@@ -19,6 +19,7 @@ import zenoh
 from occdiff.shared import keys
 from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, Timings, decode, encode
+from occdiff.shared.zenoh_config import zenoh_config
 from occdiff.testing import free_port
 
 __all__ = ["GEOMETRY", "EchoServer", "echo_response", "free_port", "make_request", "router_config"]
@@ -46,12 +47,7 @@ def echo_response(req: PredictRequest, *, model_id: str = "echo", **over: Any) -
 
 
 def router_config(port: int) -> zenoh.Config:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"router"')
-    cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    return cfg
+    return zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"])
 
 
 class EchoServer:
