@@ -14,9 +14,9 @@ import pytest
 from occdiff.cli import main as cli_main
 from occdiff.client.frontiers import FrontierConfig
 from occdiff.client.robot import RobotConfig, RobotLoop
-from occdiff.client.scoring import RegionTracker, occupancy_scores
 from occdiff.client.robot_cli import parse_servers
 from occdiff.client.scans import Frame, LidarSettings, SimulatedSource
+from occdiff.client.scoring import RegionTracker, occupancy_scores
 from occdiff.shared.errors import ConfigError, GeometryError
 
 LIDAR = LidarSettings(columns=256)
