@@ -28,6 +28,7 @@ from occdiff.server.service import PredictionService, Reply
 from occdiff.shared.cube import packed_length
 from occdiff.shared.errors import (
     BodyTimeout,
+    ConfigError,
     FieldTypeError,
     FieldValueError,
     MalformedMessage,
@@ -91,7 +92,8 @@ def create_app(service: PredictionService, *, max_body_bytes: int = MAX_MESSAGE_
     ``body_timeout_s``: a request body that has not fully arrived after this long is answered 408
     (a slow or stalled client does not hold a request open for ever)."""
     if max_batch_items > MAX_BATCH_ITEMS:
-        raise ValueError(f"max_batch_items must be at most {MAX_BATCH_ITEMS}, got {max_batch_items}")
+        raise ConfigError(f"max_batch_items must be at most {MAX_BATCH_ITEMS}, got {max_batch_items}",
+                          field="max_batch_items")
     app = FastAPI(title="occdiff prediction server", version=str(PROTOCOL_VERSION),
                   description=_DESCRIPTION, docs_url="/docs", redoc_url=None)
     token = api_token.encode() if api_token else None

@@ -14,6 +14,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
+from occdiff.shared import keys
 from occdiff.shared.errors import ConfigError
 from occdiff.shared.protocol import MAX_BATCH_ITEMS, MAX_MESSAGE_BYTES
 
@@ -32,7 +33,7 @@ _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
 
 def default_server_id() -> str:
     """The host name, made safe for a Zenoh key chunk."""
-    name = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:64].strip("-.")
+    name = re.sub(rf"[^{keys.ID_CHARS}]", "-", socket.gethostname())[:64].strip("-.")
     return name or "occdiff"
 
 
@@ -83,9 +84,10 @@ class Settings:
         if self.zenoh_mode not in ("router", "client"):
             raise ConfigError(f"--zenoh-mode must be 'router' or 'client', got {self.zenoh_mode!r}",
                               field="zenoh_mode")
-        if not re.match(r"^[A-Za-z0-9_.\-]{1,128}$", self.server_id):
-            raise ConfigError(f"--server-id must be 1-128 characters of [A-Za-z0-9_.-], got {self.server_id!r}",
-                              field="server_id")
+        try:
+            keys.validate_id(self.server_id, "--server-id")
+        except ConfigError as exc:
+            raise ConfigError(exc.message, field="server_id") from None
         _check_range("max_batch_samples", self.max_batch_samples, 1, 4096)
         _check_range("max_wait_ms", self.max_wait_ms, 0, 60_000)
         _check_range("wait_fraction", self.wait_fraction, 0, 1)

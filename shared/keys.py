@@ -11,7 +11,11 @@ from __future__ import annotations
 
 import re
 
+from occdiff.shared.errors import ConfigError
+
 __all__ = [
+    "ID_CHARS",
+    "MAX_ID_LENGTH",
     "PREFIX",
     "SERVERS_WILDCARD",
     "predictions_key",
@@ -26,13 +30,17 @@ __all__ = [
 
 PREFIX = "occdiff/v1"
 SERVERS_WILDCARD = f"{PREFIX}/servers/*"
-_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+#: the characters of an id (robot, server, model, request): never a key-expression separator or wildcard
+ID_CHARS = r"A-Za-z0-9_.\-"
+MAX_ID_LENGTH = 128
+_ID_RE = re.compile(rf"^[{ID_CHARS}]{{1,{MAX_ID_LENGTH}}}$")
 
 
 def validate_id(value: str, what: str = "id") -> str:
-    """An id usable as one key-expression chunk (no ``/``, ``*``, ``$``, ``?`` or ``#``)."""
+    """An id usable as one key-expression chunk (no ``/``, ``*``, ``$``, ``?`` or ``#``); a
+    :class:`~occdiff.shared.errors.ConfigError` naming ``what`` when it is not one."""
     if not isinstance(value, str) or not _ID_RE.match(value):
-        raise ValueError(f"{what} must be 1-128 characters of [A-Za-z0-9_.-], got {value!r}")
+        raise ConfigError(f"{what} must be 1-{MAX_ID_LENGTH} characters of [A-Za-z0-9_.-], got {value!r}", field=what)
     return value
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from occdiff.shared.errors import ConfigError
+
 __all__ = ["BatchCostModel"]
 
 
@@ -17,7 +19,7 @@ class BatchCostModel:
 
     def __init__(self, smoothing: float = 0.3) -> None:
         if not 0 < smoothing <= 1:
-            raise ValueError(f"smoothing must lie in (0, 1], got {smoothing!r}")
+            raise ConfigError(f"smoothing must lie in (0, 1], got {smoothing!r}", field="smoothing")
         self._alpha = smoothing
         self._per_step: dict[int, float] = {}
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from occdiff.shared.errors import ConfigError
+
 __all__ = ["BatchPolicy"]
 
 
@@ -38,23 +40,31 @@ class BatchPolicy:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
-            raise ValueError(f"max_batch_samples must be an int >= 1, got {self.max_batch_samples!r}")
+            raise ConfigError(f"max_batch_samples must be an int >= 1, got {self.max_batch_samples!r}",
+                              field="max_batch_samples")
         if not (isinstance(self.max_wait_s, int | float) and 0 <= self.max_wait_s <= 60):
-            raise ValueError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}")
+            raise ConfigError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}",
+                              field="max_wait_s")
         if not (isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1):
-            raise ValueError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}")
+            raise ConfigError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}",
+                              field="max_queue_samples")
         if not (isinstance(self.wait_fraction, int | float) and 0 <= self.wait_fraction <= 1):
-            raise ValueError(f"wait_fraction must lie in [0, 1], got {self.wait_fraction!r}")
+            raise ConfigError(f"wait_fraction must lie in [0, 1], got {self.wait_fraction!r}",
+                              field="wait_fraction")
         if not (isinstance(self.active_window_s, int | float) and 0 <= self.active_window_s <= 3600):
-            raise ValueError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}")
+            raise ConfigError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}",
+                              field="active_window_s")
         if self.latency_budget_s is not None and not (
                 isinstance(self.latency_budget_s, int | float) and 0 < self.latency_budget_s <= 3600):
-            raise ValueError(f"latency_budget_s must lie in (0, 3600] s, got {self.latency_budget_s!r}")
+            raise ConfigError(f"latency_budget_s must lie in (0, 3600] s, got {self.latency_budget_s!r}",
+                              field="latency_budget_s")
         if self.latency_budget_batches is not None and not (
                 isinstance(self.latency_budget_batches, int | float) and 1 <= self.latency_budget_batches <= 1000):
-            raise ValueError(f"latency_budget_batches must lie in [1, 1000], got {self.latency_budget_batches!r}")
+            raise ConfigError(f"latency_budget_batches must lie in [1, 1000], got {self.latency_budget_batches!r}",
+                              field="latency_budget_batches")
         if self.latency_budget_s is not None and self.latency_budget_batches is not None:
-            raise ValueError("give latency_budget_s or latency_budget_batches, not both")
+            raise ConfigError("give latency_budget_s or latency_budget_batches, not both",
+                              field="latency_budget_s")
 
     @property
     def has_budget(self) -> bool:
