@@ -34,12 +34,20 @@ from occdiff.shared.errors import (
     ShuttingDown,
     TransportError,
 )
-from occdiff.shared.protocol import MAX_SAMPLES, MAX_STEPS, SAMPLERS, PredictRequest, PredictResponse
+from occdiff.shared.protocol import (
+    MAX_DEADLINE_S,
+    MAX_SAMPLES,
+    MAX_STEPS,
+    SAMPLERS,
+    PredictRequest,
+    PredictResponse,
+)
 
 __all__ = [
     "ModelInfo",
     "Predictor",
     "check_response",
+    "deadline_budget",
     "fail_future",
     "is_retryable",
     "resolve_future",
@@ -169,6 +177,12 @@ def check_response(request: PredictRequest, response: PredictResponse) -> Predic
         raise ServerInternal(f"response has {len(response.samples)} samples, the request asked for "
                              f"{request.n_samples}", field="samples")
     return response
+
+
+def deadline_budget(seconds: float) -> float:
+    """The ``deadline_s`` to send for an attempt with ``seconds`` left: clamped to what the wire accepts,
+    ``[0, MAX_DEADLINE_S]``."""
+    return max(0.0, min(seconds, MAX_DEADLINE_S))
 
 
 def is_retryable(exc: BaseException) -> bool:

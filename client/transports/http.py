@@ -33,7 +33,7 @@ from occdiff.shared.errors import (
 )
 from occdiff.shared.protocol import CONTENT_TYPE, ErrorReply, PredictRequest, PredictResponse, decode, encode
 
-from .base import ModelInfo, check_response, fail_future, resolve_future, to_tree
+from .base import ModelInfo, check_response, deadline_budget, fail_future, resolve_future, to_tree
 
 __all__ = ["HttpPredictor", "error_from_http"]
 
@@ -191,7 +191,7 @@ class HttpPredictor:
             raise DeadlineExceeded(f"request {request.request_id} ran out of time before it was sent to {self.url}")
         if request.deadline_s is None or request.deadline_s > remaining:
             # let the server drop it (never computed) once this side stops waiting
-            request = replace(request, deadline_s=max(0.0, min(remaining, 3600.0)))
+            request = replace(request, deadline_s=deadline_budget(remaining))
         body = encode(request)
         data = self._exchange("POST", "/v1/predict", remaining, content=body,
                               headers={"content-type": CONTENT_TYPE}, what=f"request {request.request_id}")

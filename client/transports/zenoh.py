@@ -54,7 +54,7 @@ from occdiff.shared.handoff import HandoffQueue
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode
 from occdiff.shared.zenoh_config import zenoh_config as shared_zenoh_config
 
-from .base import ModelInfo, check_response, fail_future, resolve_future
+from .base import ModelInfo, check_response, deadline_budget, fail_future, resolve_future
 
 __all__ = ["MODEL_SUFFIX", "ZenohPredictor", "model_key", "zenoh_config"]
 
@@ -216,7 +216,7 @@ class ZenohPredictor:
         fut.set_running_or_notify_cancel()
         if request.deadline_s is None or request.deadline_s > budget:
             # the server drops it unanswered once this side has stopped waiting
-            request = replace(request, deadline_s=max(0.0, min(budget, 3600.0)))
+            request = replace(request, deadline_s=deadline_budget(budget))
         error: OccdiffError | None = None
         try:
             payload = encode(request)
