@@ -36,9 +36,9 @@ from occdiff.eval.metrics import chamfer_distance, occupancy_features, polynomia
 from occdiff.shared.cube import OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError, GeometryError
 from occdiff.shared.metrics import counts_to_metrics, per_cube_metrics
+from occdiff.sim.shards import KIND_CODES, iter_shards, kind_codes, read_manifest
 
 __all__ = [
-    "KIND_CODES",
     "PredictFn",
     "add_arguments",
     "evaluate_predictor",
@@ -50,28 +50,18 @@ __all__ = [
 
 PredictFn = Callable[[npt.NDArray[np.uint8]], npt.NDArray[np.bool_]]
 
-# cube kinds as stored in a shard's ``kind`` array (the sim dataset's codes)
-KIND_CODES: dict[str, int] = {"rc": 0, "fc": 1, "random": 2}
 _REQUIRED = ("truth", "observed", "kind")
-
-
-def _kind_codes(kinds: Sequence[str]) -> dict[str, int]:
-    bad = [k for k in kinds if k not in KIND_CODES]
-    if bad or not kinds:
-        raise DataError(f"kinds must be a non-empty subset of {sorted(KIND_CODES)}, got {list(kinds)}",
-                        field="kinds")
-    return {k: KIND_CODES[k] for k in kinds}
+_KIND_NAMES = {code: name for name, code in KIND_CODES.items()}
 
 
 def _manifest_geometry(data_dir: Path) -> CubeGeometry | None:
-    path = data_dir / "manifest.json"
-    if not path.is_file():
+    if not (data_dir / "manifest.json").is_file():
         return None
+    manifest = read_manifest(data_dir)
     try:
-        manifest = json.loads(path.read_text())
         return CubeGeometry.from_dict(manifest["geometry"]) if "geometry" in manifest else None
     except (ValueError, KeyError, TypeError) as exc:
-        raise DataError(f"{path}: unreadable manifest ({exc})", field="manifest") from None
+        raise DataError(f"{data_dir}/manifest.json: unreadable geometry ({exc})", field="manifest") from None
 
 
 def iter_cubes(data_dir: str | Path, split: str, *, kinds: Sequence[str] = ("rc", "fc"),
@@ -81,30 +71,17 @@ def iter_cubes(data_dir: str | Path, split: str, *, kinds: Sequence[str] = ("rc"
     ``limit`` caps the cubes *per kind* (the first ones in shard order, so reruns see the same cubes).
 
     Raises:
-        DataError: the split folder has no shards, or a shard lacks an array or mismatches shapes.
+        DataError: the split folder has no shards, or a shard lacks an array or mismatches shapes
+        (:func:`occdiff.sim.shards.iter_shards`).
     """
-    codes = _kind_codes(kinds)
-    folder = Path(data_dir) / split
-    shards = sorted(folder.glob("shard-*.npz"))
-    if not shards:
-        raise DataError(f"no shards (shard-*.npz) in {folder}", field="data")
-    left = {c: (limit if limit is not None else -1) for c in codes.values()}
-    for path in shards:
+    codes = kind_codes(kinds) or []
+    left = {c: (limit if limit is not None else -1) for c in codes}
+    for shard in iter_shards(data_dir, split, arrays=_REQUIRED, required=_REQUIRED):
         if all(v == 0 for v in left.values()):
             return
-        try:
-            with np.load(path) as z:
-                missing = [k for k in _REQUIRED if k not in z.files]
-                if missing:
-                    raise DataError(f"{path}: missing array(s) {missing}", field="shard")
-                truth, observed, kind = z["truth"], z["observed"], z["kind"]
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{path}: cannot read shard ({exc})", field="shard") from None
-        if truth.shape != observed.shape or truth.ndim != 4 or kind.shape != (len(truth),):
-            raise DataError(f"{path}: truth {truth.shape}, observed {observed.shape}, kind {kind.shape} disagree",
-                            field="shard")
+        truth, observed, kind = shard["truth"], shard["observed"], shard["kind"]
         keep = np.zeros(len(kind), dtype=bool)
-        for code in codes.values():
+        for code in left:
             idx = np.flatnonzero(kind == code)
             if left[code] >= 0:
                 idx = idx[:left[code]]
@@ -226,7 +203,7 @@ def evaluate_predictor(predict_fn: PredictFn, data_dir: str | Path, split: str =
     """
     if batch_size < 1:
         raise DataError(f"batch_size must be >= 1, got {batch_size}", field="batch_size")
-    codes = _kind_codes(kinds)
+    codes = {_KIND_NAMES[c]: c for c in kind_codes(kinds) or []}
     geometry = _manifest_geometry(Path(data_dir))
     voxel_size = geometry.voxel_size if geometry is not None else 0.1
     acc = {k: _KindAccumulator(voxel_size, keep_cubes=inception is not None) for k in codes}

@@ -16,10 +16,11 @@ from typing import Any
 import numpy as np
 
 from occdiff.eval.baselines import GeoParams, geometric_completion, sensor_only, tune_geometric
-from occdiff.eval.heldout import KIND_CODES, load_cubes
+from occdiff.eval.heldout import load_cubes
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 from occdiff.shared.errors import DataError
 from occdiff.shared.metrics import occupancy_metrics
+from occdiff.sim.shards import KIND_CODES, kind_codes
 
 __all__ = ["add_arguments", "run"]
 
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     report = {
         "data": str(args.data), "split": args.split, "limit": args.limit, "kinds": list(kinds),
-        "n_cubes": {k: int(np.sum(data["kind"] == KIND_CODES[k])) for k in kinds},
+        "n_cubes": {k: int(np.sum(data["kind"] == c)) for k, c in zip(kinds, kind_codes(kinds) or [], strict=True)},
         "best": asdict(best), "best_score": max(h["score"] for h in history),
         "iou_sensor_only": _per_kind(data, None), "iou_defaults": _per_kind(data, GeoParams()),
         "iou_best": _per_kind(data, best), "evaluated": len(history), "wall_s": wall, "history": history,

@@ -26,7 +26,7 @@ __all__ = ["Lidar", "Observer", "World", "augment", "iter_shards", "load_split",
            "trajectory"]
 
 _WHERE = {"Lidar": "lidar", "Observer": "observe", "World": "world", "augment": "dataset",
-          "iter_shards": "dataset", "load_split": "dataset", "load_world": "loaders", "make_world": "buildings",
+          "iter_shards": "shards", "load_split": "dataset", "load_world": "loaders", "make_world": "buildings",
           "trajectory": "trajectory"}
 
 

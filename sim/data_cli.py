@@ -57,6 +57,7 @@ def _range(text: str) -> tuple[float, float]:
 
 def run(args: argparse.Namespace) -> int:
     from occdiff.sim import dataset
+    from occdiff.sim.shards import read_manifest
 
     if args.data_command == "generate":
         params = dataset.DatasetParams(cubes_per_world=args.cubes_per_world, rc_fraction=args.rc_fraction,
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         _summary(m, args.out)
         return 0
     if args.data_command == "info":
-        m = dataset.read_manifest(args.dir)
+        m = read_manifest(args.dir)
         if args.json:
             print(json.dumps(m, indent=1))
         else:

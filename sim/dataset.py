@@ -10,23 +10,12 @@ OS1-64-like LiDAR at every pose and accumulating what it saw (:mod:`occdiff.sim.
 - kind 2, random free-space points anywhere in the building (any room, closed ones too) at a sensor
   height of 0.9-1.1 m; ``observed`` = the map after the whole run (often all unknown).
 
-Dataset directory layout (the cross-team contract)::
-
-    manifest.json              format, generator version and params, geometry, per split: world ids and
-                               seeds, counts per kind, shard files, unknown fractions
-    train/shard-00000.npz      np.savez_compressed with arrays
-    val/...  test/...            truth    (N, nz, nx, ny) uint8 ternary, FREE / OCCUPIED (UNKNOWN only
-                                          outside the world)
-                                 observed (N, nz, nx, ny) uint8 ternary, what the robot's map held
-                                 origin   (N, 3) int64 lattice index (ix, iy, iz) of the cube's min corner
-                                 world    (N,) int32 world id
-                                 kind     (N,) uint8: 0 RC, 1 FC, 2 random free-space point
-                                 center   (N, 3) float32 cube centre (sensor position for RC), metres
+The directory layout, the cube kinds and the one shard reader are :mod:`occdiff.sim.shards`.
 
 Splits are by world: world ids ``0 .. n_train-1`` train, then val, then test; world id ``w`` is the
 procedural building ``make_world(seed * 1_000_000 + w)``, so test buildings never appear in training.
 
-Readers: :func:`load_split`, :func:`iter_shards`; :func:`augment` applies x-y 90° rotations and flips
+Readers: :func:`load_split` (over :func:`occdiff.sim.shards.iter_shards`); :func:`augment` applies x-y 90° rotations and flips
 (apply the same ``k, flip`` to truth and observed).
 """
 
@@ -50,31 +39,21 @@ from occdiff.shared.errors import DataError
 from occdiff.sim.buildings import GENERATOR_VERSION, make_world
 from occdiff.sim.lidar import Lidar
 from occdiff.sim.observe import Observer
+from occdiff.sim.shards import ARRAYS, FORMAT, KIND_CODES, SPLITS, iter_shards, kind_codes
 from occdiff.sim.trajectory import trajectory
 from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world
 
 __all__ = [
-    "ARRAYS",
-    "FORMAT",
-    "KIND_CODES",
     "DatasetParams",
     "augment",
     "generate",
-    "iter_shards",
     "load_split",
-    "read_manifest",
     "split_world_ids",
     "world_cubes",
     "world_seed",
     "write_shard",
 ]
 
-FORMAT = "occdiff-dataset/1"
-ARRAYS = ("truth", "observed", "origin", "world", "kind", "center")
-KIND_CODES = {"rc": 0, "fc": 1, "random": 2}
-_KIND_ALIASES = {"rc": 0, "robot": 0, "robot-centric": 0, "fc": 1, "frontier": 1, "frontier-centric": 1,
-                 "random": 2, "rand": 2, "free": 2}
-SPLITS = ("train", "val", "test")
 
 
 @dataclass(frozen=True)
@@ -263,62 +242,10 @@ def write_shard(path: str | os.PathLike[str], arrays: dict[str, npt.NDArray[Any]
     os.replace(tmp, p)
 
 
-def read_manifest(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    p = Path(data_dir) / "manifest.json"
-    try:
-        m: dict[str, Any] = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise DataError(f"{data_dir}: no manifest.json (not a dataset directory, or still being generated)") from None
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{p}: unreadable manifest: {exc}") from None
-    if m.get("format") != FORMAT:
-        raise DataError(f"{p}: format {m.get('format')!r}, expected {FORMAT!r}")
-    return m
-
-
-def _shard_paths(data_dir: str | os.PathLike[str], split: str) -> list[Path]:
-    if split not in SPLITS:
-        raise DataError(f"unknown split {split!r}: one of {SPLITS}")
-    d = Path(data_dir) / split
-    if not d.is_dir():
-        raise DataError(f"{data_dir}: no {split}/ folder")
-    return sorted(d.glob("shard-*[0-9].npz"))
-
-
-def iter_shards(data_dir: str | os.PathLike[str], split: str) -> Iterator[dict[str, npt.NDArray[Any]]]:
-    """Each shard of ``split`` in order, as a dict of arrays (see the module docstring)."""
-    for p in _shard_paths(data_dir, split):
-        try:
-            with np.load(p, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{p}: unreadable shard: {exc}") from None
-        missing = [k for k in ("truth", "observed", "origin", "world", "kind") if k not in arrays]
-        if missing:
-            raise DataError(f"{p}: shard lacks arrays {missing}")
-        yield arrays
-
-
-def _kind_codes(kinds: Sequence[str | int] | None) -> list[int] | None:
-    if kinds is None:
-        return None
-    codes = []
-    for k in kinds:
-        if isinstance(k, str):
-            if k.lower() not in _KIND_ALIASES:
-                raise DataError(f"unknown cube kind {k!r}: use 'rc', 'fc' or 'random' (or 0, 1, 2)")
-            codes.append(_KIND_ALIASES[k.lower()])
-        elif int(k) in (0, 1, 2):
-            codes.append(int(k))
-        else:
-            raise DataError(f"unknown cube kind {k!r}: use 'rc', 'fc' or 'random' (or 0, 1, 2)")
-    return codes
-
-
 def load_split(data_dir: str | os.PathLike[str], split: str, *, kinds: Sequence[str | int] | None = None,
                limit: int | None = None) -> dict[str, npt.NDArray[Any]]:
     """Concatenated arrays of ``split`` (optionally only ``kinds``, at most ``limit`` cubes, in shard order)."""
-    codes = _kind_codes(kinds)
+    codes = kind_codes(kinds)
     parts: dict[str, list[npt.NDArray[Any]]] = {}
     n = 0
     for sh in iter_shards(data_dir, split):

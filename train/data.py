@@ -1,9 +1,7 @@
 """Training cubes for the diffusion model: shards read into memory as packed bit-planes.
 
-The dataset format is the sim package's (``manifest.json`` and ``{train,val,test}/shard-*.npz``,
-each shard holding ``truth`` and ``observed`` ``(N, nz, nx, ny)`` uint8 ternary cubes plus
-``origin``, ``world`` and ``kind``). ``occdiff.server`` may not import ``occdiff.sim``, so this
-module reads the files itself; the npz layout is the contract.
+The dataset format and its one reader are :mod:`occdiff.sim.shards` (numpy only: training needs none of
+the simulator's own dependencies).
 
 A 23 x 64 x 64 cube is 94 kB as uint8 but 11.8 kB as one bit-plane, so 20k cubes with their
 observations fit in ~0.7 GB instead of 5.6 GB. Batches are unpacked on demand.
@@ -14,7 +12,6 @@ and observation hiding act on the unpacked numpy batch: cheap next to a U-Net st
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,11 +21,9 @@ import numpy.typing as npt
 
 from occdiff.shared.cube import FREE, OCCUPIED
 from occdiff.shared.errors import DataError
+from occdiff.sim.shards import iter_shards, kind_codes
 
-__all__ = ["KIND_CODES", "CubeSet", "augment_batch", "hide_observations", "load_cubes", "read_manifest"]
-
-# cube kinds as stored in a shard's ``kind`` array
-KIND_CODES: dict[str, int] = {"rc": 0, "fc": 1, "random": 2}
+__all__ = ["CubeSet", "augment_batch", "hide_observations", "load_cubes"]
 
 
 @dataclass(frozen=True)
@@ -87,18 +82,6 @@ class CubeSet:
                        self.observed_free[mask], self.kind[mask], self.world[mask])
 
 
-def read_manifest(data_dir: str | Path) -> dict[str, Any]:
-    """The dataset's ``manifest.json`` as a dict; :class:`DataError` when missing or unreadable."""
-    path = Path(data_dir) / "manifest.json"
-    try:
-        return dict(json.loads(path.read_text()))
-    except FileNotFoundError:
-        raise DataError(f"{path}: no manifest.json (not a dataset dir? make one with "
-                        f"`occdiff data generate --worlds N --out DIR`)", field="data") from None
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: cannot read manifest: {exc}", field="data") from None
-
-
 def _pack(cubes: npt.NDArray[np.bool_]) -> npt.NDArray[np.uint8]:
     return np.packbits(cubes.reshape(cubes.shape[0], -1), axis=1)
 
@@ -107,38 +90,22 @@ def load_cubes(data_dir: str | Path, split: str, *, kinds: tuple[str, ...] | Non
                limit: int | None = None) -> CubeSet:
     """Read every shard of ``split`` (``train``, ``val`` or ``test``) into a :class:`CubeSet`.
 
-    ``kinds`` keeps only those cube kinds (names of :data:`KIND_CODES`); ``limit`` stops after that
+    ``kinds`` keeps only those cube kinds (names of :data:`occdiff.sim.shards.KIND_CODES` or their aliases); ``limit`` stops after that
     many cubes (in shard order). Raises :class:`DataError` on a missing split, a shard without the
     agreed arrays, mismatched shapes, or no cubes left.
     """
-    folder = Path(data_dir) / split
-    shards = sorted(folder.glob("shard-*.npz"))
-    if not shards:
-        raise DataError(f"{folder}: no shard-*.npz files", field="data")
-    codes = None
-    if kinds is not None:
-        unknown = [k for k in kinds if k not in KIND_CODES]
-        if unknown:
-            raise DataError(f"unknown cube kind(s) {unknown}; known: {sorted(KIND_CODES)}", field="kinds")
-        codes = np.array([KIND_CODES[k] for k in kinds], dtype=np.uint8)
+    codes = kind_codes(kinds)
     parts: dict[str, list[npt.NDArray[Any]]] = {"t": [], "o": [], "f": [], "k": [], "w": []}
     shape: tuple[int, int, int] | None = None
     total = 0
-    for path in shards:
-        try:
-            with np.load(path) as z:
-                truth, observed = z["truth"], z["observed"]
-                kind = z["kind"].astype(np.uint8)
-                world = z["world"].astype(np.int32)
-        except (OSError, ValueError, KeyError) as exc:
-            raise DataError(f"{path}: not a readable shard with truth/observed/kind/world: {exc}",
-                            field="data") from None
-        if truth.ndim != 4 or truth.shape != observed.shape or len(kind) != len(truth):
-            raise DataError(f"{path}: truth {truth.shape}, observed {observed.shape}, kind {kind.shape} "
-                            f"do not match", field="data")
+    for shard in iter_shards(data_dir, split, arrays=("truth", "observed", "kind", "world"),
+                             required=("truth", "observed", "kind", "world")):
+        truth, observed = shard["truth"], shard["observed"]
+        kind, world = shard["kind"].astype(np.uint8), shard["world"].astype(np.int32)
         cube_shape = (int(truth.shape[1]), int(truth.shape[2]), int(truth.shape[3]))
         if shape is not None and cube_shape != shape:
-            raise DataError(f"{path}: cube shape {cube_shape} differs from earlier shards' {shape}", field="data")
+            raise DataError(f"{data_dir}/{split}: cube shape {cube_shape} differs from earlier shards' {shape}",
+                            field="data")
         shape = cube_shape
         keep = np.ones(len(kind), dtype=bool) if codes is None else np.isin(kind, codes)
         if limit is not None:
@@ -156,7 +123,7 @@ def load_cubes(data_dir: str | Path, split: str, *, kinds: tuple[str, ...] | Non
         if limit is not None and total >= limit:
             break
     if total == 0 or shape is None:
-        raise DataError(f"{folder}: no cubes of kinds {kinds}", field="data")
+        raise DataError(f"{data_dir}/{split}: no cubes of kinds {kinds}", field="data")
     return CubeSet(shape, np.concatenate(parts["t"]), np.concatenate(parts["o"]), np.concatenate(parts["f"]),
                    np.concatenate(parts["k"]), np.concatenate(parts["w"]))
 

@@ -423,7 +423,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     from occdiff.shared.cube import CubeGeometry
     from occdiff.shared.errors import ModelError
     from occdiff.shared.progress import progress_bar
-    from occdiff.train.data import augment_batch, hide_observations, load_cubes, read_manifest
+    from occdiff.sim.shards import read_manifest
+    from occdiff.train.data import augment_batch, hide_observations, load_cubes
     from occdiff.train.validation import ValidationSet, validate
 
     if cfg.threads:

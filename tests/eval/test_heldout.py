@@ -32,7 +32,8 @@ def _write_dataset(root, split="test"):
         n = len(s["kind"])
         np.savez_compressed(root / split / f"shard-{i:05d}.npz", origin=np.zeros((n, 3), np.int64),
                             world=np.zeros(n, np.int32), **s)
-    (root / "manifest.json").write_text(json.dumps({"geometry": DEFAULT_GEOMETRY.to_dict()}))
+    manifest = {"format": "occdiff-dataset/1", "geometry": DEFAULT_GEOMETRY.to_dict()}
+    (root / "manifest.json").write_text(json.dumps(manifest))
     return root
 
 
@@ -82,7 +83,7 @@ def test_geometric_beats_sensor_only_on_the_unobserved_part(dataset):
 def test_bad_data_and_bad_predictors(dataset, tmp_path):
     with pytest.raises(DataError, match="no shards"):
         evaluate_predictor(sensor_only, tmp_path / "nothing", progress=False)
-    with pytest.raises(DataError, match="kinds"):
+    with pytest.raises(DataError, match="unknown cube kind"):
         evaluate_predictor(sensor_only, dataset, kinds=("rc", "sideways"), progress=False)
     with pytest.raises(GeometryError, match="predict_fn returned"):
         evaluate_predictor(lambda obs: obs, dataset, progress=False)
@@ -92,7 +93,7 @@ def test_bad_data_and_bad_predictors(dataset, tmp_path):
     with pytest.raises(DataError, match="missing array"):
         evaluate_predictor(sensor_only, bad, progress=False)
     (bad / "test" / "shard-00000.npz").write_bytes(b"garbage")
-    with pytest.raises(DataError, match="cannot read"):
+    with pytest.raises(DataError, match="unreadable shard"):
         evaluate_predictor(sensor_only, bad, progress=False)
 
 

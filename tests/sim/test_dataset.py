@@ -13,13 +13,12 @@ from occdiff.sim.dataset import (
     DatasetParams,
     augment,
     generate,
-    iter_shards,
     load_split,
-    read_manifest,
     split_world_ids,
     world_cubes,
     write_shard,
 )
+from occdiff.sim.shards import iter_shards, read_manifest
 
 SMALL = DatasetParams(cubes_per_world=5, max_poses=6, lidar_columns=256, fc_candidates=8)
 

@@ -46,7 +46,8 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         np.savez_compressed(root / split / "shard-00000.npz", truth=truth, observed=observed,
                             origin=np.zeros((n, 3), np.int64), world=np.arange(n, dtype=np.int32),
                             kind=(np.arange(n) % 2).astype(np.uint8))
-    (root / "manifest.json").write_text(json.dumps({"geometry": GEO.to_dict(), "version": 1}))
+    manifest = {"format": "occdiff-dataset/1", "geometry": GEO.to_dict(), "version": 1}
+    (root / "manifest.json").write_text(json.dumps(manifest))
     return root
 
 
@@ -93,7 +94,7 @@ def test_load_cubes_roundtrips_and_filters(dataset: Path) -> None:
     with pytest.raises(DataError, match="no shard"):
         load_cubes(dataset, "test")
     with pytest.raises(DataError, match="unknown cube kind"):
-        load_cubes(dataset, "train", kinds=("robot",))
+        load_cubes(dataset, "train", kinds=("sideways",))
 
 
 def test_augment_keeps_truth_and_observation_aligned() -> None:
