@@ -40,8 +40,8 @@ def main() -> int:
         cubes[kind] = (truth, occ, free)
     table = {}
     for steps in (int(x) for x in args.steps.split(",")):
-        samples = {k: inpaint(unet, card.scheduler, card.model_type, c[1], c[2], steps=steps, seed=0,
-                              condition=card.condition, prior_skip=card.prior_skip) for k, c in cubes.items()}
+        samples = {k: inpaint(unet, card, c[1], c[2], steps=steps, seed=0, sampler="ddim")
+                   for k, c in cubes.items()}
         for th in thresholds:
             table[f"{steps}@{th:+.2f}"] = {k: round(iou(samples[k] > th, cubes[k][0]), 4) for k in cubes}
         best_here = max((v["rc"] + v["fc"], k) for k, v in table.items() if k.startswith(f"{steps}@"))

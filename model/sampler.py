@@ -37,7 +37,7 @@ from occdiff.shared.errors import FieldValueError
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["row_generators", "row_seed", "sample_inpainting"]
+__all__ = ["inpaint_values", "row_generators", "row_seed", "sample_inpainting"]
 
 
 def row_seed(seed: int, index: int) -> int:
@@ -88,7 +88,34 @@ def sample_inpainting(
     on_step: Callable[[int], None] | None = None,
     on_x0: Callable[[int, torch.Tensor], None] | None = None,
 ) -> torch.Tensor:
-    """Predict occupancy for a batch of cubes by inpainting diffusion.
+    """Predict occupancy for a batch of cubes by inpainting diffusion: :func:`inpaint_values` thresholded at
+    the card's ``threshold`` (the arguments are that function's).
+
+    Returns:
+        ``(B, nz, nx, ny)`` bool predicted occupancy on the device; observed voxels are exactly the
+        observations (occupied stays occupied, free stays free).
+    """
+    import torch
+
+    x = inpaint_values(unet, card, occupied, free, generators, steps=steps, sampler=sampler, settings=settings,
+                       on_step=on_step, on_x0=on_x0)
+    return torch.where(occupied | free, occupied, x > float(card.threshold))
+
+
+def inpaint_values(
+    unet: Callable[..., Any],
+    card: ModelCard,
+    occupied: torch.Tensor,
+    free: torch.Tensor,
+    generators: Sequence[torch.Generator],
+    *,
+    steps: int,
+    sampler: str = "ddpm",
+    settings: DeviceSettings | None = None,
+    on_step: Callable[[int], None] | None = None,
+    on_x0: Callable[[int, torch.Tensor], None] | None = None,
+) -> torch.Tensor:
+    """The inpainting diffusion loop: the final clean sample of each cube, before the threshold.
 
     Args:
         unet: the denoiser (a prepared :class:`~diffusers.UNet2DModel`, or anything called as
@@ -107,8 +134,8 @@ def sample_inpainting(
             observations. Not computed unless given.
 
     Returns:
-        ``(B, nz, nx, ny)`` bool predicted occupancy on the device; observed voxels are exactly the
-        observations (occupied stays occupied, free stays free).
+        ``(B, nz, nx, ny)`` float32 on the device in the card's value encoding; observed voxels are exactly
+        the observations' values. Validation during training chooses the card's threshold on these.
     """
     import torch
 
@@ -167,4 +194,4 @@ def sample_inpainting(
             x = scheduler.step(out, t, x, return_dict=False, **step_kwargs)[0]
             if on_step is not None:
                 on_step(i)
-        return torch.where(observed, occupied, x > float(card.threshold))
+        return torch.where(observed, clean_observed, x.float())

@@ -294,6 +294,16 @@ def _plot(path: Path, losses: list[float], evals: list[dict[str, Any]]) -> None:
     plt.close(fig)
 
 
+def _card(cfg: TrainConfig, scheduler: Any, geometry: Any, **fields: Any) -> Any:
+    """The model card of this run (``fields``: what the run has learned or measured so far)."""
+    from occdiff.model.unet import ModelCard
+
+    return ModelCard(model_id=cfg.model_id or cfg.out.name, preset=cfg.preset, model_type=cfg.model_type,
+                     prediction_type=cfg.prediction_type, geometry=geometry.to_dict(),
+                     scheduler=dict(scheduler.config), condition=cfg.condition, prior_skip=cfg.prior_skip,
+                     **fields)
+
+
 def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: Any, state: dict[str, Any],
               hardware: str) -> None:
     """Write the model dir: EMA weights as fp16, the card, the loss curve."""
@@ -302,7 +312,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
     import torch
     from diffusers.utils import logging as dlogging
 
-    from occdiff.model.unet import ModelCard, save_model
+    from occdiff.model.unet import save_model
 
     shipped = copy.deepcopy(unet).to("cpu")
     ema.copy_to(shipped)
@@ -347,21 +357,9 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
         "loss_curve_png": "loss_curve.png",
     }
     metrics = dict(state.get("card_metrics", {}))
-    card = ModelCard(
-        model_id=cfg.model_id or cfg.out.name,
-        preset=cfg.preset,
-        model_type=cfg.model_type,
-        prediction_type=cfg.prediction_type,
-        geometry=geometry.to_dict(),
-        threshold=float(state.get("threshold", 0.0)),
-        scheduler=dict(scheduler.config),
-        training=training,
-        metrics=metrics,
-        condition=cfg.condition,
-        prior_skip=cfg.prior_skip,
-        default_steps=cfg.default_steps,
-        training_ranges=state.get("training_ranges") or {},
-    )
+    card = _card(cfg, scheduler, geometry, threshold=float(state.get("threshold", 0.0)), training=training,
+                 metrics=metrics, default_steps=cfg.default_steps,
+                 training_ranges=state.get("training_ranges") or {})
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_model(cfg.out, shipped, card)
     _plot(cfg.out / "loss_curve.png", losses, state["evals"])
@@ -534,8 +532,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
 
         probe = copy.deepcopy(unet)
         ema.copy_to(probe)
-        res = validate(probe, scheduler, cfg.model_type, val, steps=cfg.eval_steps, seed=cfg.seed,
-                       condition=cfg.condition, prior_skip=cfg.prior_skip, sampler=cfg.eval_sampler)
+        res = validate(probe, _card(cfg, scheduler, geometry), val, steps=cfg.eval_steps, seed=cfg.seed,
+                       sampler=cfg.eval_sampler)
         res["step"] = state["step"]
         state["evals"].append(res)
         state["threshold"] = res["threshold"]

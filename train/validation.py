@@ -1,21 +1,26 @@
 """Validation during training: inpaint held-out validation cubes and score whole-cube IoU.
 
-This is the learning curve on the model card and the source of the card's ``threshold``: the
-final clean sample is continuous, so IoU is computed at a grid of thresholds and the best one (mean
-of robot-centric and frontier-centric IoU) is kept. The sampler is plain occupancy inpainting
-(paper, section III): at every step the observed voxels are replaced by the observation noised to
-that step, and at the end by the observation itself. Held-out *test* metrics for the card come from
-``occdiff.eval`` with the server's engine, not from here.
+This is the learning curve on the model card and the source of the card's ``threshold``: the final clean
+sample is continuous, so IoU is computed at a grid of thresholds and the best one (mean of robot-centric and
+frontier-centric IoU) is kept. The samples come from :func:`occdiff.model.sampler.inpaint_values`, the loop
+whose output the server's :func:`~occdiff.model.sampler.sample_inpainting` thresholds, so the threshold is
+chosen on exactly what the server computes. Held-out *test* metrics for the card come from ``occdiff.eval``
+with the server's engine, not from here.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+
+from occdiff.shared.metrics import occupancy_metrics
+
+if TYPE_CHECKING:
+    from occdiff.model.unet import ModelCard
 
 __all__ = ["THRESHOLDS", "ValidationSet", "inpaint", "iou", "validate"]
 
@@ -43,63 +48,39 @@ class ValidationSet:
 
 def iou(pred: npt.NDArray[np.bool_], truth: npt.NDArray[np.bool_]) -> float:
     """Intersection over union of occupied voxels, pooled over all cubes given (1.0 when both are empty)."""
-    inter = np.logical_and(pred, truth).sum()
-    union = np.logical_or(pred, truth).sum()
-    return float(inter / union) if union else 1.0
+    return float(occupancy_metrics(pred, truth)["iou"])
 
 
-def inpaint(unet: Any, scheduler_config: dict[str, Any], model_type: str, occupied: Any, free: Any, *,
-            steps: int, seed: int, batch: int = 8, condition: Any = None,
-            prior_skip: float = 0.0, sampler: str = "ddim") -> npt.NDArray[np.float32]:
-    """DDIM (eta 0) or DDPM occupancy inpainting; returns the final clean samples ``(N, z, x, y)`` float32.
-
-    ``occupied``/``free``: observed masks ``(N, z, x, y)`` bool. Observed voxels end exactly at +1
-    (occupied) / -1 (free).
-    """
+def inpaint(unet: Any, card: ModelCard, occupied: npt.NDArray[np.bool_], free: npt.NDArray[np.bool_], *,
+            steps: int, seed: int, sampler: str = "ddim", batch: int = 8) -> npt.NDArray[np.float32]:
+    """The server's inpainting (:func:`~occdiff.model.sampler.inpaint_values`) over ``(N, z, x, y)`` bool
+    observed masks, ``batch`` cubes at a time, cube ``i`` seeded ``row_seed(seed, i)``; returns the final
+    clean samples ``(N, z, x, y)`` float32 in the card's value encoding (observed voxels exact)."""
     import torch
-    from diffusers import DDIMScheduler, DDPMScheduler
 
-    from occdiff.model.unet import condition_channels, denoise, model_input, prior_skip_term
+    from occdiff.model.sampler import inpaint_values, row_generators
 
-    param = next(unet.parameters())
-    device, dtype = param.device, param.dtype
-    cfg = {k: v for k, v in scheduler_config.items() if not k.startswith("_")}
+    device = next(unet.parameters()).device
+    generators = row_generators(seed, len(occupied), device)
     outs = []
-    gen = torch.Generator(device="cpu").manual_seed(seed)
     unet.eval()
-    with torch.inference_mode():
-        for lo in range(0, len(occupied), batch):
-            occ = torch.from_numpy(np.ascontiguousarray(occupied[lo:lo + batch])).to(device)
-            fre = torch.from_numpy(np.ascontiguousarray(free[lo:lo + batch])).to(device)
-            known = occ | fre
-            x_known = torch.where(occ, 1.0, -1.0).to(device, dtype)
-            occ_f, fre_f = occ.to(dtype), fre.to(dtype)
-            cond = condition_channels(occ, fre, model_type, condition)
-            skip = prior_skip_term(cond, model_type, condition, prior_skip)
-            sched = (DDPMScheduler if sampler == "ddpm" else DDIMScheduler).from_config(cfg)
-            sched.set_timesteps(steps)
-            kw = {"generator": gen} if sampler == "ddpm" else {}
-            x = torch.randn(occ.shape, generator=gen).to(device, dtype)
-            for t in sched.timesteps:
-                noise = torch.randn(occ.shape, generator=gen).to(device, dtype)
-                x = torch.where(known, sched.add_noise(x_known, noise, t.reshape(1)), x)
-                out = denoise(unet, model_input(x, occ_f, fre_f, model_type, cond=cond), t.to(device), skip)
-                x = sched.step(out.to(dtype), t, x, **kw).prev_sample
-            x = torch.where(known, x_known, x)
-            outs.append(x.float().cpu().numpy())
+    for lo in range(0, len(occupied), batch):
+        occ = torch.from_numpy(np.ascontiguousarray(occupied[lo:lo + batch])).to(device)
+        fre = torch.from_numpy(np.ascontiguousarray(free[lo:lo + batch])).to(device)
+        x = inpaint_values(unet, card, occ, fre, generators[lo:lo + batch], steps=steps, sampler=sampler)
+        outs.append(x.float().cpu().numpy())
     return np.concatenate(outs)
 
 
-def validate(unet: Any, scheduler: Any, model_type: str, val: ValidationSet, *, steps: int, seed: int,
-             condition: Any = None, prior_skip: float = 0.0, sampler: str = "ddim") -> dict[str, Any]:
-    """Whole-cube IoU per kind at the best threshold, plus the sensor-only IoU for reference.
+def validate(unet: Any, card: ModelCard, val: ValidationSet, *, steps: int, seed: int,
+             sampler: str = "ddim") -> dict[str, Any]:
+    """Whole-cube IoU per kind at the best threshold, plus the sensor-only IoU for reference. ``card``:
+    the model as trained so far (type, prediction type, noise schedule, condition, prior skip).
 
     Returns ``{"rc", "fc", "threshold", "sensor_rc", "sensor_fc", "by_threshold": {t: [rc, fc]}}``.
     """
-    samples = {}
-    for kind, (_, occ, free) in val.cubes.items():
-        samples[kind] = inpaint(unet, dict(scheduler.config), model_type, occ, free, steps=steps, seed=seed,
-                                condition=condition, prior_skip=prior_skip, sampler=sampler)
+    samples = {kind: inpaint(unet, card, occ, free, steps=steps, seed=seed, sampler=sampler)
+               for kind, (_, occ, free) in val.cubes.items()}
     by_t: dict[str, list[float]] = {}
     for th in THRESHOLDS:
         by_t[f"{th:+.1f}"] = [round(iou(samples[k] > th, val.cubes[k][0]), 4) for k in ("rc", "fc")]

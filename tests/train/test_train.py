@@ -200,21 +200,26 @@ def test_cli_refuses_bf16_training_on_a_cpu_without_it(dataset: Path, tmp_path: 
 
 
 def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset: Path) -> None:
-    from occdiff.model.unet import build_unet, make_card, make_scheduler
+    from occdiff.model.sampler import row_generators, sample_inpainting
+    from occdiff.model.unet import build_unet, make_card
     from occdiff.train.validation import ValidationSet, inpaint, validate
 
     torch.manual_seed(0)
     unet = build_unet("tiny", geometry=GEO)
     val = ValidationSet.load(dataset, 2)
     _, occ, free = val.cubes["fc"]
-    cfg = dict(make_scheduler("ddpm", make_card("t", "tiny", geometry=GEO)).config)
-    a = inpaint(unet, cfg, "unconditional", occ, free, steps=3, seed=1, sampler="ddpm")
-    b = inpaint(unet, cfg, "unconditional", occ, free, steps=3, seed=1, sampler="ddpm")
-    c = inpaint(unet, cfg, "unconditional", occ, free, steps=3, seed=1, sampler="ddim")
+    card = make_card("t", "tiny", geometry=GEO)
+    a = inpaint(unet, card, occ, free, steps=3, seed=1, sampler="ddpm")
+    b = inpaint(unet, card, occ, free, steps=3, seed=1, sampler="ddpm")
+    c = inpaint(unet, card, occ, free, steps=3, seed=1, sampler="ddim")
     assert np.array_equal(a, b) and not np.array_equal(a, c)  # seeded, and not DDIM's deterministic path
     assert np.all(a[occ] == 1.0) and np.all(a[free] == -1.0)
-    res = validate(unet, make_scheduler("ddpm", make_card("t", "tiny", geometry=GEO)), "unconditional", val,
-                   steps=2, seed=0, sampler="ddpm")
+    # the very sampler the server runs: its thresholded output is the values above the card's threshold
+    with torch.inference_mode():
+        served = sample_inpainting(unet, card, torch.from_numpy(occ), torch.from_numpy(free),
+                                   row_generators(1, len(occ), torch.device("cpu")), steps=3, sampler="ddpm")
+    assert np.array_equal(served.numpy(), np.where(occ | free, occ, a > card.threshold))
+    res = validate(unet, card, val, steps=2, seed=0, sampler="ddpm")
     assert -1.0 < res["threshold"] < 1.0 and 0.0 <= res["fc"] <= 1.0
     with pytest.raises(FieldValueError, match="eval_sampler"):
         TrainConfig(data=Path("."), out=Path("m"), eval_sampler="euler")
