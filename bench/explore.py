@@ -10,23 +10,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from occdiff.shared.machine import describe_machine
+
 TARGET_MS = 200.0
 
 
-def machine() -> dict[str, Any]:
-    import numba
-
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-            "numba": numba.__version__, "load_avg_1min": os.getloadavg()[0]}
 
 
 def floor_world() -> Any:
@@ -87,7 +81,7 @@ def main() -> None:
             layer.add(origin, np.stack([truth, truth, truth]))
             occ.merge(origin, DEFAULT_GEOMETRY, np.stack([truth, truth, truth]))
     poses = [np.array([x, 7.5, 0.0, 0.0]) for x in (2.0, 10.0, 20.0, 30.0, 38.0)]
-    out: dict[str, Any] = {"machine": machine(), "world": world.name, "map_observed_voxels": occ.n_observed,
+    out: dict[str, Any] = {"machine": describe_machine(("numba",)), "world": world.name, "map_observed_voxels": occ.n_observed,
                            "target_ms": TARGET_MS, "repeats": args.repeats, "variants": {}}
     for variant in ("sensor", "blocked", "expected", "information"):
         planner = Planner(ExploreConfig(variant=variant))  # type: ignore[arg-type]

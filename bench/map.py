@@ -21,7 +21,6 @@ import argparse
 import importlib.metadata
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -30,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from occdiff.shared.machine import describe_machine
 
 __all__ = ["add_arguments", "bench_map", "run"]
 
@@ -49,11 +50,12 @@ def _version(pkg: str) -> str | None:
         return None
 
 
-def machine() -> dict[str, Any]:
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-            "numba": _version("numba"), "torch": _version("torch"), "pyoctomap": _version("pyoctomap"),
-            "load_avg_1min_start": os.getloadavg()[0]}
+
+
+def _machine() -> dict[str, Any]:
+    m = describe_machine(("numba", "torch", "pyoctomap"))
+    m["load_avg_1min_start"] = m.pop("load_avg_1min")
+    return m
 
 
 def _stats(ts: list[float]) -> dict[str, float]:
@@ -227,7 +229,7 @@ def bench_map(*, repeats: int = 5, n_scans: int = 4, quick: bool = False) -> dic
     if quick:
         repeats = 2
     n_small, n_ref, n_front = (10, 1, 3) if quick else (50, 3, 15)
-    rec: dict[str, Any] = {"benchmark": "map", "machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    rec: dict[str, Any] = {"benchmark": "map", "machine": _machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     scene = box_room()
     origins = [np.array([4.3, 3.6, 1.0]) + np.array([0.41, -0.23, 0.02]) * i for i in range(n_scans)]
     scans = []

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from occdiff.shared.machine import describe_machine
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,9 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = [(card.default_steps, "ddim", None), (30, "ddpm", args.limit_30)]  # as the card measures; as served
     out: dict[str, Any] = {"bench": "precision", "model": str(args.model), "model_id": card.model_id,
                            "data": str(args.data), "split": args.split,
-                           "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                                       "processor": platform.processor() or platform.machine(),
-                                       "torch": torch.__version__, "threads": args.threads},
+                           "machine": {**describe_machine(("torch",)), "threads": args.threads},
                            "results": {}}
     for steps, sampler, limit in settings:
         for precision in ("fp32", "bf16"):

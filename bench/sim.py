@@ -11,8 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -20,13 +18,7 @@ from typing import Any
 
 import numpy as np
 
-
-def machine() -> dict[str, Any]:
-    import numba
-
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-            "numba": numba.__version__, "load_avg_1min": os.getloadavg()[0]}
+from occdiff.shared.machine import describe_machine
 
 
 def python_traversal(world: Any, origin: np.ndarray, dirs: np.ndarray, max_range: float) -> list[float]:
@@ -110,7 +102,7 @@ def main() -> int:
     got = cast(world, origin, sub, lidar.max_range)[:, 0]
     agree = float(np.mean(np.isclose(np.asarray(ref), got, atol=1e-9) | (np.isinf(ref) & np.isinf(got))))
     res = {
-        "machine": machine(),
+        "machine": describe_machine(("numba",)),
         "world": {"name": world.name, "bounds": world.bounds, "occupied_voxels": world.n_occupied,
                   "store_bytes": world.nbytes, "build_s_median": t_world},
         "trajectory": {"poses": len(poses), "s_median": t_traj},

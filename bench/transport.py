@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -36,15 +34,11 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.shared.machine import describe_machine
+
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "occdiff-cpu"
 
 
-def machine(threads: int) -> dict[str, Any]:
-    import torch
-
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-            "numpy": np.__version__, "torch_threads": threads}
 
 
 def model_dir(args: argparse.Namespace, tmp: Path) -> tuple[Path, str]:
@@ -196,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     from occdiff.server.engine import Engine
     from occdiff.testing import free_port, start_test_server
 
-    report: dict[str, Any] = {"bench": "transport", "machine": machine(args.threads), "args": {
+    report: dict[str, Any] = {"bench": "transport", "machine": {**describe_machine(("torch",)), "torch_threads": args.threads}, "args": {
         k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}
     with tempfile.TemporaryDirectory(prefix="occdiff-bench-") as tmpd:
         tmp = Path(tmpd)

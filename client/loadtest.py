@@ -28,7 +28,6 @@ import argparse
 import heapq
 import json
 import os
-import platform
 import queue
 import threading
 import time
@@ -42,6 +41,7 @@ import numpy.typing as npt
 
 from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry
 from occdiff.shared.errors import ConfigError, OccdiffError
+from occdiff.shared.machine import describe_machine
 from occdiff.shared.protocol import PredictRequest, PredictResponse
 
 __all__ = [
@@ -238,9 +238,6 @@ class _Tally:
     mismatched: int = 0
 
 
-def _machine() -> dict[str, Any]:
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "numpy": np.__version__}
 
 
 def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
@@ -412,7 +409,7 @@ def run_loadtest(cfg: LoadConfig) -> dict[str, Any]:
         report: dict[str, Any] = {
             "tool": "occdiff loadtest",
             "config": {k: v for k, v in asdict(cfg).items() if k != "token"},
-            "machine": _machine(),
+            "machine": describe_machine(),
             "transport": "zenoh" if cfg.zenoh else "http",
             "model": {"model_id": info.model_id, "geometry": geometry.to_dict(),
                       "default_steps": info.default_steps},

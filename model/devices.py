@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import copy
 import os
-import platform
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -272,35 +271,14 @@ def prepare_unet(unet: torch.nn.Module, settings: DeviceSettings, *, compile: bo
 
 
 def describe_machine(device: torch.device | None = None) -> dict[str, Any]:
-    """Platform, CPU, thread count and library versions (and the GPU's name) for benchmark records."""
-    import numpy
+    """:func:`occdiff.shared.machine.describe_machine` with torch's side: its threads, CUDA and the device
+    (the GPU's name on one), for benchmark records."""
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    info: dict[str, Any] = {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "numpy": numpy.__version__,
-        "cuda_available": torch.cuda.is_available(),
-    }
-    try:
-        import diffusers
+    from occdiff.shared.machine import describe_machine as machine
 
-        info["diffusers"] = diffusers.__version__
-    except ImportError:
-        pass
+    info = machine(libraries=("torch", "diffusers"))
+    info.update(torch_threads=torch.get_num_threads(), cuda_available=torch.cuda.is_available())
     if device is not None:
         info["device"] = str(device)
         if device.type == "cuda":

@@ -246,16 +246,12 @@ def _target(scheduler: Any, x0: Any, noise: Any, t: Any, prediction_type: str) -
 
 
 def _hardware(device: Any) -> str:
-    import platform
+    from occdiff.model.devices import describe_machine
 
-    import torch
-
+    m = describe_machine(device)
     if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)} (CUDA {torch.version.cuda}), torch {torch.__version__}"
-    import os
-
-    return (f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores visible, "
-            f"{torch.get_num_threads()} torch threads, torch {torch.__version__}")
+        return f"{m['gpu']} (CUDA {m['cuda']}), torch {m['torch']}"
+    return f"CPU {m['cpu']}, {m['cpu_count']} cores visible, {m['torch_threads']} torch threads, torch {m['torch']}"
 
 
 def _plot(path: Path, losses: list[float], evals: list[dict[str, Any]]) -> None:

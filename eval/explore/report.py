@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from occdiff.shared.machine import describe_machine
 
 __all__ = ["paired", "write_report"]
 
@@ -187,9 +188,7 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
                key=lambda c: (not c["failed_worlds"], c["mean_saving"]), default=None)
     complete = [w for w in worlds if all((w, v) in runs for v in variants)]
     results = {"worlds": worlds, "worlds_complete": complete, "variants": variants, "settings": settings,
-               "server": server, "command": command, "machine": {"platform": platform.platform(),
-                                                                  "processor": platform.processor(),
-                                                                  "python": platform.python_version()},
+               "server": server, "command": command, "machine": describe_machine(),
                "aggregate": aggregate, "comparisons": comparisons, "best": best, "runs": per_run,
                "report_wall_s": round(wall_s, 1)}
     (out / "results.json").write_text(json.dumps(results, indent=1))

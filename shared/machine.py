@@ -1,0 +1,52 @@
+"""The one description of the machine a measurement ran on, for every benchmark and report record."""
+
+from __future__ import annotations
+
+import os
+import platform
+from collections.abc import Iterable
+from typing import Any
+
+__all__ = ["cpu_model", "describe_machine"]
+
+
+def cpu_model() -> str:
+    """The CPU's model name where the OS tells it (``/proc/cpuinfo``), else the architecture."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _version(package: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(package)
+    except PackageNotFoundError:
+        return None
+
+
+def describe_machine(libraries: Iterable[str] = ()) -> dict[str, Any]:
+    """Platform, Python, CPU (``processor``: the architecture; ``cpu``: its model name), visible cores, the
+    1-minute load average and the installed versions of numpy and of ``libraries`` (None when one is not
+    installed; nothing is imported)."""
+    try:
+        load: float | None = round(os.getloadavg()[0], 2)
+    except OSError:
+        load = None
+    info: dict[str, Any] = {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": load,
+    }
+    for lib in ("numpy", *libraries):
+        info[lib] = _version(lib)
+    return info
