@@ -137,3 +137,19 @@ def test_cli_version_and_help():
     assert out.stdout.startswith("occdiff ")
     out = subprocess.run([sys.executable, "-m", "occdiff", "--help"], capture_output=True, text=True, check=True)
     assert "COMMAND" in out.stdout and "info" in out.stdout
+
+
+def test_the_folder_listing_matches_the_architecture_page():
+    import re
+
+    page = (ROOT / "docs" / "architecture.md").read_text()
+    table = page.split("## Parts and folders", 1)[1].split("\n\n`tests/test_layout.py`", 1)[0]
+    rows = [line.split("|")[1:4] for line in table.splitlines() if line.startswith("| `")]
+    listed = {name.rstrip("/") for first, _, _ in rows for name in re.findall(r"`([^`]+)`", first)}
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    folders = {p.split("/")[0] for p in tracked if "/" in p and not p.startswith(".")}
+    assert listed - {"compose.yaml"} == folders, (sorted(listed), sorted(folders))
+    packages = {first.strip("` /"): pkg.strip("` ") for first, pkg, _ in rows if pkg.strip() != "—"}
+    assert packages == {folder: name for name, folder in PACKAGE_DIRS.items()}
+    for part in MAY_IMPORT:  # the page names the folder of each part the rules let it import
+        assert f"`{part}/`" in table
