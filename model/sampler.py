@@ -75,21 +75,10 @@ def _x0_estimate(out: torch.Tensor, x_t: torch.Tensor, signal: torch.Tensor, noi
     return signal * x_t - noise * out  # v_prediction: v = signal eps - noise x0
 
 
-def sample_inpainting(
-    unet: Callable[..., Any],
-    card: ModelCard,
-    occupied: torch.Tensor,
-    free: torch.Tensor,
-    generators: Sequence[torch.Generator],
-    *,
-    steps: int,
-    sampler: str = "ddpm",
-    settings: DeviceSettings | None = None,
-    on_step: Callable[[int], None] | None = None,
-    on_x0: Callable[[int, torch.Tensor], None] | None = None,
-) -> torch.Tensor:
-    """Predict occupancy for a batch of cubes by inpainting diffusion: :func:`inpaint_values` thresholded at
-    the card's ``threshold`` (the arguments are that function's).
+def sample_inpainting(unet: Callable[..., Any], card: ModelCard, occupied: torch.Tensor, free: torch.Tensor,
+                      generators: Sequence[torch.Generator], **options: Any) -> torch.Tensor:
+    """Predict occupancy for a batch of cubes by inpainting diffusion: :func:`inpaint_values` (the same
+    arguments; ``options`` are its keyword-only ones) thresholded at the card's ``threshold``.
 
     Returns:
         ``(B, nz, nx, ny)`` bool predicted occupancy on the device; observed voxels are exactly the
@@ -97,8 +86,7 @@ def sample_inpainting(
     """
     import torch
 
-    x = inpaint_values(unet, card, occupied, free, generators, steps=steps, sampler=sampler, settings=settings,
-                       on_step=on_step, on_x0=on_x0)
+    x = inpaint_values(unet, card, occupied, free, generators, **options)
     return torch.where(occupied | free, occupied, x > float(card.threshold))
 
 

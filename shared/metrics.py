@@ -25,15 +25,8 @@ import numpy.typing as npt
 
 from occdiff.shared.errors import GeometryError
 
-__all__ = [
-    "check_pair",
-    "counts_to_metrics",
-    "counts_to_ratios",
-    "occupancy_counts",
-    "occupancy_metrics",
-    "occupied_mask",
-    "per_cube_metrics",
-]
+__all__ = ["check_pair", "counts_to_metrics", "counts_to_ratios", "occupancy_counts", "occupancy_metrics",
+           "occupied_mask", "per_cube_metrics"]
 
 BoolArray = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float64]

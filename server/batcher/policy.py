@@ -39,32 +39,29 @@ class BatchPolicy:
     latency_budget_batches: float | None = None
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1):
-            raise ConfigError(f"max_batch_samples must be an int >= 1, got {self.max_batch_samples!r}",
-                              field="max_batch_samples")
-        if not (isinstance(self.max_wait_s, int | float) and 0 <= self.max_wait_s <= 60):
-            raise ConfigError(f"max_wait_s must lie in [0, 60] s, got {self.max_wait_s!r}",
-                              field="max_wait_s")
-        if not (isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1):
-            raise ConfigError(f"max_queue_samples must be an int >= 1, got {self.max_queue_samples!r}",
-                              field="max_queue_samples")
-        if not (isinstance(self.wait_fraction, int | float) and 0 <= self.wait_fraction <= 1):
-            raise ConfigError(f"wait_fraction must lie in [0, 1], got {self.wait_fraction!r}",
-                              field="wait_fraction")
-        if not (isinstance(self.active_window_s, int | float) and 0 <= self.active_window_s <= 3600):
-            raise ConfigError(f"active_window_s must lie in [0, 3600] s, got {self.active_window_s!r}",
-                              field="active_window_s")
-        if self.latency_budget_s is not None and not (
-                isinstance(self.latency_budget_s, int | float) and 0 < self.latency_budget_s <= 3600):
-            raise ConfigError(f"latency_budget_s must lie in (0, 3600] s, got {self.latency_budget_s!r}",
-                              field="latency_budget_s")
-        if self.latency_budget_batches is not None and not (
-                isinstance(self.latency_budget_batches, int | float) and 1 <= self.latency_budget_batches <= 1000):
-            raise ConfigError(f"latency_budget_batches must lie in [1, 1000], got {self.latency_budget_batches!r}",
-                              field="latency_budget_batches")
+        def number(v: object) -> bool:
+            return isinstance(v, int | float)
+
+        def budget(v: float | None, lo: float, hi: float, lo_open: bool) -> bool:
+            return v is None or (number(v) and (lo < v if lo_open else lo <= v) and v <= hi)
+
+        rules = [
+            ("max_batch_samples", isinstance(self.max_batch_samples, int) and self.max_batch_samples >= 1,
+             "must be an int >= 1"),
+            ("max_wait_s", number(self.max_wait_s) and 0 <= self.max_wait_s <= 60, "must lie in [0, 60] s"),
+            ("max_queue_samples", isinstance(self.max_queue_samples, int) and self.max_queue_samples >= 1,
+             "must be an int >= 1"),
+            ("wait_fraction", number(self.wait_fraction) and 0 <= self.wait_fraction <= 1, "must lie in [0, 1]"),
+            ("active_window_s", number(self.active_window_s) and 0 <= self.active_window_s <= 3600,
+             "must lie in [0, 3600] s"),
+            ("latency_budget_s", budget(self.latency_budget_s, 0, 3600, True), "must lie in (0, 3600] s"),
+            ("latency_budget_batches", budget(self.latency_budget_batches, 1, 1000, False), "must lie in [1, 1000]"),
+        ]
+        for name, ok, rule in rules:
+            if not ok:
+                raise ConfigError(f"{name} {rule}, got {getattr(self, name)!r}", field=name)
         if self.latency_budget_s is not None and self.latency_budget_batches is not None:
-            raise ConfigError("give latency_budget_s or latency_budget_batches, not both",
-                              field="latency_budget_s")
+            raise ConfigError("give latency_budget_s or latency_budget_batches, not both", field="latency_budget_s")
 
     @property
     def has_budget(self) -> bool:
