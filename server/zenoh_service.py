@@ -36,11 +36,10 @@ from occdiff.shared.handoff import HandoffClosed, HandoffQueue
 from occdiff.shared.protocol import CONTENT_TYPE, PredictRequest, encode, error_reply_from_exception
 from occdiff.shared.zenoh_config import zenoh_config
 
-__all__ = ["MODEL_SUFFIX", "ZenohService", "server_config"]
+__all__ = ["ZenohService", "server_config"]
 
 log = logging.getLogger(__name__)
 
-MODEL_SUFFIX = "model"  # occdiff/v1/servers/{server_id}/model: the model description queryable
 _MAX_PUBLISHERS = 1024  # one cached publisher per robot; the least recently used beyond this is undeclared
 _STOP = object()
 
@@ -112,7 +111,7 @@ class ZenohService:
         for t in self._threads:
             t.start()
         self._subscriber = self._session.declare_subscriber(keys.requests_wildcard(self.server_id), self._on_sample)
-        self._queryable = self._session.declare_queryable(f"{keys.server_token_key(self.server_id)}/{MODEL_SUFFIX}",
+        self._queryable = self._session.declare_queryable(keys.model_key(self.server_id),
                                                           self._on_model_query)
         return self
 

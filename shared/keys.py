@@ -5,6 +5,8 @@
 - ``occdiff/v1/predictions/{robot_id}``: servers publish every result and error for that robot, each
   with the server's id as its Zenoh attachment (:func:`origin_attachment`), so a robot can drop a reply
   from a server it did not ask.
+- ``occdiff/v1/servers/{server_id}/model``: a server's queryable answering its model description (JSON, as
+  ``GET /v1/model``).
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ from occdiff.shared.errors import ConfigError
 __all__ = [
     "ID_CHARS",
     "MAX_ID_LENGTH",
+    "MODEL_SUFFIX",
     "PREFIX",
     "SERVERS_WILDCARD",
     "predictions_key",
     "requests_key",
     "requests_wildcard",
+    "model_key",
     "server_id_from_token",
     "origin_attachment",
     "origin_from_attachment",
@@ -46,6 +50,14 @@ def validate_id(value: str, what: str = "id") -> str:
 
 def server_token_key(server_id: str) -> str:
     return f"{PREFIX}/servers/{validate_id(server_id, 'server_id')}"
+
+
+MODEL_SUFFIX = "model"
+
+
+def model_key(server_id: str) -> str:
+    """Key of a server's model-description queryable."""
+    return f"{server_token_key(server_id)}/{MODEL_SUFFIX}"
 
 
 def requests_key(server_id: str, robot_id: str) -> str:

@@ -51,6 +51,7 @@ from occdiff.shared.errors import (
     TransportError,
 )
 from occdiff.shared.handoff import HandoffQueue
+from occdiff.shared.keys import MODEL_SUFFIX, model_key
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode
 from occdiff.shared.zenoh_config import zenoh_config as shared_zenoh_config
 
@@ -59,16 +60,6 @@ from .base import ModelInfo, check_response, deadline_budget, fail_future, resol
 __all__ = ["MODEL_SUFFIX", "ZenohPredictor", "model_key", "zenoh_config"]
 
 log = logging.getLogger(__name__)
-
-#: a server may answer Zenoh queries for its model description (JSON, as ``GET /v1/model``) on
-#: ``occdiff/v1/servers/{server_id}/model``
-MODEL_SUFFIX = "model"
-
-
-def model_key(server_id: str) -> str:
-    """Key of a server's model-description queryable."""
-    return f"{keys.server_token_key(server_id)}/{MODEL_SUFFIX}"
-
 
 def zenoh_config(endpoints: Sequence[str], *, mode: str = "client", config_file: str | None = None) -> zenoh.Config:
     """A Zenoh config that connects to ``endpoints`` (e.g. ``["tcp/127.0.0.1:7447"]``) and nothing
