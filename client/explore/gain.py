@@ -21,13 +21,13 @@ also handed to the layer, in the order the requests were submitted.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from occdiff.client.in_order import InOrderClient
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 
 __all__ = ["GAIN_VARIANTS", "GainVariant", "PredictionLayer", "PredictionTap", "gain_inputs"]
@@ -108,36 +108,16 @@ def gain_inputs(variant: GainVariant, sensor_block: U8, merged_block: U8 | None,
     return block, weights
 
 
-class PredictionTap:
-    """A prediction client seen through: results reach the robot loop in submission order (Eq. 2 clamps
-    after every sample, so the order of merges matters; replies arrive in the network's order), and
-    every successful one is also added to ``layer``. Everything else is the wrapped client's."""
+class PredictionTap(InOrderClient):
+    """A prediction client seen through (:class:`~occdiff.client.in_order.InOrderClient`: results in
+    submission order), and every successful result is also added to ``layer``."""
 
     def __init__(self, inner: Any, layer: PredictionLayer) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self.layer = layer
-        self._order: deque[str] = deque()
-        self._arrived: dict[str, Any] = {}
-        self.submitted = 0
         self.succeeded = 0
 
-    def submit(self, request: Any, **kwargs: Any) -> Any:
-        out = self._inner.submit(request, **kwargs)  # a request refused at send time never comes back
-        self._order.append(request.request_id)
-        self.submitted += 1
-        return out
-
-    def poll(self, max_results: int | None = None) -> list[Any]:
-        for r in self._inner.poll():
-            self._arrived[r.request_id] = r
-        out: list[Any] = []
-        while self._order and self._order[0] in self._arrived and (max_results is None or len(out) < max_results):
-            r = self._arrived.pop(self._order.popleft())
-            if r.ok and r.response is not None:
-                self.layer.add(r.response.origin, r.response.occupied())
-                self.succeeded += 1
-            out.append(r)
-        return out
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
+    def on_result(self, result: Any) -> None:
+        if result.ok and result.response is not None:
+            self.layer.add(result.response.origin, result.response.occupied())
+            self.succeeded += 1

@@ -24,7 +24,6 @@ whose truth is UNKNOWN lie outside the world and are never scored.
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from occdiff.client.in_order import InOrderClient
 from occdiff.eval.baselines import GeoParams, geometric_completion
 from occdiff.eval.metrics import chamfer_distance
 from occdiff.eval.paper.plan import PaperPlan, heldout_world_seed
@@ -206,36 +206,17 @@ def score_cube(observed: U8, truth: U8, samples: B, pmm_cube: U8, *, geo: GeoPar
 
 # ------------------------------------------------------------------------------------------ the run
 
-class _CapturingClient:
-    """A :class:`~occdiff.client.transports.client.PredictionClient` seen through: every result the
-    loop polls is also kept here (request and response), so the cubes can be scored afterwards.
-
-    Results are handed to the loop in the order the requests were submitted (a result waits until
-    every earlier one is in): Eq. 2 clamps after every sample, so the order of merges matters, and
-    the order replies arrive in is the network's, not the run's."""
+class _CapturingClient(InOrderClient):
+    """A :class:`~occdiff.client.transports.client.PredictionClient` seen through, results in submission order
+    (:class:`~occdiff.client.in_order.InOrderClient`): every result the loop polls is also kept here
+    (request and response), so the cubes can be scored afterwards."""
 
     def __init__(self, inner: Any) -> None:
-        self._inner = inner
-        self._order: deque[str] = deque()
-        self._arrived: dict[str, Any] = {}
+        super().__init__(inner)
         self.results: dict[str, Any] = {}  # request id -> PredictionResult, in merge order
 
-    def submit(self, request: Any, **kwargs: Any) -> Any:
-        self._order.append(request.request_id)
-        return self._inner.submit(request, **kwargs)
-
-    def poll(self, max_results: int | None = None) -> list[Any]:
-        for r in self._inner.poll():
-            self._arrived[r.request_id] = r
-        out: list[Any] = []
-        while self._order and self._order[0] in self._arrived and (max_results is None or len(out) < max_results):
-            r = self._arrived.pop(self._order.popleft())
-            self.results[r.request_id] = r
-            out.append(r)
-        return out
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
+    def on_result(self, result: Any) -> None:
+        self.results[result.request_id] = result
 
 
 def _wait_for_model(loop: Any, timeout_s: float) -> None:
