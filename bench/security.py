@@ -49,19 +49,16 @@ def main(argv: list[str] | None = None) -> int:
     if not (1 <= args.rounds <= 10 and 0 < args.seconds <= 30):
         parser.error("keep it short: --rounds 1-10, --seconds up to 30")
 
-    import torch
 
     from occdiff.client.loadtest import LoadConfig, run_loadtest
     from occdiff.model.devices import describe_machine
-    from occdiff.model.unet import build_unet, make_card, save_model
     from occdiff.security import FleetSpec, Identity, write_fleet
-    from occdiff.testing import free_port, start_test_server
+    from occdiff.testing import free_port, save_untrained_model, start_test_server
 
     work = Path(tempfile.mkdtemp(prefix="occdiff-bench-security-"))
     model = args.model
     if model is None:
-        torch.manual_seed(0)
-        model = save_model(work / "tiny", build_unet("tiny"), make_card("tiny-bench", "tiny"))
+        model = save_untrained_model(work / "tiny", model_id="tiny-bench")
     robots = tuple(Identity(f"r{i}-0", "robot") for i in range(args.robots))  # loadtest's robot ids
     spec = FleetSpec(robots=robots, servers=(Identity("server", "server", "*"),), auth=args.auth)
     write_fleet(spec, work / "fleet")

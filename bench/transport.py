@@ -47,13 +47,9 @@ def model_dir(args: argparse.Namespace, tmp: Path) -> tuple[Path, str]:
         return Path(args.model), f"given: {args.model}"
     if args.preset == "cpu" and SHIPPED.is_dir():
         return SHIPPED, f"shipped: {SHIPPED.relative_to(SHIPPED.parents[1])}"
-    import torch
+    from occdiff.testing import save_untrained_model
 
-    from occdiff.model.unet import build_unet, make_card, save_model
-
-    torch.manual_seed(0)
-    path = tmp / f"untrained-{args.preset}"
-    save_model(path, build_unet(args.preset), make_card(f"untrained-{args.preset}", args.preset))
+    path = save_untrained_model(tmp / f"untrained-{args.preset}", preset=args.preset)
     return path, (f"untrained '{args.preset}' preset (random weights: same architecture and compute as a "
                   f"trained one; the shipped models/occdiff-cpu did not exist)")
 

@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A model folder with an untrained ``tiny`` U-Net (seed 0), model id ``tiny-test``; needs torch."""
+    pytest.importorskip("torch")
+    from occdiff.testing import save_untrained_model
+
+    return save_untrained_model(tmp_path_factory.mktemp("models") / "tiny", model_id="tiny-test")
 
 
 @pytest.fixture

@@ -155,19 +155,6 @@ def test_occdiff_robot_reports_bad_input(tmp_path, capsys):
 # ------------------------------------------------------------------------------------ with a real server
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    pytest.importorskip("torch")
-    import torch
-
-    from occdiff.model.unet import build_unet, make_card, save_model
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("models") / "tiny"
-    save_model(path, build_unet("tiny"), make_card("tiny-robot", "tiny"))
-    return path
-
-
-@pytest.fixture(scope="module")
 def server(tiny_model, tmp_path_factory):
     from occdiff.testing import free_port, start_test_server
 
@@ -205,7 +192,7 @@ def test_occdiff_robot_against_the_real_server(server, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     p = m["predictions"]
     assert p["ok"] >= 2 and p["ok"] == p["submitted"] and p["by_kind"]["rc"]["ok"] >= 1
-    assert m["model_id"] == "tiny-robot" and m["status"] == "available"
+    assert m["model_id"] == "tiny-test" and m["status"] == "available"
     assert m["map"]["pmm"]["predicted_voxels"] > 0 and m["map"]["osmm"]["predicted_voxels"] > 0
     assert set(m["final"]["explored"]) == {"bl", "pmm", "osmm"} and "frontier" in m["final"]
     assert (out / "snapshot-00.png").is_file() and (out / "overview.png").is_file()

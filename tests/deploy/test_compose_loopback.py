@@ -46,12 +46,9 @@ ROBOT_TEST_FLAGS = ["--max-poses", "120", "--columns", "256", "--metrics-every",
 
 
 def _tiny_model(path: Path) -> Path:
-    import torch
+    from occdiff.testing import save_untrained_model
 
-    from occdiff.model.unet import build_unet, make_card, save_model
-
-    torch.manual_seed(0)
-    return save_model(path, build_unet("tiny"), make_card("tiny-deploy-test", "tiny"))
+    return save_untrained_model(path, model_id="tiny-deploy-test")
 
 
 def _base_env() -> dict[str, str]:

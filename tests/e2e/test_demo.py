@@ -27,14 +27,9 @@ PNG = b"\x89PNG\r\n\x1a\n"
 def model_dir(tmp_path_factory):
     if (SHIPPED / "occdiff_model.json").is_file():
         return SHIPPED
-    import torch
+    from occdiff.testing import save_untrained_model
 
-    from occdiff.model.unet import build_unet, make_card, save_model
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("models") / "tiny"
-    save_model(path, build_unet("tiny"), make_card("tiny-demo", "tiny"))
-    return path
+    return save_untrained_model(tmp_path_factory.mktemp("models") / "tiny", model_id="tiny-demo")
 
 
 def test_demo_quick_writes_the_report(model_dir, tmp_path):

@@ -140,11 +140,10 @@ def test_on_a_dataset_the_simulator_wrote(tmp_path):
 @pytest.mark.slow
 def test_cli_heldout_scores_a_real_model_dir(dataset, tmp_path):
     """A tiny untrained U-Net saved as a model dir, through `occdiff eval heldout --model` (real engine)."""
-    torch = pytest.importorskip("torch")
-    from occdiff.model.unet import build_unet, make_card, save_model
+    pytest.importorskip("torch")
+    from occdiff.testing import save_untrained_model
 
-    torch.manual_seed(0)
-    model = save_model(tmp_path / "tiny", build_unet("tiny"), make_card("tiny-eval", "tiny", default_steps=2))
+    model = save_untrained_model(tmp_path / "tiny", model_id="tiny-eval", default_steps=2)
     runs = []
     for name in ("a.json", "b.json"):
         out = tmp_path / name

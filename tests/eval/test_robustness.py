@@ -58,11 +58,10 @@ def test_score_cube_diversity_and_iou():
 
 @pytest.mark.slow
 def test_cli_scores_a_real_model_on_variant_datasets(tmp_path):
-    torch = pytest.importorskip("torch")
-    from occdiff.model.unet import build_unet, make_card, save_model
+    pytest.importorskip("torch")
+    from occdiff.testing import save_untrained_model
 
-    torch.manual_seed(0)
-    model = save_model(tmp_path / "tiny", build_unet("tiny"), make_card("tiny-robust", "tiny", default_steps=2))
+    model = save_untrained_model(tmp_path / "tiny", model_id="tiny-robust", default_steps=2)
     data = _write_dataset(tmp_path / "data")
     out = tmp_path / "r.json"
     assert main(["eval", "robustness", "--data", f"base={data}", "--data", f"again={data}", "--model", str(model),

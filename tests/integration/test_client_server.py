@@ -18,7 +18,6 @@ pytest.importorskip("torch")
 from occdiff.client.loadtest import LoadConfig, room_cube, run_loadtest, verify_response  # noqa: E402
 from occdiff.client.transports import ClientConfig, HttpPredictor, PredictionClient  # noqa: E402
 from occdiff.client.transports.zenoh import ZenohPredictor  # noqa: E402
-from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
 from occdiff.shared.cube import CubeGeometry  # noqa: E402
 from occdiff.shared.errors import (  # noqa: E402
     FieldValueError,
@@ -33,16 +32,6 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 TOKEN = "integration-token"
 STEPS = 3
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("models") / "tiny"
-    save_model(path, build_unet("tiny"), make_card("tiny-it", "tiny"))
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +74,7 @@ def request_for(i: int, geometry: CubeGeometry, *, robot_id: str = "it-robot", *
 def test_http_predictor_against_uvicorn(server):
     with HttpPredictor(server.url, token=TOKEN, timeout_s=20) as http:
         info = http.model_info()
-        assert info.model_id == "tiny-it" and info.geometry == CubeGeometry()
+        assert info.model_id == "tiny-test" and info.geometry == CubeGeometry()
         req = request_for(0, info.geometry, n_samples=2, steps=STEPS)
         resp = http.submit(req).result(30)
         assert verify_response(req, resp) == [] and resp.timings.steps == STEPS
@@ -103,7 +92,7 @@ def test_zenoh_predictor_against_the_server(server):
     with ZenohPredictor([server.zenoh_endpoint], timeout_s=20) as zp:
         assert zp.wait_for_servers(1, timeout_s=10) == {"it-a"}
         info = zp.model_info(timeout_s=10)
-        assert info.model_id == "tiny-it"
+        assert info.model_id == "tiny-test"
         # 6 samples: within the server's queue of 8, so none is shed
         reqs = [request_for(i, info.geometry, n_samples=1 + i % 2, steps=STEPS) for i in range(4)]
         futs = [zp.submit(r) for r in reqs]

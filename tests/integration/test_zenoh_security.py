@@ -23,7 +23,6 @@ from occdiff.client.loadtest import room_cube, verify_response  # noqa: E402
 from occdiff.client.transports import ClientConfig, PredictionClient  # noqa: E402
 from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config  # noqa: E402
 from occdiff.commands_router import RouterSettings, router_config  # noqa: E402
-from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
 from occdiff.security import FleetSpec, Identity, issue_certificate, make_ca, write_fleet  # noqa: E402
 from occdiff.shared import keys  # noqa: E402
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode  # noqa: E402
@@ -73,12 +72,8 @@ def fleet(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def secure(fleet, tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    model = tmp_path_factory.mktemp("models") / "tiny"
-    save_model(model, build_unet("tiny"), make_card("tiny-sec", "tiny"))
+def secure(fleet, tiny_model, tmp_path_factory):
+    model = tiny_model
     port = free_port()
     endpoint = f"tls/localhost:{port}"
     router = Router(["--listen", endpoint, "--config", str(fleet / "router.json5")],
@@ -256,7 +251,7 @@ def test_a_forged_reply_is_dropped_and_counted_never_merged(fleet, secure):
         finally:
             stop.set()
             t.join()
-        assert resp.model_id == "tiny-sec" and verify_response(req, resp) == []
+        assert resp.model_id == "tiny-test" and verify_response(req, resp) == []
         deadline = time.monotonic() + 10
         while zp.stats["foreign_replies"] + zp.stats["unmatched_replies"] < sent[0] and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -17,7 +17,6 @@ pytest.importorskip("torch")
 from occdiff.client.loadtest import room_cube, verify_response  # noqa: E402
 from occdiff.client.transports import ClientConfig, PredictionClient  # noqa: E402
 from occdiff.client.transports.zenoh import ZenohPredictor, zenoh_config  # noqa: E402
-from occdiff.model.unet import build_unet, make_card, save_model  # noqa: E402
 from occdiff.shared.errors import ConfigError  # noqa: E402
 from occdiff.shared.protocol import PredictRequest  # noqa: E402
 from occdiff.testing import free_port, start_test_server  # noqa: E402
@@ -49,12 +48,8 @@ def tls_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def tls_server(tls_dir, tmp_path_factory):
-    import torch
-
-    torch.manual_seed(0)
-    model = tmp_path_factory.mktemp("models") / "tiny"
-    save_model(model, build_unet("tiny"), make_card("tiny-tls", "tiny"))
+def tls_server(tls_dir, tiny_model, tmp_path_factory):
+    model = tiny_model
     port = free_port()
     srv = start_test_server(model, zenoh_endpoint=f"tls/localhost:{port}", server_id="tls-a",
                             extra_args=["--zenoh-config", str(tls_dir / "server.json5")],

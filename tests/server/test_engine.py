@@ -109,8 +109,21 @@ def test_run_errors(engine: Engine) -> None:
         engine.run([Job(occupied=both, free=both, n_samples=1, steps=3, sampler="ddpm", seed=0)])
 
 
-def test_warmup(engine: Engine) -> None:
-    engine.warmup(steps=1)
+def test_warmup_runs_one_blank_batch_per_size(engine: Engine, monkeypatch: pytest.MonkeyPatch) -> None:
+    real, seen = engine.run, []
+
+    def run(jobs, **kw):
+        out = real(jobs, **kw)
+        seen.append([(j.n_samples, j.steps, j.sampler, bool(j.occupied.any() or j.free.any())) for j in jobs])
+        assert [o.shape for o in out] == [(j.n_samples, *GEO.shape) for j in jobs]
+        return out
+
+    monkeypatch.setattr(engine, "run", run)
+    engine.warmup(steps=1)  # default sizes: 1 and max_batch_samples (3), one empty job each
+    assert seen == [[(1, 1, "ddpm", False)], [(3, 1, "ddpm", False)]]
+    seen.clear()
+    engine.warmup(steps=50, batch_sizes=(2,))  # steps capped at the card's max_steps (20)
+    assert seen == [[(2, 20, "ddpm", False)]]
 
 
 def test_from_dir_offline_and_missing(model_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

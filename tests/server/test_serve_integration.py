@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import queue
 import threading
@@ -16,23 +15,12 @@ import zenoh
 from occdiff.shared import keys
 from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED
 from occdiff.shared.protocol import CONTENT_TYPE, ErrorReply, PredictRequest, PredictResponse, decode, encode
+from occdiff.shared.zenoh_config import zenoh_config
 from occdiff.testing import free_port, start_test_server
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 MSGPACK = {"content-type": CONTENT_TYPE}
-
-
-@pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
-    import torch
-
-    from occdiff.model.unet import build_unet, make_card, save_model
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "tiny"
-    save_model(path, build_unet("tiny"), make_card("tiny-test", "tiny"))
-    return path
 
 
 def observed_cube(seed: int = 0) -> np.ndarray:
@@ -50,13 +38,7 @@ def request(request_id: str, robot_id: str, *, steps: int = 2, n_samples: int = 
 
 
 def robot_session(endpoint: str) -> zenoh.Session:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    return zenoh.open(cfg)
+    return zenoh.open(zenoh_config("client", connect=[endpoint], listen=[]))
 
 
 def zenoh_roundtrip(session: zenoh.Session, inbox: queue.Queue, req: PredictRequest, server_id: str,
@@ -79,15 +61,15 @@ def metric(url: str, name: str) -> int:
     return int(next(float(line.split()[1]) for line in text.splitlines() if line.startswith(name + " ")))
 
 
-def test_real_engine_same_answer_over_http_and_zenoh_in_process(model_dir):
+def test_real_engine_same_answer_over_http_and_zenoh_in_process(tiny_model):
     from occdiff.server.engine import Engine
     from occdiff.server.serve import serve
     from occdiff.server.settings import Settings
 
-    engine = Engine.from_dir(model_dir, device="cpu", threads=1, max_batch_samples=4)
+    engine = Engine.from_dir(tiny_model, device="cpu", threads=1, max_batch_samples=4)
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
-    cfg = Settings(model=model_dir, http=("127.0.0.1", port), zenoh=endpoint, server_id="real-1",
+    cfg = Settings(model=tiny_model, http=("127.0.0.1", port), zenoh=endpoint, server_id="real-1",
                    max_batch_samples=4, max_queue_samples=16, latency_budget_s=120.0)
     stop, ready = threading.Event(), threading.Event()
     th = threading.Thread(target=serve, args=(engine, cfg), kwargs={"stop": stop, "on_ready": lambda _: ready.set()})
@@ -134,12 +116,12 @@ def _cpu_precision() -> str:
     return "bf16" if bf16_support(torch.device("cpu"))[0] else "fp32"
 
 
-def test_serve_refuses_a_precision_the_cpu_cannot_run(model_dir, tmp_path):
+def test_serve_refuses_a_precision_the_cpu_cannot_run(tiny_model, tmp_path):
     import subprocess
     import sys
 
     env = {**os.environ, "OCCDIFF_CPU_BF16": "0"}  # the no-bf16 path on any CPU
-    proc = subprocess.run([sys.executable, "-m", "occdiff", "serve", "--model", str(model_dir), "--precision", "bf16",
+    proc = subprocess.run([sys.executable, "-m", "occdiff", "serve", "--model", str(tiny_model), "--precision", "bf16",
                            "--http", f"127.0.0.1:{free_port()}", "--zenoh", "off"],
                           capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 2, proc.stderr[-2000:]
@@ -147,11 +129,11 @@ def test_serve_refuses_a_precision_the_cpu_cannot_run(model_dir, tmp_path):
     assert "--precision bf16 cannot run on cpu" in last and "Traceback" not in proc.stderr
 
 
-def test_subprocess_survives_sigkill_restart_and_drains_on_sigterm(model_dir, tmp_path):
+def test_subprocess_survives_sigkill_restart_and_drains_on_sigterm(tiny_model, tmp_path):
     port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     precision = _cpu_precision()  # bf16 where this CPU runs it, else fp32
-    srv = start_test_server(model_dir, http_port=port, zenoh_endpoint=endpoint, server_id="sub-1",
+    srv = start_test_server(tiny_model, http_port=port, zenoh_endpoint=endpoint, server_id="sub-1",
                             extra_args=["--max-batch-samples", "2", "--max-queue-samples", "8", "--precision",
                                         precision],
                             log_dir=tmp_path)

@@ -15,19 +15,14 @@ from server_fakes import make_request, make_stack
 from occdiff.server.zenoh_service import ZenohService, server_config
 from occdiff.shared import keys
 from occdiff.shared.protocol import ErrorReply, PredictResponse, decode, encode
+from occdiff.shared.zenoh_config import zenoh_config
 from occdiff.testing import free_port
 
 pytestmark = pytest.mark.integration
 
 
 def robot_config(endpoint: str) -> zenoh.Config:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    return cfg
+    return zenoh_config("client", connect=[endpoint], listen=[])
 
 
 class Robot:
