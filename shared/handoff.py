@@ -16,6 +16,8 @@ from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
+from occdiff.shared.errors import ConfigError
+
 __all__ = ["HandoffClosed", "HandoffQueue"]
 
 T = TypeVar("T")
@@ -38,7 +40,7 @@ class HandoffQueue(Generic[T]):
     def __init__(self, maxsize: int, *, name: str = "", on_drop: Callable[[T], None] | None = None,
                  wake: threading.Event | None = None) -> None:
         if not isinstance(maxsize, int) or isinstance(maxsize, bool) or maxsize < 1:
-            raise ValueError(f"maxsize must be an int >= 1, got {maxsize!r}")
+            raise ConfigError(f"maxsize must be an int >= 1, got {maxsize!r}", field="maxsize")
         self.maxsize = maxsize
         self.name = name
         self.dropped = 0

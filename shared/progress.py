@@ -22,6 +22,8 @@ from collections.abc import Callable, Iterable, Iterator
 from types import TracebackType
 from typing import IO, Any, Generic, Protocol, TypeVar
 
+from occdiff.shared.errors import ConfigError
+
 __all__ = ["DEFAULT_EVERY_S", "LineProgress", "ProgressBar", "is_terminal", "progress_bar"]
 
 T = TypeVar("T")
@@ -74,7 +76,7 @@ class LineProgress(Generic[T]):
                  unit: str = "it", initial: float = 0, disable: bool = False, file: IO[str] | None = None,
                  every_s: float = DEFAULT_EVERY_S, clock: Callable[[], float] = time.monotonic) -> None:
         if not every_s > 0:
-            raise ValueError(f"every_s must be > 0, got {every_s!r}")
+            raise ConfigError(f"every_s must be > 0, got {every_s!r}", field="every_s")
         if total is None and iterable is not None:
             try:
                 total = len(iterable)  # type: ignore[arg-type]
