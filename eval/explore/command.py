@@ -12,20 +12,13 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from occdiff.client.explore import GAIN_VARIANTS
-    from occdiff.eval.explore.serving import SERVER_HELP
+    from occdiff.eval.explore.serving import SERVER_HELP, add_run_arguments
 
     parser.add_argument("--world", default="env2", help="env1, env2 or an int seed of a procedural building")
     parser.add_argument("--variant", choices=GAIN_VARIANTS, default=None,
                         help="gain variant (default: sensor with --server none, information otherwise)")
     parser.add_argument("--server", default="none", help=f"predictor: {SERVER_HELP} (default none)")
-    parser.add_argument("--model", type=Path, default=None, help="model dir for --server inprocess")
-    parser.add_argument("--threads", type=int, default=1, help="CPU threads of an in-process server")
-    parser.add_argument("--seed", type=int, default=0, help="run seed (LiDAR noise, frontier sampling, diffusion)")
-    parser.add_argument("--budget", type=float, default=200.0, help="path-length budget, metres")
-    parser.add_argument("--coverage-target", type=float, default=0.9, help="stop at this coverage")
-    parser.add_argument("--columns", type=int, default=256, help="LiDAR columns per revolution (64 beams)")
-    parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
-    parser.add_argument("--samples", type=int, default=3, help="samples per RC / FC cube")
+    add_run_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("explore-run"), help="output folder")
     parser.add_argument("--no-pictures", action="store_true", help="skip the PNG")
 

@@ -24,7 +24,7 @@ DEFAULT_VARIANTS = "sensor,blocked,expected,information"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from occdiff.eval.explore.serving import SERVER_HELP
+    from occdiff.eval.explore.serving import SERVER_HELP, add_run_arguments
 
     parser.add_argument("--out", type=Path, default=Path("reports/explore"), help="report folder")
     parser.add_argument("--worlds", default=DEFAULT_WORLDS,
@@ -32,14 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default=DEFAULT_VARIANTS,
                         help=f"gain variants (default {DEFAULT_VARIANTS}); sensor runs without predictions")
     parser.add_argument("--server", default="inprocess", help=f"predictor of the prediction-aware variants: {SERVER_HELP}")
-    parser.add_argument("--model", type=Path, default=None, help="model dir for --server inprocess")
-    parser.add_argument("--threads", type=int, default=1, help="CPU threads of an in-process server")
-    parser.add_argument("--seed", type=int, default=0, help="run seed (LiDAR noise, frontier sampling, diffusion)")
-    parser.add_argument("--budget", type=float, default=200.0, help="path-length budget per run, metres")
-    parser.add_argument("--coverage-target", type=float, default=0.9, help="stop a run at this coverage")
-    parser.add_argument("--columns", type=int, default=256, help="LiDAR columns per revolution (64 beams)")
-    parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
-    parser.add_argument("--samples", type=int, default=3, help="samples per RC / FC cube")
+    add_run_arguments(parser)
     parser.add_argument("--fresh", action="store_true", help="run every (world, variant) again")
     parser.add_argument("--report-only", action="store_true", help="write the report from the runs there")
 

@@ -3,6 +3,7 @@ process, or any running server by URL (HTTP) or Zenoh endpoint."""
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from collections.abc import Iterator
@@ -12,10 +13,23 @@ from typing import Any
 
 from occdiff.shared.errors import ConfigError
 
-__all__ = ["SERVER_HELP", "predictor"]
+__all__ = ["SERVER_HELP", "add_run_arguments", "predictor"]
 
 SERVER_HELP = ("none (sensor only), inprocess (serve --model in this process; default the shipped "
                "models/occdiff-cpu), an HTTP URL (http://HOST:PORT) or a Zenoh endpoint (tcp/HOST:PORT)")
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of one exploration run that ``occdiff explore`` and ``occdiff eval explore`` share: the
+    in-process server, the seed, the budget and stop, the LiDAR and the prediction rounds."""
+    parser.add_argument("--model", type=Path, default=None, help="model dir for --server inprocess")
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads of an in-process server")
+    parser.add_argument("--seed", type=int, default=0, help="run seed (LiDAR noise, frontier sampling, diffusion)")
+    parser.add_argument("--budget", type=float, default=200.0, help="path-length budget of a run, metres")
+    parser.add_argument("--coverage-target", type=float, default=0.9, help="stop a run at this coverage")
+    parser.add_argument("--columns", type=int, default=256, help="LiDAR columns per revolution (64 beams)")
+    parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
+    parser.add_argument("--samples", type=int, default=3, help="samples per RC / FC cube")
 
 
 @contextmanager
