@@ -12,10 +12,14 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY occdiff/ occdiff/
 COPY shared/ shared/
+COPY model/ model/
 COPY server/ server/
+COPY train/ train/
 COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/
+COPY testing/ testing/
+COPY bench/ bench/
 # the robot image must never carry torch (checked here, at build time)
 RUN pip install --no-cache-dir "./[client,sim]" \
     && occdiff --version \

@@ -48,10 +48,14 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY occdiff/ occdiff/
 COPY shared/ shared/
+COPY model/ model/
 COPY server/ server/
+COPY train/ train/
 COPY client/ client/
 COPY sim/ sim/
 COPY eval/ eval/
+COPY testing/ testing/
+COPY bench/ bench/
 # a regular (not editable) install: the image holds no source tree at run time
 RUN pip install --no-cache-dir "./[server]" && occdiff --version
 

@@ -5,18 +5,26 @@
 - ``occdiff/v1/predictions/{robot_id}``: servers publish every result and error for that robot, each
   with the server's id as its Zenoh attachment (:func:`origin_attachment`), so a robot can drop a reply
   from a server it did not ask.
+- ``occdiff/v1/servers/{server_id}/model``: a server's queryable answering its model description (JSON, as
+  ``GET /v1/model``).
 """
 
 from __future__ import annotations
 
 import re
 
+from occdiff.shared.errors import ConfigError
+
 __all__ = [
+    "ID_CHARS",
+    "MAX_ID_LENGTH",
+    "MODEL_SUFFIX",
     "PREFIX",
     "SERVERS_WILDCARD",
     "predictions_key",
     "requests_key",
     "requests_wildcard",
+    "model_key",
     "server_id_from_token",
     "origin_attachment",
     "origin_from_attachment",
@@ -26,18 +34,30 @@ __all__ = [
 
 PREFIX = "occdiff/v1"
 SERVERS_WILDCARD = f"{PREFIX}/servers/*"
-_ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+#: the characters of an id (robot, server, model, request): never a key-expression separator or wildcard
+ID_CHARS = r"A-Za-z0-9_.\-"
+MAX_ID_LENGTH = 128
+_ID_RE = re.compile(rf"^[{ID_CHARS}]{{1,{MAX_ID_LENGTH}}}$")
 
 
 def validate_id(value: str, what: str = "id") -> str:
-    """An id usable as one key-expression chunk (no ``/``, ``*``, ``$``, ``?`` or ``#``)."""
+    """An id usable as one key-expression chunk (no ``/``, ``*``, ``$``, ``?`` or ``#``); a
+    :class:`~occdiff.shared.errors.ConfigError` naming ``what`` when it is not one."""
     if not isinstance(value, str) or not _ID_RE.match(value):
-        raise ValueError(f"{what} must be 1-128 characters of [A-Za-z0-9_.-], got {value!r}")
+        raise ConfigError(f"{what} must be 1-{MAX_ID_LENGTH} characters of [A-Za-z0-9_.-], got {value!r}", field=what)
     return value
 
 
 def server_token_key(server_id: str) -> str:
     return f"{PREFIX}/servers/{validate_id(server_id, 'server_id')}"
+
+
+MODEL_SUFFIX = "model"
+
+
+def model_key(server_id: str) -> str:
+    """Key of a server's model-description queryable."""
+    return f"{server_token_key(server_id)}/{MODEL_SUFFIX}"
 
 
 def requests_key(server_id: str, robot_id: str) -> str:

@@ -34,7 +34,13 @@ from occdiff.shared.errors import (
     ShuttingDown,
     TransportError,
 )
-from occdiff.shared.protocol import MAX_SAMPLES, MAX_STEPS, SAMPLERS, PredictRequest, PredictResponse
+from occdiff.shared.protocol import (
+    MAX_SAMPLES,
+    MAX_STEPS,
+    SAMPLERS,
+    PredictRequest,
+    PredictResponse,
+)
 
 __all__ = [
     "ModelInfo",

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from occdiff.shared.machine import describe_machine
 
 __all__ = ["paired", "write_report"]
 
@@ -187,9 +188,7 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
                key=lambda c: (not c["failed_worlds"], c["mean_saving"]), default=None)
     complete = [w for w in worlds if all((w, v) in runs for v in variants)]
     results = {"worlds": worlds, "worlds_complete": complete, "variants": variants, "settings": settings,
-               "server": server, "command": command, "machine": {"platform": platform.platform(),
-                                                                  "processor": platform.processor(),
-                                                                  "python": platform.python_version()},
+               "server": server, "command": command, "machine": describe_machine(),
                "aggregate": aggregate, "comparisons": comparisons, "best": best, "runs": per_run,
                "report_wall_s": round(wall_s, 1)}
     (out / "results.json").write_text(json.dumps(results, indent=1))
@@ -265,7 +264,7 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               "- The planner step's time inside these runs (table above) includes buildings larger than a "
               "40 m x 15 m floor, the in-process server's engine thread competing for the same CPU and, when no "
               "goal was left, a second try at a smaller clearance; the 200 ms target is measured on its own by "
-              "`bench/bench_explore.py` (`bench/results/explore-planner-cpu.json`)."]
+              "`bench/explore.py` (`bench/results/explore-planner-cpu.json`)."]
     if same:
         lines.append("- Runs that drove exactly the path of `blocked`: " + ", ".join(
             f"`{v}` {n} of {len(worlds)}" for v, n in same.items()) + " (with the model card's one step the "

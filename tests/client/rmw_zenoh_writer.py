@@ -6,13 +6,13 @@ cached (advanced) publisher that late subscribers query."""
 
 from __future__ import annotations
 
-import json
-import socket
 import struct
 import time
 
 import zenoh
 import zenoh.ext
+
+from occdiff.shared.zenoh_config import zenoh_config
 
 # golden strings: rmw_zenoh on Jazzy / Kilted / Rolling (RIHS01) and Humble (no type hashes)
 HASHES = {
@@ -32,12 +32,6 @@ DDS = {
 }
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 # batches of 64 kB a link may queue (Zenoh's default: 2, less than one 190 kB test cloud; the most: 16)
 QUEUE_BATCHES = 16
 
@@ -47,16 +41,11 @@ def zconfig(mode: str, endpoint: str) -> zenoh.Config:
     congestion control *drop* (rmw_zenoh's), a sample that finds the queue full is dropped once the
     link's sender has not drained it within 1 ms (50 ms for a fragmented one), which a loaded CPU
     can stall for; the tests that count losses make them on purpose (sequence numbers skipped)."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("transport/link/tx/queue/size/data", str(QUEUE_BATCHES))
-    cfg.insert_json5("mode", json.dumps(mode))
     if mode == "router":
-        cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        cfg = zenoh_config("router", listen=[endpoint])
     else:
-        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
+        cfg = zenoh_config(mode, connect=[endpoint], listen=[])  # type: ignore[arg-type]
+    cfg.insert_json5("transport/link/tx/queue/size/data", str(QUEUE_BATCHES))
     cfg.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     return cfg
 

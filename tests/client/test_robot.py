@@ -13,9 +13,10 @@ import pytest
 
 from occdiff.cli import main as cli_main
 from occdiff.client.frontiers import FrontierConfig
-from occdiff.client.robot import RegionTracker, RobotConfig, RobotLoop, occupancy_scores
+from occdiff.client.robot import RobotConfig, RobotLoop
 from occdiff.client.robot_cli import parse_servers
 from occdiff.client.scans import Frame, LidarSettings, SimulatedSource
+from occdiff.client.scoring import RegionTracker, occupancy_scores
 from occdiff.shared.errors import ConfigError, GeometryError
 
 LIDAR = LidarSettings(columns=256)
@@ -154,21 +155,8 @@ def test_occdiff_robot_reports_bad_input(tmp_path, capsys):
 # ------------------------------------------------------------------------------------ with a real server
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    pytest.importorskip("torch")
-    import torch
-
-    from occdiff.server.model import build_unet, make_card, save_model
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("models") / "tiny"
-    save_model(path, build_unet("tiny"), make_card("tiny-robot", "tiny"))
-    return path
-
-
-@pytest.fixture(scope="module")
 def server(tiny_model, tmp_path_factory):
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.testing import free_port, start_test_server
 
     srv = start_test_server(tiny_model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
                             server_id="robot-it", extra_args=["--max-queue-samples", "32"],
@@ -204,7 +192,7 @@ def test_occdiff_robot_against_the_real_server(server, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     p = m["predictions"]
     assert p["ok"] >= 2 and p["ok"] == p["submitted"] and p["by_kind"]["rc"]["ok"] >= 1
-    assert m["model_id"] == "tiny-robot" and m["status"] == "available"
+    assert m["model_id"] == "tiny-test" and m["status"] == "available"
     assert m["map"]["pmm"]["predicted_voxels"] > 0 and m["map"]["osmm"]["predicted_voxels"] > 0
     assert set(m["final"]["explored"]) == {"bl", "pmm", "osmm"} and "frontier" in m["final"]
     assert (out / "snapshot-00.png").is_file() and (out / "overview.png").is_file()
@@ -391,7 +379,7 @@ def test_a_run_where_every_prediction_fails_exits_1_with_the_whole_reason(tmp_pa
 def small_batch_server(tiny_model, tmp_path_factory):
     """2 samples per batch and per request (a queue of 2), a 4.5 s latency budget: the setting every
     default robot request once failed against (``bad_value``: 3 samples asked for)."""
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.testing import free_port, start_test_server
 
     with start_test_server(tiny_model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
                            server_id="robot-b2", extra_args=["--max-batch-samples", "2", "--max-queue-samples", "2",

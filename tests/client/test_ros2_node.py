@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 import zenoh
 from bag_writers import write_bag
-from rmw_zenoh_writer import DDS, HASHES, FakeRobot, free_port, zconfig
+from rmw_zenoh_writer import DDS, HASHES, FakeRobot, zconfig
 
 from occdiff.client.recordings import open_recording
 from occdiff.client.robot import RobotConfig, RobotLoop
 from occdiff.client.ros2.node import RosConfig, RosRobot
 from occdiff.client.ros2.octree import read_binary_octree
 from occdiff.client.scans import LidarSettings, SimulatedSource
-from occdiff.server.testing import start_test_server
+from occdiff.testing import free_port, start_test_server
 
 pytestmark = pytest.mark.integration
 
@@ -232,7 +232,7 @@ def prediction_server(tmp_path_factory):
     else:
         import torch
 
-        from occdiff.server.model import build_unet, make_card, save_model
+        from occdiff.model.unet import build_unet, make_card, save_model
 
         torch.manual_seed(0)
         model = tmp_path_factory.mktemp("models") / "tiny"

@@ -272,8 +272,8 @@ def tiny_server(tmp_path_factory):
     pytest.importorskip("torch")
     import torch
 
-    from occdiff.server.model import build_unet, make_card, save_model
-    from occdiff.server.testing import free_port, start_test_server
+    from occdiff.model.unet import build_unet, make_card, save_model
+    from occdiff.testing import free_port, start_test_server
 
     torch.manual_seed(0)
     model = tmp_path_factory.mktemp("models") / "tiny"
@@ -359,7 +359,7 @@ def _other_address() -> str | None:
 @pytest.mark.integration
 def test_a_served_view_listens_on_loopback_only_and_stops_at_the_end(capsys):
     from occdiff.client.view.rerun_sink import RerunSink
-    from occdiff.server.testing import free_port
+    from occdiff.testing import free_port
 
     web, grpc = free_port(), free_port()
     sink = RerunSink(parse_view(f"rerun+serve:{web}:{grpc}"), command="occdiff test")
@@ -425,8 +425,8 @@ def test_occdiff_ros_records_the_live_map(tmp_path, capsys):
     from rosbags.rosbag2 import Reader
 
     from occdiff.client.scans import LidarSettings, SimulatedSource
-    from occdiff.server.testing import free_port
     from occdiff.sim.buildings import make_world
+    from occdiff.testing import free_port
 
     frames = list(SimulatedSource(make_world("env2"), LidarSettings(columns=128), max_frames=3))
     bag = write_bag(tmp_path / "bag", frames, ros1=False, poses="tf")
@@ -476,7 +476,7 @@ def test_rerun_mode_streams_to_a_viewer_already_listening(tmp_path, capsys):
     import signal
 
     from occdiff.client.view.rerun_sink import rerun_binary
-    from occdiff.server.testing import free_port
+    from occdiff.testing import free_port
 
     port, got = free_port(), tmp_path / "received.rrd"
     viewer = subprocess.Popen([rerun_binary(), "--bind", "127.0.0.1", "--port", str(port), "--save", str(got)],
@@ -502,7 +502,7 @@ def test_rerun_mode_streams_to_a_viewer_already_listening(tmp_path, capsys):
 @needs_rerun
 @pytest.mark.integration
 def test_a_viewer_that_cannot_open_its_window_is_one_clear_error(monkeypatch, tmp_path, capsys):
-    from occdiff.server.testing import free_port
+    from occdiff.testing import free_port
 
     if not sys.platform.startswith("linux"):
         pytest.skip("an X display name is a Linux notion here")

@@ -1,0 +1,242 @@
+"""Training: the learning-rate schedule, the data reader, and real two-step runs on the tiny preset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from occdiff.cli import main  # noqa: E402
+from occdiff.model.unet import CARD_FILE, load_model  # noqa: E402
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry  # noqa: E402
+from occdiff.shared.errors import DataError, FieldValueError, ModelError  # noqa: E402
+from occdiff.train.data import augment_batch, hide_observations, load_cubes  # noqa: E402
+from occdiff.train.trainer import TrainConfig, lr_at, train  # noqa: E402
+
+GEO = CubeGeometry(shape=(5, 16, 16), voxel_size=0.1, z_below=0.3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _cubes(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Floor + one wall per cube as truth; the observation keeps a random half of it."""
+    truth = np.full((n, *GEO.shape), FREE, dtype=np.uint8)
+    truth[:, 0] = OCCUPIED
+    for i in range(n):
+        truth[i, :, int(rng.integers(2, 14)), :] = OCCUPIED
+    observed = truth.copy()
+    observed[:, :, :, 8:] = UNKNOWN
+    return truth, observed
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    rng = np.random.default_rng(0)
+    for split, n in (("train", 6), ("val", 4)):
+        (root / split).mkdir()
+        truth, observed = _cubes(n, rng)
+        np.savez_compressed(root / split / "shard-00000.npz", truth=truth, observed=observed,
+                            origin=np.zeros((n, 3), np.int64), world=np.arange(n, dtype=np.int32),
+                            kind=(np.arange(n) % 2).astype(np.uint8))
+    manifest = {"format": "occdiff-dataset/1", "geometry": GEO.to_dict(), "version": 1}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def test_lr_warms_up_then_follows_a_cosine() -> None:
+    cfg = TrainConfig(data=Path("."), out=Path("m"), steps=1500, warmup_steps=500, lr=1e-4, lr_start=1e-6)
+    assert lr_at(0, cfg) == pytest.approx(1e-6)
+    assert lr_at(250, cfg) == pytest.approx((1e-6 + 1e-4) / 2)
+    assert lr_at(500, cfg) == pytest.approx(1e-4)
+    assert lr_at(1000, cfg) == pytest.approx(0.5e-4)
+    assert lr_at(1500, cfg) == pytest.approx(0.0, abs=1e-12)
+    assert lr_at(5000, cfg) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(FieldValueError, match="prediction_type"):
+        TrainConfig(data=Path("."), out=Path("m"), prediction_type="x0")
+    with pytest.raises(FieldValueError, match="batch_size"):
+        TrainConfig(data=Path("."), out=Path("m"), batch_size=0)
+    with pytest.raises(FieldValueError, match="clipped"):
+        TrainConfig(data=Path("."), out=Path("m"), loss="clipped", prediction_type="epsilon")
+    with pytest.raises(FieldValueError, match="init_from"):
+        TrainConfig(data=Path("."), out=Path("m"), resume=True, init_from=Path("x"))
+    with pytest.raises(FieldValueError, match="geometric_prior") as exc:
+        TrainConfig(data=Path("."), out=Path("m"), prior_skip=0.5, prediction_type="sample",
+                    model_type="conditioned")
+    assert exc.value.field == "prior_skip"
+    with pytest.raises(FieldValueError, match="t_min"):
+        TrainConfig(data=Path("."), out=Path("m"), t_min=1000)
+    with pytest.raises(FieldValueError, match="precision"):
+        TrainConfig(data=Path("."), out=Path("m"), precision="fp8")
+
+
+def test_load_cubes_roundtrips_and_filters(dataset: Path) -> None:
+    s = load_cubes(dataset, "train")
+    assert len(s) == 6 and s.shape == GEO.shape
+    truth, occ, free = s.batch([0, 3])
+    with np.load(dataset / "train" / "shard-00000.npz") as z:
+        assert np.array_equal(truth, z["truth"][[0, 3]] == OCCUPIED)
+        assert np.array_equal(occ, z["observed"][[0, 3]] == OCCUPIED)
+        assert np.array_equal(free, z["observed"][[0, 3]] == FREE)
+        assert np.array_equal(s.observed_ternary([1]), z["observed"][[1]])
+    assert len(load_cubes(dataset, "train", kinds=("fc",))) == 3
+    assert len(load_cubes(dataset, "train", limit=4)) == 4
+    with pytest.raises(DataError, match="no shard"):
+        load_cubes(dataset, "test")
+    with pytest.raises(DataError, match="unknown cube kind"):
+        load_cubes(dataset, "train", kinds=("sideways",))
+
+
+def test_augment_keeps_truth_and_observation_aligned() -> None:
+    rng = np.random.default_rng(1)
+    a = rng.random((8, 3, 16, 16)) < 0.3
+    b = a.copy()
+    ra, rb = augment_batch((a, b), rng)
+    assert np.array_equal(ra, rb) and not np.array_equal(ra, a)
+    assert np.array_equal(ra.sum(axis=(1, 2, 3)), a.sum(axis=(1, 2, 3)))  # a permutation of voxels
+    occ, free = hide_observations(a, ~a, rng, 1.0)
+    assert (occ <= a).all() and (free <= ~a).all() and (occ | free).sum() < a.size
+
+
+@pytest.mark.slow
+def test_two_step_tiny_run_writes_a_loadable_model_and_resumes(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "tiny-model"
+    ckpt = tmp_path / "ckpt" / "checkpoint.pt"
+    cond = ("observed_occupied", "observed_free", "geometric_prior")
+    cfg = TrainConfig(data=dataset, out=out, preset="tiny", model_type="conditioned", prediction_type="sample",
+                      steps=2, batch_size=2, warmup_steps=1, checkpoint=ckpt, eval_every=2, eval_cubes=2,
+                      eval_steps=2, observed_weight=0.1, hide_prob=0.5, command="test", condition=cond, crop=8,
+                      timestep_spacing="trailing", loss="clipped")
+    summary = train(cfg, progress=False)
+    assert summary["step"] == 2 and len(summary["evals"]) == 1
+    unet, card = load_model(out)
+    assert card.preset == "tiny" and card.model_type == "conditioned" and card.prediction_type == "sample"
+    assert card.training["steps"] == 2 and card.training["command"] == "test"
+    assert card.cube_geometry == GEO and -1.0 < card.threshold < 1.0
+    assert card.training["val_curve"][0]["step"] == 2
+    assert (out / "loss_curve.png").stat().st_size > 1000 and ckpt.exists()
+    assert next(unet.parameters()).dtype == torch.float32  # fp16 on disk, float32 when loaded
+    assert card.condition == cond and card.scheduler["timestep_spacing"] == "trailing"
+    assert card.training["crop"] == 8 and card.training["train_cubes"] == 6
+    # the server's engine runs what training wrote, keeping every observation
+    from occdiff.server.engine import Engine
+
+    with np.load(dataset / "val" / "shard-00000.npz") as z:
+        observed = z["observed"][0]
+    pred = Engine.from_dir(out, device="cpu", threads=1).predict_cube(observed, steps=2, sampler="ddim")
+    assert pred.shape == (1, *GEO.shape)
+    assert pred[0][observed == OCCUPIED].all() and not pred[0][observed == FREE].any()
+    # resume from the checkpoint: one more step, same history
+    more = train(TrainConfig(**{**vars(cfg), "steps": 3, "resume": True, "eval_every": 0}), progress=False)
+    assert more["step"] == 3 and more["steps_this_run"] == 1
+    # continue from the model dir's weights (the committed-weights path)
+    again = train(TrainConfig(**{**vars(cfg), "steps": 4, "init_from": out, "out": tmp_path / "m2",
+                                 "eval_every": 0, "checkpoint": tmp_path / "c2.pt"}), progress=False)
+    assert again["step"] == 4
+    card2 = json.loads((tmp_path / "m2" / CARD_FILE).read_text())
+    assert len(card2["training"]["segments"]) == 3
+    with pytest.raises(ModelError, match="conditioned"):
+        train(TrainConfig(**{**vars(cfg), "model_type": "unconditional", "condition": None, "init_from": out,
+                             "steps": 5,
+                             "out": tmp_path / "m3", "eval_every": 0}), progress=False)
+
+
+@pytest.mark.slow
+def test_cli_trains_unconditional_epsilon(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli-model"
+    rc = main(["train", "--data", str(dataset), "--out", str(out), "--preset", "tiny", "--steps", "2",
+               "--batch-size", "2", "--checkpoint", str(tmp_path / "ck.pt"), "--no-progress", "--threads", "1"])
+    assert rc == 0
+    _, card = load_model(out)
+    assert card.model_type == "unconditional" and card.prediction_type == "epsilon"
+    assert card.training["optimizer"]["lr_start"] == 1e-6 and card.training["optimizer"]["warmup_steps"] == 500
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(out), "--preset", "tiny"]) == 2
+
+
+@pytest.mark.slow
+def test_cli_trains_a_prior_skip_model_in_bf16_at_high_t(dataset: Path, tmp_path: Path,
+                                                         requires_cpu_bf16: None) -> None:
+    out = tmp_path / "skip-model"
+    rc = main(["train", "--data", str(dataset), "--out", str(out), "--preset", "tiny", "--steps", "2",
+               "--batch-size", "2", "--model-type", "conditioned", "--prediction-type", "sample",
+               "--condition", "observed_occupied,observed_free,geometric_prior", "--prior-skip", "0.5",
+               "--t-min", "900", "--precision", "bf16", "--checkpoint", str(tmp_path / "ck.pt"),
+               "--no-progress", "--threads", "1"])
+    assert rc == 0
+    unet, card = load_model(out)
+    assert card.prior_skip == 0.5 and card.training["loss"]["t_min"] == 900
+    assert card.training["precision"] == "bf16 autocast"
+    # the output convolution started at zero and moved by two small steps only
+    assert float(unet.conv_out.weight.detach().float().abs().max()) < 1e-3  # random init: ~0.12
+    # continuing needs the same skip
+    rc = main(["train", "--data", str(dataset), "--out", str(tmp_path / "m2"), "--preset", "tiny", "--steps", "3",
+               "--batch-size", "2", "--model-type", "conditioned", "--prediction-type", "sample",
+               "--condition", "observed_occupied,observed_free,geometric_prior", "--init-from", str(out),
+               "--checkpoint", str(tmp_path / "ck2.pt"), "--no-progress", "--threads", "1"])
+    assert rc == 2
+
+
+def test_cli_refuses_bf16_training_on_a_cpu_without_it(dataset: Path, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("OCCDIFF_CPU_BF16", "0")  # the no-bf16 path, on any CPU
+    rc = main(["train", "--data", str(dataset), "--out", str(tmp_path / "m"), "--preset", "tiny", "--steps", "1",
+               "--batch-size", "2", "--precision", "bf16", "--checkpoint", str(tmp_path / "ck.pt"),
+               "--no-progress", "--threads", "1"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--precision bf16 cannot run on cpu" in err[0]
+    assert not (tmp_path / "m").exists()
+
+
+def test_validation_runs_the_stochastic_sampler_the_model_is_served_with(dataset: Path) -> None:
+    from occdiff.model.sampler import row_generators, sample_inpainting
+    from occdiff.model.unet import build_unet, make_card
+    from occdiff.train.validation import ValidationSet, inpaint, validate
+
+    torch.manual_seed(0)
+    unet = build_unet("tiny", geometry=GEO)
+    val = ValidationSet.load(dataset, 2)
+    _, occ, free = val.cubes["fc"]
+    card = make_card("t", "tiny", geometry=GEO)
+    a = inpaint(unet, card, occ, free, steps=3, seed=1, sampler="ddpm")
+    b = inpaint(unet, card, occ, free, steps=3, seed=1, sampler="ddpm")
+    c = inpaint(unet, card, occ, free, steps=3, seed=1, sampler="ddim")
+    assert np.array_equal(a, b) and not np.array_equal(a, c)  # seeded, and not DDIM's deterministic path
+    assert np.all(a[occ] == 1.0) and np.all(a[free] == -1.0)
+    # the very sampler the server runs: its thresholded output is the values above the card's threshold
+    with torch.inference_mode():
+        served = sample_inpainting(unet, card, torch.from_numpy(occ), torch.from_numpy(free),
+                                   row_generators(1, len(occ), torch.device("cpu")), steps=3, sampler="ddpm")
+    assert np.array_equal(served.numpy(), np.where(occ | free, occ, a > card.threshold))
+    res = validate(unet, card, val, steps=2, seed=0, sampler="ddpm")
+    assert -1.0 < res["threshold"] < 1.0 and 0.0 <= res["fc"] <= 1.0
+    with pytest.raises(FieldValueError, match="eval_sampler"):
+        TrainConfig(data=Path("."), out=Path("m"), eval_sampler="euler")
+
+
+def test_the_card_records_the_training_data_ranges() -> None:
+    from occdiff.train.trainer import training_ranges
+
+    old = {"params": {}}  # a dataset made before the robustness parameters existed
+    mixed = {"params": {"sensor_height": [0.3, 1.6], "yaw_deg": [0.0, 90.0], "source_voxel": [0.05, 0.2],
+                        "dropout": [0.0, 0.2], "occupied_only": 0.2}}
+    r = training_ranges([mixed, old])
+    assert r["sensor_height_m"] == [0.3, 1.6] and r["yaw_deg"] == [0.0, 90.0]
+    assert r["source_voxel_m"] == [0.05, 0.2] and r["occupied_only_share"] == [0.0, 0.2]
+    assert training_ranges([old])["sensor_height_m"] == [0.9, 1.1]
+    from occdiff.sim.dataset import DatasetParams
+    from occdiff.train.trainer import _DATASET_DEFAULTS
+
+    # what the trainer assumes for old datasets is what the simulator generated them with
+    assert {k: tuple(getattr(DatasetParams(), k)) for k in _DATASET_DEFAULTS} == _DATASET_DEFAULTS
