@@ -60,6 +60,7 @@ from occdiff.shared.errors import (
     UnknownField,
     VersionMismatch,
 )
+from occdiff.shared.keys import ID_CHARS, MAX_ID_LENGTH
 
 __all__ = [
     "CONTENT_TYPE",
@@ -92,7 +93,6 @@ CONTENT_TYPE: Final = "application/x-msgpack"
 MAX_MESSAGE_BYTES: Final = 8 * 1024 * 1024
 MAX_SAMPLES: Final = 16
 MAX_STEPS: Final = 1000
-MAX_ID_LENGTH: Final = 128
 MAX_DEADLINE_S: Final = 3600.0
 MAX_BATCH_ITEMS: Final = 256
 Sampler = Literal["ddpm", "ddim", "dpmsolver"]
@@ -100,7 +100,7 @@ SAMPLERS: Final[tuple[str, ...]] = get_args(Sampler)
 
 # ------------------------------------------------------------------------------------------ field types
 
-Id = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=MAX_ID_LENGTH,
+Id = Annotated[str, Meta(pattern=rf"^[{ID_CHARS}]+$", max_length=MAX_ID_LENGTH,
                          description=f"1-{MAX_ID_LENGTH} characters of [A-Za-z0-9_.-]")]  # safe in a Zenoh key
 _Int32 = Annotated[int, Meta(ge=-(1 << 31), le=(1 << 31) - 1)]
 Origin = Annotated[tuple[_Int32, _Int32, _Int32],
