@@ -163,28 +163,19 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr_min + (cfg.lr - cfg.lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
-class _EMA:
-    """Exponential moving average of a module's parameters, fp32, with the usual warm-up
-    ``decay_t = min(decay, (1 + t) / (10 + t))`` so a short run's EMA is not its initialisation."""
+def _ema(module: Any, decay: float) -> Any:
+    """diffusers' EMA of ``module``'s parameters with its usual warm-up, ``decay_t = min(decay, (1 + t) / (10 +
+    t))`` at optimizer step ``t`` (:func:`_ema_step`), so that a short run's EMA is not its initialisation."""
+    from diffusers.training_utils import EMAModel
 
-    def __init__(self, module: Any, decay: float) -> None:
-        self.decay = decay
-        self.shadow = [p.detach().float().clone() for p in module.parameters()]
+    return EMAModel(module.parameters(), decay=decay)
 
-    def update(self, module: Any, step: int) -> None:
-        import torch
 
-        d = min(self.decay, (1.0 + step) / (10.0 + step))
-        with torch.no_grad():
-            for s, p in zip(self.shadow, module.parameters(), strict=True):
-                s.mul_(d).add_(p.detach().float(), alpha=1.0 - d)
-
-    def copy_to(self, module: Any) -> None:
-        import torch
-
-        with torch.no_grad():
-            for s, p in zip(self.shadow, module.parameters(), strict=True):
-                p.copy_(s.to(p.dtype))
+def _ema_step(ema: Any, module: Any, step: int) -> None:
+    """Fold ``module``'s parameters after optimizer step ``step`` (0-based) into ``ema``. The step is set,
+    not counted, so a resumed run continues the same decay schedule."""
+    ema.optimization_step = step
+    ema.step(module.parameters())
 
 
 def prior_identity_init(unet: Any, nz: int, condition: tuple[str, ...], *, norm_gain: float = 10.0,
@@ -300,7 +291,7 @@ def _card(cfg: TrainConfig, scheduler: Any, geometry: Any, **fields: Any) -> Any
                      **fields)
 
 
-def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: Any, state: dict[str, Any],
+def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: Any, state: dict[str, Any],
               hardware: str) -> None:
     """Write the model dir: EMA weights as fp16, the card, the loss curve."""
     import copy
@@ -311,7 +302,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: _EMA, scheduler: Any, geometry: 
     from occdiff.model.unet import save_model
 
     shipped = copy.deepcopy(unet).to("cpu")
-    ema.copy_to(shipped)
+    ema.copy_to(shipped.parameters())
     level = dlogging.get_verbosity()
     dlogging.set_verbosity_error()  # its note on casting with to() concerns fp16 inference, not storage
     try:
@@ -382,14 +373,14 @@ def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:
     return out
 
 
-def _save_checkpoint(cfg: TrainConfig, unet: Any, ema: _EMA, opt: Any, state: dict[str, Any],
+def _save_checkpoint(cfg: TrainConfig, unet: Any, ema: Any, opt: Any, state: dict[str, Any],
                      rng: Any, gen: Any) -> None:
     import torch
 
     path = cfg.checkpoint_path
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": unet.state_dict(), "ema": ema.shadow, "opt": opt.state_dict(), "state": state,
+    torch.save({"model": unet.state_dict(), "ema": ema.shadow_params, "opt": opt.state_dict(), "state": state,
                 "numpy_rng": rng.bit_generator.state, "torch_rng": gen.get_state(),
                 "config": {k: str(v) for k, v in vars(cfg).items()}}, tmp)
     tmp.replace(path)  # atomic: a kill mid-write never leaves a broken checkpoint
@@ -456,7 +447,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     state: dict[str, Any] = {"train_cubes": len(data), "step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
                              "manifest_summary": {k: manifest[k] for k in ("generator", "version", "counts")
                                                   if k in manifest}, "training_ranges": ranges}
-    ema: _EMA
+    ema: Any
     ckpt = cfg.checkpoint_path
     if cfg.resume and ckpt.exists():
         try:
@@ -465,8 +456,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             opt.load_state_dict(blob["opt"])
         except (OSError, RuntimeError, KeyError) as exc:
             raise ModelError(f"{ckpt}: cannot resume from this checkpoint: {exc}") from None
-        ema = _EMA(unet, cfg.ema_decay)
-        ema.shadow = [s.to(device) for s in blob["ema"]]
+        ema = _ema(unet, cfg.ema_decay)
+        ema.shadow_params = [s.to(device) for s in blob["ema"]]
         state = blob["state"]
         rng.bit_generator.state = blob["numpy_rng"]
         gen.set_state(blob["torch_rng"])
@@ -483,7 +474,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             unet.load_state_dict({k: v.float() for k, v in src.state_dict().items()})
         except RuntimeError as exc:
             raise ModelError(f"{cfg.init_from}: weights do not fit this architecture: {exc}") from None
-        ema = _EMA(unet, cfg.ema_decay)
+        ema = _ema(unet, cfg.ema_decay)
         old = dict(src_card.training or {})
         state["step"] = int(old.get("steps", 0))
         state["wall_s"] = float(old.get("wall_time_s", 0.0))
@@ -501,7 +492,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             with torch.no_grad():  # start exactly at the prior skip term
                 unet.conv_out.weight.zero_()
                 unet.conv_out.bias.zero_()
-        ema = _EMA(unet, cfg.ema_decay)
+        ema = _ema(unet, cfg.ema_decay)
     hardware = _hardware(device)
     state["train_cubes"] = len(data)
     state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
@@ -527,7 +518,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         import copy
 
         probe = copy.deepcopy(unet)
-        ema.copy_to(probe)
+        ema.copy_to(probe.parameters())
         res = validate(probe, _card(cfg, scheduler, geometry), val, steps=cfg.eval_steps, seed=cfg.seed,
                        sampler=cfg.eval_sampler)
         res["step"] = state["step"]
@@ -580,7 +571,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(unet.parameters(), cfg.grad_clip)
             opt.step()
-            ema.update(unet, step)
+            _ema_step(ema, unet, step)
             state["step"] = step + 1
             lv = float(loss.detach())
             if not math.isfinite(lv):

@@ -240,3 +240,34 @@ def test_the_card_records_the_training_data_ranges() -> None:
 
     # what the trainer assumes for old datasets is what the simulator generated them with
     assert {k: tuple(getattr(DatasetParams(), k)) for k in _DATASET_DEFAULTS} == _DATASET_DEFAULTS
+
+
+def test_ema_follows_the_warm_up_schedule_and_resumes_on_it() -> None:
+    import torch
+
+    from occdiff.train.trainer import _ema, _ema_step
+
+    m = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        m.weight.fill_(0.0)
+    ema = _ema(m, 0.5)
+    want = 0.0
+    for step, value in enumerate([4.0, 8.0, 2.0, 6.0]):
+        with torch.no_grad():
+            m.weight.fill_(value)
+        _ema_step(ema, m, step)
+        # decay_t = min(0.5, (1 + t) / (10 + t)), and the very first step takes the weights as they are
+        d = 0.0 if step == 0 else min(0.5, (1 + step) / (10 + step))
+        want = d * want + (1 - d) * value
+        assert float(ema.shadow_params[0]) == pytest.approx(want)
+    # a run resumed from the shadow and the step continues the same schedule
+    again = _ema(m, 0.5)
+    again.shadow_params = [p.clone() for p in ema.shadow_params]
+    with torch.no_grad():
+        m.weight.fill_(10.0)
+    _ema_step(again, m, 4)
+    d4 = min(0.5, 5 / 14)
+    assert float(again.shadow_params[0]) == pytest.approx(d4 * want + (1 - d4) * 10.0)
+    out = torch.nn.Linear(1, 1, bias=False)
+    again.copy_to(out.parameters())
+    assert float(out.weight) == pytest.approx(d4 * want + (1 - d4) * 10.0)
