@@ -270,4 +270,4 @@ def test_ema_follows_the_warm_up_schedule_and_resumes_on_it() -> None:
     assert float(again.shadow_params[0]) == pytest.approx(d4 * want + (1 - d4) * 10.0)
     out = torch.nn.Linear(1, 1, bias=False)
     again.copy_to(out.parameters())
-    assert float(out.weight) == pytest.approx(d4 * want + (1 - d4) * 10.0)
+    assert float(out.weight.detach()) == pytest.approx(d4 * want + (1 - d4) * 10.0)
