@@ -253,20 +253,23 @@ def _parse(name: str, raw: str) -> Any:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The ``occdiff serve`` flags; every default is None so that environment variables can fill in."""
+    """The ``occdiff serve`` flags; every default is None so that environment variables can fill in. The
+    defaults the help text names are :class:`Settings`' own (one table: the dataclass)."""
     a = parser.add_argument
+    d = {f.name: f.default for f in fields(Settings)}
+    http = d["http"]
     a("--model", metavar="DIR", help="model directory (occdiff_model.json + diffusers weights) [OCCDIFF_MODEL]")
-    a("--device", help="auto, cpu, cuda or cuda:N (default auto) [OCCDIFF_DEVICE]")
-    a("--http", metavar="HOST:PORT", help="HTTP bind address, 'off' to disable (default 127.0.0.1:8000) [OCCDIFF_HTTP]")
+    a("--device", help=f"auto, cpu, cuda or cuda:N (default {d['device']}) [OCCDIFF_DEVICE]")
+    a("--http", metavar="HOST:PORT", help=f"HTTP bind address, 'off' to disable (default {http[0]}:{http[1]}) [OCCDIFF_HTTP]")
     a("--zenoh", metavar="ENDPOINT",
-      help="Zenoh endpoint, 'off' to disable (default tcp/127.0.0.1:7447) [OCCDIFF_ZENOH]")
+      help=f"Zenoh endpoint, 'off' to disable (default {d['zenoh']}) [OCCDIFF_ZENOH]")
     a("--zenoh-mode", choices=("router", "client"),
       help="router: listen on --zenoh (robots connect here); client: connect to a router at --zenoh "
-           "(default router) [OCCDIFF_ZENOH_MODE]")
+           f"(default {d['zenoh_mode']}) [OCCDIFF_ZENOH_MODE]")
     a("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (TLS, access control) [OCCDIFF_ZENOH_CONFIG]")
     a("--server-id", help="id in the Zenoh keys (default: host name) [OCCDIFF_SERVER_ID]")
-    a("--max-batch-samples", type=int, help="samples per engine batch (default 8) [OCCDIFF_MAX_BATCH_SAMPLES]")
-    a("--max-wait-ms", type=float, help="longest wait for a batch to fill, ms (default 10) [OCCDIFF_MAX_WAIT_MS]")
+    a("--max-batch-samples", type=int, help=f"samples per engine batch (default {d['max_batch_samples']}) [OCCDIFF_MAX_BATCH_SAMPLES]")
+    a("--max-wait-ms", type=float, help=f"longest wait for a batch to fill, ms (default {d['max_wait_ms']:g}) [OCCDIFF_MAX_WAIT_MS]")
     a("--max-queue-samples", type=int,
       help=f"queued samples before shedding (default: max(2 x max batch samples, {DEFAULT_MIN_QUEUE_SAMPLES})) "
            "[OCCDIFF_MAX_QUEUE_SAMPLES]")
@@ -275,7 +278,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "[OCCDIFF_EARLY_START=false]")
     a("--wait-fraction", type=float,
       help="while active robots have nothing queued, a batch waits this fraction of a batch's compute time "
-           "after the engine frees up for them (default 0.05) [OCCDIFF_WAIT_FRACTION]")
+           f"after the engine frees up for them (default {d['wait_fraction']:g}) [OCCDIFF_WAIT_FRACTION]")
     a("--latency-budget", metavar="Nx|SECONDS|auto|off",
       help="shed a request at once when the server expects to answer it (or one already queued) later than "
            "this after arrival: 'Nx' = N times the compute time of one full batch, measured at start and "
@@ -287,15 +290,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                          "[OCCDIFF_MAX_BODY_BYTES]")
     a("--body-timeout-s", type=float,
       help="longest an HTTP request body may take to arrive, s; slower bodies get 408 body_timeout "
-           "(default 30) [OCCDIFF_BODY_TIMEOUT_S]")
-    a("--max-batch-items", type=int, help="items per /v1/predict/batch (default 64) [OCCDIFF_MAX_BATCH_ITEMS]")
-    a("--drain-timeout-s", type=float, help="longest drain on SIGTERM, s (default 30) [OCCDIFF_DRAIN_TIMEOUT_S]")
+           f"(default {d['body_timeout_s']:g}) [OCCDIFF_BODY_TIMEOUT_S]")
+    a("--max-batch-items", type=int, help=f"items per /v1/predict/batch (default {d['max_batch_items']}) [OCCDIFF_MAX_BATCH_ITEMS]")
+    a("--drain-timeout-s", type=float, help=f"longest drain on SIGTERM, s (default {d['drain_timeout_s']:g}) [OCCDIFF_DRAIN_TIMEOUT_S]")
     a("--threads", type=int, help="torch intra-op threads (default: torch's) [OCCDIFF_THREADS]")
     a("--compile", action="store_const", const=True, help="torch.compile the U-Net [OCCDIFF_COMPILE]")
     a("--precision", choices=("auto", "fp32", "bf16"),
       help="U-Net precision: auto = bf16 autocast on a CUDA device that supports it, else float32; bf16 on a "
            "CPU needs bfloat16 convolutions (AVX-512 or AMX; probed at start, refused with exit 2 where "
-           "missing) (default auto) [OCCDIFF_PRECISION]")
-    a("--log-level", help="debug, info, warning, error (default info) [OCCDIFF_LOG_LEVEL]")
+           f"missing) (default {d['precision']}) [OCCDIFF_PRECISION]")
+    a("--log-level", help=f"debug, info, warning, error (default {d['log_level']}) [OCCDIFF_LOG_LEVEL]")
     a("--switch-interval-s", type=float,
-      help="sys.setswitchinterval for the server process (default 0.0005) [OCCDIFF_SWITCH_INTERVAL_S]")
+      help=f"sys.setswitchinterval for the server process (default {d['switch_interval_s']:g}) [OCCDIFF_SWITCH_INTERVAL_S]")

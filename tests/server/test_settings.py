@@ -92,3 +92,22 @@ def test_a_latency_budget_in_batch_times_or_seconds():
     assert env.latency_budget_batches == 3.0
     # a flag beats the environment, whichever of the two flags it is
     assert parse(["--model", "m", "--latency-budget-s", "2"], {"OCCDIFF_LATENCY_BUDGET": "3x"}).latency_budget_s == 2.0
+
+
+def test_help_names_the_settings_own_defaults():
+    import dataclasses
+    import re
+
+    p = argparse.ArgumentParser()
+    settings_mod.add_arguments(p)
+    text = " ".join(p.format_help().split())
+    found = re.findall(r"\(default ([^()]+?)\) \[OCCDIFF_([A-Z_]+)", text)
+    defaults = {f.name: f.default for f in dataclasses.fields(Settings)}
+    assert len(found) >= 12
+    for shown, env in found:
+        want = defaults[env.lower()]
+        if env == "HTTP":
+            want = f"{want[0]}:{want[1]}"
+        elif isinstance(want, float):
+            want = f"{want:g}"
+        assert shown == str(want), (env, shown, want)
