@@ -490,10 +490,23 @@ def test_rerun_mode_streams_to_a_viewer_already_listening(tmp_path, capsys):
                        "3", "--columns", "64", "--no-pictures", "--no-progress", "--view", f"rerun:{port}"])
         assert rc == 0
         assert f"streaming to the viewer already listening on 127.0.0.1:{port}" in capsys.readouterr().out
-        time.sleep(0.5)
+        # what it received is on disk once the file stops growing (bounded: 20 s)
+        end, last = time.monotonic() + 20, -1
+        while time.monotonic() < end:
+            size = got.stat().st_size if got.exists() else 0
+            if size and size == last:
+                break
+            last = size
+            time.sleep(0.5)
     finally:
+        # SIGINT ends `rerun --save` cleanly; on a loaded machine it can take long, so escalate rather than
+        # leave a process behind
         viewer.send_signal(signal.SIGINT)
-        viewer.wait(20)
+        try:
+            viewer.wait(20)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait(10)
     rows = _read_rrd(got, footer=False)
     assert [r["pose"] for r in rows["world/robot"]] == [0, 1, 2]
     assert rows["world/map/observed"] and len(rows["world/map/observed"][-1]["points"]) > 0
