@@ -40,17 +40,6 @@ def sensor_points(f: Any) -> np.ndarray:
     return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
 
 
-def cpu_model() -> dict[str, Any]:
-    """The CPU's name and its widest vector extensions, from /proc/cpuinfo where there is one."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return {}
-    name = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), None)
-    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
-    return {"cpu_model": name, "avx2": "avx2" in flags, "avx512f": "avx512f" in flags}
-
-
 def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int, label: str | None = None) -> dict[str, Any]:
     import zenoh
 
@@ -71,7 +60,7 @@ def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int, labe
         pts[:len(sp)] = sp
         clouds.append(pts)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    rec: dict[str, Any] = {"benchmark": "ros", "label": label, "machine": machine() | cpu_model(),
+    rec: dict[str, Any] = {"benchmark": "ros", "label": label, "machine": machine(),
                            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
                            "settings": {"seconds": seconds, "cloud_hz": rate_hz, "publish_hz": publish_hz,
                                         "points_per_cloud": int(clouds[0].shape[0]), "poses": n_frames,

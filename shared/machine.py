@@ -22,6 +22,19 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def vector_extensions() -> dict[str, bool]:
+    """Whether the CPU has AVX2 and AVX-512F (``/proc/cpuinfo`` flags; empty where the OS does not say)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return {"avx2": "avx2" in flags, "avx512f": "avx512f" in flags}
+    except OSError:
+        pass
+    return {}
+
+
 def _version(package: str) -> str | None:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -32,7 +45,8 @@ def _version(package: str) -> str | None:
 
 
 def describe_machine(libraries: Iterable[str] = ()) -> dict[str, Any]:
-    """Platform, Python, CPU (``processor``: the architecture; ``cpu``: its model name), visible cores, the
+    """Platform, Python, CPU (``processor``: the architecture; ``cpu``: its model name; ``avx2`` /
+    ``avx512f``: its vector extensions where the OS says), visible cores, the
     1-minute load average and the installed versions of numpy and of ``libraries`` (None when one is not
     installed; nothing is imported)."""
     try:
@@ -44,6 +58,7 @@ def describe_machine(libraries: Iterable[str] = ()) -> dict[str, Any]:
         "python": platform.python_version(),
         "processor": platform.processor() or platform.machine(),
         "cpu": cpu_model(),
+        **vector_extensions(),
         "cpu_count": os.cpu_count(),
         "load_avg_1min": load,
     }

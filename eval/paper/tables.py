@@ -14,7 +14,7 @@ KID-style kernel distance x 1000 between the set of evaluated cubes and the set 
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -42,6 +42,16 @@ __all__ = [
 KINDS = ("rc", "fc")
 HIGHER_IS_BETTER = ("iou", "precision", "recall", "f1", "iou_unobserved", "f1_unobserved")
 LOWER_IS_BETTER = ("chamfer_m", "kd_x1000", "fid", "kid_x1000")
+
+
+def _by_world_and_kind(cubes: Iterable[CubeRecord], worlds: Sequence[str]
+                       ) -> Iterator[tuple[str, str, list[CubeRecord]]]:
+    """``(world, kind, cubes)`` for every world and ``"all"`` (every world pooled), RC then FC."""
+    allc = list(cubes)
+    for w in [*worlds, "all"]:
+        sel = [c for c in allc if w == "all" or c.world == w]
+        for kind in KINDS:
+            yield w, kind, [c for c in sel if c.kind == kind]
 
 
 def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]:
@@ -75,15 +85,10 @@ def _cell(cubes: Sequence[CubeRecord], method: str, seed: int) -> dict[str, Any]
 
 def table_ii(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, seed: int = 0) -> dict[str, Any]:
     """``{world | "all": {kind: {method: cell}}}`` over the scored cubes (see the module docstring)."""
-    allc = list(cubes)
-    out: dict[str, Any] = {}
-    for w in [*worlds, "all"]:
-        sel = [c for c in allc if w == "all" or c.world == w]
-        out[w] = {}
-        for kind in KINDS:
-            kc = [c for c in sel if c.kind == kind]
-            if kc:
-                out[w][kind] = {m: _cell(kc, m, seed) for m in METHODS}
+    out: dict[str, Any] = {w: {} for w in [*worlds, "all"]}
+    for w, kind, kc in _by_world_and_kind(cubes, worlds):
+        if kc:
+            out[w][kind] = {m: _cell(kc, m, seed) for m in METHODS}
     return out
 
 
@@ -201,15 +206,11 @@ def paired_differences(cubes: Iterable[CubeRecord], worlds: Sequence[str], *, se
 
 def unknown_shares(cubes: Iterable[CubeRecord], worlds: Sequence[str]) -> dict[str, Any]:
     """Mean share of unknown (never observed) voxels in the in-world part of RC and FC cubes, per world."""
-    allc = list(cubes)
-    out: dict[str, Any] = {}
-    for w in [*worlds, "all"]:
-        sel = [c for c in allc if w == "all" or c.world == w]
-        out[w] = {}
-        for kind in KINDS:
-            v = [c.unknown_fraction for c in sel if c.kind == kind]
-            out[w][kind] = {"n": len(v), "mean": float(np.mean(v)) if v else None,
-                            "median": float(np.median(v)) if v else None, "values": [round(x, 5) for x in v]}
+    out: dict[str, Any] = {w: {} for w in [*worlds, "all"]}
+    for w, kind, kc in _by_world_and_kind(cubes, worlds):
+        v = [c.unknown_fraction for c in kc]
+        out[w][kind] = {"n": len(v), "mean": float(np.mean(v)) if v else None,
+                        "median": float(np.median(v)) if v else None, "values": [round(x, 5) for x in v]}
     return out
 
 
@@ -253,23 +254,18 @@ def calibration_cells(cubes: Iterable[CubeRecord], worlds: Sequence[str]) -> dic
     """Calibration of the samples' per-voxel frequency on the unobserved in-world voxels, per world and
     kind (and pooled, ``"all"``): ECE over 10 bins, Brier score and the reliability bins, beside the
     Brier score of the geometric completion (a 0/1 forecast) on the same voxels."""
-    allc = list(cubes)
-    out: dict[str, Any] = {}
-    for w in [*worlds, "all"]:
-        out[w] = {}
-        for kind in KINDS:
-            freq, geo = Calibration(), Calibration()
-            n = 0
-            for c in allc:
-                if c.kind != kind or (w != "all" and c.world != w):
-                    continue
-                region = (c.observed == UNKNOWN) & (c.truth != UNKNOWN)
-                if not region.any():
-                    continue
-                n += 1
-                truth = c.truth[region] == OCCUPIED
-                freq.add(c.sample_cubes()[:, region].mean(axis=0), truth)
-                geo.add(c.pred("geo")[region].astype(np.float64), truth)
-            out[w][kind] = {"cubes": n, "samples": freq.result(),
-                            "geometric": {k: v for k, v in geo.result().items() if k != "bins"}}
+    out: dict[str, Any] = {w: {} for w in [*worlds, "all"]}
+    for w, kind, kc in _by_world_and_kind(cubes, worlds):
+        freq, geo = Calibration(), Calibration()
+        n = 0
+        for c in kc:
+            region = (c.observed == UNKNOWN) & (c.truth != UNKNOWN)
+            if not region.any():
+                continue
+            n += 1
+            truth = c.truth[region] == OCCUPIED
+            freq.add(c.sample_cubes()[:, region].mean(axis=0), truth)
+            geo.add(c.pred("geo")[region].astype(np.float64), truth)
+        out[w][kind] = {"cubes": n, "samples": freq.result(),
+                        "geometric": {k: v for k, v in geo.result().items() if k != "bins"}}
     return out
