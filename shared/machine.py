@@ -7,7 +7,7 @@ import platform
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["cpu_model", "describe_machine"]
+__all__ = ["cpu_model", "describe_machine", "vector_extensions"]
 
 
 def cpu_model() -> str:
