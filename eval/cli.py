@@ -21,6 +21,9 @@ TARGETS: dict[str, tuple[str, str]] = {
     "robustness": ("occdiff.eval.robustness",
                    "IoU, sample diversity and calibration of models on held-out variant datasets (rotated, "
                    "other sensor heights, occupied-only, coarser maps), side by side"),
+    "slab": ("occdiff.eval.slab",
+             "sensor-only and geometric IoU of held-out buildings scored with and without the voxel under the "
+             "floor's surface, which no sensor sees"),
     "explore": ("occdiff.eval.explore.compare",
                 "prediction-aware exploration against the sensor-only planner on the same worlds and budgets: "
                 "coverage curves, path to 50 / 80 / 90 % coverage, trajectories, a report"),

@@ -5,8 +5,9 @@ cubes (uint8 UNKNOWN / FREE / OCCUPIED) in, ``(B, nz, nx, ny)`` bool predicted o
 :func:`evaluate_predictor` streams a split's shards (format: ``occdiff.sim.dataset``), feeds the
 predictor and scores, for each kind (``rc`` robot-centric, ``fc`` frontier-centric, ``random``):
 
-- ``whole``: every voxel inside the world (voxels whose truth is UNKNOWN lie outside the world
-  and are not scored), and ``unobserved``: those of them the robot had not observed;
+- ``whole``: every voxel whose truth is known (UNKNOWN truth lies outside the world, or right under
+  the floor's surface, see :attr:`occdiff.sim.world.World.hide_under_floor`, and is not scored), and
+  ``unobserved``: those of them the robot had not observed;
 - in each: IoU / precision / recall / F1 of occupied voxels ``pooled`` over all cubes of the kind
   and the ``mean`` over cubes, plus the mean Chamfer distance (metres);
 - the KID-style kernel distance (x 1000) between the set of predicted and the set of true cubes;

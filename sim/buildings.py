@@ -15,8 +15,10 @@ railing); furniture (desks with legs, cabinets and boxes as hollow shells).
 
 Frames: plan cell ``(a, b)`` is lattice column ``(i, j) = (a, b)``; the floor surface is z = 0 (floor voxels
 ``k in [-t, 0)``), so a robot standing anywhere has its base at z = 0. The world's bounds reach 3.6 m
-beyond the outer walls in x, y (a cube cut at any navigable point lies inside them, so truth cubes hold
-no UNKNOWN) and from -2.0 m to 1.0 m above the highest ceiling in z.
+beyond the outer walls in x, y (a cube cut at any navigable point lies inside them) and from -2.0 m to
+1.0 m above the highest ceiling in z. Truth cubes hold UNKNOWN only under the floor's surface layer
+(:attr:`~occdiff.sim.world.World.hide_under_floor`): whether a slab is one voxel or two is beyond what a
+sensor can see, and scoring it made whole-cube IoU depend on the coin the generator tossed for it.
 
 ``world.meta`` holds what trajectories need: ``"waypoints"`` (ordered ``[x, y]`` metres, a tour of the
 corridors with detours through open doors), ``"loop"`` (whether the tour is closed), ``"doors"`` and
@@ -196,7 +198,8 @@ class Plan:
         meta = {**meta, "doors": self.doors, "regions": [
             {k: v for k, v in r.items() if k in ("id", "kind", "rect", "ceil_h")} for r in self.regions],
             "wall": self.wall, "slab": self.slab, "stairwells": self.stairwells}
-        return World.from_grid(name, grid, voxel_size=VS, free_2d=free_2d, floor_z=0.0, meta=meta)
+        return World.from_grid(name, grid, voxel_size=VS, free_2d=free_2d, floor_z=0.0, meta=meta,
+                               hide_under_floor=True)
 
 
 # ---- shared building blocks ---------------------------------------------------------------------------

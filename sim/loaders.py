@@ -287,13 +287,20 @@ def read_octomap(path: str | os.PathLike[str], voxel_size: float = 0.1, *,
 # ---- worlds ----------------------------------------------------------------------------------------
 
 def derive_plan(world: World, *, body: tuple[float, float] = (0.2, 1.6)) -> World:
-    """Give a loaded world a navigable plan: the dominant floor layer and the columns with a floor voxel
-    there and nothing from ``body[0]`` to ``body[1]`` metres above it. Returns the world (modified)."""
+    """Give a loaded world a navigable plan: the dominant floor layer (the top one of a thicker slab) and
+    the columns with a floor voxel there and nothing from ``body[0]`` to ``body[1]`` metres above it. The
+    voxel under the floor's surface becomes unknown truth (:attr:`World.hide_under_floor`). Returns the
+    world (modified)."""
     v = world.occupied_voxels()
     k = v[:, 2]
     layers, counts = np.unique(k, return_counts=True)
-    # the floor: the lowest layer holding at least half as many voxels as the fullest one
-    floor_k = int(layers[np.nonzero(counts >= counts.max() * 0.5)[0][0]])
+    # the floor: the lowest layer holding at least half as many voxels as the fullest one, and the layers
+    # as heavy right above it (a slab two voxels thick): its top one is the surface the robot stands on
+    heavy = counts >= counts.max() * 0.5
+    at = int(np.nonzero(heavy)[0][0])
+    while at + 1 < len(layers) and heavy[at + 1] and layers[at + 1] == layers[at] + 1:
+        at += 1
+    floor_k = int(layers[at])
     lo, hi = np.asarray(world.lo), np.asarray(world.hi)
     shape2 = tuple(int(x) for x in hi[:2] - lo[:2])
     has_floor = np.zeros(shape2, dtype=bool)
@@ -306,6 +313,7 @@ def derive_plan(world: World, *, body: tuple[float, float] = (0.2, 1.6)) -> Worl
     blocked[ij[b, 0], ij[b, 1]] = True
     world.free_2d = has_floor & ~blocked
     world.floor_z = (floor_k + 1) * vs
+    world.hide_under_floor = True
     world.meta = {**world.meta, "plan": "derived", "floor_k": floor_k}
     return world
 

@@ -73,7 +73,8 @@ def _affine_world(world: World, m: npt.NDArray[np.float64], m_inv: npt.NDArray[n
         xy = w[:, :2] / vs - centre
         w[:, :2] = (np.stack(_apply(m, xy[:, 0], xy[:, 1]), axis=1) + centre) * vs
         meta["waypoints"] = w.tolist()
-    out = World.from_voxels(world.name, ijk, voxel_size=vs, margin=2, floor_z=world.floor_z, meta=meta)
+    out = World.from_voxels(world.name, ijk, voxel_size=vs, margin=2, floor_z=world.floor_z, meta=meta,
+                            hide_under_floor=world.hide_under_floor)
     if world.free_2d is None:
         return out
     shape = (out.hi[0] - out.lo[0], out.hi[1] - out.lo[1])
@@ -87,7 +88,7 @@ def _affine_world(world: World, m: npt.NDArray[np.float64], m_inv: npt.NDArray[n
     plan[ok] = world.free_2d[src_i[ok], src_j[ok]]
     plan = ndimage.binary_erosion(plan, structure=np.ones((3, 3), dtype=bool))
     return World(name=out.name, lo=out.lo, hi=out.hi, index=out.index, pool=out.pool, voxel_size=vs,
-                 free_2d=plan, floor_z=out.floor_z, meta=out.meta)
+                 free_2d=plan, floor_z=out.floor_z, meta=out.meta, hide_under_floor=out.hide_under_floor)
 
 
 def rotate_world(world: World, yaw_deg: float) -> World:
@@ -149,7 +150,7 @@ def resample_world(world: World, source_voxel: float) -> World:
     grid = ChunkedGrid(world.lo, tuple(int(h - lo) for h, lo in zip(world.hi, world.lo, strict=True)))
     grid.paint_voxels(ijk)
     return World.from_grid(world.name, grid, voxel_size=vs, free_2d=world.free_2d, floor_z=world.floor_z,
-                           meta=meta)
+                           meta=meta, hide_under_floor=world.hide_under_floor)
 
 
 def drop_returns(scan: Scan, fraction: float, rng: np.random.Generator) -> Scan:

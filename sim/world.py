@@ -157,6 +157,9 @@ class World:
         meta: free-form description (generator parameters, doors, waypoints, ...).
         free: the voxels the map knows to be free, as a world of their own (its occupied voxels), or
             ``None``: every voxel inside the bounds that is not occupied is free.
+        hide_under_floor: the voxel directly under each voxel of the floor's surface layer (the layer
+            just below ``floor_z``) is unknown truth (:meth:`hidden_block`). No LiDAR map can tell a
+            one-voxel floor slab from a two-voxel one, so neither "free" nor "occupied" may be scored there.
     """
 
     name: str
@@ -169,6 +172,7 @@ class World:
     floor_z: float = 0.0
     meta: dict[str, Any] = field(default_factory=dict)
     free: World | None = None
+    hide_under_floor: bool = False
 
     def __post_init__(self) -> None:
         if self.index.ndim != 3 or self.pool.ndim != 4 or self.pool.shape[1:] != (CHUNK, CHUNK, CHUNK):
@@ -260,12 +264,31 @@ class World:
         return out
 
     def known_block(self, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
-        """Dense bool ``[i, j, k]`` block: where the truth is known (occupied, or free by the map)."""
+        """Dense bool ``[i, j, k]`` block: where the truth is known (occupied, or free by the map), less
+        :meth:`hidden_block`."""
         if self.free is not None:
-            return self.occupied_block(lo, shape) | self.free.occupied_block(lo, shape)
-        idx = [np.arange(n) + int(o) for n, o in zip(shape, lo, strict=True)]
-        ins = [(ix >= a) & (ix < b) for ix, a, b in zip(idx, self.lo, self.hi, strict=True)]
-        return ins[0][:, None, None] & ins[1][None, :, None] & ins[2][None, None, :]
+            known = self.occupied_block(lo, shape) | self.free.occupied_block(lo, shape)
+        else:
+            idx = [np.arange(n) + int(o) for n, o in zip(shape, lo, strict=True)]
+            ins = [(ix >= a) & (ix < b) for ix, a, b in zip(idx, self.lo, self.hi, strict=True)]
+            known = ins[0][:, None, None] & ins[1][None, :, None] & ins[2][None, None, :]
+        return known & ~self.hidden_block(lo, shape)
+
+    @property
+    def floor_k(self) -> int:
+        """Lattice layer of the floor's surface voxels (the layer just below ``floor_z``)."""
+        return int(round(self.floor_z / self.voxel_size)) - 1
+
+    def hidden_block(self, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
+        """Dense bool ``[i, j, k]`` block: truth no sensor map holds. With :attr:`hide_under_floor`, the
+        voxel under every occupied voxel of the floor's surface layer (:attr:`floor_k`); else nothing."""
+        out = np.zeros(shape, dtype=bool)
+        under = self.floor_k - 1
+        if not self.hide_under_floor or not lo[2] <= under < lo[2] + shape[2]:
+            return out
+        surface = self.occupied_block((lo[0], lo[1], self.floor_k), (shape[0], shape[1], 1))[:, :, 0]
+        out[:, :, under - lo[2]] = surface
+        return out
 
     def cube(self, origin: tuple[int, int, int], geometry: CubeGeometry = DEFAULT_GEOMETRY) -> npt.NDArray[np.uint8]:
         """Ground-truth ternary cube ``[z, x, y]`` uint8 whose min corner is lattice index ``origin``.

@@ -18,7 +18,8 @@ the server answered at once. Then each cube of the round is scored against groun
 
 and the map as a whole is evaluated (:meth:`RobotLoop.evaluate`: the explored and frontier regions,
 BL vs each merged map). Cubes are ``[z, x, y]`` ternary uint8 (``occdiff.shared.cube``); voxels
-whose truth is UNKNOWN lie outside the world and are never scored.
+whose truth is UNKNOWN (outside the world, or right under the floor's surface: no sensor tells a one-voxel
+floor slab from a two-voxel one, :attr:`occdiff.sim.world.World.hide_under_floor`) are never scored.
 """
 
 from __future__ import annotations

@@ -547,10 +547,10 @@ def test_unknown_truth_is_scored_as_neither(world):
         with RobotLoop(world, None, cfg, truth=t) as loop:
             scores[name] = loop.run(progress=False)["final"]
     assert scores["known"]["explored"]["bl"]["precision"] < 1.0
-    assert scores["known"]["truth_unknown_voxels"]["explored"] == 0
     assert scores["occupied only"]["explored"]["bl"]["precision"] == 1.0
     assert scores["occupied only"]["explored"]["bl"]["recall"] == scores["known"]["explored"]["bl"]["recall"]
-    assert scores["occupied only"]["truth_unknown_voxels"]["explored"] > 0
+    # the procedural world's truth is unknown only in the layer under the floor's surface
+    assert 0 < scores["known"]["truth_unknown_voxels"]["explored"] < scores["occupied only"]["truth_unknown_voxels"]["explored"]
 
 
 @pytest.mark.parametrize(("argv", "says"), [

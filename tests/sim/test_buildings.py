@@ -91,14 +91,37 @@ def test_truth_cube_orientation_and_unknown_outside():
         w.occupied(np.zeros((4, 2), dtype=int))
 
 
-def test_truth_cubes_inside_buildings_have_no_unknown():
+def test_truth_cubes_inside_buildings_are_unknown_only_under_the_floor_surface():
     w = make_world(2)
     cells = np.argwhere(w.free_2d)
+    geo = DEFAULT_GEOMETRY
     for n in np.linspace(0, len(cells) - 1, 6).astype(int):
         c = (cells[n] + np.asarray(w.lo[:2]) + 0.5) * 0.1
-        cube = w.cube(DEFAULT_GEOMETRY.origin_for_center((c[0], c[1], 1.0)))
-        assert not np.any(cube == UNKNOWN)
+        origin = geo.origin_for_center((c[0], c[1], 1.0))
+        cube = w.cube(origin)
+        under = w.floor_k - 1 - origin[2]  # the cube layer right under the floor's surface layer
+        surface = cube[under + 1] == OCCUPIED
+        assert np.array_equal(cube[under] == UNKNOWN, surface)
+        assert not np.any(np.delete(cube, under, axis=0) == UNKNOWN)
         assert 0.01 < np.mean(cube == OCCUPIED) < 0.5
+
+
+def _building(slab: int) -> World:
+    plan = Plan(60, 40, wall=2, slab=slab)
+    plan.add("room", (10, 50, 10, 30), 2.6)
+    return plan.to_world("slab", {"waypoints": []})
+
+
+def test_truth_is_the_same_for_one_and_two_voxel_floor_slabs():
+    """Whether a floor is one voxel thick or two is beyond any sensor: the truth cubes agree."""
+    thin, thick = _building(1), _building(2)
+    assert thin.n_occupied < thick.n_occupied
+    origin = DEFAULT_GEOMETRY.origin_for_center((3.0, 2.0, 1.0))
+    a, b = thin.cube(origin), thick.cube(origin)
+    assert np.array_equal(a, b)
+    assert np.count_nonzero(a == UNKNOWN) == np.count_nonzero(a[thin.floor_k - origin[2]] == OCCUPIED) > 0
+    thin.hide_under_floor = thick.hide_under_floor = False
+    assert not np.array_equal(thin.cube(origin), thick.cube(origin))
 
 
 def test_fifty_metre_building_memory():

@@ -48,7 +48,8 @@ def test_roundtrip_and_content(tiny):
     assert d["truth"].shape == (5, 23, 64, 64) and d["truth"].dtype == np.uint8
     assert d["observed"].shape == d["truth"].shape and d["observed"].dtype == np.uint8
     assert d["origin"].dtype == np.int64 and d["world"].dtype == np.int32 and d["kind"].dtype == np.uint8
-    assert set(np.unique(d["truth"])) <= {FREE, OCCUPIED}
+    assert set(np.unique(d["truth"])) <= {UNKNOWN, FREE, OCCUPIED}
+    assert 0 < np.mean(d["truth"] == UNKNOWN) < 0.05  # only the layer under the floor's surface
     assert list(d["kind"]) == [0, 1, 0, 1, 2] or sorted(d["kind"]) == [0, 0, 1, 1, 2]
     rc = d["observed"][d["kind"] == 0]
     assert 0.05 < np.mean(rc == UNKNOWN) < 0.95  # world 0 of seed 4 starts in an open hall

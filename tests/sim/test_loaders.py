@@ -197,3 +197,19 @@ def test_octomap_without_free_leaves_reads_like_a_point_cloud(tmp_path):
     w = load_world(tmp_path / "occ.bt", plan=False)
     assert w.free is None and w.cube((0, 0, 0))[0, 1, 1] != 0
     assert "no free leaves" in w.meta["resampling"]["message"]
+
+
+def test_a_two_voxel_floor_loads_with_its_top_as_the_floor_and_the_same_truth(tmp_path):
+    """A map whose floor slab is two voxels thick: the robot stands on the top one (floor_z 0, not -0.1 m),
+    and the truth under the surface is unknown, as in the procedural world the map was written from."""
+    from occdiff.shared.cube import DEFAULT_GEOMETRY
+    from occdiff.sim.buildings import Plan
+
+    plan = Plan(60, 40, wall=2, slab=2)
+    plan.add("room", (10, 50, 10, 30), 2.6)
+    w = plan.to_world("slab2", {"waypoints": []})
+    write_ply(tmp_path / "slab2.ply", (w.occupied_voxels() + 0.5) * 0.1)
+    loaded = load_world(tmp_path / "slab2.ply")
+    assert loaded.floor_z == pytest.approx(0.0) and loaded.hide_under_floor
+    origin = DEFAULT_GEOMETRY.origin_for_center((3.0, 2.0, 1.0))
+    assert np.array_equal(loaded.cube(origin), w.cube(origin))

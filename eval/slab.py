@@ -1,0 +1,96 @@
+"""``occdiff eval slab``: how much whole-cube IoU depends on the floor slab no sensor can see.
+
+Procedural floors are one or two voxels thick, drawn at random per building; a LiDAR above the floor sees
+only the top voxel. This experiment drives the simulated robot through held-out buildings, cuts a
+robot-centric cube every ``--every`` poses, and scores the sensor-only cube and the geometric completion
+(:mod:`occdiff.eval.baselines`, no learning) against the truth in two ways:
+
+- ``all_voxels``: every voxel inside the world, the voxel under the floor's surface included (how truth
+  was scored before :attr:`occdiff.sim.world.World.hide_under_floor`);
+- ``known``: the truth as :meth:`World.cube` gives it, that voxel unknown and unscored.
+
+Both are pooled IoU of occupied voxels over the cubes of a building. The JSON has one row per building
+with its slab thickness, and the machine it ran on::
+
+    occdiff eval slab --seed 990000000 --seed 990000001 --json reports/floor-slab.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_arguments", "run", "slab_rows"]
+
+
+def _iou(c: np.ndarray) -> float:
+    return float(c[0] / c.sum()) if c.sum() else float("nan")
+
+
+def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_height: float = 1.0,
+              columns: int = 1024) -> list[dict[str, Any]]:
+    """One row per building seed: its slab, cubes, and BL / GEO IoU under both scorings."""
+    from occdiff.eval.baselines import geometric_completion, sensor_only
+    from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN
+    from occdiff.sim.buildings import make_world
+    from occdiff.sim.lidar import Lidar
+    from occdiff.sim.observe import Observer
+    from occdiff.sim.trajectory import trajectory
+
+    geo = DEFAULT_GEOMETRY
+    rows = []
+    for seed in seeds:
+        world = make_world(int(seed))
+        lidar = Lidar(columns=columns, mount_height=sensor_height, max_range=7.0, seed=int(seed))
+        obs, rng = Observer(world), np.random.default_rng(int(seed))
+        counts = {f"{m}_{s}": np.zeros(3) for m in ("sensor_only", "geometric") for s in ("all_voxels", "known")}
+        n = 0
+        for i, pose in enumerate(trajectory(world, seed=int(seed))[:poses]):
+            scan = lidar.cast(world, pose, rng=rng)
+            obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
+            if i % every:
+                continue
+            origin = geo.origin_for_center(scan.origin)
+            truth, observed = world.cube(origin, geo), obs.cube(origin, geo)
+            true_occ = world.occupied_block(
+                origin, (geo.nx, geo.ny, geo.nz)).transpose(2, 0, 1)  # the slab's second voxel included
+            n += 1
+            for m, pred in (("sensor_only", sensor_only(observed)), ("geometric", geometric_completion(observed))):
+                for s, t, region in (("all_voxels", true_occ, np.ones(geo.shape, dtype=bool)),
+                                     ("known", truth == OCCUPIED, truth != UNKNOWN)):
+                    counts[f"{m}_{s}"] += [np.count_nonzero(pred & t & region), np.count_nonzero(pred & ~t & region),
+                                           np.count_nonzero(~pred & t & region)]
+        rows.append({"seed": int(seed), "slab_voxels": int(world.meta.get("slab", 0)), "cubes": n, **{k: round(_iou(v), 4) for k, v in counts.items()}})
+    return rows
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, action="append", required=True, help="a building seed (repeat)")
+    p.add_argument("--poses", type=int, default=220, help="poses of each building's tour driven (default 220)")
+    p.add_argument("--every", type=int, default=4, help="a cube every N poses (default 4)")
+    p.add_argument("--json", type=Path, default=None, help="write the rows and the machine here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from occdiff.shared.errors import DataError
+    from occdiff.shared.machine import describe_machine
+
+    if args.poses < 1 or args.every < 1:
+        raise DataError("--poses and --every must be at least 1", field="poses")
+    t0 = time.perf_counter()
+    rows = slab_rows(args.seed, poses=args.poses, every=args.every)
+    for r in rows:
+        print(f"seed {r['seed']} slab {r['slab_voxels']} ({r['cubes']} RC cubes): "
+              f"all voxels sensor-only {r['sensor_only_all_voxels']:.3f} geometric {r['geometric_all_voxels']:.3f} | "
+              f"known truth sensor-only {r['sensor_only_known']:.3f} geometric {r['geometric_known']:.3f}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"rows": rows, "poses": args.poses, "every": args.every,
+                                         "sensor_height_m": 1.0, "seconds": round(time.perf_counter() - t0, 1),
+                                         "machine": describe_machine()}, indent=1) + "\n")
+    return 0
