@@ -1,5 +1,6 @@
 """What every transport offers: the :class:`Predictor` protocol, the server's model description
-(:class:`ModelInfo`) and small future helpers.
+(:class:`ModelInfo`), small future helpers and :class:`ClosesOnExit`, the ``with`` block every
+predictor and the client offer.
 
 A predictor never blocks its caller on the network: :meth:`Predictor.submit` returns a
 :class:`concurrent.futures.Future` at once. The future ends with a
@@ -18,10 +19,10 @@ A predictor never blocks its caller on the network: :meth:`Predictor.submit` ret
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future, InvalidStateError
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, Self, TypeVar, runtime_checkable
 
 from occdiff.shared.cube import CubeGeometry
 from occdiff.shared.errors import (
@@ -43,6 +44,7 @@ from occdiff.shared.protocol import (
 )
 
 __all__ = [
+    "ClosesOnExit",
     "ModelInfo",
     "Predictor",
     "check_response",
@@ -144,22 +146,37 @@ class Predictor(Protocol):
         ...
 
 
-def resolve_future(fut: Future[T], value: T) -> bool:
-    """Set ``fut``'s result unless it is already done (a late or duplicate reply); True when set."""
+class ClosesOnExit:
+    """``with obj:`` hands ``obj`` to the block and calls its :meth:`close` on the way out."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _settle(setter: Callable[[Any], None], outcome: Any) -> bool:
+    """``setter(outcome)``, a future's ``set_result`` or ``set_exception``, unless that future is
+    already done; True when set."""
     try:
-        fut.set_result(value)
+        setter(outcome)
     except InvalidStateError:
         return False
     return True
+
+
+def resolve_future(fut: Future[T], value: T) -> bool:
+    """Set ``fut``'s result unless it is already done (a late or duplicate reply); True when set."""
+    return _settle(fut.set_result, value)
 
 
 def fail_future(fut: Future[Any], exc: BaseException) -> bool:
     """Set ``fut``'s exception unless it is already done; True when set."""
-    try:
-        fut.set_exception(exc)
-    except InvalidStateError:
-        return False
-    return True
+    return _settle(fut.set_exception, exc)
 
 
 def check_response(request: PredictRequest, response: PredictResponse) -> PredictResponse:

@@ -52,7 +52,7 @@ from occdiff.shared.errors import (
 )
 from occdiff.shared.protocol import PredictRequest, PredictResponse, Sampler
 
-from .base import ModelInfo, Predictor, fail_future, is_retryable, resolve_future, to_tree
+from .base import ClosesOnExit, ModelInfo, Predictor, fail_future, is_retryable, resolve_future, to_tree
 
 __all__ = ["ClientConfig", "PredictionClient", "PredictionResult", "choose_server"]
 
@@ -194,7 +194,7 @@ class _Request:
 _STOP = object()
 
 
-class PredictionClient:
+class PredictionClient(ClosesOnExit):
     """A robot's way to ask for predictions: see the module docstring for routing and retries.
 
     Args:
@@ -237,12 +237,6 @@ class PredictionClient:
             self._zenoh.add_listener(self._on_liveliness)
         self._worker = threading.Thread(target=self._work_loop, name="occdiff-client", daemon=True)
         self._worker.start()
-
-    def __enter__(self) -> PredictionClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------------------------ model
 

@@ -32,7 +32,7 @@ from occdiff.shared.errors import (
 )
 from occdiff.shared.protocol import CONTENT_TYPE, ErrorReply, PredictRequest, PredictResponse, decode, encode
 
-from .base import ModelInfo, check_response, fail_future, resolve_future, to_tree
+from .base import ClosesOnExit, ModelInfo, check_response, fail_future, resolve_future, to_tree
 
 __all__ = ["HttpPredictor", "error_from_http"]
 
@@ -97,7 +97,7 @@ def error_from_http(status: int, headers: httpx.Headers, body: bytes) -> Occdiff
     return cls(detail)
 
 
-class HttpPredictor:
+class HttpPredictor(ClosesOnExit):
     """Predictions over HTTP from one server.
 
     Args:
@@ -139,12 +139,6 @@ class HttpPredictor:
 
     def __repr__(self) -> str:
         return f"HttpPredictor({self.url!r})"
-
-    def __enter__(self) -> HttpPredictor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------------------------ predict
 

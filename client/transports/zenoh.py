@@ -55,7 +55,7 @@ from occdiff.shared.keys import MODEL_SUFFIX, model_key
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode
 from occdiff.shared.zenoh_config import zenoh_config as shared_zenoh_config
 
-from .base import ModelInfo, check_response, fail_future, resolve_future
+from .base import ClosesOnExit, ModelInfo, check_response, fail_future, resolve_future
 
 __all__ = ["MODEL_SUFFIX", "ZenohPredictor", "model_key", "zenoh_config"]
 
@@ -89,7 +89,7 @@ class _Pending:
 _STOP = object()
 
 
-class ZenohPredictor:
+class ZenohPredictor(ClosesOnExit):
     """Predictions over Zenoh from any live occdiff server reachable through ``endpoints``.
 
     Args:
@@ -150,12 +150,6 @@ class ZenohPredictor:
 
     def __repr__(self) -> str:
         return f"ZenohPredictor({self.endpoints!r}, live={sorted(self.live_servers())})"
-
-    def __enter__(self) -> ZenohPredictor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------------------------ state
 
