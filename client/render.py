@@ -32,8 +32,8 @@ from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 if TYPE_CHECKING:
     from occdiff.client.mapping.map import OccupancyMap
 
-__all__ = ["MapSnapshot", "draw_oblique", "draw_topdown", "plot_metrics", "render_overview", "render_snapshot",
-           "take_snapshot"]
+__all__ = ["MapSnapshot", "draw_oblique", "draw_topdown", "metric_series", "plot_metrics", "render_overview",
+           "render_snapshot", "take_snapshot"]
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -328,6 +328,20 @@ def render_overview(snap: MapSnapshot, path: str | Path, *, truth: U8 | None = N
     return _save(fig, snap.title, path, top=0.92, bottom=0.12, wspace=0.15)
 
 
+def metric_series(history: Sequence[Mapping[str, Any]], region: str, method: str,
+                  metric: str) -> tuple[list[int], list[float]]:
+    """One metric of one method over the run: the poses and values of the robot loop's metric records
+    (``{"pose": i, region: {method: {metric: value}}}``) that hold it."""
+    xs: list[int] = []
+    ys: list[float] = []
+    for rec in history:
+        v = rec.get(region, {}).get(method, {}).get(metric)
+        if v is not None:
+            xs.append(rec["pose"])
+            ys.append(v)
+    return xs, ys
+
+
 def plot_metrics(history: Sequence[Mapping[str, Any]], path: str | Path, *, region: str = "explored") -> Path:
     """IoU, precision and recall of occupied voxels over the run, sensor only vs each merge method.
 
@@ -342,12 +356,7 @@ def plot_metrics(history: Sequence[Mapping[str, Any]], path: str | Path, *, regi
     styles = {"bl": ("black", "-"), "pmm": ("#d7191c", "-"), "osmm": ("#2b83ba", "--")}
     for ax, metric in zip(axes, ("iou", "precision", "recall"), strict=True):
         for name in names:
-            xs, ys = [], []
-            for rec in history:
-                v = rec.get(region, {}).get(name, {}).get(metric)
-                if v is not None:
-                    xs.append(rec["pose"])
-                    ys.append(v)
+            xs, ys = metric_series(history, region, name, metric)
             color, ls = styles.get(name, (None, "-"))
             label = "sensor only (BL)" if name == "bl" else f"merged ({name.upper()})"
             ax.plot(xs, ys, color=color, ls=ls, label=label, lw=1.4)

@@ -92,6 +92,8 @@ def fig_unknown_share(shares: dict[str, Any], path: Path, *, worlds: Sequence[st
 
 def fig_map_metrics(histories: dict[str, list[dict[str, Any]]], path: Path) -> Path:
     """Rows: worlds; columns: explored-region IoU, frontier-region IoU, precision and recall; BL/OSMM/PMM."""
+    from occdiff.client.render import metric_series
+
     panels = (("explored", "iou"), ("frontier", "iou"), ("frontier", "precision"), ("frontier", "recall"))
     n = max(1, len(histories))
     fig, ax = _figure(n, len(panels), 15.0, 2.8 * n + 0.6)
@@ -99,12 +101,7 @@ def fig_map_metrics(histories: dict[str, list[dict[str, Any]]], path: Path) -> P
         for j, (region, metric) in enumerate(panels):
             a = ax[i][j]
             for method in ("bl", "osmm", "pmm"):
-                xs, ys = [], []
-                for rec in hist:
-                    v = rec.get(region, {}).get(method, {}).get(metric)
-                    if v is not None:
-                        xs.append(rec["pose"])
-                        ys.append(v)
+                xs, ys = metric_series(hist, region, method, metric)
                 a.plot(xs, ys, color=COLOURS[method], ls="--" if method == "osmm" else "-", lw=1.4,
                        label=LABELS[method], marker="." if len(xs) < 30 else None)
             a.set_title(f"{world}: {metric}, {region} region", fontsize=8)
