@@ -18,6 +18,7 @@ import zenoh
 from bag_writers import write_bag
 from rmw_zenoh_writer import DDS, HASHES, FakeRobot, zconfig
 
+from occdiff import testing
 from occdiff.client.recordings import open_recording
 from occdiff.client.robot import RobotConfig, RobotLoop
 from occdiff.client.ros2.node import RosConfig, RosRobot
@@ -56,12 +57,7 @@ def bag_messages(path):
 
 
 def wait_for(pred, timeout_s=20.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+    return testing.wait_for(pred, timeout_s)
 
 
 def taken(ros, topic):

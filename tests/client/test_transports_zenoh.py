@@ -21,6 +21,7 @@ from occdiff.shared.errors import (
     TransportError,
 )
 from occdiff.shared.protocol import ErrorReply
+from occdiff.testing import wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -33,12 +34,7 @@ def router():
 
 
 def wait_until(cond, timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
+    return wait_for(cond, timeout_s, poll_s=0.01)
 
 
 def test_config_has_no_scouting_and_explicit_endpoints():

@@ -12,6 +12,7 @@ import pytest
 import zenoh
 from server_fakes import make_request, make_stack
 
+from occdiff import testing
 from occdiff.server.zenoh_service import ZenohService, server_config
 from occdiff.shared import keys
 from occdiff.shared.protocol import ErrorReply, PredictResponse, decode, encode
@@ -57,12 +58,7 @@ class Robot:
 
 
 def wait_for(pred, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+    return testing.wait_for(pred, timeout_s)
 
 
 @pytest.fixture
