@@ -1,7 +1,8 @@
 """occdiff.testing: servers for tests, the demo, the paper's experiments and the benchmarks: a real
 ``occdiff serve`` in a child process (``process``) or in a thread of this process (``inprocess``),
-untrained model folders (``models``), ``free_port`` and ``wait_for`` (``waiting``). Importing it is
-light (the server is imported when one starts)."""
+untrained model folders (``models``), ``free_port`` and ``wait_for`` (``waiting``); small hand-made
+cubes come from ``occdiff.testing.cubes`` (not imported here: it needs numpy). Importing it is light
+(the server is imported when one starts)."""
 
 from occdiff.testing.inprocess import InProcessServer
 from occdiff.testing.models import save_untrained_model

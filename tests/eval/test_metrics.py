@@ -9,13 +9,7 @@ import pytest
 
 from occdiff.eval.metrics import chamfer_distance, height_slice_images, occupancy_features, polynomial_mmd
 from occdiff.shared.errors import GeometryError
-
-
-def _cube(*voxels, shape=(4, 5, 6)):
-    c = np.zeros(shape, dtype=bool)
-    for v in voxels:
-        c[v] = True
-    return c
+from occdiff.testing.cubes import voxel_cube as _cube
 
 
 def test_chamfer_known_distances():

@@ -10,13 +10,7 @@ import pytest
 
 from occdiff.shared.errors import GeometryError
 from occdiff.shared.metrics import counts_to_metrics, counts_to_ratios, occupancy_metrics, per_cube_metrics
-
-
-def _cube(*voxels, shape=(4, 5, 6)):
-    c = np.zeros(shape, dtype=bool)
-    for v in voxels:
-        c[v] = True
-    return c
+from occdiff.testing.cubes import voxel_cube as _cube
 
 
 def test_iou_precision_recall_f1_known_counts():
