@@ -55,12 +55,8 @@ def test_probability_is_asked_for_only_when_a_job_wants_it():
 def test_a_split_batch_keeps_each_jobs_probability():
     from server_fakes import ProbabilityFakeEngine
 
-    class Split(ProbabilityFakeEngine):
-        def run(self, jobs):
-            out = super().run(jobs)
-            if len(jobs) > 1:
-                raise MemoryError("batch too big")
-            return out
+    class Split(OutOfMemoryOnBatches, ProbabilityFakeEngine):
+        pass
 
     run = run_isolated(Split(), [make_job(1, probability=True), make_job(2)])
     assert run.split and run.probability[0] is not None and run.probability[1] is None
