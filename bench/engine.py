@@ -17,13 +17,14 @@ CPU, thread count, library versions, load average before and after).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from occdiff.bench import write_json
 
 __all__ = ["add_arguments", "bench_engine", "run"]
 
@@ -255,8 +256,7 @@ def run(args: argparse.Namespace) -> int:
         for k, v in e["ratios"].items():
             print(f"  {k}: {v}")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_json(args.json, results, indent=2, end="\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -9,13 +9,13 @@ maxima over the poses and ``--repeats`` rounds, in one run on this machine.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from occdiff.bench import write_json
 from occdiff.shared.machine import describe_machine
 
 TARGET_MS = 200.0
@@ -99,8 +99,7 @@ def main() -> None:
             "meets_target": bool(np.max(totals) <= TARGET_MS)}
         print(f"{variant}: planner step median {np.median(totals):.1f} ms, max {np.max(totals):.1f} ms", flush=True)
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=1))
+        write_json(args.json, out)
 
 
 if __name__ == "__main__":

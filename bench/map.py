@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import json
 import os
 import statistics
 import subprocess
@@ -30,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.bench import write_json
 from occdiff.shared.machine import describe_machine
 
 __all__ = ["add_arguments", "bench_map", "run"]
@@ -299,8 +299,7 @@ def summary(rec: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     rec = bench_map(repeats=args.repeats, n_scans=args.scans, quick=args.quick)
     path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rec, indent=2) + "\n")
+    write_json(path, rec, indent=2, end="\n")
     md = path.parent / "map.md"
     md.write_text(summary(rec))
     print(summary(rec))

@@ -12,12 +12,12 @@ in both precisions.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from occdiff.bench import write_json
 from occdiff.shared.machine import describe_machine
 
 
@@ -59,8 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             v = out["results"][key]
             print(f"{key}: RC IoU {v['rc']['whole']['iou']:.4f}, FC IoU {v['fc']['whole']['iou']:.4f}, "
                   f"{v['seconds']:.1f} s", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.json, out, end="\n")
     print(f"wrote {args.json}")
     return 0
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.bench import write_json
 from occdiff.testing import free_port
 
 TARGET_P99_MS = 100.0
@@ -128,8 +129,7 @@ def main() -> int:
     rec = bench(a.seconds, a.rate_hz, a.publish_hz, a.poses, a.label)
     print(json.dumps(rec["result"], indent=1), json.dumps(rec["targets"]))
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(rec, indent=1))
+        write_json(a.json, rec)
     return 0
 
 

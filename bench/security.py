@@ -13,7 +13,6 @@ both alike. Target (issue 18): secure throughput >= 95 % of open throughput.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import subprocess
 import sys
@@ -21,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from occdiff.bench import write_json
 
 
 def _router(args: list[str], log: Path) -> subprocess.Popen[bytes]:
@@ -103,8 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"secure / open throughput: {ratio:.3f} (target >= 0.95)")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result, indent=2, end="\n")
     return 0
 
 

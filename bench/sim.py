@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.bench import write_json
 from occdiff.shared.machine import describe_machine
 
 
@@ -118,8 +119,7 @@ def main() -> int:
     }
     print(json.dumps(res, indent=1))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=1))
+        write_json(args.json, res)
     return 0
 
 

@@ -24,7 +24,6 @@ process); the engine baseline runs in this process while the server is idle. Bot
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -34,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.bench import write_json
 from occdiff.shared.machine import describe_machine
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "occdiff-cpu"
@@ -139,8 +139,7 @@ def engine_throughput(engine: Any, geometry: Any, args: argparse.Namespace, batc
 
 def save(report: dict[str, Any], path: Path) -> None:
     """Write what is measured so far (a long run that is cut short still leaves its numbers)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=1))
+    write_json(path, report)
 
 
 def main(argv: list[str] | None = None) -> int:

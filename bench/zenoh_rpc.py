@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import json
 import queue
 import socket
 import statistics
@@ -36,6 +35,7 @@ from typing import Any
 
 import zenoh
 
+from occdiff.bench import write_json
 from occdiff.client.transports.zenoh import zenoh_config
 from occdiff.server.zenoh_service import server_config
 from occdiff.shared.machine import describe_machine as machine
@@ -208,8 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         report = {"bench": "zenoh_rpc", "machine": host, "args": {k: v for k, v in vars(args).items() if k != "json"},
                   "payload_bytes": {"request": len(request) + 8, "reply": len(reply) + 8}, "results": results}
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1) + "\n")
+        write_json(args.json, report, end="\n")
     return 0
 
 
