@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
@@ -38,6 +38,26 @@ __all__ = ["PredictionModel", "SensorModel"]
 
 def _check_p(value: Any, name: str) -> None:
     log_odds(value, field=name)  # raises with the field name
+
+
+class _LogOddsOf:
+    """A read-only attribute of a model: the float32 log-odds (:func:`log_odds`) of its probability
+    field ``name``, computed on each access."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, obj: None, owner: type | None = None) -> _LogOddsOf: ...
+
+    @overload
+    def __get__(self, obj: object, owner: type | None = None) -> np.float32: ...
+
+    def __get__(self, obj: object, owner: type | None = None) -> _LogOddsOf | np.float32:
+        if obj is None:
+            return self
+        p: float = getattr(obj, self.name)
+        return log_odds(p)
 
 
 @dataclass(frozen=True)
@@ -74,25 +94,11 @@ class SensorModel:
             raise ConfigError(f"max_range must be a positive number of metres or None, got {self.max_range!r}",
                                 field="max_range")
 
-    @property
-    def hit_log(self) -> np.float32:
-        return log_odds(self.prob_hit)
-
-    @property
-    def miss_log(self) -> np.float32:
-        return log_odds(self.prob_miss)
-
-    @property
-    def clamp_min_log(self) -> np.float32:
-        return log_odds(self.clamp_min)
-
-    @property
-    def clamp_max_log(self) -> np.float32:
-        return log_odds(self.clamp_max)
-
-    @property
-    def threshold_log(self) -> np.float32:
-        return log_odds(self.occupancy_threshold)
+    hit_log = _LogOddsOf("prob_hit")
+    miss_log = _LogOddsOf("prob_miss")
+    clamp_min_log = _LogOddsOf("clamp_min")
+    clamp_max_log = _LogOddsOf("clamp_max")
+    threshold_log = _LogOddsOf("occupancy_threshold")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -145,13 +151,8 @@ class PredictionModel:
         """Log-odds a sample adds where it predicts free: ``logit(p_free) - logit(prior)``."""
         return np.float32(log_odds(self.p_free) - log_odds(self.prior))
 
-    @property
-    def clamp_min_log(self) -> np.float32:
-        return log_odds(self.clamp_min)
-
-    @property
-    def clamp_max_log(self) -> np.float32:
-        return log_odds(self.clamp_max)
+    clamp_min_log = _LogOddsOf("clamp_min")
+    clamp_max_log = _LogOddsOf("clamp_max")
 
     def check_within(self, sensor: SensorModel) -> None:
         """Raise unless the prediction bounds lie inside the sensor's clamping bounds."""
