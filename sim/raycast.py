@@ -99,24 +99,18 @@ def cast_local(index: np.ndarray, pool: np.ndarray, shape: np.ndarray, origin: n
                 ax = 0
                 tmx += tdx
                 i += si_
-                if i < 0 or i >= si:
-                    break
             elif tmy < tmz:
                 t = tmy
                 ax = 1
                 tmy += tdy
                 j += sj_
-                if j < 0 or j >= sj:
-                    break
             else:
                 t = tmz
                 ax = 2
                 tmz += tdz
                 k += sk_
-                if k < 0 or k >= sk:
-                    break
-            if t > t1:
-                break
+            if i < 0 or i >= si or j < 0 or j >= sj or k < 0 or k >= sk or t > t1:
+                break  # the ray left the world box, or ran past max_t
     return out
 
 
