@@ -17,10 +17,11 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from occdiff.client.view import add_view_argument
 
-__all__ = ["add_arguments", "parse_servers", "run"]
+__all__ = ["add_arguments", "add_server_arguments", "parse_servers", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,11 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace.add_argument("--rate", type=float, default=None,
                       help="with --realtime (implied): play this many times faster than the timestamps")
     srv = parser.add_argument_group("server")
-    srv.add_argument("--server", action="append", default=None,
-                     help="tcp/HOST:PORT (Zenoh) or http://HOST:PORT, repeatable or comma-separated; 'none': no "
-                          "predictions (required)")
-    srv.add_argument("--robot-id", default="robot", help="this robot's id (default robot)")
-    srv.add_argument("--token", default=None, help="HTTP bearer token (default: $OCCDIFF_API_TOKEN)")
+    add_server_arguments(srv, server_help="tcp/HOST:PORT (Zenoh) or http://HOST:PORT, repeatable or "
+                                          "comma-separated; 'none': no predictions (required)",
+                         robot_id_help="this robot's id (default robot)")
     srv.add_argument("--zenoh-config", default=None, metavar="FILE",
                      help="Zenoh JSON5 file for tls/ endpoints (CA, client certificate; docs/deployment.md) "
                           "(default: $OCCDIFF_ZENOH_CONFIG)")
@@ -97,6 +96,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_view_argument(out)
+
+
+def add_server_arguments(group: Any, *, server_help: str, robot_id_help: str) -> None:
+    """Add ``--server`` (read by :func:`parse_servers`), ``--robot-id`` and ``--token``, how a robot
+    command reaches prediction servers, to an argparse parser or argument group."""
+    group.add_argument("--server", action="append", default=None, help=server_help)
+    group.add_argument("--robot-id", default="robot", help=robot_id_help)
+    group.add_argument("--token", default=None, help="HTTP bearer token (default: $OCCDIFF_API_TOKEN)")
 
 
 def parse_servers(values: list[str] | None) -> tuple[tuple[str, ...], tuple[str, ...]]:

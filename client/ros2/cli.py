@@ -15,6 +15,7 @@ import argparse
 import os
 import time
 
+from occdiff.client.robot_cli import add_server_arguments
 from occdiff.client.view import add_view_argument
 
 __all__ = ["add_arguments", "run"]
@@ -76,11 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     top.add_argument("--tf-wait-s", type=float, default=0.3,
                      help="seconds a cloud waits for its transform before it is dropped (default 0.3)")
     srv = parser.add_argument_group("predictions")
-    srv.add_argument("--server", action="append", default=None,
-                     help="tcp/HOST:PORT (Zenoh) or http://HOST:PORT of a prediction server, repeatable; 'none' "
-                          "(default): the sensor-only map")
-    srv.add_argument("--robot-id", default="robot", help="this robot's id at the server (default robot)")
-    srv.add_argument("--token", default=None, help="HTTP bearer token (default: $OCCDIFF_API_TOKEN)")
+    add_server_arguments(srv, server_help="tcp/HOST:PORT (Zenoh) or http://HOST:PORT of a prediction server, "
+                                          "repeatable; 'none' (default): the sensor-only map",
+                         robot_id_help="this robot's id at the server (default robot)")
     srv.add_argument("--predict-every", type=int, default=4, help="clouds between prediction rounds")
     srv.add_argument("--merge", choices=("pmm", "osmm"), default="pmm", help="merge method (default pmm)")
     srv.add_argument("--deadline-s", type=float, default=15.0, help="budget of one request, seconds")
