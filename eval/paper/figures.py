@@ -33,7 +33,9 @@ def _figure(nrows: int, ncols: int, width: float, height: float) -> tuple[Any, A
     return fig, fig.subplots(nrows, ncols, squeeze=False)
 
 
-def _save(fig: Any, path: Path) -> Path:
+def _save(fig: Any, path: Path, **margins: float) -> Path:
+    """Lay out ``fig`` with ``margins`` (``subplots_adjust``'s arguments) and write it to ``path``."""
+    fig.subplots_adjust(**margins)
     fig.savefig(path, metadata={"Software": None})  # no matplotlib version stamp: reruns give the same bytes
     return path
 
@@ -62,8 +64,7 @@ def fig_pairwise_iou(pairs: dict[str, dict[str, list[float]]], path: Path, *, wo
             a.legend(fontsize=7)
             a.grid(alpha=0.3)
     fig.suptitle(f"Pairwise IoU between predictions, {world}", fontsize=10)
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.91, bottom=0.08, hspace=0.38, wspace=0.22)
-    return _save(fig, path)
+    return _save(fig, path, left=0.08, right=0.98, top=0.91, bottom=0.08, hspace=0.38, wspace=0.22)
 
 
 def fig_unknown_share(shares: dict[str, Any], path: Path, *, worlds: Sequence[str]) -> Path:
@@ -86,8 +87,7 @@ def fig_unknown_share(shares: dict[str, Any], path: Path, *, worlds: Sequence[st
         a.set_ylabel("cubes")
         a.legend(fontsize=7)
         a.grid(alpha=0.3)
-    fig.subplots_adjust(left=0.07, right=0.98, top=0.9, bottom=0.15, wspace=0.22)
-    return _save(fig, path)
+    return _save(fig, path, left=0.07, right=0.98, top=0.9, bottom=0.15, wspace=0.22)
 
 
 def fig_map_metrics(histories: dict[str, list[dict[str, Any]]], path: Path) -> Path:
@@ -108,8 +108,7 @@ def fig_map_metrics(histories: dict[str, list[dict[str, Any]]], path: Path) -> P
             a.set_xlabel("pose")
             a.grid(alpha=0.3)
     ax[0][0].legend(fontsize=7)
-    fig.subplots_adjust(left=0.05, right=0.99, top=0.95, bottom=0.07, hspace=0.55, wspace=0.22)
-    return _save(fig, path)
+    return _save(fig, path, left=0.05, right=0.99, top=0.95, bottom=0.07, hspace=0.55, wspace=0.22)
 
 
 def fig_steps(sweep: dict[str, Any], path: Path) -> Path:
@@ -135,8 +134,7 @@ def fig_steps(sweep: dict[str, Any], path: Path) -> Path:
         a.set_xscale("log")
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
-    fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.15, wspace=0.25)
-    return _save(fig, path)
+    return _save(fig, path, left=0.06, right=0.99, top=0.9, bottom=0.15, wspace=0.25)
 
 
 def fig_reliability(cells: dict[str, Any], path: Path) -> Path:
@@ -162,8 +160,7 @@ def fig_reliability(cells: dict[str, Any], path: Path) -> Path:
     for a in ax[0]:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
-    fig.subplots_adjust(left=0.08, right=0.99, top=0.9, bottom=0.15, wspace=0.3)
-    return _save(fig, path)
+    return _save(fig, path, left=0.08, right=0.99, top=0.9, bottom=0.15, wspace=0.3)
 
 
 def fig_table_ii(table: dict[str, Any], path: Path, *, scope: str = "all") -> Path:
@@ -185,8 +182,7 @@ def fig_table_ii(table: dict[str, Any], path: Path, *, scope: str = "all") -> Pa
         a.set_title(f"{title}, {scope}", fontsize=9)
         a.grid(alpha=0.3, axis="y")
     ax[0][0].legend(fontsize=7)
-    fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.1, wspace=0.25)
-    return _save(fig, path)
+    return _save(fig, path, left=0.06, right=0.99, top=0.9, bottom=0.1, wspace=0.25)
 
 
 def fig_examples(snapshots: Sequence[Any], path: Path) -> Path:
@@ -203,5 +199,4 @@ def fig_examples(snapshots: Sequence[Any], path: Path) -> Path:
         ax[i][1].set_title(f"{snap.title}: merged with predictions (PMM), red = predicted", fontsize=9)
         draw_topdown(ax[i][2], snap, predicted=True)
         ax[i][2].set_title("top-down: trajectory, frontiers, cubes", fontsize=9)
-    fig.subplots_adjust(left=0.04, right=0.99, top=0.96, bottom=0.04, hspace=0.15, wspace=0.12)
-    return _save(fig, path)
+    return _save(fig, path, left=0.04, right=0.99, top=0.96, bottom=0.04, hspace=0.15, wspace=0.12)
