@@ -51,13 +51,12 @@ from occdiff.shared.errors import (
     TransportError,
 )
 from occdiff.shared.handoff import HandoffQueue
-from occdiff.shared.keys import MODEL_SUFFIX, model_key
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, decode, encode
 from occdiff.shared.zenoh_config import zenoh_config as shared_zenoh_config
 
 from .base import ClosesOnExit, ModelInfo, check_response, fail_future, resolve_future
 
-__all__ = ["MODEL_SUFFIX", "ZenohPredictor", "model_key", "zenoh_config"]
+__all__ = ["ZenohPredictor", "zenoh_config"]
 
 log = logging.getLogger(__name__)
 
@@ -451,7 +450,7 @@ class ZenohPredictor(ClosesOnExit):
 
     def model_info(self, *, timeout_s: float = 5.0, server_id: str | None = None) -> ModelInfo:
         """The model description of ``server_id`` (None: any live server), by a Zenoh query on
-        :func:`model_key`. Blocks up to ``timeout_s``."""
+        :func:`~occdiff.shared.keys.model_key`. Blocks up to ``timeout_s``."""
         end = time.monotonic() + timeout_s
         live = self.wait_for_servers(1, timeout_s=timeout_s) if server_id is None else self.live_servers()
         session = self._session
@@ -463,7 +462,7 @@ class ZenohPredictor(ClosesOnExit):
             if left <= 0:
                 break
             try:
-                replies = session.get(model_key(sid), timeout=left)
+                replies = session.get(keys.model_key(sid), timeout=left)
                 for reply in replies:
                     if reply.ok is None:
                         continue
@@ -474,7 +473,7 @@ class ZenohPredictor(ClosesOnExit):
                     return ModelInfo.from_dict(d)
             except zenoh.ZError as exc:
                 raise TransportError(f"model query to {sid} failed: {exc}") from None
-        raise NoServerAvailable(f"no live server answered a model query on {keys.PREFIX}/servers/<id>/{MODEL_SUFFIX} "
+        raise NoServerAvailable(f"no live server answered a model query on {keys.PREFIX}/servers/<id>/{keys.MODEL_SUFFIX} "
                                 f"within {timeout_s:g} s")
 
     # ------------------------------------------------------------------------------------ close

@@ -61,7 +61,7 @@ class EchoServer:
     def __init__(self, endpoint: str, server_id: str = "echo1", *, delay_s: float = 0.0,
                  behavior: Callable[[PredictRequest], Any] | None = None,
                  model: dict[str, Any] | None = None) -> None:
-        from occdiff.client.transports.zenoh import model_key, zenoh_config
+        from occdiff.client.transports.zenoh import zenoh_config
 
         self.server_id = server_id
         self.delay_s = delay_s
@@ -71,7 +71,7 @@ class EchoServer:
         self._session = zenoh.open(zenoh_config([endpoint]))
         self._sub = self._session.declare_subscriber(keys.requests_wildcard(server_id), self._on_request)
         self._model = model
-        self._queryable = (self._session.declare_queryable(model_key(server_id), self._on_query)
+        self._queryable = (self._session.declare_queryable(keys.model_key(server_id), self._on_query)
                            if model is not None else None)
         self._token: Any = None
         self.announce()
