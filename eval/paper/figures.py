@@ -33,7 +33,9 @@ def _figure(nrows: int, ncols: int, width: float, height: float) -> tuple[Any, A
     return fig, fig.subplots(nrows, ncols, squeeze=False)
 
 
-def _save(fig: Any, path: Path) -> Path:
+def _save(fig: Any, path: Path, **margins: float) -> Path:
+    """Lay out ``fig`` with ``margins`` (``subplots_adjust``'s arguments) and write it to ``path``."""
+    fig.subplots_adjust(**margins)
     fig.savefig(path, metadata={"Software": None})  # no matplotlib version stamp: reruns give the same bytes
     return path
 
@@ -62,8 +64,7 @@ def fig_pairwise_iou(pairs: dict[str, dict[str, list[float]]], path: Path, *, wo
             a.legend(fontsize=7)
             a.grid(alpha=0.3)
     fig.suptitle(f"Pairwise IoU between predictions, {world}", fontsize=10)
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.91, bottom=0.08, hspace=0.38, wspace=0.22)
-    return _save(fig, path)
+    return _save(fig, path, left=0.08, right=0.98, top=0.91, bottom=0.08, hspace=0.38, wspace=0.22)
 
 
 def fig_unknown_share(shares: dict[str, Any], path: Path, *, worlds: Sequence[str]) -> Path:
@@ -86,12 +87,13 @@ def fig_unknown_share(shares: dict[str, Any], path: Path, *, worlds: Sequence[st
         a.set_ylabel("cubes")
         a.legend(fontsize=7)
         a.grid(alpha=0.3)
-    fig.subplots_adjust(left=0.07, right=0.98, top=0.9, bottom=0.15, wspace=0.22)
-    return _save(fig, path)
+    return _save(fig, path, left=0.07, right=0.98, top=0.9, bottom=0.15, wspace=0.22)
 
 
 def fig_map_metrics(histories: dict[str, list[dict[str, Any]]], path: Path) -> Path:
     """Rows: worlds; columns: explored-region IoU, frontier-region IoU, precision and recall; BL/OSMM/PMM."""
+    from occdiff.client.render import metric_series
+
     panels = (("explored", "iou"), ("frontier", "iou"), ("frontier", "precision"), ("frontier", "recall"))
     n = max(1, len(histories))
     fig, ax = _figure(n, len(panels), 15.0, 2.8 * n + 0.6)
@@ -99,20 +101,14 @@ def fig_map_metrics(histories: dict[str, list[dict[str, Any]]], path: Path) -> P
         for j, (region, metric) in enumerate(panels):
             a = ax[i][j]
             for method in ("bl", "osmm", "pmm"):
-                xs, ys = [], []
-                for rec in hist:
-                    v = rec.get(region, {}).get(method, {}).get(metric)
-                    if v is not None:
-                        xs.append(rec["pose"])
-                        ys.append(v)
+                xs, ys = metric_series(hist, region, method, metric)
                 a.plot(xs, ys, color=COLOURS[method], ls="--" if method == "osmm" else "-", lw=1.4,
                        label=LABELS[method], marker="." if len(xs) < 30 else None)
             a.set_title(f"{world}: {metric}, {region} region", fontsize=8)
             a.set_xlabel("pose")
             a.grid(alpha=0.3)
     ax[0][0].legend(fontsize=7)
-    fig.subplots_adjust(left=0.05, right=0.99, top=0.95, bottom=0.07, hspace=0.55, wspace=0.22)
-    return _save(fig, path)
+    return _save(fig, path, left=0.05, right=0.99, top=0.95, bottom=0.07, hspace=0.55, wspace=0.22)
 
 
 def fig_steps(sweep: dict[str, Any], path: Path) -> Path:
@@ -138,8 +134,7 @@ def fig_steps(sweep: dict[str, Any], path: Path) -> Path:
         a.set_xscale("log")
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
-    fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.15, wspace=0.25)
-    return _save(fig, path)
+    return _save(fig, path, left=0.06, right=0.99, top=0.9, bottom=0.15, wspace=0.25)
 
 
 def fig_reliability(cells: dict[str, Any], path: Path) -> Path:
@@ -165,8 +160,7 @@ def fig_reliability(cells: dict[str, Any], path: Path) -> Path:
     for a in ax[0]:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
-    fig.subplots_adjust(left=0.08, right=0.99, top=0.9, bottom=0.15, wspace=0.3)
-    return _save(fig, path)
+    return _save(fig, path, left=0.08, right=0.99, top=0.9, bottom=0.15, wspace=0.3)
 
 
 def fig_table_ii(table: dict[str, Any], path: Path, *, scope: str = "all") -> Path:
@@ -188,8 +182,7 @@ def fig_table_ii(table: dict[str, Any], path: Path, *, scope: str = "all") -> Pa
         a.set_title(f"{title}, {scope}", fontsize=9)
         a.grid(alpha=0.3, axis="y")
     ax[0][0].legend(fontsize=7)
-    fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.1, wspace=0.25)
-    return _save(fig, path)
+    return _save(fig, path, left=0.06, right=0.99, top=0.9, bottom=0.1, wspace=0.25)
 
 
 def fig_examples(snapshots: Sequence[Any], path: Path) -> Path:
@@ -206,5 +199,4 @@ def fig_examples(snapshots: Sequence[Any], path: Path) -> Path:
         ax[i][1].set_title(f"{snap.title}: merged with predictions (PMM), red = predicted", fontsize=9)
         draw_topdown(ax[i][2], snap, predicted=True)
         ax[i][2].set_title("top-down: trajectory, frontiers, cubes", fontsize=9)
-    fig.subplots_adjust(left=0.04, right=0.99, top=0.96, bottom=0.04, hspace=0.15, wspace=0.12)
-    return _save(fig, path)
+    return _save(fig, path, left=0.04, right=0.99, top=0.96, bottom=0.04, hspace=0.15, wspace=0.12)
