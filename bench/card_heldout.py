@@ -17,6 +17,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from occdiff.bench import module_main
+
 
 def _summary(res: dict) -> dict:
     out = {}
@@ -27,18 +29,18 @@ def _summary(res: dict) -> dict:
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", type=Path, required=True)
-    ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--sampler", default="ddim")
-    ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--limit", type=int, default=None)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--no-baselines", action="store_true", help="reuse the baselines already on the card")
-    args = ap.parse_args()
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, required=True)
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--sampler", default="ddim")
+    parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--limit", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-baselines", action="store_true", help="reuse the baselines already on the card")
 
+
+def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
@@ -96,4 +98,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__.splitlines()[0]))

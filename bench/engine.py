@@ -19,12 +19,11 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
 
 __all__ = ["add_arguments", "bench_engine", "run"]
 
@@ -262,6 +261,4 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    add_arguments(_parser)
-    sys.exit(run(_parser.parse_args()))
+    raise SystemExit(module_main(add_arguments, run, (__doc__ or "").splitlines()[0]))

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
 from occdiff.shared.machine import describe_machine
 
 TARGET_MS = 200.0
@@ -52,13 +52,13 @@ def floor_world() -> Any:
     return World.from_grid("floor-40x15", g, free_2d=free, floor_z=0.0)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--columns", type=int, default=1024, help="LiDAR columns of the mapping scans")
-    args = ap.parse_args()
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--columns", type=int, default=1024, help="LiDAR columns of the mapping scans")
 
+
+def run(args: argparse.Namespace) -> int:
     from occdiff.client.explore import ExploreConfig, PredictionLayer
     from occdiff.client.explore.planner import Planner
     from occdiff.client.mapping import OccupancyMap
@@ -100,7 +100,8 @@ def main() -> None:
         print(f"{variant}: planner step median {np.median(totals):.1f} ms, max {np.max(totals):.1f} ms", flush=True)
     if args.json is not None:
         write_json(args.json, out)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(module_main(add_arguments, run, __doc__.splitlines()[0]))

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
 from occdiff.shared.machine import describe_machine
 
 __all__ = ["add_arguments", "bench_map", "run"]
@@ -308,6 +308,4 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    add_arguments(_parser)
-    sys.exit(run(_parser.parse_args()))
+    raise SystemExit(module_main(add_arguments, run, (__doc__ or "").splitlines()[0]))

@@ -12,25 +12,24 @@ in both precisions.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
 from occdiff.shared.machine import describe_machine
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path, required=True)
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--split", default="test")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--limit-30", type=int, default=40, help="cubes per kind for the 30-step DDPM setting")
-    p.add_argument("--json", type=Path, required=True)
-    args = p.parse_args(argv)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, required=True)
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--limit-30", type=int, default=40, help="cubes per kind for the 30-step DDPM setting")
+    parser.add_argument("--json", type=Path, required=True)
 
+
+def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
@@ -65,4 +64,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__, raw_description=True))

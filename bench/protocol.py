@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.bench import module_main
 from occdiff.shared import protocol as new
 from occdiff.shared.machine import describe_machine as machine
 
@@ -83,14 +84,14 @@ def phases(mod: Any, request: bytes, reply: bytes, cube: np.ndarray, kw: dict[st
             "reply": lambda: mod.decode(reply).occupied()}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--before", default=BEFORE, help="git revision of the codec to compare against")
     parser.add_argument("--rounds", type=int, default=41, help="interleaved old/new rounds")
     parser.add_argument("--inner", type=int, default=200, help="calls per timing")
     parser.add_argument("--json", type=Path, help="write the results here")
-    args = parser.parse_args(argv)
 
+
+def run(args: argparse.Namespace) -> int:
     host = {**machine(), "msgspec": importlib.metadata.version("msgspec"), "msgpack": importlib.metadata.version("msgpack")}
     old = load_before(args.before)
     cases = {name: ((GOLDEN / f"request_{name}.msgpack").read_bytes(), (GOLDEN / f"response_{name}.msgpack").read_bytes())
@@ -132,4 +133,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__.splitlines()[0]))

@@ -22,8 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.bench import write_json
-from occdiff.testing import free_port
+from occdiff.bench import module_main, write_json
 
 TARGET_P99_MS = 100.0
 
@@ -51,6 +50,7 @@ def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int, labe
     from occdiff.client.ros2.node import RosConfig, RosRobot
     from occdiff.commands_router import RouterSettings, router_config
     from occdiff.shared.machine import describe_machine as machine
+    from occdiff.testing import free_port
 
     c = codec("jazzy")
     fr = frames(n_frames)
@@ -117,21 +117,22 @@ def bench(seconds: float, rate_hz: float, publish_hz: float, n_frames: int, labe
     return rec
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--rate-hz", type=float, default=10.0)
-    ap.add_argument("--publish-hz", type=float, default=2.0)
-    ap.add_argument("--poses", type=int, default=20)
-    ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--label", default=None, help="names the code measured (e.g. a commit) in the JSON")
-    a = ap.parse_args()
-    rec = bench(a.seconds, a.rate_hz, a.publish_hz, a.poses, a.label)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--rate-hz", type=float, default=10.0)
+    parser.add_argument("--publish-hz", type=float, default=2.0)
+    parser.add_argument("--poses", type=int, default=20)
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--label", default=None, help="names the code measured (e.g. a commit) in the JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    rec = bench(args.seconds, args.rate_hz, args.publish_hz, args.poses, args.label)
     print(json.dumps(rec["result"], indent=1), json.dumps(rec["targets"]))
-    if a.json:
-        write_json(a.json, rec)
+    if args.json:
+        write_json(args.json, rec)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__.splitlines()[0]))

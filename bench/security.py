@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
+from occdiff.shared.errors import ConfigError
 
 
 def _router(args: list[str], log: Path) -> subprocess.Popen[bytes]:
@@ -35,8 +36,7 @@ def _router(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     return proc
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, help="model directory (default: a tiny random U-Net, so the "
                                                    "transport's share of the time is as large as it gets)")
     parser.add_argument("--robots", type=int, default=4)
@@ -46,10 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads of each server")
     parser.add_argument("--auth", choices=("mtls", "both"), default="mtls")
     parser.add_argument("--json", type=Path, help="write the results here")
-    args = parser.parse_args(argv)
-    if not (1 <= args.rounds <= 10 and 0 < args.seconds <= 30):
-        parser.error("keep it short: --rounds 1-10, --seconds up to 30")
 
+
+def run(args: argparse.Namespace) -> int:
+    if not (1 <= args.rounds <= 10 and 0 < args.seconds <= 30):
+        raise ConfigError("keep it short: --rounds 1-10, --seconds up to 30")
 
     from occdiff.client.loadtest import LoadConfig, run_loadtest
     from occdiff.model.devices import describe_machine
@@ -130,4 +131,4 @@ def _load(name: str, endpoint: str, work: Path, args: argparse.Namespace, LoadCo
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__.split("\n\n")[0]))

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
 from occdiff.shared.machine import describe_machine
 
 
@@ -54,13 +54,13 @@ def timed(fn: Any, repeats: int) -> tuple[float, Any]:
     return statistics.median(ts), res
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--python-rays", type=int, default=300, help="rays timed with the pure-Python baseline")
-    ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args()
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--python-rays", type=int, default=300, help="rays timed with the pure-Python baseline")
+    parser.add_argument("--json", type=Path, default=None)
 
+
+def run(args: argparse.Namespace) -> int:
     from occdiff.shared.cube import DEFAULT_GEOMETRY
     from occdiff.sim.buildings import make_world
     from occdiff.sim.lidar import Lidar
@@ -124,4 +124,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__.split("\n\n")[0]))

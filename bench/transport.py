@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from occdiff.bench import write_json
+from occdiff.bench import module_main, write_json
 from occdiff.shared.machine import describe_machine
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "occdiff-cpu"
@@ -142,36 +141,37 @@ def save(report: dict[str, Any], path: Path) -> None:
     write_json(path, report)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default=None, help="model dir (default: models/occdiff-cpu if present)")
-    p.add_argument("--preset", default="cpu", help="preset of the untrained stand-in when no model is shipped")
-    p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads of the engine and the server (default 1: on a shared, busy CPU more "
-                        "threads spin in OpenMP barriers; see bench/results/engine.md)")
-    p.add_argument("--rounds", type=int, default=5, help="overhead rounds (direct, HTTP, Zenoh each)")
-    p.add_argument("--robots", type=int, default=8)
-    p.add_argument("--batch", type=int, default=8, help="engine batch = server max batch samples")
-    p.add_argument("--batch-repeats", type=int, default=2)
-    p.add_argument("--engine-batches", default="1,2,3,4,8",
-                   help="comma list of batch sizes to time the engine at besides --batch, so the server's "
-                        "throughput can also be read against the engine's best batch size (empty: none)")
-    p.add_argument("--throughput-s", type=float, default=45.0, help="seconds of the 8-robot run per transport")
-    p.add_argument("--load-s", type=float, default=45.0, help="seconds of each open-loop run")
-    p.add_argument("--unloaded-fraction", type=float, default=0.5)
-    p.add_argument("--overload", type=float, default=4.0)
-    p.add_argument("--latency-budget-s", type=float, default=None,
-                   help="the server's --latency-budget-s (default: off, queue bound alone)")
-    p.add_argument("--latency-budget", default=None, metavar="Nx|SECONDS|auto",
-                   help="the server's --latency-budget (e.g. 4x: four full-batch compute times)")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="U-Net precision of the engine baseline and the server (default fp32, the CPU default)")
-    p.add_argument("--skip", default="", help="comma list of phases to skip: overhead,throughput,overload")
-    p.add_argument("--deadline", type=float, default=180.0, help="per-request deadline in the load runs, s")
-    p.add_argument("--quick", action="store_true", help="short runs (for a smoke test)")
-    p.add_argument("--json", type=Path, required=True)
-    args = p.parse_args(argv)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, help="model dir (default: models/occdiff-cpu if present)")
+    parser.add_argument("--preset", default="cpu", help="preset of the untrained stand-in when no model is shipped")
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads of the engine and the server (default 1: on a shared, busy CPU more "
+                             "threads spin in OpenMP barriers; see bench/results/engine.md)")
+    parser.add_argument("--rounds", type=int, default=5, help="overhead rounds (direct, HTTP, Zenoh each)")
+    parser.add_argument("--robots", type=int, default=8)
+    parser.add_argument("--batch", type=int, default=8, help="engine batch = server max batch samples")
+    parser.add_argument("--batch-repeats", type=int, default=2)
+    parser.add_argument("--engine-batches", default="1,2,3,4,8",
+                        help="comma list of batch sizes to time the engine at besides --batch, so the server's "
+                             "throughput can also be read against the engine's best batch size (empty: none)")
+    parser.add_argument("--throughput-s", type=float, default=45.0, help="seconds of the 8-robot run per transport")
+    parser.add_argument("--load-s", type=float, default=45.0, help="seconds of each open-loop run")
+    parser.add_argument("--unloaded-fraction", type=float, default=0.5)
+    parser.add_argument("--overload", type=float, default=4.0)
+    parser.add_argument("--latency-budget-s", type=float, default=None,
+                        help="the server's --latency-budget-s (default: off, queue bound alone)")
+    parser.add_argument("--latency-budget", default=None, metavar="Nx|SECONDS|auto",
+                        help="the server's --latency-budget (e.g. 4x: four full-batch compute times)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                        help="U-Net precision of the engine baseline and the server (default fp32, the CPU default)")
+    parser.add_argument("--skip", default="", help="comma list of phases to skip: overhead,throughput,overload")
+    parser.add_argument("--deadline", type=float, default=180.0, help="per-request deadline in the load runs, s")
+    parser.add_argument("--quick", action="store_true", help="short runs (for a smoke test)")
+    parser.add_argument("--json", type=Path, required=True)
+
+
+def run(args: argparse.Namespace) -> int:
     if args.quick:
         args.rounds, args.batch_repeats, args.throughput_s, args.load_s = 2, 1, 6.0, 6.0
     skip = set(filter(None, args.skip.split(",")))
@@ -308,4 +308,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__, raw_description=True))

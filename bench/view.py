@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from occdiff.bench import module_main
+
 
 def _stats(ms: list[float]) -> dict[str, float | int]:
     a = np.asarray(ms, dtype=np.float64)
@@ -70,13 +72,14 @@ def run_once(columns: int, view_path: Path | None, max_points: int, map_every: i
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", type=Path, default=None, help="write the result here")
-    ap.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns (64 beams each)")
-    ap.add_argument("--max-points", type=int, default=200_000, help="the view's cap per layer")
-    ap.add_argument("--map-every", type=int, default=4, help="poses between map frames")
-    args = ap.parse_args()
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, default=None, help="write the result here")
+    parser.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns (64 beams each)")
+    parser.add_argument("--max-points", type=int, default=200_000, help="the view's cap per layer")
+    parser.add_argument("--map-every", type=int, default=4, help="poses between map frames")
+
+
+def run(args: argparse.Namespace) -> int:
     from occdiff.shared.machine import describe_machine as machine
 
     run_once(64, None, args.max_points, args.map_every)  # compile the map's kernels first
@@ -96,4 +99,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__, raw_description=True))

@@ -26,19 +26,17 @@ import importlib.metadata
 import queue
 import socket
 import statistics
-import sys
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import zenoh
-
-from occdiff.bench import write_json
-from occdiff.client.transports.zenoh import zenoh_config
-from occdiff.server.zenoh_service import server_config
+from occdiff.bench import module_main, write_json
 from occdiff.shared.machine import describe_machine as machine
+
+if TYPE_CHECKING:
+    import zenoh
 
 GOLDEN = Path(__file__).resolve().parents[1] / "tests" / "shared" / "golden"
 REQ_KEY = "occdiff/v1/servers/bench/requests/robot-1"
@@ -57,6 +55,8 @@ class Server:
     """Both variants' server side on the router session; one answering thread."""
 
     def __init__(self, session: zenoh.Session, reply: bytes) -> None:
+        import zenoh
+
         self.reply = reply
         self.todo: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.pub = session.declare_publisher(REPLY_KEY, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -85,6 +85,8 @@ class Server:
 
 class Robot:
     def __init__(self, session: zenoh.Session, request: bytes) -> None:
+        import zenoh
+
         self.session = session
         self.request = request
         self.waiting: dict[bytes, threading.Event] = {}
@@ -125,6 +127,8 @@ class Robot:
 
     def query_channel(self) -> Wait:
         """``session.get`` into a FIFO channel per query, read by the waiter."""
+        import zenoh
+
         rid = self._rid()
         replies = self.session.get(QUERY_KEY, zenoh.handlers.FifoChannel(2), **self._query(rid))
 
@@ -135,6 +139,8 @@ class Robot:
         return wait
 
     def _query(self, rid: bytes) -> dict[str, Any]:
+        import zenoh
+
         # no consolidation: a reply is handed over as it arrives, not held until the query is final
         return {"payload": rid + self.request, "timeout": 10.0, "consolidation": zenoh.ConsolidationMode.NONE,
                 "congestion_control": zenoh.CongestionControl.BLOCK}
@@ -158,14 +164,19 @@ def burst(send: Callable[[], Wait], n: int) -> tuple[float, float]:
     return sent, time.perf_counter() - t
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=400, help="round trips per variant")
     parser.add_argument("--block", type=int, default=20, help="round trips per variant before switching")
     parser.add_argument("--burst", type=int, default=64, help="requests in flight at once")
     parser.add_argument("--bursts", type=int, default=15, help="bursts per variant")
     parser.add_argument("--json", type=Path)
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from occdiff.client.transports.zenoh import zenoh_config
+    from occdiff.server.zenoh_service import server_config
 
     host = {**machine(), "eclipse-zenoh": importlib.metadata.version("eclipse-zenoh")}
     request = (GOLDEN / "request_rc.msgpack").read_bytes()
@@ -213,4 +224,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(module_main(add_arguments, run, __doc__.splitlines()[0]))

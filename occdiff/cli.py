@@ -14,13 +14,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import ModuleType
 
 from occdiff import __version__
 from occdiff.shared.errors import OccdiffError
 
-__all__ = ["COMMANDS", "build_parser", "main"]
+__all__ = ["COMMANDS", "build_parser", "main", "run_guarded"]
 
 # name -> (module, one-line help). Packages add their subcommands here.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -37,7 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                 "explore a simulated building (GBPlanner-style goals, optional prediction-aware gain); writes JSON + PNG"),
     "demo": ("occdiff.demo", "start a server in-process and drive a simulated robot through env2; writes a report"),
     "eval": ("occdiff.eval.cli", "evaluation: held-out metrics, baseline tuning, the paper's experiments"),
-    "bench": ("occdiff.commands_bench", "benchmarks writing JSON to bench/results/ (targets: engine)"),
+    "bench": ("occdiff.commands_bench", "benchmarks writing JSON to bench/results/ (occdiff bench --help lists them)"),
 }
 
 
@@ -95,12 +95,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.command in _ZENOH_COMMANDS:
         _zenoh_log()
+    return run_guarded(f"occdiff {args.command}", args._run, args)
+
+
+def run_guarded(prog: str, run: Callable[[argparse.Namespace], int | None], args: argparse.Namespace) -> int:
+    """``run(args)`` as a command line runs it: an error of the project's tree is one line on stderr,
+    prefixed with ``prog``, and status 2; Ctrl-C is status 130. Also the ``python -m`` entry of a benchmark
+    (:func:`occdiff.bench.module_main`)."""
     try:
-        return int(args._run(args) or 0)
+        return int(run(args) or 0)
     except OccdiffError as exc:
         where = f" (field {exc.field})" if exc.field else ""
-        print(f"occdiff {args.command}: error: {exc.message}{where}", file=sys.stderr)
+        print(f"{prog}: error: {exc.message}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"occdiff {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
