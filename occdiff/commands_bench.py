@@ -1,7 +1,9 @@
 """``occdiff bench TARGET``: benchmarks that write JSON to ``bench/results/``.
 
-Each target lives in the package it measures, in a module exposing ``add_arguments(parser)`` and
-``run(args) -> int`` that imports heavy things only inside ``run``. Add a target to :data:`TARGETS`.
+Each target is a module of :mod:`occdiff.bench` exposing ``add_arguments(parser)`` and ``run(args) -> int``
+that imports heavy things only inside ``run``; the target's name is the module's with ``-`` for ``_``, and
+``python -m occdiff.bench.NAME`` runs the same module through :func:`occdiff.bench.module_main`. Add a
+target to :data:`TARGETS`.
 """
 
 from __future__ import annotations
