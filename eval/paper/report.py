@@ -333,8 +333,9 @@ def _map_metrics(r: dict[str, Any]) -> list[str]:
              "The online loop's own evaluation (`occdiff.client.robot.RobotLoop.evaluate`) after every round: IoU, "
              "precision and recall of occupied voxels of the sensor-only map (BL), the OSMM map and the PMM map against "
              "ground truth, in the explored region (the union of the RC cubes of every pose) and the frontier region "
-             "(the union of the FC cubes asked for). OSMM only ever holds the newest prediction, so its map stays close "
-             "to BL; PMM's holds every prediction ever merged that later scans have not overruled, so at the end of a "
+             "(the union of the FC cubes asked for). OSMM's map holds, in never-observed voxels, the newest prediction "
+             "of each place (a newer cube replaces an older one where they overlap; elsewhere earlier predictions "
+             "stay); PMM's holds every prediction ever merged that later scans have not overruled, so at the end of a "
              "run it is better than BL where those predictions are right more often than not and worse where they "
              "are not. The paper's Table II scores each cube when its prediction arrives (Table II above); this is "
              "the whole map's view.", ""]
