@@ -9,8 +9,9 @@ robot-centric cube every ``--every`` poses, and scores the sensor-only cube and 
   was scored before :attr:`occdiff.sim.world.World.hide_under_floor`);
 - ``known``: the truth as :meth:`World.cube` gives it, that voxel unknown and unscored.
 
-Both are pooled IoU of occupied voxels over the cubes of a building. The JSON has one row per building
-with its slab thickness, and the machine it ran on::
+Both are pooled IoU of occupied voxels over the cubes of a building. Each row also counts the geometric
+completion's false occupied voxels (known truth) in columns without a floor voxel, i.e. outside the building,
+and inside it. The JSON has one row per building with its slab thickness, and the machine it ran on::
 
     occdiff eval slab --seed 990000000 --seed 990000001 --json reports/floor-slab.json
 """
@@ -36,7 +37,7 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
               columns: int = 1024) -> list[dict[str, Any]]:
     """One row per building seed: its slab, cubes, and BL / GEO IoU under both scorings."""
     from occdiff.eval.baselines import geometric_completion, sensor_only
-    from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN
+    from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED, UNKNOWN
     from occdiff.sim.buildings import make_world
     from occdiff.sim.lidar import Lidar
     from occdiff.sim.observe import Observer
@@ -49,7 +50,7 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
         lidar = Lidar(columns=columns, mount_height=sensor_height, max_range=7.0, seed=int(seed))
         obs, rng = Observer(world), np.random.default_rng(int(seed))
         counts = {f"{m}_{s}": np.zeros(3) for m in ("sensor_only", "geometric") for s in ("all_voxels", "known")}
-        n = 0
+        n, false_in, false_out, outside_share = 0, 0, 0, 0.0
         for i, pose in enumerate(trajectory(world, seed=int(seed))[:poses]):
             scan = lidar.cast(world, pose, rng=rng)
             obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
@@ -60,12 +61,21 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
             true_occ = world.occupied_block(
                 origin, (geo.nx, geo.ny, geo.nz)).transpose(2, 0, 1)  # the slab's second voxel included
             n += 1
-            for m, pred in (("sensor_only", sensor_only(observed)), ("geometric", geometric_completion(observed))):
+            # columns with no floor voxel: outside the building (beyond its outer walls, or a stairwell)
+            outside = ~world.occupied_block((origin[0], origin[1], world.floor_k), (geo.nx, geo.ny, 1))[None, :, :, 0]
+            outside_share += float(outside.mean())
+            geometric = geometric_completion(observed)
+            false = geometric & (truth == FREE)
+            false_out += int(np.count_nonzero(false & outside))
+            false_in += int(np.count_nonzero(false & ~outside))
+            for m, pred in (("sensor_only", sensor_only(observed)), ("geometric", geometric)):
                 for s, t, region in (("all_voxels", true_occ, np.ones(geo.shape, dtype=bool)),
                                      ("known", truth == OCCUPIED, truth != UNKNOWN)):
                     counts[f"{m}_{s}"] += [np.count_nonzero(pred & t & region), np.count_nonzero(pred & ~t & region),
                                            np.count_nonzero(~pred & t & region)]
-        rows.append({"seed": int(seed), "slab_voxels": int(world.meta.get("slab", 0)), "cubes": n, **{k: round(_iou(v), 4) for k, v in counts.items()}})
+        rows.append({"seed": int(seed), "slab_voxels": int(world.meta.get("slab", 0)), "cubes": n,
+                     "outside_column_share": round(outside_share / max(n, 1), 3),
+                     "geometric_false_outside": false_out, "geometric_false_inside": false_in, **{k: round(_iou(v), 4) for k, v in counts.items()}})
     return rows
 
 
@@ -87,7 +97,9 @@ def run(args: argparse.Namespace) -> int:
     for r in rows:
         print(f"seed {r['seed']} slab {r['slab_voxels']} ({r['cubes']} RC cubes): "
               f"all voxels sensor-only {r['sensor_only_all_voxels']:.3f} geometric {r['geometric_all_voxels']:.3f} | "
-              f"known truth sensor-only {r['sensor_only_known']:.3f} geometric {r['geometric_known']:.3f}")
+              f"known truth sensor-only {r['sensor_only_known']:.3f} geometric {r['geometric_known']:.3f} | "
+              f"geometric's false voxels outside the building {r['geometric_false_outside']:,} of "
+              f"{r['geometric_false_outside'] + r['geometric_false_inside']:,}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"rows": rows, "poses": args.poses, "every": args.every,

@@ -18,6 +18,7 @@ def test_known_truth_scoring_does_not_score_the_slab_layer():
     # the sensor never sees under the floor: its IoU is the same either way
     assert row["sensor_only_known"] == pytest.approx(row["sensor_only_all_voxels"], abs=1e-3)
     assert row["geometric_known"] > row["geometric_all_voxels"] + 0.05
+    assert row["geometric_false_outside"] + row["geometric_false_inside"] > 0 and 0 < row["outside_column_share"] < 1
 
 
 def test_cli_writes_rows_and_machine_and_refuses_bad_counts(tmp_path, capsys):
