@@ -1,6 +1,7 @@
 """Fuzz the HTTP API: schemathesis against the OpenAPI spec, hypothesis on raw and mutated bodies.
 
-The property everywhere: a 4xx with an error of the tree, or a 200 — never a 5xx, a crash or a hang.
+The property everywhere: a 4xx with an error of the tree, or a 200 — never a 5xx (but the designed 503 shed
+and 504 spent deadline of a well-formed request), a crash or a hang.
 """
 
 from __future__ import annotations
@@ -64,10 +65,17 @@ def test_openapi_operations_never_answer_5xx(app, path):
     @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
     def run(case):
         response = case.call()
-        assert response.status_code < 500, (case.path, response.status_code, response.content[:300])
+        code = None
         if response.status_code >= 400 and path in ("/v1/predict", "/v1/predict/batch"):
             err = decode(response.content)
             assert isinstance(err, ErrorReply) and err.message
+            code = err.code
+        elif response.status_code >= 400 and path == "/v1/debug/predict":
+            code = response.json()["code"]
+        # a well-formed request may still be shed (503) or have a spent budget (504: the spec allows any
+        # deadline_s > 0, and a tiny one has passed before the engine runs); nothing else may be a 5xx
+        assert response.status_code < 500 or (response.status_code, code) in (
+            (503, "overloaded"), (504, "deadline_exceeded")), (case.path, response.status_code, response.content[:300])
 
     run()
 
