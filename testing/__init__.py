@@ -4,6 +4,13 @@ untrained model folders (``models``) and ``free_port``. Importing it is light (t
 
 from occdiff.testing.inprocess import InProcessServer
 from occdiff.testing.models import save_untrained_model
-from occdiff.testing.process import TestServer, free_port, start_test_server
+from occdiff.testing.process import (
+           TestServer,
+           free_port,
+           no_start_delay,
+           no_start_delay_file,
+           start_test_server,
+)
 
-__all__ = ["InProcessServer", "TestServer", "free_port", "save_untrained_model", "start_test_server"]
+__all__ = ["InProcessServer", "TestServer", "free_port", "no_start_delay", "no_start_delay_file", "save_untrained_model",
+           "start_test_server"]

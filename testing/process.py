@@ -25,9 +25,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-__all__ = ["TestServer", "free_port", "start_test_server"]
+__all__ = ["NO_START_DELAY_JSON5", "TestServer", "free_port", "no_start_delay", "no_start_delay_file", "start_test_server"]
 
 READY_LINE = "occdiff serve: ready"  # = occdiff.server.serve.READY_LINE (not imported: keeps this light)
+
+
+# A Zenoh router (or peer) waits ``scouting/delay`` (500 ms by default) in ``zenoh.open`` for scouting to find
+# others; test sessions only listen on loopback with scouting off, so there is nothing to wait for.
+NO_START_DELAY_JSON5 = "{scouting: {delay: 0}}"
+
+
+def no_start_delay(cfg: Any) -> Any:
+    """``cfg`` (a ``zenoh.Config``) with the startup scouting delay set to 0; returns it."""
+    cfg.insert_json5("scouting/delay", "0")
+    return cfg
+
+
+def no_start_delay_file(folder: str | os.PathLike[str]) -> Path:
+    """A Zenoh JSON5 config file in ``folder`` that only sets the startup scouting delay to 0 (for
+    ``--zenoh-config`` or a ``config_file`` argument; occdiff sets mode, endpoints and scouting over it)."""
+    path = Path(folder) / "zenoh-no-start-delay.json5"
+    path.write_text(NO_START_DELAY_JSON5 + "\n")
+    return path
 
 
 def free_port() -> int:

@@ -13,6 +13,7 @@ import zenoh
 import zenoh.ext
 
 from occdiff.shared.zenoh_config import zenoh_config
+from occdiff.testing import no_start_delay
 
 # golden strings: rmw_zenoh on Jazzy / Kilted / Rolling (RIHS01) and Humble (no type hashes)
 HASHES = {
@@ -42,7 +43,7 @@ def zconfig(mode: str, endpoint: str) -> zenoh.Config:
     link's sender has not drained it within 1 ms (50 ms for a fragmented one), which a loaded CPU
     can stall for; the tests that count losses make them on purpose (sequence numbers skipped)."""
     if mode == "router":
-        cfg = zenoh_config("router", listen=[endpoint])
+        cfg = no_start_delay(zenoh_config("router", listen=[endpoint]))
     else:
         cfg = zenoh_config(mode, connect=[endpoint], listen=[])  # type: ignore[arg-type]
     cfg.insert_json5("transport/link/tx/queue/size/data", str(QUEUE_BATCHES))

@@ -20,7 +20,7 @@ from occdiff.shared import keys
 from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry
 from occdiff.shared.protocol import ErrorReply, PredictRequest, PredictResponse, Timings, decode, encode
 from occdiff.shared.zenoh_config import zenoh_config
-from occdiff.testing import free_port
+from occdiff.testing import free_port, no_start_delay
 
 __all__ = ["GEOMETRY", "EchoServer", "echo_response", "free_port", "make_request", "router_config"]
 
@@ -47,7 +47,7 @@ def echo_response(req: PredictRequest, *, model_id: str = "echo", **over: Any) -
 
 
 def router_config(port: int) -> zenoh.Config:
-    return zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"])
+    return no_start_delay(zenoh_config("router", listen=[f"tcp/127.0.0.1:{port}"]))
 
 
 class EchoServer:

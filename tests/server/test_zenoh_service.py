@@ -66,11 +66,11 @@ def wait_for(pred, timeout_s: float = 10.0) -> bool:
 
 
 @pytest.fixture
-def served():
+def served(zenoh_no_delay):
     """A router-mode ZenohService over a fake-engine stack, and its endpoint."""
     engine, batcher, service = make_stack(max_batch_samples=4, max_queue_samples=4)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    svc = ZenohService(service, endpoint=endpoint, mode="router").start()
+    svc = ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay).start()
     svc.announce()
     robots: list[Robot] = []
     try:
@@ -163,10 +163,10 @@ def test_model_description_query(served):
     assert info["model_id"] == "fake-model" and info["geometry"]["shape"] == [3, 4, 4]
 
 
-def test_client_mode_joins_an_existing_router():
+def test_client_mode_joins_an_existing_router(zenoh_no_delay):
     engine, batcher, service = make_stack()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router_cfg = server_config(endpoint, "router")
+    router_cfg = server_config(endpoint, "router", zenoh_no_delay)
     with zenoh.open(router_cfg):
         svc = ZenohService(service, endpoint=endpoint, mode="client").start()
         robot = Robot(endpoint, "r5")
@@ -183,20 +183,20 @@ def test_client_mode_joins_an_existing_router():
             svc.close()
 
 
-def test_a_busy_endpoint_is_a_config_error():
+def test_a_busy_endpoint_is_a_config_error(zenoh_no_delay):
     from occdiff.shared.errors import ConfigError
 
     _, batcher, service = make_stack()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     try:
-        with ZenohService(service, endpoint=endpoint, mode="router"):
+        with ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay):
             with pytest.raises(ConfigError, match="cannot open a Zenoh router session"):
-                ZenohService(service, endpoint=endpoint, mode="router").start()
+                ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay).start()
     finally:
         batcher.close(timeout_s=5)
 
 
-def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics():
+def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics(zenoh_no_delay):
     engine, batcher, service = make_stack(max_batch_samples=4, max_queue_samples=64)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     gate, busy = threading.Event(), threading.Event()
@@ -208,7 +208,7 @@ def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics()
         return handle(*args, **kwargs)
 
     service.handle = stuck_handle
-    svc = ZenohService(service, endpoint=endpoint, mode="router", queue_capacity=4).start()
+    svc = ZenohService(service, endpoint=endpoint, mode="router", queue_capacity=4, config_file=zenoh_no_delay).start()
     svc.announce()
     robot = Robot(endpoint, "flood")
     try:
@@ -239,12 +239,12 @@ def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics()
         svc.close()
 
 
-def test_probability_over_zenoh():
+def test_probability_over_zenoh(zenoh_no_delay):
     from server_fakes import ProbabilityFakeEngine
 
     engine, batcher, service = make_stack(ProbabilityFakeEngine(), max_batch_samples=4, max_queue_samples=4)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    svc = ZenohService(service, endpoint=endpoint, mode="router").start()
+    svc = ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay).start()
     svc.announce()
     robot = Robot(endpoint, "rp")
     try:
