@@ -439,6 +439,7 @@ class ManualClock:
     def __init__(self) -> None:
         self.now = 1000.0
         self._lock = threading.Lock()
+        self._batchers: list[Batcher] = []
 
     def __call__(self) -> float:
         with self._lock:
@@ -447,12 +448,17 @@ class ManualClock:
     def advance(self, s: float) -> None:
         with self._lock:
             self.now += s
+        for b in self._batchers:  # a worker waiting on this clock re-reads it now, not after a real wait
+            with b._cond:
+                b._cond.notify_all()
 
 
 def clocked(engine: FakeEngine, clock: ManualClock, **policy) -> Batcher:
     """A started batcher on ``clock``: batches of up to 4, no wait, no early start, queue 16 unless given."""
     policy = {"max_batch_samples": 4, "max_wait_s": 0.0, "max_queue_samples": 16, "early_start": False, **policy}
-    return Batcher(engine, BatchPolicy(**policy), clock=clock).start()
+    b = Batcher(engine, BatchPolicy(**policy), clock=clock)
+    clock._batchers.append(b)
+    return b.start()
 
 
 def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):
