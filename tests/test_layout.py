@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 import subprocess
 import sys
 import tomllib
@@ -33,9 +34,10 @@ def _all_imports(path: Path) -> set[str]:
     return names
 
 
-def _imports(folder: str) -> set[str]:
-    """Every module name imported anywhere under ``folder``."""
-    return set().union(*(_all_imports(p) for p in (ROOT / folder).rglob("*.py")))
+@functools.cache
+def _imports(folder: str) -> frozenset[str]:
+    """Every module name imported anywhere under ``folder`` (parsed once per run)."""
+    return frozenset().union(*(_all_imports(p) for p in (ROOT / folder).rglob("*.py")))
 
 
 def test_every_package_folder_is_in_the_build_config():
@@ -132,11 +134,16 @@ def test_wheel_holds_only_namespaced_packages(tmp_path):
         assert f"occdiff/{pkg}/__init__.py" in names
 
 
-def test_cli_version_and_help():
+def test_cli_version_and_help(capsys):
     out = subprocess.run([sys.executable, "-m", "occdiff", "--version"], capture_output=True, text=True, check=True)
     assert out.stdout.startswith("occdiff ")
-    out = subprocess.run([sys.executable, "-m", "occdiff", "--help"], capture_output=True, text=True, check=True)
-    assert "COMMAND" in out.stdout and "info" in out.stdout
+    from occdiff.cli import main  # the same parser in this process: one interpreter start is enough
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert "COMMAND" in text and "info" in text
 
 
 def test_the_folder_listing_matches_the_architecture_page():
