@@ -248,6 +248,7 @@ def test_load_rejects_what_is_not_a_map(tmp_path):
         OccupancyMap.load(tmp_path / "broken.npz")
 
 
+@pytest.mark.slow
 def test_export_octomap_bt_and_ot_read_back_in_pyoctomap(tmp_path, room):
     before = _state(room)
     bt = room.export_octomap(tmp_path / "map.bt")

@@ -23,6 +23,7 @@ def room_scans() -> list[tuple[np.ndarray, np.ndarray]]:
     return [(scene.scan(o, noise_m=0.01, seed=i), o) for i, o in enumerate(origins)]
 
 
+@pytest.mark.slow
 def test_real_scans_match_octomap_voxel_for_voxel(room_scans):
     m = OccupancyMap(0.1)
     tree = pyoctomap.OcTree(0.1)
@@ -41,6 +42,7 @@ def test_real_scans_match_octomap_voxel_for_voxel(room_scans):
     assert np.array_equal(np.sort(encode(m.free_voxels())), free_ref)
 
 
+@pytest.mark.slow
 def test_unlimited_range_and_discretize_match_octomap(room_scans):
     """Whole beams (``max_range=None``): the ones through the door run 18 m down the corridor; then a
     discretized scan (OctoMap's ``discretize=True``) on top."""
@@ -54,6 +56,7 @@ def test_unlimited_range_and_discretize_match_octomap(room_scans):
     assert same(map_voxels(m), octomap_voxels(tree))
 
 
+@pytest.mark.slow
 def test_non_default_sensor_model_matches_octomap(room_scans):
     sensor = SensorModel(prob_hit=0.9, prob_miss=0.2, clamp_min=0.2, clamp_max=0.9)
     m = OccupancyMap(0.1, sensor=sensor)

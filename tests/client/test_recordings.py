@@ -264,6 +264,7 @@ def test_mcap_bags_give_the_frames_of_the_sqlite3_bag(bags, frames, kind):
     _same_frames(got, frames)
 
 
+@pytest.mark.slow
 def test_occdiff_robot_on_mcap_builds_the_sqlite3_map(bags, tmp_path, capsys):
     from occdiff.cli import main as cli_main
     from occdiff.client.mapping.map import OccupancyMap

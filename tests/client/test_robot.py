@@ -240,6 +240,7 @@ def test_server_killed_mid_run_then_restarted(world, server):
         json.dumps(summary, allow_nan=False)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_shed_round_holds_the_next_one_for_retry_after(world):
     """Against a server (Zenoh echo fake) that sheds everything with Retry-After 1.5 s, the loop keeps
@@ -448,6 +449,7 @@ def test_pacing_settings_that_cannot_mean_what_they_say_are_refused(kw, field):
     assert exc.value.field == field
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_lockstep_sends_every_due_round_where_unpaced_skips_some(sim_frames):
     """Against a server that takes 0.25 s per request: unpaced, rounds due while one is in flight are
@@ -588,7 +590,7 @@ def test_floor_below_finds_the_floor_layer():
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize(("mount", "warned"), [(1.4, True), (1.0, False)])
+@pytest.mark.parametrize(("mount", "warned"), [(1.4, True), pytest.param(1.0, False, marks=pytest.mark.slow)])
 def test_a_sensor_outside_the_trained_heights_warns_once_with_numbers(world, caplog, mount, warned):
     import logging
 

@@ -127,6 +127,7 @@ class Outputs:
         self.session.close()
 
 
+@pytest.mark.slow
 def test_live_map_equals_the_bag_map_and_outputs_decode(bag, router):
     msgs = bag_messages(bag)
     robot = FakeRobot(router, TOPICS)

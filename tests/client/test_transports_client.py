@@ -122,7 +122,8 @@ def test_requests_spread_over_live_servers():
     assert Counter(x[1] for x in z.calls) == {"a": 3, "b": 3, "c": 3}
 
 
-@pytest.mark.parametrize(("strategy", "most_on_slow"), [("least_outstanding", 2), ("round_robin", 5)])
+@pytest.mark.parametrize(("strategy", "most_on_slow"), [("least_outstanding", 2),
+                                                    pytest.param("round_robin", 5, marks=pytest.mark.slow)])
 def test_least_outstanding_avoids_a_slow_server(strategy, most_on_slow):
     z = Scripted("zenoh", live={"slow", "fast"})
     z.delays = {"slow": 1.0, "fast": 0.01}

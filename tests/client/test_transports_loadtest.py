@@ -91,6 +91,7 @@ def test_short_run_over_zenoh_checks_every_response(tmp_path):
     assert closed["lost"] == 0 and closed["mismatched"] == 0 and closed["ok"] >= 5, closed["errors"]
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_closed_loop_robots_wait_out_retry_after():
     """A server that sheds every request but each robot's first: robots that honour Retry-After (0.4 s)

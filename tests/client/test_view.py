@@ -412,6 +412,7 @@ def test_the_viewer_needs_a_display(monkeypatch, tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------ occdiff ros
 
+@pytest.mark.slow
 @needs_rerun
 @pytest.mark.integration
 def test_occdiff_ros_records_the_live_map(tmp_path, capsys):

@@ -118,6 +118,7 @@ def test_router_process_carries_puts_and_liveliness_between_clients():
     assert "stopped" in err
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_a_taken_port_is_a_one_line_error():
     port = free_port()

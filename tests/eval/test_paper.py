@@ -96,6 +96,7 @@ def test_table_ii_pooled_cells_and_kernel_distance(cubes):
     assert t["all"]["rc"]["pmm"]["iou"] == 1.0
 
 
+@pytest.mark.slow
 def test_fid_cells_skip_and_torchscript_path(cubes, fake_inception):  # noqa: F811
     truth, observed, _, samples = cubes
     recs = [_record("env2", "rc", observed, truth, samples, truth, f"r{i}") for i in range(2)]

@@ -76,6 +76,7 @@ def test_geometric_prior_condition_is_a_model_input() -> None:
         make_card("p", "tiny", model_type="unconditional", geometry=GEO, condition=cond)
 
 
+@pytest.mark.slow
 def test_prior_identity_init_reproduces_the_prior_whatever_the_noise() -> None:
     from occdiff.train.trainer import prior_identity_init
 

@@ -84,6 +84,7 @@ def test_a_lone_request_waits_at_most_max_wait(engine):
         b.close()
 
 
+@pytest.mark.slow
 def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
     b = make(engine, max_batch_samples=8, max_wait_s=0.4, max_queue_samples=64)
     try:
@@ -109,6 +110,7 @@ def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
         b.close()
 
 
+@pytest.mark.slow
 def test_closed_loop_robots_that_split_into_cohorts_merge_again():
     engine = FakeEngine(compute_s=0.15)
     b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,

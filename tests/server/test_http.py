@@ -256,6 +256,7 @@ def test_openapi_describes_msgpack_bodies(stack):
 # --------------------------------------------------------------------------------------------- real uvicorn
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_real_uvicorn_on_loopback_serves_and_drains(free_port):
     from occdiff.server.serve import serve

@@ -83,6 +83,7 @@ def test_the_stream_chooses_the_kind():
     assert not is_terminal(closed) and not is_terminal(object())
 
 
+@pytest.mark.slow
 def test_cli_with_a_piped_stderr_writes_plain_lines(tmp_path):
     # a real call site (the dataset generator's bar) with stderr a pipe, as in CI or docker logs
     proc = subprocess.run(

@@ -53,6 +53,7 @@ def test_wall_thickness_and_corridor_widths():
                 assert 2.4 <= r["ceil_h"] <= 3.2
 
 
+@pytest.mark.slow
 def test_variety_across_seeds():
     kinds, open_doors, closed_doors, loops, stairs = set(), 0, 0, 0, 0
     for seed in range(12):

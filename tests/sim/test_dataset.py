@@ -137,6 +137,7 @@ def test_augment_group():
         augment(np.zeros((4, 4)), 1, False)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_workers_do_not_change_output(tmp_path):
     params = DatasetParams(cubes_per_world=3, max_poses=4, lidar_columns=128, fc_candidates=4)

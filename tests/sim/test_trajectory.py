@@ -55,6 +55,7 @@ def test_visits_rooms_through_open_doors():
     assert inside == sum(d["open"] for d in w.meta["doors"])
 
 
+@pytest.mark.slow
 def test_loaded_world_without_waypoints():
     w = make_world(3)
     w.meta = {k: v for k, v in w.meta.items() if k != "waypoints"}
@@ -63,6 +64,7 @@ def test_loaded_world_without_waypoints():
     assert clearance_map(w).max() > 0.5
 
 
+@pytest.mark.slow
 def test_trajectory_on_a_loaded_map(tmp_path):
     from occdiff.sim.loaders import load_world, write_ply
 

@@ -56,6 +56,7 @@ def test_a_thin_wall_at_any_angle_stops_every_ray(yaw):
     assert w.n_occupied <= r.n_occupied <= 2.5 * w.n_occupied
 
 
+@pytest.mark.slow
 def test_a_rotated_building_keeps_a_collision_free_tour():
     w = make_world(3)
     r = rotate_world(w, 30.0)
@@ -121,6 +122,7 @@ def test_dropped_returns_and_occupied_only():
     assert occupied_only(cube).tolist() == [[[UNKNOWN, UNKNOWN, OCCUPIED]]] and cube[0, 0, 1] == FREE
 
 
+@pytest.mark.slow
 def test_dataset_variants_are_drawn_per_world():
     small = {"cubes_per_world": 4, "max_poses": 5, "lidar_columns": 256, "fc_candidates": 8}
     base = world_cubes(0, 5, DatasetParams(**small))
