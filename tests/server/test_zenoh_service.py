@@ -45,6 +45,11 @@ class Robot:
         else:
             self.session.put(keys.requests_key(self.server_id, key_robot), data)
 
+    def wait_declared(self) -> None:
+        """Until the server's subscriber matches this robot's publisher: the router has then also taken
+        this robot's subscriber, declared before the publisher on the same link, so replies reach it."""
+        assert wait_for(lambda: self.pub.matching_status.matching), "the server's subscriber never matched"
+
     def receive(self, timeout_s: float = 10.0):
         return decode(self.inbox.get(timeout=timeout_s))
 
@@ -88,7 +93,7 @@ def test_request_reply_and_liveliness(served):
     robot = Robot(endpoint, "r1")
     robots.append(robot)
     assert wait_for(lambda: robot.live_servers() == ["test-server"])
-    time.sleep(0.2)  # let the subscriber's declaration reach the router
+    robot.wait_declared()
     req = make_request("z1", "r1", n_samples=2)
     robot.send(encode(req))
     out = robot.receive()
@@ -103,7 +108,8 @@ def test_many_requests_none_lost_none_mismatched(served):
     _, _, _, endpoint, robots = served
     a, b = Robot(endpoint, "ra"), Robot(endpoint, "rb")
     robots += [a, b]
-    time.sleep(0.3)
+    a.wait_declared()
+    b.wait_declared()
     n = 40
     got: dict[str, set[str]] = {"ra": set(), "rb": set()}
     # closed loop per robot (the queue holds 4 samples): never shed, every answer to the right robot
@@ -123,7 +129,7 @@ def test_bad_payloads_get_error_replies_on_the_robots_key(served):
     _, service, svc, endpoint, robots = served
     robot = Robot(endpoint, "r2")
     robots.append(robot)
-    time.sleep(0.3)
+    robot.wait_declared()
     robot.send(b"\xc1 not msgpack")
     err = robot.receive()
     assert isinstance(err, ErrorReply) and err.code == "malformed" and err.robot_id == "r2"
@@ -140,7 +146,7 @@ def test_overload_is_an_error_reply_with_retry_after(served):
     engine, _, _, endpoint, robots = served
     robot = Robot(endpoint, "r3")
     robots.append(robot)
-    time.sleep(0.3)
+    robot.wait_declared()
     engine.hold()
     for i in range(8):  # 2 samples each: a batch of 4 samples runs, 4 more wait, the rest are shed
         robot.send(encode(make_request(f"o{i}", "r3", n_samples=2)))
@@ -173,7 +179,7 @@ def test_client_mode_joins_an_existing_router(zenoh_no_delay):
         try:
             svc.announce()
             assert wait_for(lambda: robot.live_servers() == ["test-server"])
-            time.sleep(0.2)
+            robot.wait_declared()
             robot.send(encode(make_request("c1", "r5")))
             out = robot.receive()
             assert isinstance(out, PredictResponse) and out.request_id == "c1"
@@ -212,7 +218,7 @@ def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics(z
     svc.announce()
     robot = Robot(endpoint, "flood")
     try:
-        time.sleep(0.3)  # let the subscriber's declaration reach the router
+        robot.wait_declared()
         robot.send(encode(make_request("f-0", "flood")))
         assert busy.wait(5)
         for i in range(1, 41):
