@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from occdiff.client import render
 from occdiff.client.mapping import OccupancyMap
@@ -52,6 +53,7 @@ def test_oblique_raster_keeps_the_nearest_point():
     assert render._splat(u[:0], v[:0], depth[:0], col[:0], (1.0, 1.0), 0.1)[..., 3].sum() == 0
 
 
+@pytest.mark.slow
 def test_pictures_are_written(tmp_path):
     snap = _snapshot()
     a = render.render_snapshot(snap, tmp_path / "s.png")

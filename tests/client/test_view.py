@@ -234,6 +234,7 @@ def _read_rrd(path, *, footer: bool = True):
     return rows
 
 
+@pytest.mark.slow
 @needs_rerun
 def test_a_headless_sensor_only_run_writes_an_rrd(tmp_path, capsys):
     rrd = tmp_path / "view" / "run.rrd"

@@ -89,6 +89,7 @@ def fake_inception(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_slice_fid_kid_end_to_end_on_a_torchscript_network(fake_inception):
     rng = np.random.default_rng(0)
     walls = np.zeros((4, 23, 64, 64), dtype=bool)

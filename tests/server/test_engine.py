@@ -175,6 +175,7 @@ def _bench_engine(out: Path, precisions: str) -> int:
                  "--threads", "1", "--baseline-batch", "1", "--precision", precisions, "--json", str(out)])
 
 
+@pytest.mark.slow
 def test_bench_engine_cli(tmp_path: Path) -> None:
     import json
 
