@@ -178,7 +178,9 @@ def test_a_reply_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_sta
         zp.wait_for_servers(1)
         zp.submit(make_request(0))  # subscribes this robot's predictions key
         assert wait_until(lambda: zp.stats["sent"] == 1)
-        time.sleep(0.3)  # let the subscription reach the router
+        pub = session.declare_publisher(keys.predictions_key("rob1"))
+        assert wait_until(lambda: pub.matching_status.matching)  # the robot's subscription reached the router
+        pub.undeclare()
         gate, busy = threading.Event(), threading.Event()
         handle = zp._handle_reply
 
