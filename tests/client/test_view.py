@@ -234,6 +234,7 @@ def _read_rrd(path, *, footer: bool = True):
     return rows
 
 
+@pytest.mark.slow
 @needs_rerun
 def test_a_headless_sensor_only_run_writes_an_rrd(tmp_path, capsys):
     rrd = tmp_path / "view" / "run.rrd"
@@ -412,6 +413,7 @@ def test_the_viewer_needs_a_display(monkeypatch, tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------ occdiff ros
 
+@pytest.mark.slow
 @needs_rerun
 @pytest.mark.integration
 def test_occdiff_ros_records_the_live_map(tmp_path, capsys):

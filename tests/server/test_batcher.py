@@ -84,6 +84,7 @@ def test_a_lone_request_waits_at_most_max_wait(engine):
         b.close()
 
 
+@pytest.mark.slow
 def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
     b = make(engine, max_batch_samples=8, max_wait_s=0.4, max_queue_samples=64)
     try:
@@ -109,6 +110,7 @@ def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
         b.close()
 
 
+@pytest.mark.slow
 def test_closed_loop_robots_that_split_into_cohorts_merge_again():
     engine = FakeEngine(compute_s=0.15)
     b = Batcher(engine, BatchPolicy(max_batch_samples=4, max_wait_s=0.0, max_queue_samples=16,
@@ -439,6 +441,7 @@ class ManualClock:
     def __init__(self) -> None:
         self.now = 1000.0
         self._lock = threading.Lock()
+        self._batchers: list[Batcher] = []
 
     def __call__(self) -> float:
         with self._lock:
@@ -447,12 +450,17 @@ class ManualClock:
     def advance(self, s: float) -> None:
         with self._lock:
             self.now += s
+        for b in self._batchers:  # a worker waiting on this clock re-reads it now, not after a real wait
+            with b._cond:
+                b._cond.notify_all()
 
 
 def clocked(engine: FakeEngine, clock: ManualClock, **policy) -> Batcher:
     """A started batcher on ``clock``: batches of up to 4, no wait, no early start, queue 16 unless given."""
     policy = {"max_batch_samples": 4, "max_wait_s": 0.0, "max_queue_samples": 16, "early_start": False, **policy}
-    return Batcher(engine, BatchPolicy(**policy), clock=clock).start()
+    b = Batcher(engine, BatchPolicy(**policy), clock=clock)
+    clock._batchers.append(b)
+    return b.start()
 
 
 def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):

@@ -46,6 +46,11 @@ class Robot:
         else:
             self.session.put(keys.requests_key(self.server_id, key_robot), data)
 
+    def wait_declared(self) -> None:
+        """Until the server's subscriber matches this robot's publisher: the router has then also taken
+        this robot's subscriber, declared before the publisher on the same link, so replies reach it."""
+        assert wait_for(lambda: self.pub.matching_status.matching), "the server's subscriber never matched"
+
     def receive(self, timeout_s: float = 10.0):
         return decode(self.inbox.get(timeout=timeout_s))
 
@@ -62,11 +67,11 @@ def wait_for(pred, timeout_s: float = 10.0) -> bool:
 
 
 @pytest.fixture
-def served():
+def served(zenoh_no_delay):
     """A router-mode ZenohService over a fake-engine stack, and its endpoint."""
     engine, batcher, service = make_stack(max_batch_samples=4, max_queue_samples=4)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    svc = ZenohService(service, endpoint=endpoint, mode="router").start()
+    svc = ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay).start()
     svc.announce()
     robots: list[Robot] = []
     try:
@@ -84,7 +89,7 @@ def test_request_reply_and_liveliness(served):
     robot = Robot(endpoint, "r1")
     robots.append(robot)
     assert wait_for(lambda: robot.live_servers() == ["test-server"])
-    time.sleep(0.2)  # let the subscriber's declaration reach the router
+    robot.wait_declared()
     req = make_request("z1", "r1", n_samples=2)
     robot.send(encode(req))
     out = robot.receive()
@@ -99,7 +104,8 @@ def test_many_requests_none_lost_none_mismatched(served):
     _, _, _, endpoint, robots = served
     a, b = Robot(endpoint, "ra"), Robot(endpoint, "rb")
     robots += [a, b]
-    time.sleep(0.3)
+    a.wait_declared()
+    b.wait_declared()
     n = 40
     got: dict[str, set[str]] = {"ra": set(), "rb": set()}
     # closed loop per robot (the queue holds 4 samples): never shed, every answer to the right robot
@@ -119,7 +125,7 @@ def test_bad_payloads_get_error_replies_on_the_robots_key(served):
     _, service, svc, endpoint, robots = served
     robot = Robot(endpoint, "r2")
     robots.append(robot)
-    time.sleep(0.3)
+    robot.wait_declared()
     robot.send(b"\xc1 not msgpack")
     err = robot.receive()
     assert isinstance(err, ErrorReply) and err.code == "malformed" and err.robot_id == "r2"
@@ -136,7 +142,7 @@ def test_overload_is_an_error_reply_with_retry_after(served):
     engine, _, _, endpoint, robots = served
     robot = Robot(endpoint, "r3")
     robots.append(robot)
-    time.sleep(0.3)
+    robot.wait_declared()
     engine.hold()
     for i in range(8):  # 2 samples each: a batch of 4 samples runs, 4 more wait, the rest are shed
         robot.send(encode(make_request(f"o{i}", "r3", n_samples=2)))
@@ -159,17 +165,17 @@ def test_model_description_query(served):
     assert info["model_id"] == "fake-model" and info["geometry"]["shape"] == [3, 4, 4]
 
 
-def test_client_mode_joins_an_existing_router():
+def test_client_mode_joins_an_existing_router(zenoh_no_delay):
     engine, batcher, service = make_stack()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router_cfg = server_config(endpoint, "router")
+    router_cfg = server_config(endpoint, "router", zenoh_no_delay)
     with zenoh.open(router_cfg):
         svc = ZenohService(service, endpoint=endpoint, mode="client").start()
         robot = Robot(endpoint, "r5")
         try:
             svc.announce()
             assert wait_for(lambda: robot.live_servers() == ["test-server"])
-            time.sleep(0.2)
+            robot.wait_declared()
             robot.send(encode(make_request("c1", "r5")))
             out = robot.receive()
             assert isinstance(out, PredictResponse) and out.request_id == "c1"
@@ -179,20 +185,20 @@ def test_client_mode_joins_an_existing_router():
             svc.close()
 
 
-def test_a_busy_endpoint_is_a_config_error():
+def test_a_busy_endpoint_is_a_config_error(zenoh_no_delay):
     from occdiff.shared.errors import ConfigError
 
     _, batcher, service = make_stack()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     try:
-        with ZenohService(service, endpoint=endpoint, mode="router"):
+        with ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay):
             with pytest.raises(ConfigError, match="cannot open a Zenoh router session"):
-                ZenohService(service, endpoint=endpoint, mode="router").start()
+                ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay).start()
     finally:
         batcher.close(timeout_s=5)
 
 
-def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics():
+def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics(zenoh_no_delay):
     engine, batcher, service = make_stack(max_batch_samples=4, max_queue_samples=64)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     gate, busy = threading.Event(), threading.Event()
@@ -204,11 +210,11 @@ def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics()
         return handle(*args, **kwargs)
 
     service.handle = stuck_handle
-    svc = ZenohService(service, endpoint=endpoint, mode="router", queue_capacity=4).start()
+    svc = ZenohService(service, endpoint=endpoint, mode="router", queue_capacity=4, config_file=zenoh_no_delay).start()
     svc.announce()
     robot = Robot(endpoint, "flood")
     try:
-        time.sleep(0.3)  # let the subscriber's declaration reach the router
+        robot.wait_declared()
         robot.send(encode(make_request("f-0", "flood")))
         assert busy.wait(5)
         for i in range(1, 41):
@@ -235,12 +241,12 @@ def test_a_flood_is_handed_off_at_once_and_drops_the_oldest_counted_in_metrics()
         svc.close()
 
 
-def test_probability_over_zenoh():
+def test_probability_over_zenoh(zenoh_no_delay):
     from server_fakes import ProbabilityFakeEngine
 
     engine, batcher, service = make_stack(ProbabilityFakeEngine(), max_batch_samples=4, max_queue_samples=4)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    svc = ZenohService(service, endpoint=endpoint, mode="router").start()
+    svc = ZenohService(service, endpoint=endpoint, mode="router", config_file=zenoh_no_delay).start()
     svc.announce()
     robot = Robot(endpoint, "rp")
     try:
