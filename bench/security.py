@@ -5,7 +5,7 @@ with the same model and settings: one open (``tcp/``, no access control), one ma
 ``occdiff security init`` (mutual TLS, the generated access control, optionally user/password too).
 Closed-loop load (``--robots`` robots, one request each in flight) goes to one fleet at a time,
 alternating open / secure for ``--rounds`` rounds of ``--seconds`` each, so drift on a shared machine hits
-both alike. Target (issue 18): secure throughput >= 95 % of open throughput.
+both alike. Target: secure throughput >= 95 % of open throughput.
 
     python -m occdiff.bench.security --json bench/results/security-cpu.json
 """

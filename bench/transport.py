@@ -1,7 +1,7 @@
 """Transport benchmark: the server through HTTP and Zenoh against the engine called directly, side by
 side in one run, on this machine.
 
-Measures (issue 5 "Must reach", issue 6 part 4):
+Measures:
 
 1. **Overhead** of one request (encode, send, queue, receive, decode) over HTTP and over Zenoh
    against ``engine.run`` on the same cube, 1 sample, ``--steps`` steps; rounds interleave
