@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -29,15 +30,12 @@ import numpy as np
 __all__ = ["add_arguments", "run", "slab_rows"]
 
 
-def _iou(c: np.ndarray) -> float:
-    return float(c[0] / c.sum()) if c.sum() else float("nan")
-
-
 def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_height: float = 1.0,
               columns: int = 1024) -> list[dict[str, Any]]:
     """One row per building seed: its slab, cubes, and BL / GEO IoU under both scorings."""
     from occdiff.eval.baselines import geometric_completion, sensor_only
     from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED, UNKNOWN
+    from occdiff.shared.metrics import counts_to_metrics, occupancy_counts
     from occdiff.sim.buildings import make_world
     from occdiff.sim.lidar import Lidar
     from occdiff.sim.observe import Observer
@@ -49,7 +47,7 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
         world = make_world(int(seed))
         lidar = Lidar(columns=columns, mount_height=sensor_height, max_range=7.0, seed=int(seed))
         obs, rng = Observer(world), np.random.default_rng(int(seed))
-        counts = {f"{m}_{s}": np.zeros(3) for m in ("sensor_only", "geometric") for s in ("all_voxels", "known")}
+        counts = {f"{m}_{s}": Counter() for m in ("sensor_only", "geometric") for s in ("all_voxels", "known")}
         n, false_in, false_out, outside_share = 0, 0, 0, 0.0
         for i, pose in enumerate(trajectory(world, seed=int(seed))[:poses]):
             scan = lidar.cast(world, pose, rng=rng)
@@ -69,13 +67,12 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
             false_out += int(np.count_nonzero(false & outside))
             false_in += int(np.count_nonzero(false & ~outside))
             for m, pred in (("sensor_only", sensor_only(observed)), ("geometric", geometric)):
-                for s, t, region in (("all_voxels", true_occ, np.ones(geo.shape, dtype=bool)),
-                                     ("known", truth == OCCUPIED, truth != UNKNOWN)):
-                    counts[f"{m}_{s}"] += [np.count_nonzero(pred & t & region), np.count_nonzero(pred & ~t & region),
-                                           np.count_nonzero(~pred & t & region)]
+                counts[f"{m}_all_voxels"].update(occupancy_counts(pred, true_occ))
+                counts[f"{m}_known"].update(occupancy_counts(pred, truth == OCCUPIED, region=truth != UNKNOWN))
+        ious = {k: round(counts_to_metrics(c["tp"], c["fp"], c["fn"])["iou"], 4) for k, c in counts.items()}
         rows.append({"seed": int(seed), "slab_voxels": int(world.meta.get("slab", 0)), "cubes": n,
                      "outside_column_share": round(outside_share / max(n, 1), 3),
-                     "geometric_false_outside": false_out, "geometric_false_inside": false_in, **{k: round(_iou(v), 4) for k, v in counts.items()}})
+                     "geometric_false_outside": false_out, "geometric_false_inside": false_in, **ious})
     return rows
 
 
@@ -83,6 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, action="append", required=True, help="a building seed (repeat)")
     p.add_argument("--poses", type=int, default=220, help="poses of each building's tour driven (default 220)")
     p.add_argument("--every", type=int, default=4, help="a cube every N poses (default 4)")
+    p.add_argument("--sensor-height", type=float, default=1.0, help="LiDAR height above the floor, m (default 1.0)")
     p.add_argument("--json", type=Path, default=None, help="write the rows and the machine here")
 
 
@@ -92,8 +90,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.poses < 1 or args.every < 1:
         raise DataError("--poses and --every must be at least 1", field="poses")
+    if not 0.0 < args.sensor_height < 2.3:
+        raise DataError(f"--sensor-height must be in (0, 2.3) m, got {args.sensor_height}", field="sensor_height")
     t0 = time.perf_counter()
-    rows = slab_rows(args.seed, poses=args.poses, every=args.every)
+    rows = slab_rows(args.seed, poses=args.poses, every=args.every, sensor_height=args.sensor_height)
     for r in rows:
         print(f"seed {r['seed']} slab {r['slab_voxels']} ({r['cubes']} RC cubes): "
               f"all voxels sensor-only {r['sensor_only_all_voxels']:.3f} geometric {r['geometric_all_voxels']:.3f} | "
@@ -103,6 +103,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"rows": rows, "poses": args.poses, "every": args.every,
-                                         "sensor_height_m": 1.0, "seconds": round(time.perf_counter() - t0, 1),
+                                         "sensor_height_m": args.sensor_height, "seconds": round(time.perf_counter() - t0, 1),
                                          "machine": describe_machine()}, indent=1) + "\n")
     return 0

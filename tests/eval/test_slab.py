@@ -26,7 +26,9 @@ def test_cli_writes_rows_and_machine_and_refuses_bad_counts(tmp_path, capsys):
     assert main(["eval", "slab", "--seed", "990000000", "--poses", "6", "--every", "5", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["rows"][0]["slab_voxels"] == 2 and doc["rows"][0]["cubes"] == 2
-    assert doc["machine"]["cpu_count"] >= 1
+    assert doc["machine"]["cpu_count"] >= 1 and doc["sensor_height_m"] == 1.0
     assert "slab 2" in capsys.readouterr().out
     assert main(["eval", "slab", "--seed", "1", "--every", "0"]) == 2
     assert "--every" in capsys.readouterr().err
+    assert main(["eval", "slab", "--seed", "1", "--sensor-height", "3"]) == 2
+    assert "--sensor-height" in capsys.readouterr().err
