@@ -53,6 +53,7 @@ from occdiff.client.render import MapSnapshot, take_snapshot
 from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
 from occdiff.client.scoring import RegionTracker, TruthScorer
 from occdiff.client.summary import PoseRecord, PredictionRecord, run_summary
+from occdiff.shared.calibration import CalibrationMap
 from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError, Overloaded
 from occdiff.shared.protocol import PredictRequest
@@ -92,7 +93,8 @@ class RobotConfig:
         pmm_probability: ``P(m | d)`` of a PMM update (:meth:`OccupancyMap.merge`): ``"fixed"`` (the
             prediction model's pair, one update per sample), ``"model"`` (the server's probability cube,
             asked for when its model description offers it, one update per prediction; fixed where it
-            does not) or ``"frequency"`` (the samples' occupied fraction, one update per prediction).
+            does not) or ``"frequency"`` (the samples' occupied fraction, through the model card's
+            frequency calibration when the server offers one, one update per prediction).
         predict_every: poses between prediction rounds (0: never predict, BL only).
         robot_centric: ask for an RC prediction in every round.
         frontier_centric: ask for FC predictions at the selected frontiers in every round.
@@ -297,6 +299,9 @@ class RobotLoop:
         self._send_lock = threading.RLock()  # backlog and samples in flight: the client's thread sends too
         self.first_failure: dict[str, Any] | None = None
         self.trained_sensor_height: tuple[float, float] | None = None  # the model card's, from the server
+        # the card's map from the samples' occupied fraction to a calibrated probability (pmm_probability
+        # "frequency"), from the server's model description; None: the fraction as it is
+        self.frequency_calibration: CalibrationMap | None = None
         self.sensor_height: dict[str, Any] | None = None  # the latest estimate and whether it warned
         self._pace_origin: tuple[float, float] | None = None  # (monotonic time, stamp) of the first frame
         self._pace_lag_s = 0.0
@@ -371,10 +376,23 @@ class RobotLoop:
         h = ranges.get("sensor_height_m") if isinstance(ranges, dict) else None
         if isinstance(h, list | tuple) and len(h) == 2 and all(isinstance(v, int | float) for v in h):
             self.trained_sensor_height = (float(h[0]), float(h[1]))
+        cal = got.raw.get("calibration")
+        self.frequency_calibration = None
+        if isinstance(cal, dict) and cal.get("frequency") is not None:
+            try:
+                self.frequency_calibration = CalibrationMap.from_dict(cal["frequency"])
+            except ConfigError as exc:
+                log.warning("the server's frequency calibration is unusable, merging raw frequencies: %s",
+                            exc.message)
         queue = got.raw.get("max_queue_samples")
         self.max_in_flight_samples = queue if type(queue) is int and queue >= 1 else None
         self._set_status("waiting", f"model {got.model_id}, cube {geo.shape}, at most {got.max_samples} "
                          f"sample(s) per request, queue {self.max_in_flight_samples or 'unstated'}")
+
+    def _frequency(self, occupied: Any) -> npt.NDArray[np.float32]:
+        """The samples' occupied fraction, through the model's frequency calibration when it has one."""
+        freq: npt.NDArray[np.float32] = sample_frequency(occupied)
+        return freq if self.frequency_calibration is None else self.frequency_calibration(freq)
 
     # ------------------------------------------------------------------ one pose
     def process(self, frame: Frame) -> PoseRecord:
@@ -567,7 +585,7 @@ class RobotLoop:
         try:
             occupied = resp.occupied()
             prob = (resp.probability_cube() if self.config.pmm_probability == "model"
-                    else sample_frequency(occupied) if self.config.pmm_probability == "frequency" else None)
+                    else self._frequency(occupied) if self.config.pmm_probability == "frequency" else None)
             for name, m in self.maps.items():
                 rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name,
                                                   probability=prob if name == "pmm" else None)

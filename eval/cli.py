@@ -21,6 +21,9 @@ TARGETS: dict[str, tuple[str, str]] = {
     "robustness": ("occdiff.eval.robustness",
                    "IoU, sample diversity and calibration of models on held-out variant datasets (rotated, "
                    "other sensor heights, occupied-only, coarser maps), side by side"),
+    "calibrate": ("occdiff.eval.calibrate",
+                  "fit a model's calibration maps (probability cube, sample frequency) on held-out cubes and "
+                  "store them on its card"),
     "slab": ("occdiff.eval.slab",
              "sensor-only and geometric IoU of held-out buildings scored with and without the voxel under the "
              "floor's surface, which no sensor sees"),

@@ -29,6 +29,7 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,9 +37,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from occdiff.shared.calibration import CalibrationMap
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
-__all__ = ["Calibration", "add_arguments", "interval", "pmm_vote", "run", "score_cube"]
+__all__ = ["Calibration", "add_arguments", "interval", "pmm_vote", "predict_cubes", "run", "score_calibrated",
+           "score_cube"]
 
 BoolArray = npt.NDArray[np.bool_]
 N_BINS = 10
@@ -130,6 +133,43 @@ def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], sa
     return out
 
 
+def score_calibrated(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], samples: BoolArray,
+                     probability: npt.NDArray[np.floating[Any]], maps: dict[str, CalibrationMap],
+                     cals: dict[str, Calibration]) -> dict[str, Any]:
+    """Scores of one cube after the card's calibration ``maps`` (``frequency`` and / or ``probability``,
+    :mod:`occdiff.shared.calibration`): PMM of one update by the calibrated probability (occupied where it
+    exceeds 0.5, as :func:`score_cube` reads the probability cube), ``iou_pmm_<kind>_calibrated``; and the
+    unobserved voxels' calibrated probabilities into ``cals[kind]``."""
+    inside = truth != UNKNOWN
+    occ = truth == OCCUPIED
+    unobserved = inside & (observed == UNKNOWN)
+    raw = {"frequency": samples.mean(axis=0), "probability": np.asarray(probability)}
+    out: dict[str, Any] = {}
+    for kind, cmap in maps.items():
+        p = cmap(raw[kind])
+        merged = np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, p > 0.5))
+        out[f"iou_pmm_{kind}_calibrated"] = _iou(merged, occ, inside)
+        if kind in cals and unobserved.any():
+            cals[kind].add(p[unobserved], occ[unobserved])
+    return out
+
+
+def predict_cubes(engine: Any, observed: npt.NDArray[np.uint8], *, samples: int, steps: int, sampler: str,
+                  seed: int = 0, chunk: int = 4) -> Iterator[tuple[int, BoolArray, npt.NDArray[np.float32]]]:
+    """Run ``engine`` (:class:`~occdiff.server.engine.Engine`) on ternary cubes ``(N, z, x, y)``,
+    ``chunk`` jobs per batch, cube ``i`` seeded ``seed + i``: yields ``(i, samples (K, z, x, y) bool,
+    probability cube)``."""
+    from occdiff.server.jobs import Job
+
+    for lo in range(0, len(observed), chunk):
+        obs = observed[lo:lo + chunk]
+        jobs = [Job(occupied=o == OCCUPIED, free=o == FREE, n_samples=samples, steps=steps, sampler=sampler,
+                    seed=seed + lo + i, probability=True) for i, o in enumerate(obs)]
+        for i, (masks, prob) in enumerate(engine.run_with_probability(jobs)):
+            assert prob is not None  # every job asked for it
+            yield lo + i, masks, prob
+
+
 def interval(values: list[float]) -> dict[str, float | int | None]:
     """Mean and 95 % interval (normal approximation) of per-cube values."""
     v = np.asarray([x for x in values if x is not None], dtype=np.float64)
@@ -141,11 +181,12 @@ def interval(values: list[float]) -> dict[str, float | int | None]:
 
 
 def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calibration,
-              prob_cal: Calibration | None = None) -> dict[str, Any]:
-    """Per-kind summary of :func:`score_cube` results."""
+              prob_cal: Calibration | None = None,
+              calibrated: dict[str, Calibration] | None = None) -> dict[str, Any]:
+    """Per-kind summary of :func:`score_cube` (and :func:`score_calibrated`) results."""
     out: dict[str, Any] = {"cubes": len(cubes)}
     for key in ("iou_sensor", "iou_geometric", "iou_sample", "iou_pmm", "iou_pmm_probability", "disagree",
-                "unobserved_share"):
+                "unobserved_share") + tuple(f"iou_pmm_{k}_calibrated" for k in (calibrated or {})):
         out[key] = interval([c.get(key) for c in cubes])
     out["pmm_minus_geometric"] = interval([c["iou_pmm"] - c["iou_geometric"] for c in cubes])
     out["pmm_minus_sensor"] = interval([c["iou_pmm"] - c["iou_sensor"] for c in cubes])
@@ -157,6 +198,8 @@ def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calib
     out["calibration_geometric"] = {k: v for k, v in geo_cal.result().items() if k != "bins"}
     if prob_cal is not None:
         out["calibration_probability"] = prob_cal.result()
+    for kind, cal in (calibrated or {}).items():
+        out[f"calibration_{kind}_calibrated"] = cal.result()
     return out
 
 
@@ -193,7 +236,6 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.eval.heldout import load_cubes
     from occdiff.model.devices import describe_machine
     from occdiff.server.engine import Engine
-    from occdiff.server.jobs import Job
 
     datasets = _parse_data(args.data)
     if args.samples < 1:
@@ -203,29 +245,29 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {"samples": args.samples, "models": {}, "datasets": {n: str(p) for n, p in datasets}}
     t_start = time.monotonic()
     for model_dir in args.model:
-        engine = Engine.from_dir(model_dir, device="cpu", threads=args.threads, max_batch_samples=20)
+        # the network's own probability cube; the card's calibration maps are applied here, beside it
+        engine = Engine.from_dir(model_dir, device="cpu", threads=args.threads, max_batch_samples=20, calibrate=False)
+        maps = {k: CalibrationMap.from_dict(v) for k, v in engine.card.calibration.items() if k != "fit"}
         steps = args.steps or engine.default_steps
         sampler = args.sampler or ("ddpm" if "ddpm" in engine.samplers else engine.samplers[0])
-        entry: dict[str, Any] = {"model_id": engine.model_id, "steps": steps, "sampler": sampler, "variants": {}}
+        entry: dict[str, Any] = {"model_id": engine.model_id, "steps": steps, "sampler": sampler, "variants": {},
+                                 "calibration": engine.card.calibration.get("fit")}
         for name, path in datasets:
             per_kind: dict[str, Any] = {}
             for kind in ("rc", "fc"):
                 cubes = load_cubes(path, "test", kinds=(kind,), limit=args.limit)
                 freq_cal, geo_cal, prob_cal = Calibration(), Calibration(), Calibration()
+                cals = {k: Calibration() for k in maps}
                 scores = []
                 t0 = time.monotonic()
-                for lo in range(0, len(cubes["truth"]), 4):
-                    obs = cubes["observed"][lo:lo + 4]
-                    jobs = [Job(occupied=o == OCCUPIED, free=o == FREE, n_samples=args.samples, steps=steps,
-                                sampler=sampler, seed=args.seed + lo + i, probability=True)
-                            for i, o in enumerate(obs)]
-                    preds = engine.run_with_probability(jobs)
-                    geo = geometric_completion(obs)
-                    for i, o in enumerate(obs):
-                        masks, prob = preds[i]
-                        scores.append(score_cube(cubes["truth"][lo + i], o, masks, geo[i], freq_cal, geo_cal,
-                                                 prob, prob_cal))
-                per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal)
+                geo = geometric_completion(cubes["observed"])
+                for i, masks, prob in predict_cubes(engine, cubes["observed"], samples=args.samples, steps=steps,
+                                                    sampler=sampler, seed=args.seed):
+                    scores.append(score_cube(cubes["truth"][i], cubes["observed"][i], masks, geo[i], freq_cal,
+                                             geo_cal, prob, prob_cal))
+                    scores[-1].update(score_calibrated(cubes["truth"][i], cubes["observed"][i], masks, prob, maps,
+                                                       cals))
+                per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal, cals)
                 per_kind[kind]["seconds"] = round(time.monotonic() - t0, 1)
                 s = per_kind[kind]
                 print(f"{engine.model_id} {name} {kind}: sensor {s['iou_sensor']['mean']:.3f} geo "
@@ -233,7 +275,9 @@ def run(args: argparse.Namespace) -> int:
                       f"{s['iou_pmm']['mean']:.3f} [{s['pmm_minus_geometric']['lo']:+.3f}, "
                       f"{s['pmm_minus_geometric']['hi']:+.3f}] disagree {s['disagree']['mean'] or 0:.3f} "
                       f"ECE {s['calibration_frequency']['ece'] or 0:.3f} / p-cube ECE "
-                      f"{s['calibration_probability']['ece'] or 0:.3f} pmm-p {s['iou_pmm_probability']['mean']:.3f}",
+                      f"{s['calibration_probability']['ece'] or 0:.3f} pmm-p {s['iou_pmm_probability']['mean']:.3f}"
+                      + "".join(f" | calibrated {k}: ECE {s[f'calibration_{k}_calibrated']['ece'] or 0:.3f} pmm "
+                                f"{s[f'iou_pmm_{k}_calibrated']['mean']:.3f}" for k in maps),
                       flush=True)
             entry["variants"][name] = per_kind
         report["models"][str(model_dir)] = entry

@@ -31,8 +31,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+from occdiff.shared.calibration import check_calibration
 from occdiff.shared.cube import DEFAULT_GEOMETRY, CubeGeometry
-from occdiff.shared.errors import FieldValueError, GeometryError, ModelError
+from occdiff.shared.errors import ConfigError, FieldValueError, GeometryError, ModelError
 from occdiff.shared.protocol import SAMPLERS
 
 if TYPE_CHECKING:
@@ -67,6 +68,7 @@ __all__ = [
     "model_input",
     "read_card",
     "save_model",
+    "write_card",
 ]
 
 CARD_FILE = "occdiff_model.json"
@@ -271,6 +273,10 @@ class ModelCard:
             (:func:`denoise`). 0: the output alone.
         training_ranges: what the training data spanned, ``{name: [min, max]}``; robots check their own
             against it, e.g. ``sensor_height_m``: the sensor's height above the floor, metres.
+        calibration: monotone maps from the model's probability of occupancy to the occupied frequency
+            seen on held-out data (:mod:`occdiff.shared.calibration`): ``probability`` for the probability
+            cube (the server applies it), ``frequency`` for the fraction of samples that predict occupied,
+            and ``fit``: on what they were fitted. Empty: uncalibrated.
     """
 
     model_id: str
@@ -289,6 +295,7 @@ class ModelCard:
     condition: tuple[str, ...] | None = None
     prior_skip: float = 0.0
     training_ranges: dict[str, list[float]] = field(default_factory=dict)
+    calibration: dict[str, Any] = field(default_factory=dict)
     card_version: int = CARD_VERSION
 
     def __post_init__(self) -> None:
@@ -337,6 +344,10 @@ class ModelCard:
             raise ModelError(f"model card: training_ranges must map names to [min, max] numbers, got "
                              f"{self.training_ranges!r}", field="training_ranges")
         self.training_ranges = {str(k): [float(v[0]), float(v[1])] for k, v in self.training_ranges.items()}
+        try:
+            check_calibration(self.calibration)
+        except ConfigError as exc:
+            raise ModelError(f"model card: {exc}", field="calibration") from None
         unknown = [s for s in self.samplers if s not in SAMPLERS]
         if unknown or not self.samplers:
             raise ModelError(f"model card: samplers must be a non-empty subset of {list(SAMPLERS)}, got "
@@ -403,10 +414,17 @@ def save_model(path: str | Path, unet: UNet2DModel, card: ModelCard) -> Path:
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
     unet.save_pretrained(out, safe_serialization=True)
-    tmp = out / (CARD_FILE + ".tmp")
-    tmp.write_text(json.dumps(card.to_dict(), indent=2, sort_keys=True) + "\n")
-    tmp.replace(out / CARD_FILE)  # atomic: a reader never sees half a card
+    write_card(out, card)
     return out
+
+
+def write_card(path: str | Path, card: ModelCard) -> Path:
+    """Write ``card`` as model directory ``path``'s card, atomically (a reader never sees half a card)."""
+    out = Path(path)
+    tmp = out / (CARD_FILE + ".tmp")
+    tmp.write_text(json.dumps(card.to_dict(), indent=1, sort_keys=True) + "\n")
+    tmp.replace(out / CARD_FILE)
+    return out / CARD_FILE
 
 
 def read_card(path: str | Path) -> ModelCard:

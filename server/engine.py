@@ -21,6 +21,7 @@ from occdiff.model.devices import DeviceSettings, Precision, configure_threads, 
 from occdiff.model.sampler import row_generators, sample_inpainting
 from occdiff.model.unet import ModelCard, load_model
 from occdiff.server.jobs import Job
+from occdiff.shared.calibration import CalibrationMap
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConflictingVoxels, FieldValueError, GeometryError, ShapeMismatch
 
@@ -46,11 +47,13 @@ class Engine:
         precision: ``"fp32"`` or ``"bf16"`` (``None``: bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU
             casts a copy of the weights, see :meth:`DeviceSettings.for_device`).
         channels_last: NHWC tensors (``None``: on for CUDA and CPU bf16, off for CPU float32).
+        calibrate: pass the probability cube through the card's ``calibration.probability`` map, when
+            the card has one (False: the network's own estimate, what a calibration is fitted on).
     """
 
     def __init__(self, unet: Any, card: ModelCard, *, device: str | torch.device = "auto", threads: int | None = None,
                  compile: bool = False, max_batch_samples: int = 16, precision: Precision | None = None,
-                 channels_last: bool | None = None) -> None:
+                 channels_last: bool | None = None, calibrate: bool = True) -> None:
         if not isinstance(max_batch_samples, int) or max_batch_samples < 1:
             raise FieldValueError(f"max_batch_samples must be a positive int, got {max_batch_samples!r}",
                                   field="max_batch_samples")
@@ -66,6 +69,8 @@ class Engine:
         self.max_batch_samples: int = max_batch_samples
         self.compiled = compile
         self.unet = prepare_unet(unet, self.settings, compile=compile)
+        cal = card.calibration.get("probability") if calibrate else None
+        self.calibration: CalibrationMap | None = CalibrationMap.from_dict(cal) if cal is not None else None
 
     @classmethod
     def from_dir(cls, path: str | Path, **kwargs: Any) -> Engine:
@@ -110,8 +115,9 @@ class Engine:
 
         The probability is the network's clean-cube estimate at the first denoising step (the highest
         noise level: its mean occupancy given the observations) read in the card's value encoding as
-        ``(x0 - free) / (occupied - free)``, clipped to [0, 1] and averaged over the job's samples;
-        observed voxels are exactly 0 (free) or 1 (occupied).
+        ``(x0 - free) / (occupied - free)``, clipped to [0, 1] and averaged over the job's samples, then
+        passed through the card's calibration map (:attr:`calibration`) when it has one; observed voxels
+        are exactly 0 (free) or 1 (occupied).
         """
         masks, probability = self._run(jobs, on_step, probability=True)
         return list(zip(masks, probability, strict=True))
@@ -149,6 +155,7 @@ class Engine:
             at += job.n_samples
         probs: list[FloatArray | None] = [None] * len(jobs)
         if want:
+            calibrate = self.calibration
             enc = self.card.value_encoding
             lo, hi = float(enc["free"]), float(enc["occupied"])
             x0 = torch.cat(first_x0)
@@ -156,8 +163,12 @@ class Engine:
             for j, job in enumerate(jobs):
                 if job.probability:
                     p = ((x0[at:at + job.n_samples].mean(dim=0) - lo) / (hi - lo)).clamp(0.0, 1.0)
-                    p = torch.where(occ_jobs[j], 1.0, torch.where(free_jobs[j], 0.0, p))
-                    probs[j] = p.cpu().numpy().astype(np.float32, copy=False)
+                    p_np = p.cpu().numpy().astype(np.float32, copy=False)
+                    if calibrate is not None:
+                        p_np = calibrate(p_np)
+                    p_np = np.where(occ_jobs[j].cpu().numpy(), np.float32(1.0),
+                                    np.where(free_jobs[j].cpu().numpy(), np.float32(0.0), p_np))
+                    probs[j] = p_np.astype(np.float32, copy=False)
                 at += job.n_samples
         return result, probs
 

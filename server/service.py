@@ -117,6 +117,8 @@ class PredictionService:
             "preset": getattr(card, "preset", None),
             "prediction_type": getattr(card, "prediction_type", None),
             "training_ranges": dict(getattr(card, "training_ranges", None) or {}),
+            # the card's calibration maps (occdiff.shared.calibration), without their fit record
+            "calibration": {k: v for k, v in (getattr(card, "calibration", None) or {}).items() if k != "fit"},
             "samplers": list(self.engine.samplers),
             "default_sampler": self.default_sampler,
             "default_steps": int(self.engine.default_steps),

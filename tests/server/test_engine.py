@@ -237,3 +237,29 @@ def test_run_with_probability(engine: Engine) -> None:
     # a job's probability does not depend on its batch companions
     (_, alone), = engine.run_with_probability([asking])
     assert np.allclose(alone, p, atol=1e-6)
+
+
+def test_the_cards_calibration_map_shapes_the_probability_cube(model_dir: Path, engine: Engine) -> None:
+    """A card with a calibration map: the served probability cube is the map of the network's estimate on
+    unobserved voxels (observed ones stay exactly 0 / 1); ``calibrate=False`` serves the estimate itself."""
+    from dataclasses import replace
+
+    from occdiff.model.unet import load_model
+    from occdiff.shared.calibration import CalibrationMap
+
+    unet, card = load_model(model_dir)
+    cmap = CalibrationMap((0.2, 0.6), (0.1, 0.9))  # stretch: 0.4 -> 0.5, below 0.2 -> 0.1, above 0.6 -> 0.9
+    card.calibration = {"probability": cmap.to_dict()}
+    calibrated = Engine(unet, card, device="cpu", threads=1, max_batch_samples=3)
+    raw = Engine(unet, card, device="cpu", threads=1, max_batch_samples=3, calibrate=False)
+    assert calibrated.calibration == cmap and raw.calibration is None and engine.calibration is None
+    asking = replace(job(4, 2), probability=True)
+    (m_cal, p_cal), = calibrated.run_with_probability([asking])
+    (m_raw, p_raw), = raw.run_with_probability([asking])
+    (m_ref, p_ref), = engine.run_with_probability([asking])
+    assert np.array_equal(m_cal, m_raw) and np.array_equal(m_raw, m_ref)  # the samples do not change
+    assert np.allclose(p_raw, p_ref, atol=1e-6)
+    unknown = ~(asking.occupied | asking.free)
+    assert np.allclose(p_cal[unknown], np.interp(p_raw[unknown], cmap.x, cmap.y), atol=1e-6)
+    assert not np.allclose(p_cal[unknown], p_raw[unknown], atol=1e-3)
+    assert np.all(p_cal[asking.occupied] == 1.0) and np.all(p_cal[asking.free] == 0.0)
