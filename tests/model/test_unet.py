@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -153,33 +154,22 @@ def test_load_missing_dir(tmp_path: Path) -> None:
         load_model(tmp_path / "nope")
 
 
-def test_load_missing_card(tmp_path: Path) -> None:
-    path, _, _ = _saved(tmp_path)
-    (path / CARD_FILE).unlink()
-    with pytest.raises(ModelError, match="no model card"):
-        load_model(path)
-
-
-def test_load_bad_card_json(tmp_path: Path) -> None:
-    path, _, _ = _saved(tmp_path)
-    (path / CARD_FILE).write_text("{not json")
-    with pytest.raises(ModelError, match="not readable JSON"):
-        load_model(path)
-
-
-def test_load_missing_weights(tmp_path: Path) -> None:
-    path, _, _ = _saved(tmp_path)
-    (path / WEIGHTS_FILE).unlink()
-    with pytest.raises(ModelError, match="safetensors"):
-        load_model(path)
-
-
-def test_load_card_geometry_mismatch(tmp_path: Path) -> None:
-    path, _, card = _saved(tmp_path)
+def _card_of_another_geometry(path: Path, card: ModelCard) -> None:
     other = CubeGeometry(shape=(7, 16, 16), voxel_size=0.1, z_below=0.3)
-    raw = {**card.to_dict(), "geometry": other.to_dict()}
-    (path / CARD_FILE).write_text(json.dumps(raw))
-    with pytest.raises(ModelError, match="channels"):
+    (path / CARD_FILE).write_text(json.dumps({**card.to_dict(), "geometry": other.to_dict()}))
+
+
+@pytest.mark.parametrize(("damage", "match"), [
+    (lambda path, card: (path / CARD_FILE).unlink(), "no model card"),
+    (lambda path, card: (path / CARD_FILE).write_text("{not json"), "not readable JSON"),
+    (lambda path, card: (path / WEIGHTS_FILE).unlink(), "safetensors"),
+    (_card_of_another_geometry, "channels"),
+], ids=["missing_card", "bad_card_json", "missing_weights", "card_geometry_mismatch"])
+def test_load_refuses_a_damaged_model_dir(tmp_path: Path, damage: Callable[[Path, ModelCard], object],
+                                          match: str) -> None:
+    path, _, card = _saved(tmp_path)
+    damage(path, card)
+    with pytest.raises(ModelError, match=match):
         load_model(path)
 
 
