@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from collections.abc import Iterator
+from concurrent.futures import Future
 
 import numpy as np
 import pytest
@@ -35,12 +38,29 @@ def wait_started(engine: FakeEngine) -> None:
     assert engine.started.wait(5), "the engine never started a batch"
 
 
+def hold_on(b: Batcher, engine: FakeEngine, robot: str = "r1", marker: int = 0) -> Future:
+    """Hold ``engine`` on a running batch of one request, ``robot``'s job ``marker``: what is submitted
+    next queues behind it. Returns the running request's future."""
+    engine.hold()
+    first = b.submit(robot, make_job(marker))
+    wait_started(engine)
+    return first
+
+
+@contextlib.contextmanager
+def serving(b: Batcher, engine: FakeEngine) -> Iterator[Batcher]:
+    """``b`` for the ``with`` block; then ``engine`` released (a failing test may leave it held) and ``b`` closed."""
+    try:
+        yield b
+    finally:
+        engine.release()
+        b.close()
+
+
 def test_results_match_their_requests_in_fifo_order(engine):
     b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        first = b.submit("r1", make_job(1))
-        wait_started(engine)
+    with serving(b, engine):
+        first = hold_on(b, engine, "r1", 1)
         futs = [b.submit("r1", make_job(m, n_samples=2)) for m in range(2, 8)]
         engine.release()
         for m, f in zip(range(2, 8), futs, strict=True):
@@ -53,41 +73,33 @@ def test_results_match_their_requests_in_fifo_order(engine):
         assert first.result(5).batch_samples == 1
         seen = [m for batch in engine.batches for m in markers(batch)]
         assert seen == list(range(1, 8))
-    finally:
-        b.close()
 
 
 def test_batches_fill_up_to_max_samples(engine):
     b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("r1", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine)
         futs = [b.submit("r1", make_job(m)) for m in range(1, 7)]
         engine.release()
         res = [f.result(5) for f in futs]
         assert [len(x) for x in engine.batches] == [1, 4, 2]
         assert [r.batch_samples for r in res] == [4, 4, 4, 4, 2, 2]
         assert all(r.batch_requests == r.batch_samples for r in res)
-    finally:
-        b.close()
 
 
 def test_a_lone_request_waits_at_most_max_wait(engine):
     b = make(engine, max_batch_samples=8, max_wait_s=0.15, max_queue_samples=64, early_start=False)
-    try:
+    with serving(b, engine):
         t0 = time.monotonic()
         b.submit("r1", make_job(1)).result(5)
         took = time.monotonic() - t0
         assert 0.13 <= took < 1.0, took
-    finally:
-        b.close()
 
 
 @pytest.mark.slow
 def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
     b = make(engine, max_batch_samples=8, max_wait_s=0.4, max_queue_samples=64)
-    try:
+    with serving(b, engine):
         t0 = time.monotonic()
         for m in (1, 2):
             b.submit("solo", make_job(m)).result(5)
@@ -106,8 +118,6 @@ def test_early_start_skips_the_wait_when_every_active_robot_is_queued(engine):
         second = b.submit("other", make_job(9))
         assert first.result(5).batch_requests == 2 and second.result(5).batch_requests == 2
         assert time.monotonic() - t1 < 0.3
-    finally:
-        b.close()
 
 
 @pytest.mark.slow
@@ -139,23 +149,19 @@ def test_closed_loop_robots_that_split_into_cohorts_merge_again():
 
 def test_a_full_batch_does_not_wait(engine):
     b = make(engine, max_batch_samples=4, max_wait_s=5.0, max_queue_samples=64, early_start=False)
-    try:
+    with serving(b, engine):
         t0 = time.monotonic()
         futs = [b.submit(f"r{i}", make_job(i)) for i in range(4)]
         for f in futs:
             f.result(3)
         assert time.monotonic() - t0 < 2.0
         assert [len(x) for x in engine.batches] == [4]
-    finally:
-        b.close()
 
 
 def test_batches_group_by_sampler_and_steps(engine):
     b = make(engine, max_batch_samples=8, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("r0", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "r0")
         kinds = [("ddpm", 30), ("ddim", 30), ("ddpm", 10), ("ddpm", 30), ("ddim", 30), ("ddpm", 10)]
         futs = [b.submit(f"r{i}", make_job(i, sampler=s, steps=n)) for i, (s, n) in enumerate(kinds, 1)]
         engine.release()
@@ -165,16 +171,12 @@ def test_batches_group_by_sampler_and_steps(engine):
         groups = [{(j.sampler, j.steps) for j in batch} for batch in engine.batches[1:]]
         assert all(len(g) == 1 for g in groups)
         assert [len(x) for x in engine.batches[1:]] == [2, 2, 2]
-    finally:
-        b.close()
 
 
 def test_expired_requests_are_answered_and_never_computed(engine):
     b = make(engine, max_batch_samples=8, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("r0", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "r0")
         late = b.submit("r1", make_job(41), deadline_s=0.05)
         ok = b.submit("r2", make_job(42), deadline_s=30.0)
         with pytest.raises(DeadlineExceeded, match="deadline of 0.05 s passed"):
@@ -182,8 +184,6 @@ def test_expired_requests_are_answered_and_never_computed(engine):
         engine.release()
         assert ok.result(5).occupied.shape[0] == 1
         assert 41 not in [m for batch in engine.batches for m in markers(batch)]
-    finally:
-        b.close()
 
 
 def test_a_spent_budget_is_refused_at_submit(engine):
@@ -198,10 +198,8 @@ def test_a_spent_budget_is_refused_at_submit(engine):
 
 def test_a_flooding_robot_does_not_starve_another(engine):
     b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("flood", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "flood")
         flood = [b.submit("flood", make_job(m)) for m in range(1, 11)]
         other = b.submit("calm", make_job(99))
         engine.release()
@@ -210,16 +208,12 @@ def test_a_flooding_robot_does_not_starve_another(engine):
             f.result(5)
         # the calm robot's request rides in the first batch after the running one, not after ten floods
         assert 99 in markers(engine.batches[1])
-    finally:
-        b.close()
 
 
 def test_round_robin_alternates_between_robots(engine):
     b = make(engine, max_batch_samples=1, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("a", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "a")
         for m in range(1, 4):
             b.submit("a", make_job(m))
         futs = [b.submit("b", make_job(10 + m)) for m in range(1, 4)]
@@ -228,16 +222,12 @@ def test_round_robin_alternates_between_robots(engine):
             f.result(5)
         order = [markers(x)[0] for x in engine.batches[1:]]
         assert order[:6] == [1, 11, 2, 12, 3, 13] or order[:6] == [11, 1, 12, 2, 13, 3]
-    finally:
-        b.close()
 
 
 def test_a_full_queue_sheds_at_once_with_retry_after(engine):
     b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=3)
-    try:
-        engine.hold()
-        b.submit("r1", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine)
         kept = [b.submit("r1", make_job(m)) for m in (1, 2, 3)]
         t0 = time.monotonic()
         with pytest.raises(Overloaded, match="queue is full") as info:
@@ -248,24 +238,18 @@ def test_a_full_queue_sheds_at_once_with_retry_after(engine):
         engine.release()
         for f in kept:
             f.result(5)
-    finally:
-        b.close()
 
 
 def test_one_request_always_fits_an_empty_queue(engine):
     b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=1)
-    try:
+    with serving(b, engine):
         assert b.submit("r1", make_job(1, n_samples=4)).result(5).occupied.shape[0] == 4
-    finally:
-        b.close()
 
 
 def test_a_full_queue_evicts_the_biggest_holder_for_a_small_one(engine):
     b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=3)
-    try:
-        engine.hold()
-        b.submit("flood", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "flood")
         floods = [b.submit("flood", make_job(m)) for m in (1, 2, 3)]
         calm = b.submit("calm", make_job(9))
         with pytest.raises(Overloaded, match="evicted"):
@@ -277,15 +261,11 @@ def test_a_full_queue_evicts_the_biggest_holder_for_a_small_one(engine):
         engine.release()
         calm.result(5)
         floods[0].result(5)
-    finally:
-        b.close()
 
 
 def test_drain_finishes_queued_work_and_refuses_new(engine):
     b = make(engine, max_batch_samples=2, max_wait_s=0.0, max_queue_samples=64)
-    engine.hold()
-    running = b.submit("r1", make_job(0))
-    wait_started(engine)
+    running = hold_on(b, engine)
     queued = [b.submit("r1", make_job(m)) for m in range(1, 5)]
     closer = threading.Thread(target=b.close, kwargs={"timeout_s": 10})
     closer.start()
@@ -303,9 +283,7 @@ def test_drain_finishes_queued_work_and_refuses_new(engine):
 
 def test_close_without_drain_answers_the_queue_shutting_down(engine):
     b = make(engine, max_batch_samples=1, max_wait_s=0.0, max_queue_samples=64)
-    engine.hold()
-    running = b.submit("r1", make_job(0))
-    wait_started(engine)
+    running = hold_on(b, engine)
     queued = b.submit("r1", make_job(1))
     threading.Timer(0.1, engine.release).start()
     assert b.close(drain=False, timeout_s=5)
@@ -316,9 +294,7 @@ def test_close_without_drain_answers_the_queue_shutting_down(engine):
 
 def test_a_drain_that_times_out_answers_what_is_left(engine):
     b = make(engine, max_batch_samples=1, max_wait_s=0.0, max_queue_samples=64)
-    engine.hold()
-    b.submit("r1", make_job(0))
-    wait_started(engine)
+    hold_on(b, engine)
     queued = b.submit("r1", make_job(1))
     stopped = b.close(timeout_s=0.1)
     with pytest.raises(ShuttingDown):
@@ -330,13 +306,11 @@ def test_a_drain_that_times_out_answers_what_is_left(engine):
 def test_an_engine_failure_fails_its_batch_not_the_worker():
     engine = FakeEngine(fail_with=RuntimeError("boom"))
     b = make(engine, max_wait_s=0.0)
-    try:
+    with serving(b, engine):
         with pytest.raises(ServerInternal, match="boom"):
             b.submit("r1", make_job(1)).result(5)
         engine.fail_with = None
         assert b.submit("r1", make_job(2)).result(5).occupied.shape[0] == 1
-    finally:
-        b.close()
 
 
 class PoisonEngine(FakeEngine):
@@ -356,10 +330,8 @@ class PoisonEngine(FakeEngine):
 def test_one_bad_job_fails_alone_and_its_batch_companions_get_answers():
     engine = PoisonEngine(poison=2)
     b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("r0", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "r0")
         futs = {m: b.submit(f"r{m}", make_job(m)) for m in (1, 2, 3)}
         engine.release()
         with pytest.raises(ServerInternal, match="failed on this request: FloatingPointError: non-finite sample in job 2"):
@@ -371,24 +343,18 @@ def test_one_bad_job_fails_alone_and_its_batch_companions_get_answers():
         # the batch of three failed as a whole, then each job ran alone
         assert [markers(x) for x in engine.batches[1:]] == [[1, 2, 3], [1], [2], [3]]
         assert b.submit("r1", make_job(4)).result(5).occupied.shape[0] == 1  # the worker lives on
-    finally:
-        b.close()
 
 
 def test_a_cancelled_request_is_never_computed(engine):
     b = make(engine, max_batch_samples=4, max_wait_s=0.0, max_queue_samples=64)
-    try:
-        engine.hold()
-        b.submit("r1", make_job(0))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine)
         gone = b.submit("r2", make_job(77))
         assert gone.cancel()
         kept = b.submit("r3", make_job(78))
         engine.release()
         kept.result(5)
         assert 77 not in [m for batch in engine.batches for m in markers(batch)]
-    finally:
-        b.close()
 
 
 def test_the_observer_hears_batches_and_queue_depth(engine):
@@ -465,9 +431,7 @@ def clocked(engine: FakeEngine, clock: ManualClock, **policy) -> Batcher:
 
 def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):
     """Run one 1-sample batch that takes 4 s of ``clock``; the cost model learns from it."""
-    engine.hold()
-    first = b.submit("r1", make_job(1))
-    wait_started(engine)
+    first = hold_on(b, engine, "r1", 1)
     clock.advance(4.0)
     engine.release()
     res = first.result(5)
@@ -478,13 +442,11 @@ def first_batch_takes_4s(b: Batcher, engine: FakeEngine, clock: ManualClock):
 def test_a_latency_budget_sheds_what_would_be_answered_late(engine):
     clock = ManualClock()
     b = clocked(engine, clock, latency_budget_s=10.0)
-    try:
+    with serving(b, engine):
         # no cost model yet: admitted by the queue bound alone; its batch "takes" 4 s of the clock
         assert first_batch_takes_4s(b, engine, clock).compute_s == pytest.approx(4.0)
         # a 1-sample batch runs; one more fits (4 s left + 4 s = 8 s <= 10 s)
-        engine.hold()
-        running = b.submit("r1", make_job(2))
-        wait_started(engine)
+        running = hold_on(b, engine, "r1", 2)
         queued = b.submit("r2", make_job(3))
         # a second queued sample makes the next batch 2 samples (8 s, an upper bound): 12 s > 10 s
         with pytest.raises(Overloaded, match=r"expects to answer this request in 12.00 s, past its latency "
@@ -499,16 +461,13 @@ def test_a_latency_budget_sheds_what_would_be_answered_late(engine):
         clock.advance(1.0)
         engine.release()
         assert running.result(5).occupied.shape[0] == 1 and queued.result(5).occupied.shape[0] == 1
-    finally:
-        engine.release()
-        b.close()
     assert [markers(batch) for batch in engine.batches] == [[1], [2], [3]]
 
 
 def test_without_a_budget_the_queue_bound_alone_decides(engine):
     clock = ManualClock()
     b = clocked(engine, clock)
-    try:
+    with serving(b, engine):
         first_batch_takes_4s(b, engine, clock)
         engine.hold()
         futs = [b.submit("r1", make_job(2))]
@@ -516,59 +475,44 @@ def test_without_a_budget_the_queue_bound_alone_decides(engine):
         futs += [b.submit(f"r{k}", make_job(k)) for k in range(3, 6)]  # would be 4 + 12 s: no budget, admitted
         engine.release()
         assert all(f.result(5) is not None for f in futs)
-    finally:
-        engine.release()
-        b.close()
 
 
 def test_answers_later_than_expected_make_the_budget_check_stricter(engine):
     clock = ManualClock()
     b = clocked(engine, clock, latency_budget_s=10.0)
-    try:
+    with serving(b, engine):
         first_batch_takes_4s(b, engine, clock)
         # admitted at t0 expecting its answer at t0 + 4 s; the batch takes 6 s: 2 s late
-        engine.hold()
-        late = b.submit("r1", make_job(2))
-        wait_started(engine)
+        late = hold_on(b, engine, "r1", 2)
         clock.advance(6.0)
         engine.release()
         late.result(5)
         engine.started.clear()
         # cost of a 1-sample batch now 0.7 * 4 + 0.3 * 6 = 4.6 s, slack 0.3 * 2 = 0.6 s
-        engine.hold()
-        b.submit("r1", make_job(3))
-        wait_started(engine)
+        hold_on(b, engine, "r1", 3)
         b.submit("r2", make_job(4))  # 4.6 + 4.6 + 0.6 = 9.8 s: fits
         with pytest.raises(Overloaded, match=r"answer this request in 14.40 s"):  # 4.6 + 9.2 + 0.6
             b.submit("r3", make_job(5))
-    finally:
-        engine.release()
-        b.close()
 
 
 def test_seeded_costs_let_the_budget_admit_a_batch_size_not_yet_seen(engine):
     clock = ManualClock()
     b = clocked(engine, clock, latency_budget_s=10.0)
-    try:
+    with serving(b, engine):
         b.seed_cost(1, 30, 4.0)  # what the server's start-up profile tells it
         b.seed_cost(2, 30, 5.0)
-        engine.hold()
-        b.submit("r1", make_job(1))
-        wait_started(engine)
+        hold_on(b, engine, "r1", 1)
         b.submit("r2", make_job(2))  # 4 s left + 4 s
         b.submit("r3", make_job(3))  # 4 s left + a 2-sample batch, 5 s (in proportion it would be 8 s: shed)
         with pytest.raises(Overloaded, match="past its latency budget"):
             b.submit("r4", make_job(4))  # 3 samples, above the largest size seen: 7.5 s in proportion
         assert b.queue_depth == (2, 2)
-    finally:
-        engine.release()
-        b.close()
 
 
 def test_an_idle_server_admits_a_request_whatever_its_estimate(engine):
     clock = ManualClock()
     b = clocked(engine, clock, latency_budget_s=1.0)
-    try:
+    with serving(b, engine):
         b.seed_cost(1, 30, 4.0)  # one sample takes 4 s: always over the 1 s budget
         engine.hold()
         first = b.submit("r1", make_job(1))  # idle and empty: admitted, or the server would never run again
@@ -580,18 +524,13 @@ def test_an_idle_server_admits_a_request_whatever_its_estimate(engine):
         first.result(5)
         engine.started.clear()
         assert b.submit("r2", make_job(2)).result(5) is not None  # idle again: admitted
-    finally:
-        engine.release()
-        b.close()
 
 
 def test_requests_expired_by_a_shed_submit_are_still_answered(engine):
     clock = ManualClock()
     b = clocked(engine, clock, max_queue_samples=2)
-    try:
-        engine.hold()
-        b.submit("rA", make_job(1))
-        wait_started(engine)
+    with serving(b, engine):
+        hold_on(b, engine, "rA", 1)
         doomed = b.submit("rB", make_job(2), deadline_s=1.0)
         b.submit("rD", make_job(3))
         clock.advance(2.0)
@@ -599,9 +538,6 @@ def test_requests_expired_by_a_shed_submit_are_still_answered(engine):
             b.submit("rD", make_job(4, n_samples=2))  # takes rB's expired request off the queue, then is shed
         with pytest.raises(DeadlineExceeded):
             doomed.result(2)  # answered, not lost
-    finally:
-        engine.release()
-        b.close()
 
 
 class CostedEngine(FakeEngine):
@@ -622,12 +558,10 @@ def test_a_batch_that_grows_as_admitted_does_not_count_as_late():
     cost = {1: 2.0, 2: 3.0, 3: 4.0}
     engine = CostedEngine(clock, cost)
     b = clocked(engine, clock, latency_budget_s=10.0)
-    try:
+    with serving(b, engine):
         for n, s in cost.items():
             b.seed_cost(n, 30, s)
-        engine.hold()
-        first = b.submit("r0", make_job(0))
-        wait_started(engine)
+        first = hold_on(b, engine, "r0")
         # behind the running 2 s batch: r1 alone expects 2 + 2 s; r2 and r3 join its batch, which then
         # takes 4 s, as the cost model said when it admitted r3. Nobody came late against that estimate
         futs = [b.submit(f"r{k}", make_job(k)) for k in (1, 2, 3)]
@@ -636,9 +570,6 @@ def test_a_batch_that_grows_as_admitted_does_not_count_as_late():
         assert [f.result(5).batch_samples for f in futs] == [3, 3, 3]
         assert futs[0].result(5).compute_s == pytest.approx(4.0)
         assert b._slack_s == pytest.approx(0.0)  # r1's first expectation (4 s) would make it 0.3 * 2 s
-    finally:
-        engine.release()
-        b.close()
 
 
 @pytest.mark.parametrize(("budget", "starts_at_once"), [(6.0, True), (10.0, False)])
@@ -648,7 +579,7 @@ def test_a_batch_waits_for_rejoining_robots_only_while_the_budget_has_room(budge
     clock = ManualClock()
     engine = CostedEngine(clock, {1: 4.0, 2: 7.0})
     b = clocked(engine, clock, early_start=True, wait_fraction=1.0, latency_budget_s=budget)
-    try:
+    with serving(b, engine):
         b.seed_cost(2, 30, 7.0)
         for k in range(4):  # r1 and r2 become active robots (two requests each); batches of 1 take 4 s
             clock.advance(4.0)  # each comes after the rejoin wait, so it starts at once
@@ -660,8 +591,6 @@ def test_a_batch_waits_for_rejoining_robots_only_while_the_budget_has_room(budge
         if not starts_at_once:
             clock.advance(4.0)  # the wait (1.0 x the 4 s batch time) passes
         assert fut.result(5).batch_samples == 1
-    finally:
-        b.close()
 
 
 @pytest.mark.parametrize(("scale", "budget", "admitted"), [
@@ -673,7 +602,7 @@ def test_a_budget_in_batch_times_admits_alike_on_a_slower_machine(scale, budget,
     clock = ManualClock()
     engine = CostedEngine(clock, {1: 1.0 * scale, 2: 1.5 * scale, 3: 2.5 * scale})
     b = clocked(engine, clock, max_batch_samples=2, **budget)
-    try:
+    with serving(b, engine):
         b.seed_cost(1, 30, 1.0 * scale)
         b.seed_cost(2, 30, 1.5 * scale)
         engine.hold()
@@ -688,9 +617,6 @@ def test_a_budget_in_batch_times_admits_alike_on_a_slower_machine(scale, budget,
         assert len(got) == admitted
         if shed and "latency_budget_batches" in budget:
             assert f"budget of {3.75 * scale:.3g} s" in shed[0]  # 2.5 x the 1.5 s (scaled) batch
-    finally:
-        engine.release()
-        b.close()
 
 
 def test_a_policy_takes_one_kind_of_budget():
