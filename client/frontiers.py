@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from occdiff.client.checks import check_positive
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError, GeometryError
 
@@ -44,17 +45,6 @@ if TYPE_CHECKING:
 __all__ = ["Frontier", "FrontierConfig", "FrontierResult", "GainSensor", "find_frontiers", "select_frontiers"]
 
 F64 = npt.NDArray[np.float64]
-
-
-def _positive(name: str, value: Any, *, integer: bool = False, allow_zero: bool = False) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value >= 0 if allow_zero else value > 0)
-    if integer:
-        ok = ok and isinstance(value, int)
-    if not ok:
-        kind = "integer" if integer else "number"
-        raise ConfigError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} {kind}, got {value!r}",
-                          field=name)
 
 
 @dataclass(frozen=True)
@@ -79,11 +69,11 @@ class GainSensor:
     occupied_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        _positive("range_m", self.range_m)
+        check_positive("range_m", self.range_m)
         if not (isinstance(self.vfov_deg, int | float) and 0 <= self.vfov_deg < 180):
             raise ConfigError(f"vfov_deg must lie in [0, 180), got {self.vfov_deg!r}", field="vfov_deg")
-        _positive("n_azimuth", self.n_azimuth, integer=True)
-        _positive("n_elevation", self.n_elevation, integer=True)
+        check_positive("n_azimuth", self.n_azimuth, integer=True)
+        check_positive("n_elevation", self.n_elevation, integer=True)
         for name in ("unknown_weight", "free_weight", "occupied_weight"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v)):
@@ -138,13 +128,13 @@ class FrontierConfig:
 
     def __post_init__(self) -> None:
         for name in ("max_distance", "vertex_spacing", "edge_max"):
-            _positive(name, getattr(self, name))
-        _positive("max_vertices", self.max_vertices, integer=True)
+            check_positive(name, getattr(self, name))
+        check_positive("max_vertices", self.max_vertices, integer=True)
         if self.max_vertices > 32767:  # the gain kernel stamps voxels with int16 vertex ids
             raise ConfigError(f"max_vertices must be at most 32767, got {self.max_vertices}", field="max_vertices")
-        _positive("n_max", self.n_max, integer=True)
+        check_positive("n_max", self.n_max, integer=True)
         for name in ("lambda_distance", "lambda_direction", "min_separation"):
-            _positive(name, getattr(self, name), allow_zero=True)
+            check_positive(name, getattr(self, name), allow_zero=True)
         if not (isinstance(self.min_unknown_fraction, int | float) and 0 <= self.min_unknown_fraction <= 1):
             raise ConfigError(f"min_unknown_fraction must lie in [0, 1], got {self.min_unknown_fraction!r}",
                               field="min_unknown_fraction")
@@ -153,7 +143,7 @@ class FrontierConfig:
             raise ConfigError(f"robot_half_extent must be three numbers (x, y, z), got {ext!r}",
                               field="robot_half_extent")
         for v in ext:
-            _positive("robot_half_extent", v, allow_zero=True)
+            check_positive("robot_half_extent", v, allow_zero=True)
         if not isinstance(self.gain, GainSensor):
             raise ConfigError("gain must be a GainSensor", field="gain")
         if not isinstance(self.seed, int):

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from occdiff.client.checks import check_positive
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, select_frontiers
 from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
 from occdiff.client.mapping.merge import sample_frequency
@@ -74,11 +75,6 @@ Pacing = Literal["unpaced", "realtime", "lockstep"]
 def _positive_int(name: str, v: Any, *, zero: bool = False) -> None:
     if not isinstance(v, int) or isinstance(v, bool) or v < (0 if zero else 1):
         raise ConfigError(f"{name} must be an int >= {0 if zero else 1}, got {v!r}", field=name)
-
-
-def _positive(name: str, v: Any) -> None:
-    if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
-        raise ConfigError(f"{name} must be a positive number, got {v!r}", field=name)
 
 
 @dataclass(frozen=True)
@@ -172,19 +168,19 @@ class RobotConfig:
         if self.sampler is not None and self.sampler not in ("ddpm", "ddim", "dpmsolver"):
             raise ConfigError(f"sampler must be ddpm, ddim or dpmsolver, got {self.sampler!r}", field="sampler")
         for name in ("deadline_s", "geometry_retry_s", "snapshot_half_extent"):
-            _positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         if not (isinstance(self.drain_s, int | float) and self.drain_s >= 0):
             raise ConfigError(f"drain_s must be >= 0 s, got {self.drain_s!r}", field="drain_s")
         if self.max_range is not None:
-            _positive("max_range", self.max_range)
+            check_positive("max_range", self.max_range)
         if self.max_poses is not None:
             _positive_int("max_poses", self.max_poses)
         if self.pace_s is not None:
-            _positive("pace_s", self.pace_s)
+            check_positive("pace_s", self.pace_s)
         if self.pacing not in ("unpaced", "realtime", "lockstep"):
             raise ConfigError(f"pacing must be 'unpaced', 'realtime' or 'lockstep', got {self.pacing!r}",
                               field="pacing")
-        _positive("rate", self.rate)
+        check_positive("rate", self.rate)
         if self.rate != 1.0 and self.pacing != "realtime":
             raise ConfigError(f"rate {self.rate!r} applies to realtime pacing only (pacing is {self.pacing!r})",
                               field="rate")

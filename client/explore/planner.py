@@ -22,12 +22,13 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
+from occdiff.client.checks import check_positive
 from occdiff.client.explore.gain import GAIN_VARIANTS, GainVariant, PredictionLayer, gain_inputs
 from occdiff.client.explore.navigation import NavGrid, frontier_cells, grid_distances, nav_grid, trace_path
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, find_frontiers
@@ -38,12 +39,6 @@ from occdiff.shared.errors import ConfigError
 __all__ = ["ExploreConfig", "PlanStep", "Planner"]
 
 F64 = npt.NDArray[np.float64]
-
-
-def _positive(name: str, v: Any, *, zero: bool = False) -> None:
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if zero else v > 0)
-    if not ok:
-        raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {v!r}", field=name)
 
 
 @dataclass(frozen=True)
@@ -103,12 +98,12 @@ class ExploreConfig:
             raise ConfigError("frontier must be a FrontierConfig", field="frontier")
         for name in ("clearance", "min_clearance", "mount_height", "step_m", "snap_radius", "max_extent",
                      "path_budget_m"):
-            _positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         if self.min_clearance > self.clearance:
             raise ConfigError(f"min_clearance {self.min_clearance!r} must not exceed clearance {self.clearance!r}",
                               field="min_clearance")
         for name in ("body_above_sensor", "disagreement_weight", "keep_goal"):
-            _positive(name, getattr(self, name), zero=True)
+            check_positive(name, getattr(self, name), allow_zero=True)
         for name in ("replan_every", "min_frontier_cells", "max_goal_visits", "max_poses"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
