@@ -188,6 +188,11 @@ def insert_scan_kernel(points, origin, max_range, res, rf, table, tlo, n_chunks,
         dy = ey - oy
         dz = ez - oz
         length = np.float32(math.sqrt(np.float64(dx * dx + dy * dy + dz * dz)))
+        if length == 0:
+            # the cells differ but the squared float32 difference underflows (a subnormal coordinate
+            # next to 0): OctoMap's direction is then +-inf along that axis, so its ray frees the
+            # origin's cell and steps into the end's; the largest component as the length does the same
+            length = max(abs(dx), max(abs(dy), abs(dz)))
         length64 = np.float64(length)
         sx, tmx, tdx = _axis_setup(okx, ox, dx / length, res)
         sy, tmy, tdy = _axis_setup(oky, oy, dy / length, res)

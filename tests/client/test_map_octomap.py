@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pyoctomap
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from octomap_ref import encode, map_voxels, octomap_insert, octomap_voxels, same
 
@@ -80,6 +80,9 @@ point = st.tuples(coords, coords, coords)
 
 
 @settings(max_examples=120, deadline=None)
+# a subnormal origin coordinate next to 0: the cells differ, the squared float32 difference underflows
+@example(origin=(0.0, 0.0, -1.401298464324817e-45), pts=[(0.0, 0.0, 0.0)], max_range=None, resolution=0.1,
+         discretize=False, lazy_eval=False)
 @given(origin=point, pts=st.lists(point, min_size=1, max_size=40),
        max_range=st.sampled_from([None, 0.35, 1.0, 2.5]), resolution=st.sampled_from([0.1, 0.05, 0.25]),
        discretize=st.booleans(), lazy_eval=st.booleans())
