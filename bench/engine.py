@@ -52,7 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-baseline", action="store_true", help="skip the plain diffusers loop")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's default)")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the U-Net")
+    parser.add_argument("--compile", nargs="?", const="on", default="off", choices=("off", "on", "off,on"),
+                        help="torch.compile the U-Net: on, off (default), or off,on to time both side by side "
+                             "(the compiled engine's tables are keyed PRECISION+compile)")
     parser.add_argument("--precision", default="",
                         help="comma-separated engine precisions to time side by side: fp32, bf16 "
                              "(default: fp32 on CPU, bf16 autocast on CUDA)")
@@ -118,13 +120,14 @@ def _engine_run(engine: Any, jobs: list[Any]) -> tuple[float, float]:
 def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_type: str = "unconditional",
                  batches: list[int], steps: int, repeats: int = 3, sampler: str = "ddpm",
                  baseline_batches: list[int] | None = None, device: str = "auto",
-                 threads: int | None = None, compile: bool = False,
+                 threads: int | None = None, compile: bool | tuple[bool, ...] = False,
                  precisions: list[str] | None = None) -> dict[str, Any]:
     """Time the engine (and the plain loop) for each preset or the model; returns the JSON-ready results.
 
-    Every case (preset x engine precision or plain loop x batch size) is warmed up once, then the
-    repeats run round-robin over all cases, so a burst of load from other processes on a shared
-    machine hits every case alike.
+    Every case (preset x engine precision x compiled or not, or plain loop x batch size) is warmed up once
+    (its time, compilation included, is recorded as ``warmup_s``), then the repeats run round-robin over all
+    cases, so a burst of load from other processes on a shared machine hits every case alike. ``compile``:
+    one setting, or several to time side by side.
     """
     import copy
 
@@ -151,6 +154,8 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
     base_batches = sorted(set([1, 8] if baseline_batches is None else baseline_batches) & set(batches))
     results: dict[str, Any] = {"presets": {}}
     precisions = [resolve_precision(dev, p) for p in precisions] if precisions else [resolve_precision(dev, "auto")]
+    compiles = (compile,) if isinstance(compile, bool) else tuple(compile)
+    variants = [(p + ("+compile" if c else ""), p, c) for p in precisions for c in compiles]
     cases: list[tuple[str, str, int, Any, Any]] = []  # (preset, precision | "baseline", batch, timed run, warm-up)
     for preset, unet, card in models:
         geo = card.cube_geometry
@@ -158,24 +163,27 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
         results["presets"][preset] = {
             "model_id": card.model_id, "model_type": card.model_type, "parameters": count_parameters(unet),
             "gflop_per_forward": round(gflop, 3), "geometry": geo.to_dict(),
-            "engine": {p: {} for p in precisions}, "baseline": {},
+            "engine": {label: {} for label, _, _ in variants}, "baseline": {},
         }
         plain = copy.deepcopy(unet).eval().to(dev)
-        for precision in precisions:
-            engine = Engine(copy.deepcopy(unet), card, device=dev, threads=threads, compile=compile,
+        for label, precision, compiled in variants:
+            engine = Engine(copy.deepcopy(unet), card, device=dev, threads=threads, compile=compiled,
                             max_batch_samples=max(batches), precision=precision)  # type: ignore[arg-type]
             for b in batches:
                 jobs, warm = _random_jobs(geo, b, steps, sampler, 1000 * b), _random_jobs(geo, b, 1, sampler, 7)
-                cases.append((preset, precision, b, lambda e=engine, j=jobs: _engine_run(e, j),
+                cases.append((preset, label, b, lambda e=engine, j=jobs: _engine_run(e, j),
                               lambda e=engine, j=warm: _engine_run(e, j)))
         for b in base_batches:
             cases.append((preset, "baseline", b, lambda u=plain, c=card, b=b: _plain_loop(u, c, b, steps, dev),
                           lambda u=plain, c=card, b=b: _plain_loop(u, c, b, 1, dev)))
     runs: dict[int, list[tuple[float, float]]] = {i: [] for i in range(len(cases))}
+    warmup: dict[int, float] = {}
     with progress_bar(total=len(cases) * (repeats + 1), desc="bench engine", unit="run") as bar:
-        for preset, kind, b, _timed, warm in cases:
+        for i, (preset, kind, b, _timed, warm) in enumerate(cases):
             bar.set_postfix_str(f"warm-up {preset} {kind} b={b}")
+            t0 = time.perf_counter()
             warm()
+            warmup[i] = time.perf_counter() - t0
             bar.update(1)
         for r in range(repeats):
             for i, (preset, kind, b, timed, _warm) in enumerate(cases):
@@ -187,10 +195,11 @@ def bench_engine(*, presets: list[str], model_dir: Path | None = None, model_typ
         card = next(c for p, _, c in models if p == preset)
         table = entry["baseline"] if kind == "baseline" else entry["engine"][kind]
         table[str(b)] = _summary(runs[i], b, steps, entry["gflop_per_forward"], card.default_steps)
+        table[str(b)]["warmup_s"] = round(warmup[i], 3)
     for entry in results["presets"].values():
         entry["ratios"] = _ratios(entry)
-    results.update(steps=steps, repeats=repeats, sampler=sampler, batches=batches, compile=compile,
-                   precisions=precisions,
+    results.update(steps=steps, repeats=repeats, sampler=sampler, batches=batches,
+                   compile=compiles[0] if len(compiles) == 1 else list(compiles), precisions=precisions,
                    machine={**describe_machine(dev), "loadavg_before": [round(v, 2) for v in load_before],
                             "loadavg_after": [round(v, 2) for v in os.getloadavg()]})
     return results
@@ -229,6 +238,11 @@ def _ratios(entry: dict[str, Any]) -> dict[str, float]:
             for k, v in base.items():
                 if k in b:
                     out[f"{precision}_plain_over_engine_b{k}{suffix}"] = round(v[stat] / b[k][stat], 3)
+            plain = entry["engine"].get(precision.removesuffix("+compile"))
+            if precision.endswith("+compile") and plain is not None:
+                for k, v in b.items():
+                    if k in plain:  # > 1: compiled is faster
+                        out[f"{precision}_speedup_b{k}{suffix}"] = round(plain[k][stat] / v[stat], 3)
     return out
 
 
@@ -241,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
     results = bench_engine(presets=presets, model_dir=args.model, model_type=args.model_type, batches=args.batch,
                            steps=args.steps, repeats=args.repeats, sampler=args.sampler,
                            baseline_batches=[] if args.no_baseline else args.baseline_batch, device=args.device,
-                           threads=args.threads, compile=args.compile,
+                           threads=args.threads, compile=tuple(v == "on" for v in args.compile.split(",")),
                            precisions=[p.strip() for p in args.precision.split(",") if p.strip()] or None)
     for preset, e in results["presets"].items():
         print(f"{preset}: {e['parameters']:,} parameters, {e['gflop_per_forward']:.1f} GFLOP per forward")

@@ -263,3 +263,20 @@ def test_the_cards_calibration_map_shapes_the_probability_cube(model_dir: Path, 
     assert np.allclose(p_cal[unknown], np.interp(p_raw[unknown], cmap.x, cmap.y), atol=1e-6)
     assert not np.allclose(p_cal[unknown], p_raw[unknown], atol=1e-3)
     assert np.all(p_cal[asking.occupied] == 1.0) and np.all(p_cal[asking.free] == 0.0)
+
+
+@pytest.mark.slow
+def test_bench_engine_times_compiled_beside_eager(tmp_path: Path) -> None:
+    """``--compile off,on``: the eager and the torch.compile'd engine in one run, with the speed-up."""
+    import json
+
+    from occdiff.cli import main
+
+    out = tmp_path / "engine.json"
+    assert main(["bench", "engine", "--preset", "tiny", "--batch", "2", "--steps", "1", "--repeats", "1",
+                 "--threads", "1", "--no-baseline", "--compile", "off,on", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    entry = res["presets"]["tiny"]
+    assert set(entry["engine"]) == {"fp32", "fp32+compile"} and res["compile"] == [False, True]
+    assert entry["engine"]["fp32+compile"]["2"]["step_ms"] > 0 and entry["engine"]["fp32"]["2"]["warmup_s"] > 0
+    assert entry["ratios"]["fp32+compile_speedup_b2"] > 0
