@@ -170,6 +170,37 @@ def predict_cubes(engine: Any, observed: npt.NDArray[np.uint8], *, samples: int,
             yield lo + i, masks, prob
 
 
+def aligned_predictions(engine: Any, observed: npt.NDArray[np.uint8], *, samples: int, steps: int, sampler: str,
+                        seed: int = 0, min_yaw_deg: float = 2.0
+                        ) -> Iterator[tuple[int, BoolArray, npt.NDArray[np.float32], float]]:
+    """As :func:`predict_cubes`, with each cube first turned to its walls (:mod:`occdiff.eval.aligned`):
+    the prediction on the turned observation, turned back, and where the turned cube does not reach (its
+    corners) the prediction on the cube as it is; observed voxels keep the observation. Cubes whose walls
+    lie within ``min_yaw_deg`` of the axes are predicted as they are. Yields ``(i, samples, probability,
+    yaw in degrees)``."""
+    from occdiff.eval.aligned import dominant_yaw, reached, turn
+
+    yaws = [dominant_yaw(o) for o in observed]
+    yaws = [y if abs(math.degrees(y)) >= min_yaw_deg else 0.0 for y in yaws]
+    moved = [i for i, y in enumerate(yaws) if y != 0.0]
+    turned = np.stack([turn(observed[i], -yaws[i], UNKNOWN) for i in moved]) if moved else None
+    by_turn: dict[int, tuple[BoolArray, npt.NDArray[np.float32]]] = {}
+    if turned is not None:
+        for k, masks, prob in predict_cubes(engine, turned, samples=samples, steps=steps, sampler=sampler,
+                                            seed=seed):
+            by_turn[moved[k]] = masks, prob
+    for i, masks, prob in predict_cubes(engine, observed, samples=samples, steps=steps, sampler=sampler, seed=seed):
+        if i in by_turn:
+            t_masks, t_prob = by_turn[i]
+            cover = reached(observed.shape[-2:], -yaws[i])
+            obs = observed[i]
+            back_m = np.where(cover, turn(t_masks, yaws[i], False), masks)
+            back_p = np.where(cover, turn(t_prob, yaws[i], np.float32(0.0)), prob).astype(np.float32)
+            masks = np.where(obs == OCCUPIED, True, np.where(obs == FREE, False, back_m))
+            prob = np.where(obs == OCCUPIED, np.float32(1.0), np.where(obs == FREE, np.float32(0.0), back_p))
+        yield i, masks, prob, math.degrees(yaws[i])
+
+
 def interval(values: list[float]) -> dict[str, float | int | None]:
     """Mean and 95 % interval (normal approximation) of per-cube values."""
     v = np.asarray([x for x in values if x is not None], dtype=np.float64)
@@ -214,6 +245,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--limit", type=int, default=None, help="at most this many cubes per kind and dataset")
     a("--threads", type=int, default=None, help="torch threads")
     a("--seed", type=int, default=0)
+    a("--align", action="store_true",
+      help="turn each cube to its walls' direction before predicting and the prediction back (occdiff.eval.aligned)")
     a("--json", type=Path, required=True, help="results JSON; the PNGs go beside it")
 
 
@@ -242,7 +275,8 @@ def run(args: argparse.Namespace) -> int:
         from occdiff.shared.errors import ConfigError
 
         raise ConfigError(f"--samples must be >= 1, got {args.samples}", field="samples")
-    report: dict[str, Any] = {"samples": args.samples, "models": {}, "datasets": {n: str(p) for n, p in datasets}}
+    report: dict[str, Any] = {"samples": args.samples, "models": {}, "datasets": {n: str(p) for n, p in datasets},
+                              "align": bool(args.align)}
     t_start = time.monotonic()
     for model_dir in args.model:
         # the network's own probability cube; the card's calibration maps are applied here, beside it
@@ -261,13 +295,16 @@ def run(args: argparse.Namespace) -> int:
                 scores = []
                 t0 = time.monotonic()
                 geo = geometric_completion(cubes["observed"])
-                for i, masks, prob in predict_cubes(engine, cubes["observed"], samples=args.samples, steps=steps,
-                                                    sampler=sampler, seed=args.seed):
+                yaws: list[float] = []
+                for i, masks, prob, yaw in _predictions(engine, cubes["observed"], args, steps, sampler):
+                    yaws.append(round(yaw, 2))
                     scores.append(score_cube(cubes["truth"][i], cubes["observed"][i], masks, geo[i], freq_cal,
                                              geo_cal, prob, prob_cal))
                     scores[-1].update(score_calibrated(cubes["truth"][i], cubes["observed"][i], masks, prob, maps,
                                                        cals))
                 per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal, cals)
+                if args.align:
+                    per_kind[kind]["align_yaw_deg"] = yaws
                 per_kind[kind]["seconds"] = round(time.monotonic() - t0, 1)
                 s = per_kind[kind]
                 print(f"{engine.model_id} {name} {kind}: sensor {s['iou_sensor']['mean']:.3f} geo "
@@ -287,6 +324,17 @@ def run(args: argparse.Namespace) -> int:
     args.json.write_text(json.dumps(report, indent=1))
     _figures(report, args.json.with_suffix(""))
     return 0
+
+
+def _predictions(engine: Any, observed: npt.NDArray[np.uint8], args: argparse.Namespace, steps: int,
+                 sampler: str) -> Iterator[tuple[int, BoolArray, npt.NDArray[np.float32], float]]:
+    if args.align:
+        yield from aligned_predictions(engine, observed, samples=args.samples, steps=steps, sampler=sampler,
+                                       seed=args.seed)
+        return
+    for i, masks, prob in predict_cubes(engine, observed, samples=args.samples, steps=steps, sampler=sampler,
+                                        seed=args.seed):
+        yield i, masks, prob, 0.0
 
 
 def _figures(report: dict[str, Any], stem: Path) -> None:
