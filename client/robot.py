@@ -121,6 +121,11 @@ class RobotConfig:
             round goes out and the run does not depend on how fast the machine or the server is).
         rate: speed-up of ``"realtime"`` pacing (2: twice the recording's speed).
         seed: seeds the diffusion requests (request ``k`` uses ``seed * 1_000_003 + k``).
+        cube_anchor_m: cut every cube as if the sensor stood this many metres above the floor under the
+            robot (estimated from the map each round, :func:`floor_below`): the cube's centre at the
+            floor's surface plus this, so the floor lies in the cube layer the model knows best whatever the
+            sensor's mounting height; around the sensor while no floor is found yet. None: always around
+            the sensor (RC) or the frontier at the sensor's height (FC).
     """
 
     merge: tuple[MergeMethod, ...] = ("pmm",)
@@ -150,6 +155,7 @@ class RobotConfig:
     pacing: Pacing = "unpaced"
     rate: float = 1.0
     seed: int = 0
+    cube_anchor_m: float | None = 1.0
 
     def __post_init__(self) -> None:
         merge = (self.merge,) if isinstance(self.merge, str) else tuple(self.merge)
@@ -160,6 +166,10 @@ class RobotConfig:
             raise ConfigError(f"pmm_probability must be fixed, model or frequency, got {self.pmm_probability!r}",
                               field="pmm_probability")
         _positive_int("predict_every", self.predict_every, zero=True)
+        if self.cube_anchor_m is not None and not (isinstance(self.cube_anchor_m, int | float)
+                                                   and 0.1 <= self.cube_anchor_m <= 2.5):
+            raise ConfigError(f"cube_anchor_m must lie in [0.1, 2.5] m (or be None), got {self.cube_anchor_m!r}",
+                              field="cube_anchor_m")
         _positive_int("rc_samples", self.rc_samples)
         _positive_int("fc_samples", self.fc_samples)
         _positive_int("max_rounds_in_flight", self.max_rounds_in_flight)
@@ -434,7 +444,7 @@ class RobotLoop:
     def _submit_round(self, frame: Frame, tm: dict[str, float]) -> None:
         cfg, geo, client = self.config, self.geometry, self.client
         assert geo is not None and client is not None
-        self._check_sensor_height(frame.origin)
+        floor_top = self._check_sensor_height(frame.origin)
         centres: list[tuple[str, Any, int]] = []
         if cfg.robot_centric:
             centres.append(("rc", frame.origin, cfg.rc_samples))
@@ -455,6 +465,8 @@ class RobotLoop:
         rnd = _Round(self._round_ids, self._pose, set(), frontiers, [])
         self._round_ids += 1
         for kind, centre, n in centres:
+            if cfg.cube_anchor_m is not None and floor_top is not None:
+                centre = np.array([centre[0], centre[1], floor_top + cfg.cube_anchor_m], dtype=np.float64)
             cube, origin = self.primary.extract_cube(centre, geo, view="sensor")
             unknown = float(np.count_nonzero(cube == UNKNOWN)) / cube.size
             # a cube's samples in requests the server accepts (its max_samples), merged one by one as they come
@@ -488,36 +500,42 @@ class RobotLoop:
         tm["submit"] = (time.perf_counter() - t) * 1e3
 
     def _check_sensor_height(self, origin: npt.NDArray[np.float64], *, radius_m: float = 7.0,
-                             depth_m: float = 2.5) -> None:
+                             depth_m: float = 2.5) -> float | None:
         """Estimate the floor under the robot from the map (:func:`floor_below` in a box ``radius_m``
         around and ``depth_m`` below the sensor: a LiDAR sees the floor only some metres away, not
-        under itself) and warn once when the sensor's height above it lies
-        outside the model card's ``sensor_height_m`` (by more than half a voxel): the cube is cut
-        relative to the sensor, so the floor would sit where the model never saw one."""
-        trained = self.trained_sensor_height
-        if trained is None or (self.sensor_height is not None and self.sensor_height["warned"]):
-            return
+        under itself); returns its surface's z (None: no floor found). Warn once when the sensor's
+        height above it lies outside the model card's ``sensor_height_m`` (by more than half a voxel):
+        with cubes cut around the sensor (``cube_anchor_m`` None) the floor would sit where the model never
+        saw one; with cubes cut from the floor the view is still one it never saw."""
         res = self.primary.resolution
         r, d = int(math.ceil(radius_m / res)), int(math.ceil(depth_m / res))
         c = np.floor(np.asarray(origin) / res).astype(np.int64)
         lo = (int(c[0]) - r, int(c[1]) - r, int(c[2]) - d)
         k = floor_below(self.primary.cut_box(lo, (d, 2 * r + 1, 2 * r + 1), "sensor"))
         if k is None:
-            return
+            return None
         floor_top = (lo[2] + k + 1) * res
+        trained = self.trained_sensor_height
+        if trained is None or (self.sensor_height is not None and self.sensor_height["warned"]):
+            return floor_top
         height = float(origin[2]) - floor_top
         outside = not (trained[0] - res / 2 <= height <= trained[1] + res / 2)
         self.sensor_height = {"estimate_m": round(height, 3), "floor_top_z_m": round(floor_top, 3),
                               "pose": self._pose, "trained_m": list(trained), "warned": outside}
         if outside:
             z_below = self.geometry.z_below if self.geometry is not None else None
+            if self.config.cube_anchor_m is None:
+                why = (f"and the cube is cut from {z_below} m below the sensor, so the floor falls where the model "
+                       "never saw one: predictions will be poor")
+            else:
+                why = (f"; cubes are cut as if the sensor stood {self.config.cube_anchor_m} m above the floor, but "
+                       "the model never saw the scene from this height: predictions may be poorer")
             log.warning("the sensor is %.2f m above the floor under the robot (pose %d: sensor at z = %.2f m, floor "
                         "top at z = %.2f m, from the map); the model was trained with the sensor %.2f-%.2f m above "
-                        "the floor, and the cube is cut from %s m below the sensor, so the floor falls where the "
-                        "model never saw one: predictions will be poor", height, self._pose, float(origin[2]),
-                        floor_top, trained[0], trained[1], z_below)
+                        "the floor, %s", height, self._pose, float(origin[2]), floor_top, trained[0], trained[1], why)
             self._event(self.status, f"sensor {height:.2f} m above the floor, trained {trained[0]:.2f}-"
                         f"{trained[1]:.2f} m")
+        return floor_top
 
     def _send_backlog(self) -> None:
         """Send cut requests while their samples fit beside those in flight in the server's queue (one

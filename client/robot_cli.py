@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "probability cube, one update per prediction; fixed where the server has none) "
                            "or frequency (the samples' occupied fraction, one update per prediction) "
                            "(default fixed)")
+    pred.add_argument("--cube-anchor", type=_anchor, default=1.0, metavar="M|sensor",
+                      help="cut cubes as if the sensor stood M metres above the floor under the robot (estimated "
+                           "from the map), whatever its mounting height; sensor: around the sensor (default 1.0)")
     pred.add_argument("--predict-every", type=int, default=4, help="poses between prediction rounds (0: never)")
     pred.add_argument("--rc-samples", type=int, default=3, help="samples per robot-centric cube")
     pred.add_argument("--fc-samples", type=int, default=3, help="samples per frontier-centric cube")
@@ -130,6 +133,19 @@ def parse_servers(values: list[str] | None) -> tuple[tuple[str, ...], tuple[str,
             raise ConfigError(f"--server {v!r}: expected tcp/HOST:PORT (Zenoh), http://HOST:PORT or 'none'",
                               field="server")
     return tuple(zenoh), tuple(http)
+
+
+def _anchor(text: str) -> float | None:
+    """``--cube-anchor``: metres above the floor, or ``sensor``."""
+    if text.strip().lower() == "sensor":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres (e.g. 1.0) or 'sensor', got {text!r}") from None
+    if not 0.1 <= value <= 2.5:
+        raise argparse.ArgumentTypeError(f"expected 0.1-2.5 m or 'sensor', got {text!r}")
+    return value
 
 
 def _pacing(args: argparse.Namespace) -> tuple[str, float]:
@@ -215,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
                       deadline_s=args.deadline_s, metrics_every=args.metrics_every, snapshots=args.snapshots,
                       drain_s=args.drain_s,
                       lidar=LidarSettings(columns=args.columns or 1024, spacing=args.spacing or 0.5),
-                      max_poses=args.max_poses, pacing=pacing, rate=rate)
+                      max_poses=args.max_poses, pacing=pacing, rate=rate, cube_anchor_m=args.cube_anchor)
     _refuse_meaningless(args)
     world = None
     if args.world is not None or args.recording is None:

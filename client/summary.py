@@ -84,6 +84,7 @@ def run_summary(loop: RobotLoop) -> dict[str, Any]:
         "merge": list(loop.config.merge),
         "pacing": loop.pacing_summary(),
         "sensor_height": loop.sensor_height,
+        "cube_anchor_m": loop.config.cube_anchor_m,  # None: cubes cut around the sensor
         "final": loop.history[-1] if loop.history else None,
         "predictions": {
             "rounds": loop.counts["rounds"], "rounds_deferred_busy": loop.counts["rounds_deferred_busy"],

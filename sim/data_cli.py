@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="fraction of LiDAR rays that return nothing, per world (default 0)")
     g.add_argument("--occupied-only", type=float, default=0.0,
                    help="fraction of cubes whose observation has no free space (default 0)")
+    g.add_argument("--cube-anchor-height", type=float, default=None, metavar="M",
+                   help="cut every cube as if the sensor stood M metres above the floor (centre at the floor's "
+                        "surface plus M), whatever its height (default: around the sensor)")
     g.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("info", help="print a dataset's manifest summary")
     i.add_argument("dir")
@@ -67,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
                                        fc_fraction=args.fc_fraction, max_poses=args.max_poses,
                                        range_noise=args.range_noise, yaw_deg=args.yaw_deg, shear_deg=args.shear_deg,
                                        sensor_height=args.sensor_height, source_voxel=args.source_voxel,
-                                       dropout=args.dropout, occupied_only=args.occupied_only)
+                                       dropout=args.dropout, occupied_only=args.occupied_only,
+                                       cube_anchor_height=args.cube_anchor_height)
         m = dataset.generate(args.out, args.worlds, seed=args.seed, params=params, workers=args.workers,
                              val_fraction=args.val_fraction, test_fraction=args.test_fraction,
                              shard_size=args.shard_size, progress=not args.no_progress)

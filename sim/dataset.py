@@ -85,6 +85,9 @@ class DatasetParams:
     source_voxel: tuple[float, float] = (0.1, 0.1)
     dropout: tuple[float, float] = (0.0, 0.0)
     occupied_only: float = 0.0  # fraction of cubes whose observation loses its free space
+    # cut every cube as if the sensor stood this many metres above the floor (the cube's centre at the floor's
+    # surface plus this), whatever its real height; None: around the sensor (or the frontier at its height)
+    cube_anchor_height: float | None = None
     geometry: tuple[tuple[int, int, int], float, float] = (DEFAULT_GEOMETRY.shape, DEFAULT_GEOMETRY.voxel_size,
                                                            DEFAULT_GEOMETRY.z_below)
 
@@ -106,6 +109,8 @@ class DatasetParams:
                                 f"got {(a, b)}")
         if not 0.0 <= self.occupied_only <= 1.0:
             raise DataError(f"occupied_only must lie in [0, 1], got {self.occupied_only}")
+        if self.cube_anchor_height is not None and not 0.1 <= self.cube_anchor_height <= 2.5:
+            raise DataError(f"cube_anchor_height must lie in [0.1, 2.5] m (or be None), got {self.cube_anchor_height}")
 
     @property
     def cube_geometry(self) -> CubeGeometry:
@@ -188,10 +193,12 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
         scan = drop_returns(scan, dropout, vrng) if dropout else scan
         obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
         for _ in range(int(np.sum(rc_at == p))):
-            emit(geo.origin_for_center(scan.origin), 0, scan.origin)
+            c = _anchored(scan.origin, world.floor_z, params.cube_anchor_height)
+            emit(geo.origin_for_center(c), 0, c)
         for _ in range(int(np.sum(fc_at == p))):
             c = _frontier_center(obs, geo, free_cells, lo2, vs, scan.origin, params, rng)
             if c is not None:
+                c = _anchored(c, world.floor_z, params.cube_anchor_height)
                 emit(geo.origin_for_center(c), 1, c)
     for _ in range(n_rand):
         if len(free_cells) == 0:
@@ -199,6 +206,7 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
         cell = free_cells[int(rng.integers(len(free_cells)))]
         xy = (cell + lo2 + rng.random(2)) * vs
         c = np.array([xy[0], xy[1], world.floor_z + rng.uniform(*params.sensor_height)])
+        c = _anchored(c, world.floor_z, params.cube_anchor_height)
         emit(geo.origin_for_center(c), 2, c)
     if not out["truth"]:
         shape = (0, *geo.shape)
@@ -208,6 +216,15 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     return {"truth": np.stack(out["truth"]).astype(np.uint8), "observed": np.stack(out["observed"]).astype(np.uint8),
             "origin": np.asarray(out["origin"], dtype=np.int64), "world": np.asarray(out["world"], dtype=np.int32),
             "kind": np.asarray(out["kind"], dtype=np.uint8), "center": np.asarray(out["center"], dtype=np.float32)}
+
+
+def _anchored(center: npt.NDArray[np.float64], floor_z: float, height: float | None) -> npt.NDArray[np.float64]:
+    """``center`` with its z at ``floor_z + height`` (``height`` None: unchanged)."""
+    if height is None:
+        return center
+    out = np.array(center, dtype=np.float64)
+    out[2] = floor_z + height
+    return out
 
 
 def _frontier_center(obs: Observer, geo: CubeGeometry, free_cells: npt.NDArray[np.int64], lo2: npt.NDArray[np.int64],

@@ -619,6 +619,45 @@ def test_a_sensor_outside_the_trained_heights_warns_once_with_numbers(world, cap
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize(("mount", "anchor"), [(1.5, 1.0), (0.5, 1.0), pytest.param(1.5, None, marks=pytest.mark.slow)])
+def test_cubes_are_cut_from_the_floor_whatever_the_sensor_height(world, mount, anchor):
+    """``cube_anchor_m``: once the map shows the floor, every RC cube's bottom lies ``anchor`` metres (less
+    ``z_below``) above the floor's surface, for a sensor mounted at 0.5 m or 1.5 m alike; None: below the sensor."""
+    import zenoh
+    from transport_fakes import GEOMETRY, EchoServer, free_port, router_config
+
+    from occdiff.client.transports import ClientConfig, PredictionClient
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    lidar = LidarSettings(columns=256, mount_height=mount)
+    frames = cycle(list(SimulatedSource(world, lidar, max_frames=8)))
+    cfg = RobotConfig(predict_every=1, frontier_centric=False, rc_samples=1, metrics_every=0, snapshots=0, lidar=lidar,
+                      cube_anchor_m=anchor)
+    with zenoh.open(router_config(port)), EchoServer(endpoint, "s1", model={"model_id": "echo",
+                                                                            "geometry": GEOMETRY.to_dict()}):
+        ccfg = ClientConfig(robot_id="anchored-robot", zenoh=(endpoint,), deadline_s=5.0)
+        with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            _drive(loop, frames, lambda: loop.counts["rounds"] >= 4, 30)
+    vs = GEOMETRY.voxel_size
+    sensor_z = world.floor_z + mount
+    want = (world.floor_z + anchor if anchor is not None else sensor_z) - GEOMETRY.z_below
+    zs = [r.origin[2] * vs for r in loop.predictions.values() if r.kind == "rc"]
+    assert len(zs) >= 4
+    assert zs[-1] == pytest.approx(want, abs=vs / 2 + 1e-9)  # the last rounds see the floor
+    if anchor is not None:
+        assert abs(zs[-1] - (sensor_z - GEOMETRY.z_below)) > 0.3  # not where the sensor would put it
+
+
+def test_cube_anchor_is_checked():
+    with pytest.raises(ConfigError, match="cube_anchor_m must lie in"):
+        RobotConfig(cube_anchor_m=0.0)
+    with pytest.raises(ConfigError, match="cube_anchor_m"):
+        RobotConfig(cube_anchor_m="1")  # type: ignore[arg-type]
+    assert RobotConfig().cube_anchor_m == 1.0 and RobotConfig(cube_anchor_m=None).cube_anchor_m is None
+
+
+@pytest.mark.integration
 @pytest.mark.slow
 def test_pmm_with_the_servers_probability_cube(world, server):
     """--pmm-probability model against the real server: it advertises the cube, the loop asks for it and
