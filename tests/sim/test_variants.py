@@ -154,3 +154,19 @@ def test_paint_voxels_marks_the_voxels_inside_the_box_only():
     w = World.from_grid("g", grid)
     assert sorted(map(tuple, w.occupied_voxels().tolist())) == [(-5, -5, 0), (0, 0, 0), (17, 33, 19)]
     assert World.from_voxels("v", w.occupied_voxels()).n_occupied == 3
+
+
+@pytest.mark.slow
+def test_cube_anchor_height_cuts_from_the_floor_not_the_sensor():
+    small = {"cubes_per_world": 4, "max_poses": 5, "lidar_columns": 256, "fc_candidates": 8, "rc_fraction": 0.5,
+             "fc_fraction": 0.5, "sensor_height": (1.5, 1.5)}
+    around = world_cubes(0, 5, DatasetParams(**small))
+    anchored = world_cubes(0, 5, DatasetParams(**small, cube_anchor_height=1.0))
+    geo = DatasetParams().cube_geometry
+    assert np.allclose(around["center"][:, 2], 1.5)  # the sensor's height (floor_z = 0)
+    assert np.allclose(anchored["center"][:, 2], 1.0)  # the floor's surface plus 1.0 m, RC and FC alike
+    assert np.array_equal(anchored["origin"][:, :2], around["origin"][:, :2])  # same poses, same frontiers
+    assert np.all(anchored["origin"][:, 2] == around["origin"][:, 2] - 5)  # 0.5 m lower: five voxels
+    assert np.all(anchored["origin"][:, 2] == int(np.floor((1.0 - geo.z_below) / geo.voxel_size + 0.5)))
+    with pytest.raises(DataError, match="cube_anchor_height"):
+        DatasetParams(cube_anchor_height=3.0)
