@@ -619,7 +619,8 @@ def test_a_sensor_outside_the_trained_heights_warns_once_with_numbers(world, cap
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize(("mount", "anchor"), [(1.5, 1.0), (0.5, 1.0), pytest.param(1.5, None, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(("mount", "anchor"), [(1.5, 1.0), pytest.param(0.5, 1.0, marks=pytest.mark.slow),
+                                             pytest.param(1.5, None, marks=pytest.mark.slow)])
 def test_cubes_are_cut_from_the_floor_whatever_the_sensor_height(world, mount, anchor):
     """``cube_anchor_m``: once the map shows the floor, every RC cube's bottom lies ``anchor`` metres (less
     ``z_below``) above the floor's surface, for a sensor mounted at 0.5 m or 1.5 m alike; None: below the sensor."""
