@@ -32,3 +32,26 @@ def test_cli_writes_rows_and_machine_and_refuses_bad_counts(tmp_path, capsys):
     assert "--every" in capsys.readouterr().err
     assert main(["eval", "slab", "--seed", "1", "--sensor-height", "3"]) == 2
     assert "--sensor-height" in capsys.readouterr().err
+    assert main(["eval", "slab", "--seed", "1", "--samples", "0"]) == 2
+    assert "--samples" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_models_pmm_is_scored_beside_the_baselines_and_split_by_the_outer_walls(tmp_path):
+    """``--model``: a real (tiny, untrained) model's merged samples get the same scores, the inside-only IoU
+    and the split of its false voxels; the inside-only scoring never counts a voxel outside the building."""
+    pytest.importorskip("torch")
+    from occdiff.testing import save_untrained_model
+
+    model = save_untrained_model(tmp_path / "tiny", model_id="tiny-slab", default_steps=1)
+    out = tmp_path / "slab.json"
+    assert main(["eval", "slab", "--seed", "990000000", "--poses", "6", "--every", "5", "--model", str(model),
+                 "--samples", "2", "--threads", "1", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    row = doc["rows"][0]
+    assert doc["model_id"] == "tiny-slab" and doc["samples"] == 2
+    for m in ("sensor_only", "geometric", "model"):
+        assert 0.0 <= row[f"{m}_inside"] <= 1.0 and 0.0 <= row[f"{m}_known"] <= 1.0
+    assert row["model_false_outside"] + row["model_false_inside"] >= 0
+    assert row["geometric_false_outside"] > 0  # the rule fills floor beyond the outer walls here ...
+    assert row["geometric_inside"] > row["geometric_known"]  # ... which the inside-only scoring leaves out
