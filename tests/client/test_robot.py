@@ -686,3 +686,57 @@ def test_pmm_with_the_servers_probability_cube(world, server):
         assert all(0.0 <= p.min() and p.max() <= 1.0 for p in probs)
         ok = [r for r in loop.predictions.values() if r.ok]
         assert ok[0].merged_voxels["pmm"] > 0
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_a_calibrated_card_reaches_the_robot_through_a_real_server(tmp_path, world):
+    """A card with calibration maps behind a real ``occdiff serve``: ``GET /v1/model`` carries the maps (not
+    the fit record), the probability cube it serves is calibrated (a constant map gives a constant cube on
+    unobserved voxels), and a robot merging by frequency passes the samples' fraction through its map."""
+    import httpx
+
+    from occdiff.client.mapping.merge import sample_frequency
+    from occdiff.client.transports import ClientConfig, PredictionClient
+    from occdiff.shared.cube import CubeGeometry
+    from occdiff.shared.protocol import PredictRequest, PredictResponse, decode, encode
+    from occdiff.testing import free_port, save_untrained_model, start_test_server
+
+    flat = {"x": [0.0, 1.0], "y": [0.3, 0.3]}  # every probability -> 0.3
+    freq = {"x": [0.0, 0.5, 1.0], "y": [0.1, 0.2, 0.9]}
+    model = save_untrained_model(tmp_path / "cal", model_id="tiny-cal", default_steps=2,
+                                 calibration={"probability": flat, "frequency": freq, "fit": {"cubes": 1}})
+    srv = start_test_server(model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
+                            server_id="cal-it", log_dir=tmp_path / "serve")
+    try:
+        info = httpx.get(f"{srv.url}/v1/model", timeout=10).json()
+        assert info["calibration"] == {"probability": flat, "frequency": freq} and info["probability"] is True
+        geo = CubeGeometry.from_dict(info["geometry"])
+        cube = np.zeros(geo.shape, np.uint8)  # all unknown
+        req = PredictRequest.from_cube(cube, request_id="r1", robot_id="cal", geometry=geo, origin=(0, 0, 0),
+                                       n_samples=2, probability=True)
+        reply = httpx.post(f"{srv.url}/v1/predict", content=encode(req), timeout=30,
+                           headers={"content-type": "application/x-msgpack"})
+        resp = decode(reply.content)
+        assert isinstance(resp, PredictResponse)
+        assert np.allclose(resp.probability_cube(), 0.3, atol=1 / 255)
+
+        lidar = LidarSettings(columns=256)
+        frames = cycle(list(SimulatedSource(world, lidar, max_frames=6)))
+        cfg = RobotConfig(pmm_probability="frequency", predict_every=1, frontier_centric=False, rc_samples=2,
+                          steps=2, metrics_every=0, snapshots=0, lidar=lidar)
+        ccfg = ClientConfig(robot_id="cal-robot", zenoh=(srv.zenoh_endpoint,), http=(srv.url,), deadline_s=20.0)
+        with PredictionClient(ccfg) as client, RobotLoop(world, client, cfg) as loop:
+            seen: list = []
+            m = loop.maps["pmm"]
+
+            def spy(*a, _merge=m.merge, **kw):
+                seen.append((a[2], kw.get("probability")))
+                return _merge(*a, **kw)
+            m.merge = spy
+            _drive(loop, frames, lambda: bool(seen), 60)
+        assert loop.frequency_calibration is not None and loop.frequency_calibration.y == (0.1, 0.2, 0.9)
+        samples, prob = seen[0]
+        assert np.allclose(prob, np.interp(sample_frequency(samples), freq["x"], freq["y"]), atol=1e-6)
+    finally:
+        srv.kill()
