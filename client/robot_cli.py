@@ -78,9 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "probability cube, one update per prediction; fixed where the server has none) "
                            "or frequency (the samples' occupied fraction, one update per prediction) "
                            "(default fixed)")
-    pred.add_argument("--cube-anchor", type=_anchor, default=1.0, metavar="M|sensor",
-                      help="cut cubes as if the sensor stood M metres above the floor under the robot (estimated "
-                           "from the map), whatever its mounting height; sensor: around the sensor (default 1.0)")
+    add_cube_anchor_argument(pred)
     pred.add_argument("--predict-every", type=int, default=4, help="poses between prediction rounds (0: never)")
     pred.add_argument("--rc-samples", type=int, default=3, help="samples per robot-centric cube")
     pred.add_argument("--fc-samples", type=int, default=3, help="samples per frontier-centric cube")
@@ -133,6 +131,14 @@ def parse_servers(values: list[str] | None) -> tuple[tuple[str, ...], tuple[str,
             raise ConfigError(f"--server {v!r}: expected tcp/HOST:PORT (Zenoh), http://HOST:PORT or 'none'",
                               field="server")
     return tuple(zenoh), tuple(http)
+
+
+def add_cube_anchor_argument(group: Any) -> None:
+    """``--cube-anchor M|sensor`` (:attr:`RobotConfig.cube_anchor_m`), shared by ``occdiff robot`` and
+    ``occdiff ros``."""
+    group.add_argument("--cube-anchor", type=_anchor, default=1.0, metavar="M|sensor",
+                       help="cut cubes as if the sensor stood M metres above the floor under the robot (estimated "
+                            "from the map), whatever its mounting height; sensor: around the sensor (default 1.0)")
 
 
 def _anchor(text: str) -> float | None:

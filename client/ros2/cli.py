@@ -15,7 +15,7 @@ import argparse
 import os
 import time
 
-from occdiff.client.robot_cli import add_server_arguments
+from occdiff.client.robot_cli import add_cube_anchor_argument, add_server_arguments
 from occdiff.client.view import add_view_argument
 
 __all__ = ["add_arguments", "run"]
@@ -81,6 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                           "repeatable; 'none' (default): the sensor-only map",
                          robot_id_help="this robot's id at the server (default robot)")
     srv.add_argument("--predict-every", type=int, default=4, help="clouds between prediction rounds")
+    add_cube_anchor_argument(srv)
     srv.add_argument("--merge", choices=("pmm", "osmm"), default="pmm", help="merge method (default pmm)")
     srv.add_argument("--deadline-s", type=float, default=15.0, help="budget of one request, seconds")
     run_ = parser.add_argument_group("run")
@@ -117,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         client = PredictionClient(ClientConfig(robot_id=args.robot_id, zenoh=zenoh_servers, http=http, token=token,
                                                deadline_s=args.deadline_s, zenoh_config=zcfg))
     robot = RobotConfig(merge=(args.merge,), predict_every=args.predict_every if client is not None else 0,
-                        deadline_s=args.deadline_s)
+                        deadline_s=args.deadline_s, cube_anchor_m=args.cube_anchor)
     stop = threading.Event()
     t0 = time.monotonic()
     try:
