@@ -62,7 +62,7 @@ from occdiff.shared.protocol import PredictRequest
 if TYPE_CHECKING:
     from occdiff.client.transports.client import PredictionClient, PredictionResult
 
-__all__ = ["RobotConfig", "RobotLoop", "floor_below", "split_samples"]
+__all__ = ["CUBE_ANCHOR_RANGE_M", "RobotConfig", "RobotLoop", "floor_below", "split_samples"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,9 @@ Pacing = Literal["unpaced", "realtime", "lockstep"]
 def _positive_int(name: str, v: Any, *, zero: bool = False) -> None:
     if not isinstance(v, int) or isinstance(v, bool) or v < (0 if zero else 1):
         raise ConfigError(f"{name} must be an int >= {0 if zero else 1}, got {v!r}", field=name)
+
+
+CUBE_ANCHOR_RANGE_M = (0.1, 2.5)  # what RobotConfig.cube_anchor_m may be, metres above the floor
 
 
 @dataclass(frozen=True)
@@ -166,9 +169,10 @@ class RobotConfig:
             raise ConfigError(f"pmm_probability must be fixed, model or frequency, got {self.pmm_probability!r}",
                               field="pmm_probability")
         _positive_int("predict_every", self.predict_every, zero=True)
-        if self.cube_anchor_m is not None and not (isinstance(self.cube_anchor_m, int | float)
-                                                   and 0.1 <= self.cube_anchor_m <= 2.5):
-            raise ConfigError(f"cube_anchor_m must lie in [0.1, 2.5] m (or be None), got {self.cube_anchor_m!r}",
+        lo, hi = CUBE_ANCHOR_RANGE_M
+        a = self.cube_anchor_m
+        if a is not None and not (isinstance(a, int | float) and not isinstance(a, bool) and lo <= a <= hi):
+            raise ConfigError(f"cube_anchor_m must lie in [{lo}, {hi}] m (or be None), got {a!r}",
                               field="cube_anchor_m")
         _positive_int("rc_samples", self.rc_samples)
         _positive_int("fc_samples", self.fc_samples)

@@ -149,8 +149,11 @@ def _anchor(text: str) -> float | None:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected metres (e.g. 1.0) or 'sensor', got {text!r}") from None
-    if not 0.1 <= value <= 2.5:
-        raise argparse.ArgumentTypeError(f"expected 0.1-2.5 m or 'sensor', got {text!r}")
+    from occdiff.client.robot import CUBE_ANCHOR_RANGE_M
+
+    lo, hi = CUBE_ANCHOR_RANGE_M
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"expected {lo:g}-{hi:g} m or 'sensor', got {text!r}")
     return value
 
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from occdiff.eval.robustness import Calibration
-from occdiff.shared.calibration import CalibrationMap, bin_counts
+from occdiff.shared.calibration import CalibrationMap
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError
 
@@ -71,7 +71,6 @@ def run(args: argparse.Namespace) -> int:
     engine = Engine.from_dir(args.model, device="cpu", threads=args.threads, max_batch_samples=20, calibrate=False)
     steps = args.steps or engine.default_steps
     sampler = args.sampler or ("ddpm" if "ddpm" in engine.samplers else engine.samplers[0])
-    counts = {k: [np.zeros(args.bins, np.int64), np.zeros(args.bins), np.zeros(args.bins)] for k in KINDS}
     raw: dict[str, dict[str, list[np.ndarray]]] = {}
     n_cubes = 0
     t0 = time.monotonic()
@@ -86,13 +85,13 @@ def run(args: argparse.Namespace) -> int:
                 y = truth[unobserved] == OCCUPIED
                 values = {"probability": prob[unobserved], "frequency": masks[:, unobserved].mean(axis=0)}
                 for k in KINDS:
-                    for acc, part in zip(counts[k], bin_counts(values[k], y, args.bins), strict=True):
-                        acc += part
                     raw[kind][k].append(values[k].astype(np.float32))
                 raw[kind]["outcome"].append(y)
                 n_cubes += 1
                 bar.update(1)
-    maps = {k: CalibrationMap.from_counts(*counts[k], min_voxels=args.min_voxels) for k in KINDS}
+    outcome = np.concatenate([y for parts in raw.values() for y in parts["outcome"]])
+    maps = {k: CalibrationMap.fit(np.concatenate([p for parts in raw.values() for p in parts[k]]), outcome,
+                                  bins=args.bins, min_voxels=args.min_voxels) for k in KINDS}
     scores: dict[str, Any] = {}
     for kind, parts in raw.items():
         y = np.concatenate(parts["outcome"])
@@ -103,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
             before.add(p, y)
             after.add(maps[k](p), y)
             scores[kind][k] = {"before": before.result(), "after": after.result()}
-    voxels = int(sum(c[0].sum() for c in counts.values()) // len(KINDS))
+    voxels = int(outcome.size)
     fit = {"data": str(args.data), "split": args.split, "cubes": n_cubes, "voxels": voxels,
            "samples": args.samples, "steps": steps, "sampler": sampler, "bins": args.bins,
            "min_voxels": args.min_voxels, "seed": args.seed}

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.shared.calibration import CalibrationMap
+from occdiff.shared.calibration import CalibrationMap, bin_counts
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
 __all__ = ["Calibration", "add_arguments", "interval", "pmm_vote", "predict_cubes", "run", "score_calibrated",
@@ -76,10 +76,10 @@ class Calibration:
     def add(self, prob: npt.ArrayLike, outcome: npt.ArrayLike) -> None:
         p = np.asarray(prob, dtype=np.float64).ravel()
         y = np.asarray(outcome, dtype=np.float64).ravel()
-        b = np.minimum((p * N_BINS).astype(np.int64), N_BINS - 1)
-        self.n += np.bincount(b, minlength=N_BINS)
-        self.p_sum += np.bincount(b, weights=p, minlength=N_BINS)
-        self.y_sum += np.bincount(b, weights=y, minlength=N_BINS)
+        n, p_sum, y_sum = bin_counts(p, y, N_BINS)
+        self.n += n
+        self.p_sum += p_sum
+        self.y_sum += y_sum
         self.sq_err += float(np.sum((p - y) ** 2))
 
     def result(self) -> dict[str, Any]:

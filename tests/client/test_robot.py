@@ -655,6 +655,8 @@ def test_cube_anchor_is_checked():
         RobotConfig(cube_anchor_m=0.0)
     with pytest.raises(ConfigError, match="cube_anchor_m"):
         RobotConfig(cube_anchor_m="1")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="cube_anchor_m"):
+        RobotConfig(cube_anchor_m=True)  # a bool is not a height
     assert RobotConfig().cube_anchor_m == 1.0 and RobotConfig(cube_anchor_m=None).cube_anchor_m is None
 
 
