@@ -29,13 +29,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.client.checks import check_positive
+from occdiff.client.checks import (
+    check_fields,
+    check_positive,
+    finite,
+    instance_of,
+    integer,
+    number_in,
+    positive,
+)
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError, GeometryError
 
@@ -60,24 +68,16 @@ class GainSensor:
         unknown_weight, free_weight, occupied_weight: GBPlanner's voxel weights (60, 0, 0).
     """
 
-    range_m: float = 5.0
-    vfov_deg: float = 33.2
-    n_azimuth: int = 36
-    n_elevation: int = 8
-    unknown_weight: float = 60.0
-    free_weight: float = 0.0
-    occupied_weight: float = 0.0
+    range_m: float = positive(5.0)
+    vfov_deg: float = number_in(33.2, 0, 180, high_open=True)
+    n_azimuth: int = positive(36, integer=True)
+    n_elevation: int = positive(8, integer=True)
+    unknown_weight: float = finite(60.0)
+    free_weight: float = finite(0.0)
+    occupied_weight: float = finite(0.0)
 
     def __post_init__(self) -> None:
-        check_positive("range_m", self.range_m)
-        if not (isinstance(self.vfov_deg, int | float) and 0 <= self.vfov_deg < 180):
-            raise ConfigError(f"vfov_deg must lie in [0, 180), got {self.vfov_deg!r}", field="vfov_deg")
-        check_positive("n_azimuth", self.n_azimuth, integer=True)
-        check_positive("n_elevation", self.n_elevation, integer=True)
-        for name in ("unknown_weight", "free_weight", "occupied_weight"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v)):
-                raise ConfigError(f"{name} must be a finite number, got {v!r}", field=name)
+        check_fields(self)
 
     def directions(self) -> F64:
         """Unit ray directions ``(n_azimuth * n_elevation, 3)``."""
@@ -112,42 +112,28 @@ class FrontierConfig:
         seed: seed of the vertex sampling (the result is deterministic for a given map and seed).
     """
 
-    max_distance: float = 7.0
-    vertex_spacing: float = 0.5
-    max_vertices: int = 500
-    edge_max: float = 3.0
+    max_distance: float = positive(7.0)
+    vertex_spacing: float = positive(0.5)
+    max_vertices: int = number_in(500, 1, 32767, integer=True)  # the gain kernel stamps voxels with int16 vertex ids
+    edge_max: float = positive(3.0)
     robot_half_extent: tuple[float, float, float] = (0.3, 0.3, 0.3)
     unknown_as_occupied: bool = False
-    gain: GainSensor = field(default_factory=GainSensor)
-    lambda_distance: float = 0.07
-    lambda_direction: float = 0.3
-    min_unknown_fraction: float = 0.05
-    min_separation: float = 3.0
-    n_max: int = 3
-    seed: int = 0
+    gain: GainSensor = instance_of(GainSensor, default_factory=GainSensor)
+    lambda_distance: float = positive(0.07, allow_zero=True)
+    lambda_direction: float = positive(0.3, allow_zero=True)
+    min_unknown_fraction: float = number_in(0.05, 0, 1)
+    min_separation: float = positive(3.0, allow_zero=True)
+    n_max: int = positive(3, integer=True)
+    seed: int = integer(0)
 
     def __post_init__(self) -> None:
-        for name in ("max_distance", "vertex_spacing", "edge_max"):
-            check_positive(name, getattr(self, name))
-        check_positive("max_vertices", self.max_vertices, integer=True)
-        if self.max_vertices > 32767:  # the gain kernel stamps voxels with int16 vertex ids
-            raise ConfigError(f"max_vertices must be at most 32767, got {self.max_vertices}", field="max_vertices")
-        check_positive("n_max", self.n_max, integer=True)
-        for name in ("lambda_distance", "lambda_direction", "min_separation"):
-            check_positive(name, getattr(self, name), allow_zero=True)
-        if not (isinstance(self.min_unknown_fraction, int | float) and 0 <= self.min_unknown_fraction <= 1):
-            raise ConfigError(f"min_unknown_fraction must lie in [0, 1], got {self.min_unknown_fraction!r}",
-                              field="min_unknown_fraction")
+        check_fields(self)
         ext = self.robot_half_extent
         if len(ext) != 3:
             raise ConfigError(f"robot_half_extent must be three numbers (x, y, z), got {ext!r}",
                               field="robot_half_extent")
         for v in ext:
             check_positive("robot_half_extent", v, allow_zero=True)
-        if not isinstance(self.gain, GainSensor):
-            raise ConfigError("gain must be a GainSensor", field="gain")
-        if not isinstance(self.seed, int):
-            raise ConfigError(f"seed must be an int, got {self.seed!r}", field="seed")
 
     def block_half_extent(self, resolution: float) -> tuple[int, int]:
         """Voxels ``(horizontal, vertical)`` a block around the robot needs on each side."""
