@@ -24,20 +24,25 @@ Default prediction values, and why (the paper leaves them to the user, asking on
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Any, overload
 
 import numpy as np
 
+from occdiff.client.checks import check_fields, positive, setting
 from occdiff.client.mapping.log_odds import log_odds
 from occdiff.shared.errors import ConfigError
 
 __all__ = ["PredictionModel", "SensorModel"]
 
 
-def _check_p(value: Any, name: str) -> None:
-    log_odds(value, field=name)  # raises with the field name
+def _probability(default: float) -> Any:
+    """A field that must be a probability strictly between 0 and 1 (:func:`log_odds` raises with the
+    field's name)."""
+    def check(name: str, value: Any) -> None:
+        log_odds(value, field=name)
+
+    return setting(default, check=check)
 
 
 class _LogOddsOf:
@@ -73,26 +78,21 @@ class SensorModel:
             ``maxrange``); ``None`` keeps every beam whole.
     """
 
-    prob_hit: float = 0.7
-    prob_miss: float = 0.4
-    clamp_min: float = 0.1192
-    clamp_max: float = 0.971
-    occupancy_threshold: float = 0.5
-    max_range: float | None = None
+    prob_hit: float = _probability(0.7)
+    prob_miss: float = _probability(0.4)
+    clamp_min: float = _probability(0.1192)
+    clamp_max: float = _probability(0.971)
+    occupancy_threshold: float = _probability(0.5)
+    max_range: float | None = positive(None, optional=True)
 
     def __post_init__(self) -> None:
-        for name in ("prob_hit", "prob_miss", "clamp_min", "clamp_max", "occupancy_threshold"):
-            _check_p(getattr(self, name), name)
+        check_fields(self)
         if not self.prob_miss < 0.5 < self.prob_hit:
             raise ConfigError(f"need prob_miss < 0.5 < prob_hit, got {self.prob_miss} and {self.prob_hit}",
                                 field="prob_hit")
         if not self.clamp_min < self.occupancy_threshold < self.clamp_max:
             raise ConfigError("need clamp_min < occupancy_threshold < clamp_max, got "
                                 f"{self.clamp_min}, {self.occupancy_threshold}, {self.clamp_max}", field="clamp_min")
-        if self.max_range is not None and not (isinstance(self.max_range, float | int)
-                                               and math.isfinite(self.max_range) and self.max_range > 0):
-            raise ConfigError(f"max_range must be a positive number of metres or None, got {self.max_range!r}",
-                                field="max_range")
 
     hit_log = _LogOddsOf("prob_hit")
     miss_log = _LogOddsOf("prob_miss")
@@ -124,15 +124,14 @@ class PredictionModel:
             lie within the sensor's clamping bounds.
     """
 
-    p_occupied: float = 0.55
-    p_free: float = 0.45
-    prior: float = 0.5
-    clamp_min: float = 0.3
-    clamp_max: float = 0.7
+    p_occupied: float = _probability(0.55)
+    p_free: float = _probability(0.45)
+    prior: float = _probability(0.5)
+    clamp_min: float = _probability(0.3)
+    clamp_max: float = _probability(0.7)
 
     def __post_init__(self) -> None:
-        for name in ("p_occupied", "p_free", "prior", "clamp_min", "clamp_max"):
-            _check_p(getattr(self, name), name)
+        check_fields(self)
         if not self.p_free < self.prior < self.p_occupied:
             raise ConfigError("need p_free < prior < p_occupied (a predicted free voxel must become less "
                                 f"likely occupied), got {self.p_free}, {self.prior}, {self.p_occupied}",
