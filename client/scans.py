@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.shared.errors import ConfigError, GeometryError
+from occdiff.client.checks import check_fields, check_positive, number_in, positive
+from occdiff.shared.errors import GeometryError
 
 if TYPE_CHECKING:
     from occdiff.sim.world import World
@@ -93,26 +94,17 @@ class LidarSettings:
         seed: seeds the range noise and the trajectory's tie-breaks.
     """
 
-    beams: int = 64
-    columns: int = 1024
-    max_range: float = 7.0
-    mount_height: float = 1.0
-    range_noise: float = 0.02
-    spacing: float = 0.5
-    rate_hz: float = 1.0
+    beams: int = positive(64, integer=True)
+    columns: int = positive(1024, integer=True)
+    max_range: float = positive(7.0)
+    mount_height: float = positive(1.0)
+    range_noise: float = number_in(0.02, 0, 1, high_open=True, unit=" m")
+    spacing: float = positive(0.5)
+    rate_hz: float = positive(1.0)
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("beams", "columns"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{name} must be a positive int, got {v!r}", field=name)
-        for name in ("max_range", "mount_height", "spacing", "rate_hz"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} must be a positive number, got {v!r}", field=name)
-        if not (isinstance(self.range_noise, int | float) and 0 <= self.range_noise < 1):
-            raise ConfigError(f"range_noise must lie in [0, 1) m, got {self.range_noise!r}", field="range_noise")
+        check_fields(self)
 
 
 class SimulatedSource:
@@ -146,8 +138,7 @@ class SimulatedSource:
                 raise GeometryError(f"poses must be an (N, 4) array of finite (x, y, z, yaw), got {p.shape}",
                                     field="poses")
         if max_frames is not None:
-            if not isinstance(max_frames, int) or max_frames < 1:
-                raise ConfigError(f"max_frames must be a positive int, got {max_frames!r}", field="max_frames")
+            check_positive("max_frames", max_frames, integer=True)
             p = p[:max_frames]
         self.poses: F64 = p
 
