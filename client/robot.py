@@ -40,13 +40,13 @@ import threading
 import time
 from collections import Counter, defaultdict, deque
 from collections.abc import Iterable
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.client.checks import check_positive
+from occdiff.client.checks import check_fields, instance_of, number_in, one_of, positive
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, select_frontiers
 from occdiff.client.mapping import OccupancyMap, PredictionModel, SensorModel
 from occdiff.client.mapping.merge import sample_frequency
@@ -57,7 +57,7 @@ from occdiff.client.summary import PoseRecord, PredictionRecord, run_summary
 from occdiff.shared.calibration import CalibrationMap
 from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError, Overloaded
-from occdiff.shared.protocol import PredictRequest
+from occdiff.shared.protocol import SAMPLERS, PredictRequest
 
 if TYPE_CHECKING:
     from occdiff.client.transports.client import PredictionClient, PredictionResult
@@ -71,11 +71,7 @@ MAX_HOLD_S = 30.0  # the longest a Retry-After holds the next round back
 MergeMethod = Literal["pmm", "osmm"]
 Status = Literal["disabled", "waiting", "available", "unavailable"]
 Pacing = Literal["unpaced", "realtime", "lockstep"]
-
-
-def _positive_int(name: str, v: Any, *, zero: bool = False) -> None:
-    if not isinstance(v, int) or isinstance(v, bool) or v < (0 if zero else 1):
-        raise ConfigError(f"{name} must be an int >= {0 if zero else 1}, got {v!r}", field=name)
+PmmProbability = Literal["fixed", "model", "frequency"]
 
 
 CUBE_ANCHOR_RANGE_M = (0.1, 2.5)  # what RobotConfig.cube_anchor_m may be, metres above the floor
@@ -132,80 +128,45 @@ class RobotConfig:
     """
 
     merge: tuple[MergeMethod, ...] = ("pmm",)
-    pmm_probability: Literal["fixed", "model", "frequency"] = "fixed"
-    predict_every: int = 4
+    pmm_probability: PmmProbability = one_of("fixed", get_args(PmmProbability))
+    predict_every: int = positive(4, integer=True, allow_zero=True)
     robot_centric: bool = True
     frontier_centric: bool = True
-    rc_samples: int = 3
-    fc_samples: int = 3
-    frontier: FrontierConfig = field(default_factory=FrontierConfig)
-    steps: int | None = None
-    sampler: str | None = None
-    deadline_s: float = 15.0
-    max_rounds_in_flight: int = 1
-    metrics_every: int = 10
-    drain_s: float = 30.0
-    geometry_retry_s: float = 2.0
-    snapshots: int = 4
-    snapshot_half_extent: float = 8.0
-    region_geometry: CubeGeometry = DEFAULT_GEOMETRY
-    max_range: float | None = None
-    sensor: SensorModel = field(default_factory=SensorModel)
-    prediction: PredictionModel = field(default_factory=PredictionModel)
-    lidar: LidarSettings = field(default_factory=LidarSettings)
-    max_poses: int | None = None
-    pace_s: float | None = None
-    pacing: Pacing = "unpaced"
-    rate: float = 1.0
+    rc_samples: int = positive(3, integer=True)
+    fc_samples: int = positive(3, integer=True)
+    frontier: FrontierConfig = instance_of(FrontierConfig, default_factory=FrontierConfig)
+    steps: int | None = positive(None, integer=True, optional=True)
+    sampler: str | None = one_of(None, SAMPLERS, optional=True)
+    deadline_s: float = positive(15.0)
+    max_rounds_in_flight: int = positive(1, integer=True)
+    metrics_every: int = positive(10, integer=True, allow_zero=True)
+    drain_s: float = positive(30.0, allow_zero=True)
+    geometry_retry_s: float = positive(2.0)
+    snapshots: int = positive(4, integer=True, allow_zero=True)
+    snapshot_half_extent: float = positive(8.0)
+    region_geometry: CubeGeometry = instance_of(CubeGeometry, default=DEFAULT_GEOMETRY)
+    max_range: float | None = positive(None, optional=True)
+    sensor: SensorModel = instance_of(SensorModel, default_factory=SensorModel)
+    prediction: PredictionModel = instance_of(PredictionModel, default_factory=PredictionModel)
+    lidar: LidarSettings = instance_of(LidarSettings, default_factory=LidarSettings)
+    max_poses: int | None = positive(None, integer=True, optional=True)
+    pace_s: float | None = positive(None, optional=True)
+    pacing: Pacing = one_of("unpaced", get_args(Pacing))
+    rate: float = positive(1.0)
     seed: int = 0
-    cube_anchor_m: float | None = 1.0
+    cube_anchor_m: float | None = number_in(1.0, *CUBE_ANCHOR_RANGE_M, unit=" m", optional=True)
 
     def __post_init__(self) -> None:
         merge = (self.merge,) if isinstance(self.merge, str) else tuple(self.merge)
         object.__setattr__(self, "merge", merge)
         if not merge or any(m not in ("pmm", "osmm") for m in merge) or len(set(merge)) != len(merge):
             raise ConfigError(f"merge must name 'pmm' and/or 'osmm' once each, got {self.merge!r}", field="merge")
-        if self.pmm_probability not in ("fixed", "model", "frequency"):
-            raise ConfigError(f"pmm_probability must be fixed, model or frequency, got {self.pmm_probability!r}",
-                              field="pmm_probability")
-        _positive_int("predict_every", self.predict_every, zero=True)
-        lo, hi = CUBE_ANCHOR_RANGE_M
-        a = self.cube_anchor_m
-        if a is not None and not (isinstance(a, int | float) and not isinstance(a, bool) and lo <= a <= hi):
-            raise ConfigError(f"cube_anchor_m must lie in [{lo}, {hi}] m (or be None), got {a!r}",
-                              field="cube_anchor_m")
-        _positive_int("rc_samples", self.rc_samples)
-        _positive_int("fc_samples", self.fc_samples)
-        _positive_int("max_rounds_in_flight", self.max_rounds_in_flight)
-        _positive_int("metrics_every", self.metrics_every, zero=True)
-        _positive_int("snapshots", self.snapshots, zero=True)
-        if self.steps is not None:
-            _positive_int("steps", self.steps)
-        if self.sampler is not None and self.sampler not in ("ddpm", "ddim", "dpmsolver"):
-            raise ConfigError(f"sampler must be ddpm, ddim or dpmsolver, got {self.sampler!r}", field="sampler")
-        for name in ("deadline_s", "geometry_retry_s", "snapshot_half_extent"):
-            check_positive(name, getattr(self, name))
-        if not (isinstance(self.drain_s, int | float) and self.drain_s >= 0):
-            raise ConfigError(f"drain_s must be >= 0 s, got {self.drain_s!r}", field="drain_s")
-        if self.max_range is not None:
-            check_positive("max_range", self.max_range)
-        if self.max_poses is not None:
-            _positive_int("max_poses", self.max_poses)
-        if self.pace_s is not None:
-            check_positive("pace_s", self.pace_s)
-        if self.pacing not in ("unpaced", "realtime", "lockstep"):
-            raise ConfigError(f"pacing must be 'unpaced', 'realtime' or 'lockstep', got {self.pacing!r}",
-                              field="pacing")
-        check_positive("rate", self.rate)
+        check_fields(self)
         if self.rate != 1.0 and self.pacing != "realtime":
             raise ConfigError(f"rate {self.rate!r} applies to realtime pacing only (pacing is {self.pacing!r})",
                               field="rate")
         if self.pace_s is not None and self.pacing == "realtime":
             raise ConfigError("pace_s and realtime pacing both set the time between poses: give one", field="pace_s")
-        for name, cls in (("frontier", FrontierConfig), ("region_geometry", CubeGeometry), ("sensor", SensorModel),
-                          ("prediction", PredictionModel), ("lidar", LidarSettings)):
-            if not isinstance(getattr(self, name), cls):
-                raise ConfigError(f"{name} must be a {cls.__name__}", field=name)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
