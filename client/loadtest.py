@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from occdiff.client.checks import check_fields, positive
 from occdiff.shared.cube import FREE, OCCUPIED, CubeGeometry
 from occdiff.shared.errors import ConfigError, OccdiffError
 from occdiff.shared.machine import describe_machine
@@ -175,37 +176,30 @@ class LoadConfig:
 
     url: str | None = None
     zenoh: str | None = None
-    robots: int = 4
-    duration_s: float = 10.0
-    rate: float = 1.0
-    in_flight: int = 1
-    n_samples: int = 1
+    robots: int = positive(4, integer=True)
+    duration_s: float = positive(10.0)
+    rate: float = positive(1.0, allow_zero=True)
+    in_flight: int = positive(1, integer=True)
+    n_samples: int = positive(1, integer=True)
     steps: int | None = None
     sampler: str | None = None
-    deadline_s: float = 30.0
-    max_attempts: int = 1
+    deadline_s: float = positive(30.0)
+    max_attempts: int = positive(1, integer=True)
     honour_retry_after: bool = True
-    max_backoff_s: float = 10.0
+    max_backoff_s: float = positive(10.0, allow_zero=True)
     zenoh_config: str | None = None
     token: str | None = None
     seed: int = 0
-    cubes: int = 16
+    cubes: int = positive(16, integer=True)
     server_pid: int | None = None
-    rss_every_s: float = 0.5
+    rss_every_s: float = positive(0.5)
     progress: bool = True
     robot_prefix: str = "load"
 
     def __post_init__(self) -> None:
         if (self.url is None) == (self.zenoh is None):
             raise ConfigError("give exactly one of url (HTTP) or zenoh (endpoint)")
-        checks = [("robots", self.robots >= 1), ("duration_s", self.duration_s > 0), ("rate", self.rate >= 0),
-                  ("in_flight", self.in_flight >= 1), ("n_samples", self.n_samples >= 1),
-                  ("deadline_s", self.deadline_s > 0), ("max_attempts", self.max_attempts >= 1),
-                  ("cubes", self.cubes >= 1), ("rss_every_s", self.rss_every_s > 0),
-                  ("max_backoff_s", self.max_backoff_s >= 0)]
-        for name, ok in checks:
-            if not ok:
-                raise ConfigError(f"{name} = {getattr(self, name)!r} is out of range", field=name)
+        check_fields(self)
 
 
 @dataclass
