@@ -21,14 +21,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from occdiff.client.checks import check_positive
+from occdiff.client.checks import check_fields, instance_of, integer, number_in, one_of, positive
 from occdiff.client.explore.gain import GAIN_VARIANTS, GainVariant, PredictionLayer, gain_inputs
 from occdiff.client.explore.navigation import NavGrid, frontier_cells, grid_distances, nav_grid, trace_path
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, find_frontiers
@@ -71,50 +71,32 @@ class ExploreConfig:
         seed: seeds the frontier search's vertex sampling (with the pose index).
     """
 
-    variant: GainVariant = "sensor"
-    frontier: FrontierConfig = field(default_factory=lambda: FrontierConfig(n_max=6, min_unknown_fraction=0.1))
-    clearance: float = 0.4
-    min_clearance: float = 0.32
-    mount_height: float = 1.0
-    body_above_sensor: float = 0.3
-    step_m: float = 0.5
-    replan_every: int = 4
-    snap_radius: float = 1.0
-    min_frontier_cells: int = 6
-    max_goal_visits: int = 2
-    keep_goal: float = 0.5
-    max_extent: float = 60.0
-    prior_free: float = 0.9
-    disagreement_weight: float = 1.0
-    coverage_target: float | None = 0.9
-    path_budget_m: float = 200.0
-    max_poses: int = 2000
-    seed: int = 0
+    variant: GainVariant = one_of("sensor", GAIN_VARIANTS)
+    frontier: FrontierConfig = instance_of(
+        FrontierConfig, default_factory=lambda: FrontierConfig(n_max=6, min_unknown_fraction=0.1))
+    clearance: float = positive(0.4)
+    min_clearance: float = positive(0.32)
+    mount_height: float = positive(1.0)
+    body_above_sensor: float = positive(0.3, allow_zero=True)
+    step_m: float = positive(0.5)
+    replan_every: int = positive(4, integer=True)
+    snap_radius: float = positive(1.0)
+    min_frontier_cells: int = positive(6, integer=True)
+    max_goal_visits: int = positive(2, integer=True)
+    keep_goal: float = positive(0.5, allow_zero=True)
+    max_extent: float = positive(60.0)
+    prior_free: float = number_in(0.9, 0, 1)
+    disagreement_weight: float = positive(1.0, allow_zero=True)
+    coverage_target: float | None = number_in(0.9, 0, 1, low_open=True, optional=True)
+    path_budget_m: float = positive(200.0)
+    max_poses: int = positive(2000, integer=True)
+    seed: int = integer(0)
 
     def __post_init__(self) -> None:
-        if self.variant not in GAIN_VARIANTS:
-            raise ConfigError(f"variant must be one of {list(GAIN_VARIANTS)}, got {self.variant!r}", field="variant")
-        if not isinstance(self.frontier, FrontierConfig):
-            raise ConfigError("frontier must be a FrontierConfig", field="frontier")
-        for name in ("clearance", "min_clearance", "mount_height", "step_m", "snap_radius", "max_extent",
-                     "path_budget_m"):
-            check_positive(name, getattr(self, name))
+        check_fields(self)
         if self.min_clearance > self.clearance:
             raise ConfigError(f"min_clearance {self.min_clearance!r} must not exceed clearance {self.clearance!r}",
                               field="min_clearance")
-        for name in ("body_above_sensor", "disagreement_weight", "keep_goal"):
-            check_positive(name, getattr(self, name), allow_zero=True)
-        for name in ("replan_every", "min_frontier_cells", "max_goal_visits", "max_poses"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ConfigError(f"{name} must be an int >= 1, got {v!r}", field=name)
-        if not (isinstance(self.prior_free, int | float) and 0 <= self.prior_free <= 1):
-            raise ConfigError(f"prior_free must lie in [0, 1], got {self.prior_free!r}", field="prior_free")
-        if self.coverage_target is not None and not (0 < self.coverage_target <= 1):
-            raise ConfigError(f"coverage_target must lie in (0, 1], got {self.coverage_target!r}",
-                              field="coverage_target")
-        if not isinstance(self.seed, int):
-            raise ConfigError(f"seed must be an int, got {self.seed!r}", field="seed")
 
     @property
     def uses_predictions(self) -> bool:
