@@ -5,7 +5,8 @@ noise level and pasted into the sample, so observations persist through the diff
 cube keeps every observed voxel exactly. Unknown voxels are what the model predicts.
 
 Each row of a batch has its own ``torch.Generator``, from which all of its noise is drawn in a fixed
-order (initial noise, then per step the inpainting noise and, for DDPM, the variance noise). With the
+order (initial noise, then per step the inpainting noise, the input noise of a model that takes a
+``"noise"`` block, and, for DDPM, the variance noise). With the
 kernel choices of :func:`occdiff.model.devices.prepare_unet`, a row's result depends on its masks
 and generator only, never on its batch companions.
 
@@ -31,6 +32,7 @@ from occdiff.model.unet import (
     make_scheduler,
     model_input,
     prior_skip_term,
+    takes_noise,
 )
 from occdiff.shared.errors import FieldValueError
 
@@ -164,6 +166,7 @@ def inpaint_values(
     # the condition blocks depend on the masks only (a geometric prior costs ms per cube): once per batch
     cond = condition_channels(occupied, free, card.model_type, card.condition)
     skip = prior_skip_term(cond, card.model_type, card.condition, card.prior_skip)
+    generator_input = takes_noise(card.model_type, card.condition)
     step_kwargs: dict[str, Any] = {"generator": list(generators)} if sampler == "ddpm" else {}
     autocast = (torch.autocast(device_type=device.type, dtype=settings.autocast_dtype)
                 if settings.autocast_dtype is not None else contextlib.nullcontext())
@@ -173,7 +176,8 @@ def inpaint_values(
         for i, t in enumerate(timesteps_host):
             noise = _row_noise(generators, shape, device)
             x = torch.where(observed, level_signal[i] * clean_observed + level_noise[i] * noise, x)
-            inp = model_input(scheduler.scale_model_input(x, t), occ_f, free_f, card.model_type, cond=cond)
+            z = _row_noise(generators, shape, device) if generator_input else None
+            inp = model_input(scheduler.scale_model_input(x, t), occ_f, free_f, card.model_type, cond=cond, noise=z)
             with autocast:
                 out = denoise(unet, inp.to(dtype=model_dtype).contiguous(memory_format=fmt), timesteps_dev[i], skip)
             if on_x0 is not None:

@@ -10,7 +10,10 @@ layers as image channels and ``(nx, ny)`` as the image (paper, section IV). Two 
   The card's ``condition`` list names the extra input blocks (:data:`CONDITIONS`, ``nz`` channels each)
   in order; ``None`` means the default ``["observed_occupied", "observed_free"]``. Adding
   ``"geometric_prior"`` feeds :func:`occdiff.model.prior.geometric_prior` of the masks as 0/1 floats
-  (a learned residual over a hand-made completion).
+  (a learned residual over a hand-made completion). A last ``"noise"`` block is ``nz`` channels of standard
+  normal noise drawn afresh for every network call (each sampler step draws it from the row's generator): the
+  network is then a conditional generator of the clean cube, whose outputs differ from draw to draw where the
+  observation leaves the scene open (trained with ``occdiff train --loss energy``).
 
 Value encoding in diffusion space: occupied = +1.0, free = -1.0 (:data:`OCCUPIED_VALUE`,
 :data:`FREE_VALUE`); a voxel is predicted occupied where the final clean sample exceeds
@@ -68,6 +71,7 @@ __all__ = [
     "model_input",
     "read_card",
     "save_model",
+    "takes_noise",
     "write_card",
 ]
 
@@ -91,7 +95,7 @@ ModelType = Literal["unconditional", "conditioned"]
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
 MODEL_TYPES: tuple[str, ...] = ("unconditional", "conditioned")
 # input blocks a conditioned U-Net may take after x_t, nz channels each
-CONDITIONS: tuple[str, ...] = ("observed_occupied", "observed_free", "geometric_prior")
+CONDITIONS: tuple[str, ...] = ("observed_occupied", "observed_free", "geometric_prior", "noise")
 DEFAULT_CONDITION: tuple[str, ...] = ("observed_occupied", "observed_free")
 PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "v_prediction", "sample")
 
@@ -140,7 +144,19 @@ def _condition(model_type: str, condition: Sequence[str] | None) -> tuple[str, .
     if bad or not cond or len(set(cond)) != len(cond):
         raise ModelError(f"condition must be distinct entries of {list(CONDITIONS)}, got {list(cond)}",
                          field="condition")
+    if "noise" in cond and (cond[-1] != "noise" or len(cond) == 1):
+        raise ModelError(f"the 'noise' block comes last, after at least one other block, got {list(cond)}",
+                         field="condition")
     return cond
+
+
+def _static_blocks(model_type: str, condition: Sequence[str] | None) -> tuple[str, ...]:
+    return tuple(c for c in _condition(model_type, condition) if c != "noise")
+
+
+def takes_noise(model_type: str, condition: Sequence[str] | None) -> bool:
+    """Whether the model's input ends with a ``"noise"`` block (a fresh draw for every network call)."""
+    return "noise" in _condition(model_type, condition)
 
 
 def in_channels_for(model_type: str, nz: int, condition: Sequence[str] | None = None) -> int:
@@ -188,11 +204,12 @@ def encode_occupancy(occupied: torch.Tensor) -> torch.Tensor:
 
 def condition_channels(occupied: torch.Tensor, free: torch.Tensor, model_type: str,
                        condition: Sequence[str] | None = None) -> torch.Tensor | None:
-    """The condition blocks of the U-Net input, ``(B, nz * len(condition), nx, ny)`` float32, or ``None``
-    for an unconditional model. They depend on the masks only: samplers compute them once per batch."""
+    """The condition blocks of the U-Net input that depend on the masks only, ``(B, nz * blocks, nx, ny)``
+    float32 (a ``"noise"`` block is not among them: :func:`model_input` appends it), or ``None`` for an
+    unconditional model. Samplers compute them once per batch."""
     import torch
 
-    cond = _condition(model_type, condition)
+    cond = _static_blocks(model_type, condition)
     if not cond:
         return None
     blocks = []
@@ -209,12 +226,15 @@ def condition_channels(occupied: torch.Tensor, free: torch.Tensor, model_type: s
 
 
 def model_input(x_t: torch.Tensor, occupied: torch.Tensor, free: torch.Tensor, model_type: str, *,
-                condition: Sequence[str] | None = None, cond: torch.Tensor | None = None) -> torch.Tensor:
+                condition: Sequence[str] | None = None, cond: torch.Tensor | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
     """The U-Net input for noisy cubes ``x_t`` ``(B, nz, nx, ny)``.
 
     ``occupied``/``free`` are the observed masks, ``(B, nz, nx, ny)`` 0/1 floats of ``x_t``'s dtype (or
     bool). Unconditional: ``x_t`` itself. Conditioned: ``[x_t, *condition blocks]`` along channels
     (default ``[x_t, occupied, free]``); ``cond`` passes blocks already made by :func:`condition_channels`.
+    ``noise`` (``x_t``'s shape) is the ``"noise"`` block of a model that takes one (:func:`takes_noise`),
+    appended last.
     """
     import torch
 
@@ -224,7 +244,8 @@ def model_input(x_t: torch.Tensor, occupied: torch.Tensor, free: torch.Tensor, m
     if cond is None:
         cond = condition_channels(occupied, free, model_type, condition)
     assert cond is not None
-    return torch.cat([x_t, cond.to(x_t.dtype)], dim=1)
+    blocks = [x_t, cond.to(x_t.dtype)] + ([noise.to(x_t.dtype)] if noise is not None else [])
+    return torch.cat(blocks, dim=1)
 
 
 def prior_skip_term(cond: torch.Tensor | None, model_type: str, condition: Sequence[str] | None,
@@ -233,7 +254,7 @@ def prior_skip_term(cond: torch.Tensor | None, model_type: str, condition: Seque
     when ``gain`` is 0 (see :attr:`ModelCard.prior_skip`)."""
     if not gain:
         return None
-    blocks = _condition(model_type, condition) or ()
+    blocks = _static_blocks(model_type, condition)
     if cond is None or "geometric_prior" not in blocks:
         raise ModelError("prior_skip needs a conditioned model with a 'geometric_prior' block", field="prior_skip")
     nz = cond.shape[1] // len(blocks)

@@ -29,10 +29,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "lr_at", "prior_identity_init",
-           "run", "train", "training_ranges"]
+__all__ = ["LOSSES", "PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "energy_score", "lr_at",
+           "prior_identity_init", "run", "train", "training_ranges", "widen_for_noise"]
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+LOSSES = ("mse", "clipped", "hinge", "energy")
 NUM_TRAIN_TIMESTEPS = 1000
 
 
@@ -70,7 +71,7 @@ class TrainConfig:
     timestep_spacing: str = "leading"
     crop: int | None = None
     init: str = "default"
-    loss: str = "mse"  # mse | clipped (squared hinge) | hinge
+    loss: str = "mse"  # mse | clipped (squared hinge) | hinge | energy
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -140,10 +141,13 @@ class TrainConfig:
             raise bad("crop", f"must be a multiple of 8, got {self.crop}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
             raise bad("timestep_spacing", f"must be leading, trailing or linspace, got {self.timestep_spacing!r}")
-        if self.loss not in ("mse", "clipped", "hinge"):
-            raise bad("loss", f"must be mse, clipped or hinge, got {self.loss!r}")
+        if self.loss not in LOSSES:
+            raise bad("loss", f"must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.loss != "mse" and self.prediction_type != "sample":
-            raise bad("loss", "the clipped loss is for --prediction-type sample (targets are exactly +-1)")
+            raise bad("loss", f"the {self.loss} loss is for --prediction-type sample (targets are exactly +-1)")
+        if (self.loss == "energy") != ("noise" in (self.condition or ())):
+            raise bad("loss", "--loss energy trains a generator: it needs a last 'noise' --condition block, and "
+                              "a 'noise' block needs --loss energy")
         if self.init not in ("default", "prior-identity"):
             raise bad("init", f"must be default or prior-identity, got {self.init!r}")
         if self.resume and self.init_from is not None:
@@ -152,6 +156,36 @@ class TrainConfig:
     @property
     def checkpoint_path(self) -> Path:
         return self.checkpoint or Path("runs") / self.out.name / "checkpoint.pt"
+
+
+def energy_score(first: Any, second: Any, target: Any, weight: Any) -> Any:
+    """The energy score of two draws ``first``, ``second`` of each cube against ``target`` (all ``(B, ...)``),
+    with the weighted root-mean-square distance over each cube's voxels: ``(d(first, target) + d(second,
+    target)) / 2 - d(first, second) / 2``, averaged over the batch. A strictly proper scoring rule: its expected
+    value is least when the draws come from the target's own distribution, so the generator learns to spread
+    where the observation leaves the scene open rather than to return the mean."""
+    total = weight.flatten(1).sum(1).clamp_min(1.0)
+
+    def dist(a: Any, b: Any) -> Any:
+        return ((weight * (a - b) ** 2).flatten(1).sum(1) / total + 1e-8).sqrt()
+
+    return (0.5 * (dist(first, target) + dist(second, target)) - 0.5 * dist(first, second)).mean()
+
+
+def widen_for_noise(state: dict[str, Any], unet: Any, *, scale: float = 0.1, generator: Any = None) -> dict[str, Any]:
+    """``state`` (a U-Net state dict without a ``"noise"`` input block) fitted to ``unet``, which has one:
+    the first convolution's weights for the new channels start small and random (``scale`` times the spread
+    of the existing weights), so the two draws of the energy score differ from the first step on and the
+    network starts out computing what ``state`` computed, up to that small term."""
+    import torch
+
+    w = state["conv_in.weight"]
+    want = unet.conv_in.weight.shape
+    extra = want[1] - w.shape[1]
+    if extra <= 0 or w.shape[0] != want[0] or w.shape[2:] != want[2:]:
+        return state
+    new = torch.randn((w.shape[0], extra, *w.shape[2:]), generator=generator) * (scale * float(w.float().std()))
+    return dict(state, **{"conv_in.weight": torch.cat([w.float(), new.to(w.device)], dim=1)})
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -331,7 +365,8 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
         "ema_decay": cfg.ema_decay,
         "loss": {"kind": {"mse": "weighted MSE on the prediction target",
                           "clipped": "weighted squared hinge relu(1 - x0 * out)^2 (x0 = +-1)",
-                          "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)"}[cfg.loss],
+                          "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)",
+                          "energy": "energy score of two generator draws per cube (weighted RMS distance)"}[cfg.loss],
                  "observed_weight": cfg.observed_weight, "t_min": cfg.t_min},
         "precision": "bf16 autocast" if cfg.precision == "bf16" or "CUDA" in hardware else "fp32",
         "augmentation": {"rot90_xy": True, "flip": True, "hide_prob": cfg.hide_prob},
@@ -463,7 +498,10 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
         gen.set_state(blob["torch_rng"])
     elif cfg.init_from is not None:
         src, src_card = load_model(cfg.init_from)
-        if (src_card.model_type, src_card.preset, src_card.condition) != (cfg.model_type, cfg.preset, cfg.condition):
+        src_condition = src_card.condition
+        if cfg.condition is not None and src_condition is not None and tuple(src_condition) + ("noise",) == cfg.condition:
+            src_condition = cfg.condition  # the same model with a noise block added: widen_for_noise below
+        if (src_card.model_type, src_card.preset, src_condition) != (cfg.model_type, cfg.preset, cfg.condition):
             raise ModelError(f"{cfg.init_from}: is a {src_card.preset}/{src_card.model_type} model with condition "
                              f"{src_card.condition}, this run trains {cfg.preset}/{cfg.model_type} with "
                              f"{cfg.condition}", field="init_from")
@@ -471,7 +509,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             raise ModelError(f"{cfg.init_from}: has prior_skip {src_card.prior_skip:g}, this run trains with "
                              f"--prior-skip {cfg.prior_skip:g}", field="init_from")
         try:
-            unet.load_state_dict({k: v.float() for k, v in src.state_dict().items()})
+            unet.load_state_dict(widen_for_noise({k: v.float() for k, v in src.state_dict().items()}, unet,
+                                                 generator=gen))
         except RuntimeError as exc:
             raise ModelError(f"{cfg.init_from}: weights do not fit this architecture: {exc}") from None
         ema = _ema(unet, cfg.ema_decay)
@@ -509,6 +548,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     bar = progress_bar(total=cfg.steps, initial=start_step, desc="train", unit="step", disable=not progress,
                        dynamic_ncols=True)
     unet.train()
+
+    energy = cfg.loss == "energy"
 
     def wall() -> float:
         return state["wall_s"] + (time.monotonic() - t_start)
@@ -552,12 +593,20 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             noise = torch.randn(x0.shape, generator=gen).to(device)
             t = torch.randint(cfg.t_min, NUM_TRAIN_TIMESTEPS, (cfg.batch_size,), generator=gen).to(device)
             x_t = scheduler.add_noise(x0, noise, t)
-            skip = prior_skip_term(cond, cfg.model_type, cfg.condition, cfg.prior_skip)
-            with autocast:
-                out = denoise(unet, model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond), t, skip)
             target = _target(scheduler, x0, noise, t, cfg.prediction_type)
             weight = 1.0 + (cfg.observed_weight - 1.0) * (occ_t + free_t)
-            if cfg.loss == "mse":
+            draws = 2 if energy else 1  # the energy score compares two draws of the generator per cube
+            if draws > 1:
+                x_t, occ_t, free_t, t = (torch.cat([v] * draws) for v in (x_t, occ_t, free_t, t))
+                cond = torch.cat([cond] * draws) if cond is not None else None
+            z = torch.randn(x_t.shape, generator=gen).to(device) if energy else None
+            skip = prior_skip_term(cond, cfg.model_type, cfg.condition, cfg.prior_skip)
+            with autocast:
+                out = denoise(unet, model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond, noise=z), t, skip)
+            if energy:
+                first, second = out.float().chunk(2)
+                loss = energy_score(first, second, target, weight)
+            elif cfg.loss == "mse":
                 err = (out.float() - target) ** 2
             else:
                 # samplers clip the x0 estimate to [-1, 1] (clip_sample), so overshooting the right sign
@@ -565,7 +614,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                 # gradient does not grow with how wrong a voxel is
                 err = torch.relu(1.0 - target * out.float())
                 err = err ** 2 if cfg.loss == "clipped" else err
-            loss = (weight * err).sum() / weight.sum().clamp_min(1.0)
+            if not energy:
+                loss = (weight * err).sum() / weight.sum().clamp_min(1.0)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -614,14 +664,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--prediction-type", default=d.prediction_type, choices=PREDICTION_TYPES)
     a("--layers-per-block", type=int, default=None, help="override the preset's ResNet layers per block")
     a("--condition", default=None,
-      help="conditioned inputs, comma-separated: observed_occupied,observed_free[,geometric_prior]")
+      help="conditioned inputs, comma-separated: observed_occupied,observed_free[,geometric_prior][,noise]")
     a("--beta-schedule", default=d.beta_schedule, help="DDPM beta schedule (default %(default)s)")
     a("--timestep-spacing", default=d.timestep_spacing, choices=("leading", "trailing", "linspace"),
       help="inference timestep spacing stored on the card (default %(default)s)")
     a("--init", default="default", choices=("default", "prior-identity"),
       help="prior-identity: a fresh conditioned model starts out reproducing its geometric_prior input")
-    a("--loss", default="mse", choices=("mse", "clipped", "hinge"),
-      help="clipped / hinge: (squared) hinge on the +-1 target, for --prediction-type sample (default %(default)s)")
+    a("--loss", default="mse", choices=LOSSES,
+      help="clipped / hinge: (squared) hinge on the +-1 target, for --prediction-type sample; energy: the energy "
+           "score of two draws of a generator that takes a last 'noise' --condition block (default %(default)s)")
     a("--crop", type=int, default=None, help="train on random CROP x CROP x-y windows (multiple of 8)")
     a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
     a("--batch-size", type=int, default=d.batch_size)

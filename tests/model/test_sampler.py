@@ -9,7 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from occdiff.model.devices import DeviceSettings, prepare_unet  # noqa: E402
-from occdiff.model.sampler import row_generators, row_seed, sample_inpainting  # noqa: E402
+from occdiff.model.sampler import inpaint_values, row_generators, row_seed, sample_inpainting  # noqa: E402
 from occdiff.model.unet import build_unet, make_card  # noqa: E402
 from occdiff.shared.cube import CubeGeometry  # noqa: E402
 from occdiff.shared.errors import FieldValueError  # noqa: E402
@@ -80,10 +80,11 @@ class Recorder:
     """Wraps a real denoiser and keeps its float outputs (the bool results hide tiny differences)."""
 
     def __init__(self, unet: object) -> None:
-        self.unet, self.outputs = unet, []
+        self.unet, self.outputs, self.inputs = unet, [], []
 
     def __call__(self, x: torch.Tensor, t: torch.Tensor) -> object:
         out = self.unet(x, t)
+        self.inputs.append(x.clone())
         self.outputs.append(out.sample.clone())
         return out
 
@@ -300,3 +301,32 @@ def test_on_x0_does_not_change_the_result(unets: dict) -> None:
     plain = sample_inpainting(unets["unconditional"], card, occ, free, gens(5, 6), steps=2)
     hooked = sample_inpainting(unets["unconditional"], card, occ, free, gens(5, 6), steps=2, on_x0=lambda i, x: None)
     assert torch.equal(plain, hooked)
+
+
+def test_a_noise_block_makes_draws_differ_and_stays_seeded_and_batch_invariant() -> None:
+    """A generator model (a last 'noise' input block): its input noise comes from each row's own
+    generator, so a seed still fixes the result, companions still do not change it, and two seeds give
+    two different clean estimates of the same observation."""
+    cond = ("observed_occupied", "observed_free", "noise")
+    torch.manual_seed(0)
+    unet = prepare_unet(build_unet("tiny", model_type="conditioned", geometry=GEO, condition=cond), SETTINGS)
+    card = make_card("t", "tiny", model_type="conditioned", prediction_type="sample", geometry=GEO, condition=cond)
+    occ, free = random_masks(3, seed=4)
+    rec = Recorder(unet)
+    alone = inpaint_values(rec, card, occ[:1], free[:1], gens(5), steps=3, settings=SETTINGS)
+    fed = rec.inputs[0][0]
+    assert fed.shape[0] == GEO.nz * 4  # x_t, two masks, then the noise block
+    noise_block = fed[3 * GEO.nz:]
+    assert abs(float(noise_block.mean())) < 0.2 and 0.8 < float(noise_block.std()) < 1.2
+    batched = inpaint_values(unet, card, occ[[0, 0, 1]], free[[0, 0, 1]], gens(5, 6, 7), steps=3, settings=SETTINGS)
+    assert torch.equal(batched[0], alone[0])
+    unobserved = ~(occ[0] | free[0])
+    assert not torch.equal(batched[0][unobserved], batched[1][unobserved])  # same cube, other draw
+
+
+def test_the_noise_block_must_come_last() -> None:
+    from occdiff.shared.errors import ModelError
+
+    for bad in (("noise", "observed_occupied"), ("noise",)):
+        with pytest.raises(ModelError, match="'noise' block comes last"):
+            build_unet("tiny", model_type="conditioned", geometry=GEO, condition=bad)

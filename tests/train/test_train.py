@@ -271,3 +271,71 @@ def test_ema_follows_the_warm_up_schedule_and_resumes_on_it() -> None:
     out = torch.nn.Linear(1, 1, bias=False)
     again.copy_to(out.parameters())
     assert float(out.weight.detach()) == pytest.approx(d4 * want + (1 - d4) * 10.0)
+
+
+def test_energy_score_prefers_the_right_spread_to_the_mean() -> None:
+    """A strictly proper score: draws from the target's own distribution score lower than the mean
+    returned twice, which is what an MSE-trained model returns."""
+    from occdiff.train.trainer import energy_score
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn((64, 200), generator=g)
+    weight = torch.ones_like(target)
+    right = energy_score(torch.randn((64, 200), generator=g), torch.randn((64, 200), generator=g), target, weight)
+    mean = energy_score(torch.zeros_like(target), torch.zeros_like(target), target, weight)
+    assert float(right) < 0.8 < 0.95 < float(mean)
+    # weights: voxels of weight 0 do not count
+    off = weight.clone()
+    off[:, 100:] = 0
+    wild = target.clone()
+    wild[:, 100:] += 50
+    assert float(energy_score(target, target, wild, off)) < 1e-3
+
+
+def test_energy_loss_needs_a_noise_block() -> None:
+    base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
+    with pytest.raises(FieldValueError, match="noise"):
+        TrainConfig(**base, loss="energy", condition=("observed_occupied", "observed_free"))
+    with pytest.raises(FieldValueError, match="noise"):
+        TrainConfig(**base, loss="mse", condition=("observed_occupied", "observed_free", "noise"))
+
+
+@pytest.mark.slow
+def test_an_energy_run_widens_a_model_into_a_generator(dataset: Path, tmp_path: Path) -> None:
+    """--loss energy from an MSE model's weights: the first convolution gains the noise block, the
+    widened network starts out computing what the old one did (up to a small term), and the engine
+    serves the result with samples that differ."""
+    from occdiff.model.unet import build_unet, model_input
+    from occdiff.server.engine import Engine
+    from occdiff.train.trainer import widen_for_noise
+
+    cond = ("observed_occupied", "observed_free")
+    mse = tmp_path / "mse"
+    base = dict(data=dataset, preset="tiny", model_type="conditioned", prediction_type="sample", steps=2,
+                batch_size=2, warmup_steps=1, command="test", crop=8, timestep_spacing="trailing", default_steps=2)
+    train(TrainConfig(**base, out=mse, condition=cond, checkpoint=tmp_path / "a.pt"), progress=False)
+    gen = tmp_path / "gen"
+    summary = train(TrainConfig(**{**base, "steps": 4}, out=gen, condition=cond + ("noise",), loss="energy",
+                                init_from=mse, checkpoint=tmp_path / "b.pt", lr=1e-3), progress=False)
+    assert summary["step"] == 4 and all(np.isfinite(summary["evals"] or [0.0]))
+    old, _ = load_model(mse)
+    new, card = load_model(gen)
+    assert card.condition == cond + ("noise",) and card.training["loss"]["kind"].startswith("energy score")
+    assert new.conv_in.weight.shape[1] == old.conv_in.weight.shape[1] + GEO.nz
+    # the widening alone: with a zero noise block exactly the old network, with a drawn one nearly
+    widened = build_unet("tiny", model_type="conditioned", geometry=GEO, condition=cond + ("noise",))
+    widened.load_state_dict(widen_for_noise(old.state_dict(), widened, generator=torch.Generator().manual_seed(0)))
+    widened.eval()
+    x = torch.randn((1, *GEO.shape))
+    occ = torch.zeros((1, *GEO.shape))
+    with torch.inference_mode():
+        a = old(model_input(x, occ, occ, "conditioned", condition=cond), 500).sample
+        b = widened(model_input(x, occ, occ, "conditioned", condition=cond, noise=torch.zeros_like(x)), 500).sample
+        c = widened(model_input(x, occ, occ, "conditioned", condition=cond, noise=torch.randn_like(x)), 500).sample
+    assert torch.allclose(a, b, atol=1e-5)
+    assert 0 < float((a - c).abs().mean()) < 0.1 * float(a.abs().mean())
+    with np.load(dataset / "val" / "shard-00000.npz") as z:
+        observed = z["observed"][0]
+    engine = Engine.from_dir(gen, device="cpu", threads=1)
+    pred = engine.predict_cube(observed, n_samples=4, steps=2)
+    assert pred[:, observed == OCCUPIED].all() and not pred[:, observed == FREE].any()
