@@ -207,3 +207,29 @@ def test_card_training_ranges_are_read_and_checked():
         with pytest.raises(ModelError) as exc:
             make_card("t", "tiny", training_ranges=bad)
         assert exc.value.field == "training_ranges"
+
+
+def test_the_shipped_energy_model_is_a_generator_whose_samples_differ():
+    """models/occdiff-cpu-energy, served by the real engine: its card takes a noise block, two samples of a
+    half-observed cube keep every observation and differ where nothing was observed."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from occdiff.server.engine import Engine
+    from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+
+    engine = Engine.from_dir(Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu-energy", device="cpu",
+                             threads=1)
+    assert engine.card.condition[-1] == "noise" and engine.card.training["loss"]["kind"].startswith("energy")
+    nz, nx, ny = engine.geometry.shape
+    floor = round((engine.geometry.z_below - 1.0) / engine.geometry.voxel_size)  # a sensor 1 m above it
+    cube = np.full((nz, nx, ny), FREE, dtype=np.uint8)
+    cube[:floor] = UNKNOWN
+    cube[floor] = OCCUPIED
+    cube[:, 40, :] = OCCUPIED  # a wall
+    cube[:, :, 32:] = UNKNOWN  # the far half unseen
+    pred = engine.predict_cube(cube, n_samples=2, steps=2, seed=3)
+    assert pred[:, cube == OCCUPIED].all() and not pred[:, cube == FREE].any()
+    unseen = cube == UNKNOWN
+    assert (pred[0][unseen] != pred[1][unseen]).mean() > 0.001
