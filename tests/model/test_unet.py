@@ -209,6 +209,7 @@ def test_card_training_ranges_are_read_and_checked():
         assert exc.value.field == "training_ranges"
 
 
+@pytest.mark.slow
 def test_the_shipped_energy_model_is_a_generator_whose_samples_differ():
     """models/occdiff-cpu-energy, served by the real engine: its card takes a noise block, two samples of a
     half-observed cube keep every observation and differ where nothing was observed."""
