@@ -115,7 +115,8 @@ class Engine:
 
         The probability is the network's clean-cube estimate at the first denoising step (the highest
         noise level: its mean occupancy given the observations) read in the card's value encoding as
-        ``(x0 - free) / (occupied - free)``, clipped to [0, 1] and averaged over the job's samples, then
+        ``(x0 - free) / (occupied - free)``, clipped to [0, 1] and averaged over the job's samples (for a
+        model with a ``"noise"`` block, whose first estimates are draws, that average is their mean), then
         passed through the card's calibration map (:attr:`calibration`) when it has one; observed voxels
         are exactly 0 (free) or 1 (occupied).
         """

@@ -595,26 +595,26 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
             x_t = scheduler.add_noise(x0, noise, t)
             target = _target(scheduler, x0, noise, t, cfg.prediction_type)
             weight = 1.0 + (cfg.observed_weight - 1.0) * (occ_t + free_t)
-            draws = 2 if energy else 1  # the energy score compares two draws of the generator per cube
-            if draws > 1:
-                x_t, occ_t, free_t, t = (torch.cat([v] * draws) for v in (x_t, occ_t, free_t, t))
-                cond = torch.cat([cond] * draws) if cond is not None else None
-            z = torch.randn(x_t.shape, generator=gen).to(device) if energy else None
+            z = None
+            if energy:  # the energy score compares two draws of the generator per cube
+                x_t, occ_t, free_t, t = (torch.cat([v, v]) for v in (x_t, occ_t, free_t, t))
+                cond = torch.cat([cond, cond]) if cond is not None else None
+                z = torch.randn(x_t.shape, generator=gen).to(device)
             skip = prior_skip_term(cond, cfg.model_type, cfg.condition, cfg.prior_skip)
             with autocast:
                 out = denoise(unet, model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond, noise=z), t, skip)
             if energy:
                 first, second = out.float().chunk(2)
                 loss = energy_score(first, second, target, weight)
-            elif cfg.loss == "mse":
-                err = (out.float() - target) ** 2
             else:
-                # samplers clip the x0 estimate to [-1, 1] (clip_sample), so overshooting the right sign
-                # costs nothing: a hinge on the +-1 target (squared for "clipped"); the plain hinge's
-                # gradient does not grow with how wrong a voxel is
-                err = torch.relu(1.0 - target * out.float())
-                err = err ** 2 if cfg.loss == "clipped" else err
-            if not energy:
+                if cfg.loss == "mse":
+                    err = (out.float() - target) ** 2
+                else:
+                    # samplers clip the x0 estimate to [-1, 1] (clip_sample), so overshooting the right sign
+                    # costs nothing: a hinge on the +-1 target (squared for "clipped"); the plain hinge's
+                    # gradient does not grow with how wrong a voxel is
+                    err = torch.relu(1.0 - target * out.float())
+                    err = err ** 2 if cfg.loss == "clipped" else err
                 loss = (weight * err).sum() / weight.sum().clamp_min(1.0)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -317,7 +317,7 @@ def test_an_energy_run_widens_a_model_into_a_generator(dataset: Path, tmp_path: 
     gen = tmp_path / "gen"
     summary = train(TrainConfig(**{**base, "steps": 4}, out=gen, condition=cond + ("noise",), loss="energy",
                                 init_from=mse, checkpoint=tmp_path / "b.pt", lr=1e-3), progress=False)
-    assert summary["step"] == 4 and all(np.isfinite(summary["evals"] or [0.0]))
+    assert summary["step"] == 4 and summary["steps_this_run"] == 2 and np.isfinite(summary["last_loss"])
     old, _ = load_model(mse)
     new, card = load_model(gen)
     assert card.condition == cond + ("noise",) and card.training["loss"]["kind"].startswith("energy score")
