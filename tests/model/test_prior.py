@@ -54,6 +54,7 @@ def test_prior_equals_the_eval_geometric_completion(ceiling: bool) -> None:
     assert got[obs == OCCUPIED].all() and not got[obs == FREE].any()
 
 
+@pytest.mark.slow
 def test_geometric_prior_condition_is_a_model_input() -> None:
     cond = ("observed_occupied", "observed_free", "geometric_prior")
     assert in_channels_for("conditioned", 23, cond) == 92

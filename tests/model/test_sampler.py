@@ -221,6 +221,7 @@ def test_bf16_cpu_precision_is_batch_invariant_and_keeps_observations(requires_c
     assert bool(outs[0][0][occ[0]].all()) and not bool(outs[0][0][free[0]].any())
 
 
+@pytest.mark.slow
 def test_prior_skip_adds_the_geometric_prior_to_the_output() -> None:
     """A U-Net whose output is zero, with prior_skip, predicts exactly the geometric prior in unknown space."""
     from occdiff.model.prior import geometric_prior
