@@ -292,6 +292,33 @@ def test_energy_score_prefers_the_right_spread_to_the_mean() -> None:
     assert float(energy_score(target, target, wild, off)) < 1e-3
 
 
+def test_repulsion_below_one_prefers_a_narrower_spread() -> None:
+    """With the draws' mutual distance weighed by 1 the right spread wins; weighed by 0.5, a spread of 0.4
+    (near the least value's sqrt(0.25 / 1.75) = 0.38 for Gaussian draws) beats it."""
+    from occdiff.train.trainer import energy_score
+
+    g = torch.Generator().manual_seed(1)
+    target = torch.randn((64, 400), generator=g)
+    weight = torch.ones_like(target)
+    draws = {s: (s * torch.randn((64, 400), generator=g), s * torch.randn((64, 400), generator=g))
+             for s in (0.4, 1.0)}
+    full = {s: float(energy_score(*d, target, weight)) for s, d in draws.items()}
+    half = {s: float(energy_score(*d, target, weight, repulsion=0.5)) for s, d in draws.items()}
+    assert full[1.0] < full[0.4] - 0.05
+    assert half[0.4] < half[1.0] - 0.05
+
+
+def test_repulsion_is_checked() -> None:
+    base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
+    gen = {"loss": "energy", "condition": ("observed_occupied", "observed_free", "noise")}
+    assert TrainConfig(**base, **gen, repulsion=0.5).repulsion == 0.5
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(FieldValueError, match="repulsion"):
+            TrainConfig(**base, **gen, repulsion=bad)
+    with pytest.raises(FieldValueError, match="repulsion"):
+        TrainConfig(**base, loss="mse", condition=("observed_occupied", "observed_free"), repulsion=0.5)
+
+
 def test_energy_loss_needs_a_noise_block() -> None:
     base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
     with pytest.raises(FieldValueError, match="noise"):
