@@ -197,10 +197,12 @@ def test_card_training_ranges_are_read_and_checked():
     from occdiff.sim.dataset import DatasetParams
 
     models = Path(__file__).resolve().parents[2] / "models"
-    # v1 was trained on cubes of the generator's default sensor heights; the shipped model on 0.3-1.6 m
+    # v1 was trained on cubes of the generator's default sensor heights; v2 (MSE) and the default on 0.3-1.6 m
     assert read_card(models / "occdiff-cpu-v1").training_ranges == {"sensor_height_m": list(DatasetParams().sensor_height)}
+    mse = read_card(models / "occdiff-cpu-mse")
+    assert mse.training_ranges["sensor_height_m"] == [0.3, 1.6] and mse.default_steps == 4
     shipped = read_card(models / "occdiff-cpu")
-    assert shipped.training_ranges["sensor_height_m"] == [0.3, 1.6] and shipped.default_steps == 4
+    assert shipped.training_ranges["sensor_height_m"] == [0.3, 1.6] and shipped.default_steps == 2
     card = make_card("t", "tiny", training_ranges={"sensor_height_m": (0.4, 0.6)})
     assert ModelCard.from_dict(card.to_dict()).training_ranges == {"sensor_height_m": [0.4, 0.6]}
     for bad in ({"sensor_height_m": [1.1, 0.9]}, {"sensor_height_m": [0.9]}, {"sensor_height_m": "1 m"}):
@@ -210,8 +212,8 @@ def test_card_training_ranges_are_read_and_checked():
 
 
 @pytest.mark.slow
-def test_the_shipped_energy_model_is_a_generator_whose_samples_differ():
-    """models/occdiff-cpu-energy, served by the real engine: its card takes a noise block, two samples of a
+def test_the_default_model_is_a_generator_whose_samples_differ():
+    """The default models/occdiff-cpu (trained with the energy score), served by the real engine: its card takes a noise block, two samples of a
     half-observed cube keep every observation and differ where nothing was observed."""
     from pathlib import Path
 
@@ -220,8 +222,10 @@ def test_the_shipped_energy_model_is_a_generator_whose_samples_differ():
     from occdiff.server.engine import Engine
     from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
-    engine = Engine.from_dir(Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu-energy", device="cpu",
-                             threads=1)
+    from occdiff.model.unet import default_model_dir
+
+    assert default_model_dir() == Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu"
+    engine = Engine.from_dir(default_model_dir(), device="cpu", threads=1)
     assert engine.card.condition[-1] == "noise" and engine.card.training["loss"]["kind"].startswith("energy")
     nz, nx, ny = engine.geometry.shape
     floor = round((engine.geometry.z_below - 1.0) / engine.geometry.voxel_size)  # a sensor 1 m above it
