@@ -219,10 +219,9 @@ def test_the_default_model_is_a_generator_whose_samples_differ():
 
     import numpy as np
 
+    from occdiff.model.unet import default_model_dir
     from occdiff.server.engine import Engine
     from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
-
-    from occdiff.model.unet import default_model_dir
 
     assert default_model_dir() == Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu"
     engine = Engine.from_dir(default_model_dir(), device="cpu", threads=1)
