@@ -93,7 +93,8 @@ class RobotConfig:
         predict_every: poses between prediction rounds (0: never predict, BL only).
         robot_centric: ask for an RC prediction in every round.
         frontier_centric: ask for FC predictions at the selected frontiers in every round.
-        rc_samples, fc_samples: samples per RC / FC cube (the paper merges 3-5 per pose).
+        rc_samples, fc_samples: samples per RC / FC cube (the paper merges 3-5 per pose; 5 by default: the
+            default model's samples differ, and its PMM vote gains from the fourth and fifth).
         frontier: the frontier search (``n_max`` frontiers per round, 7 m range, ...).
         steps, sampler: diffusion steps and sampler asked for (None: the server's defaults).
         deadline_s: budget of one request, seconds; a request unanswered past it fails.
@@ -132,8 +133,8 @@ class RobotConfig:
     predict_every: int = positive(4, integer=True, allow_zero=True)
     robot_centric: bool = True
     frontier_centric: bool = True
-    rc_samples: int = positive(3, integer=True)
-    fc_samples: int = positive(3, integer=True)
+    rc_samples: int = positive(5, integer=True)
+    fc_samples: int = positive(5, integer=True)
     frontier: FrontierConfig = instance_of(FrontierConfig, default_factory=FrontierConfig)
     steps: int | None = positive(None, integer=True, optional=True)
     sampler: str | None = one_of(None, SAMPLERS, optional=True)

@@ -71,7 +71,7 @@ class DemoPlan:
 # the server (times on a 2-core CPU: bench/results/runtimes.md). By default the card's own steps and sampler are
 # used: the shipped model was tuned at 1 DDPM step and gets worse with more DDIM steps (reports/paper, quality
 # against steps).
-FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=2, steps=None,
+FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=5, fc_samples=5, n_frontiers=2, steps=None,
                 metrics_every=15, snapshots=4, deadline_s=40.0, drain_s=20.0, pace_s=0.3)
 QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=None,
                  metrics_every=6, snapshots=2, deadline_s=20.0, drain_s=20.0, pace_s=0.3)

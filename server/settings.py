@@ -22,9 +22,9 @@ __all__ = ["AUTO_BUDGET_BATCHES", "DEFAULT_MIN_QUEUE_SAMPLES", "ENV_PREFIX", "Se
            "default_server_id", "parse_latency_budget"]
 
 ENV_PREFIX = "OCCDIFF_"
-DEFAULT_MIN_QUEUE_SAMPLES = 16
-"""The default queue holds at least this many samples: a default robot round (1 robot-centric + 2
-frontier-centric cubes x 3 samples = 9) with room for a second robot's first request."""
+DEFAULT_MIN_QUEUE_SAMPLES = 25
+"""The default queue holds at least this many samples: a default robot round (1 robot-centric + up to 3
+frontier-centric cubes x 5 samples = 20) with room for a second robot's first request (5)."""
 AUTO_BUDGET_BATCHES = 4.0
 """``--latency-budget auto``: the budget is this many times the measured compute time of one full batch."""
 _OFF = ("", "off", "none", "no", "false", "0")

@@ -137,13 +137,13 @@ class PaperPlan:
 FULL = PaperPlan(
     name="full",
     worlds=("env1", "env2", "heldout", "file"),
-    # whole tours (env1 355 poses, env2 281, the two held-out buildings ~475) for a few-step model; a 30-step
-    # model's budget shares give it 56 / 56 / 28 / 28 poses
+    # 5 samples per cube; a 2-step model gets whole tours of env1 (355 poses) and env2 (281) and 264 of the
+    # held-out buildings' ~475; a 30-step model's budget shares give it 32 / 32 / 16 / 16 poses
     max_poses={"env1": 360, "env2": 290, "heldout": 480, "file": 480},
     sample_step_budget=12_000,
     predict_every=4,
-    rc_samples=3,
-    fc_samples=3,
+    rc_samples=5,
+    fc_samples=5,
     n_frontiers=2,
     lidar_columns=1024,
     steps=None,

@@ -21,8 +21,9 @@ def test_defaults_bind_loopback():
     s = parse(["--model", "m"])
     assert s.http == ("127.0.0.1", 8000) and s.zenoh == "tcp/127.0.0.1:7447" and s.zenoh_mode == "router"
     # the default queue holds a default robot round (1 RC + 2 FC cubes x 3 samples) with room to spare
-    assert s.max_batch_samples == 8 and s.queue_samples == 16
-    assert parse(["--model", "m", "--max-batch-samples", "2"]).queue_samples == 16
+    assert s.max_batch_samples == 8 and s.queue_samples == 25
+    assert parse(["--model", "m", "--max-batch-samples", "2"]).queue_samples == 25
+    assert parse(["--model", "m", "--max-batch-samples", "16"]).queue_samples == 32
     assert parse(["--model", "m", "--max-batch-samples", "32"]).queue_samples == 64
     assert parse(["--model", "m", "--max-queue-samples", "3"]).queue_samples == 3
     assert s.api_token is None and s.http_url == "http://127.0.0.1:8000"
