@@ -65,12 +65,12 @@ class DemoPlan:
     pace_s: float | None
 
 
-# One round = 1 RC cube + up to 2 FC cubes, 3 samples each (odd: with PMM's symmetric +/- votes an even split
-# sums to log-odds 0, which OctoMap's ">= threshold" rule calls occupied), 9 samples in one engine batch. The robot
-# drives 0.5 m per 0.3 s and a new round goes out as soon as the last one is merged, so rounds pace themselves to
-# the server (times on a 2-core CPU: bench/results/runtimes.md). By default the card's own steps and sampler are
-# used: the shipped model was tuned at 1 DDPM step and gets worse with more DDIM steps (reports/paper, quality
-# against steps).
+# One round = 1 RC cube + up to 2 FC cubes, 5 samples each (the quick plan: 3), 15 samples. Odd counts: with
+# PMM's symmetric +/- votes an even split sums to log-odds 0, which OctoMap's ">= threshold" rule calls occupied.
+# The default model's samples differ, and its vote gains from the fourth and fifth (its card). The robot drives
+# 0.5 m per 0.3 s and a new round goes out as soon as the last one is merged, so rounds pace themselves to the
+# server (times on a 2-core CPU: bench/results/runtimes.md). By default the card's own steps and sampler are used
+# (the default model: 2 DDPM steps).
 FULL = DemoPlan(max_poses=None, columns=1024, predict_every=4, rc_samples=5, fc_samples=5, n_frontiers=2, steps=None,
                 metrics_every=15, snapshots=4, deadline_s=40.0, drain_s=20.0, pace_s=0.3)
 QUICK = DemoPlan(max_poses=24, columns=512, predict_every=4, rc_samples=3, fc_samples=3, n_frontiers=1, steps=None,

@@ -20,7 +20,13 @@ def parse(argv: list[str], env: dict[str, str] | None = None) -> Settings:
 def test_defaults_bind_loopback():
     s = parse(["--model", "m"])
     assert s.http == ("127.0.0.1", 8000) and s.zenoh == "tcp/127.0.0.1:7447" and s.zenoh_mode == "router"
-    # the default queue holds a default robot round (1 RC + 2 FC cubes x 3 samples) with room to spare
+    # the default queue holds a default robot round (1 RC + up to n_max FC cubes) and a second robot's first cube
+    from occdiff.client.frontiers import FrontierConfig
+    from occdiff.client.robot import RobotConfig
+
+    robot = RobotConfig()
+    round_samples = robot.rc_samples + FrontierConfig().n_max * robot.fc_samples
+    assert round_samples + robot.rc_samples <= s.queue_samples
     assert s.max_batch_samples == 8 and s.queue_samples == 25
     assert parse(["--model", "m", "--max-batch-samples", "2"]).queue_samples == 25
     assert parse(["--model", "m", "--max-batch-samples", "16"]).queue_samples == 32
