@@ -41,8 +41,10 @@ def servers(tiny_model, tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {"OCCDIFF_API_TOKEN": TOKEN}
     with ThreadPoolExecutor(2) as pool:
+        # a queue of 16 samples (not the default's 25), so the overload test's 4 x 8 in flight cannot all fit
         fa = pool.submit(start_test_server, tiny_model, http_port=free_port(), zenoh_endpoint=endpoint,
-                         server_id="it-a", env=env, log_dir=tmp_path_factory.mktemp("serve-a"))
+                         server_id="it-a", env=env, log_dir=tmp_path_factory.mktemp("serve-a"),
+                         extra_args=["--max-queue-samples", "16"])
         fb = pool.submit(start_test_server, tiny_model, http_port=free_port(), zenoh_endpoint=None,
                          server_id="it-b", env=env, log_dir=tmp_path_factory.mktemp("serve-b"))
         started = []
@@ -119,8 +121,8 @@ def test_prediction_client_prefers_zenoh_and_reads_the_geometry(server):
 
 
 def test_overload_sheds_and_loses_nothing(server):
-    # 4 robots x 8 in flight against a running batch of 8 plus a queue of 8 samples: at least 16 always over,
-    # shed at once (4 x 4 fit exactly, so on a fast machine nothing was shed)
+    # 4 robots x 8 in flight against a running batch of 8 plus a queue of 16 samples: at least 8 always over,
+    # shed at once (4 x 4 in flight fit, so on a fast machine nothing was shed)
     report = run_loadtest(LoadConfig(zenoh=server.zenoh_endpoint, robots=4, duration_s=2.0, rate=0, in_flight=8,
                                      steps=STEPS, deadline_s=20, progress=False, robot_prefix="ovl"))
     assert report["lost"] == 0 and report["mismatched"] == 0
