@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="eval_target", metavar="TARGET", required=True)
     for name, (module, help_text) in TARGETS.items():
         mod = importlib.import_module(module)
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text.replace("%", "%%"), description=help_text)  # help is %-formatted
         mod.add_arguments(p)
         p.set_defaults(_eval_run=mod.run)
 

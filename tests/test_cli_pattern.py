@@ -61,3 +61,26 @@ def test_a_project_error_is_one_line_and_status_2(argv):
     res = subprocess.run([sys.executable, *argv, "--rounds", "50"], capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and "error: keep it short" in res.stderr, res.stderr
+
+
+def _parsers(parser, path=("occdiff",)):
+    """Every parser of the command tree with its command path, ``parser`` first."""
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, (*path, name))
+
+
+def test_every_command_and_target_prints_its_help():
+    # a bare "%" in a help text makes argparse's --help raise TypeError instead of printing
+    from occdiff.cli import build_parser
+
+    seen = 0
+    for path, parser in _parsers(build_parser()):
+        text = parser.format_help()
+        assert text.startswith("usage: " + " ".join(path)), path
+        seen += 1
+    assert seen > len(COMMANDS) + len(EVAL_TARGETS), seen
