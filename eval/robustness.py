@@ -237,7 +237,10 @@ def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calib
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     a = parser.add_argument
     a("--data", action="append", required=True, metavar="NAME=DIR",
-      help="a variant dataset to score (its test split), repeatable")
+      help="a variant dataset to score (its --split), repeatable")
+    a("--split", default="test", choices=("test", "val", "train"),
+      help="which split of each dataset to score (default test; val to choose between models or checkpoints "
+           "without looking at the test buildings)")
     a("--model", action="append", required=True, metavar="DIR", help="model directory, repeatable (side by side)")
     a("--samples", type=int, default=5, help="samples per cube, merged as PMM merges them (default 5)")
     a("--steps", type=int, default=None, help="diffusion steps (default: the model card's)")
@@ -276,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
 
         raise ConfigError(f"--samples must be >= 1, got {args.samples}", field="samples")
     report: dict[str, Any] = {"samples": args.samples, "models": {}, "datasets": {n: str(p) for n, p in datasets},
-                              "align": bool(args.align)}
+                              "split": args.split, "align": bool(args.align)}
     t_start = time.monotonic()
     for model_dir in args.model:
         # the network's own probability cube; the card's calibration maps are applied here, beside it
@@ -289,7 +292,7 @@ def run(args: argparse.Namespace) -> int:
         for name, path in datasets:
             per_kind: dict[str, Any] = {}
             for kind in ("rc", "fc"):
-                cubes = load_cubes(path, "test", kinds=(kind,), limit=args.limit)
+                cubes = load_cubes(path, args.split, kinds=(kind,), limit=args.limit)
                 freq_cal, geo_cal, prob_cal = Calibration(), Calibration(), Calibration()
                 cals = {k: Calibration() for k in maps}
                 scores = []

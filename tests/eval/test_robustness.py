@@ -76,3 +76,13 @@ def test_cli_scores_a_real_model_on_variant_datasets(tmp_path):
         "fc": {**entry["variants"]["again"]["fc"], "seconds": fc["seconds"]}}  # seeded: the same numbers
     assert (tmp_path / "r-reliability.png").stat().st_size > 0 and (tmp_path / "r-pairwise.png").exists()
     assert main(["eval", "robustness", "--data", "nodir", "--model", str(model), "--json", str(out)]) == 2
+    # --split val scores the validation buildings (for choosing a checkpoint); a set without them is an error
+    val = _write_dataset(tmp_path / "val-only", split="val")
+    out_val = tmp_path / "v.json"
+    assert main(["eval", "robustness", "--data", f"base={val}", "--split", "val", "--model", str(model),
+                 "--samples", "2", "--limit", "1", "--threads", "1", "--json", str(out_val)]) == 0
+    res_val = json.loads(out_val.read_text())
+    assert res_val["split"] == "val" and res["split"] == "test"
+    assert res_val["models"][str(model)]["variants"]["base"]["fc"]["iou_pmm"] == fc["iou_pmm"]  # the same cubes
+    assert main(["eval", "robustness", "--data", f"base={val}", "--model", str(model), "--samples", "2",
+                 "--json", str(out_val)]) == 2  # no test split there
