@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="resample each building as a map of this resolution would hold it, metres (default 0.1)")
     g.add_argument("--dropout", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
                    help="fraction of LiDAR rays that return nothing, per world (default 0)")
+    g.add_argument("--glass", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
+                   help="share of the walls' 1 m panes, 0.9-2.0 m above the floor, that are windows whose returns "
+                        "are lost, per world (default 0)")
     g.add_argument("--occupied-only", type=float, default=0.0,
                    help="fraction of cubes whose observation has no free space (default 0)")
     g.add_argument("--cube-anchor-height", type=float, default=None, metavar="M",
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
                                        fc_fraction=args.fc_fraction, max_poses=args.max_poses,
                                        range_noise=args.range_noise, yaw_deg=args.yaw_deg, shear_deg=args.shear_deg,
                                        sensor_height=args.sensor_height, source_voxel=args.source_voxel,
-                                       dropout=args.dropout, occupied_only=args.occupied_only,
+                                       dropout=args.dropout, glass=args.glass, occupied_only=args.occupied_only,
                                        cube_anchor_height=args.cube_anchor_height)
         m = dataset.generate(args.out, args.worlds, seed=args.seed, params=params, workers=args.workers,
                              val_fraction=args.val_fraction, test_fraction=args.test_fraction,

@@ -44,6 +44,8 @@ from occdiff.sim.trajectory import trajectory
 from occdiff.sim.variants import (
     MAX_SHEAR_DEG,
     drop_returns,
+    glass_panes,
+    glass_returns,
     occupied_only,
     resample_world,
     rotate_world,
@@ -84,6 +86,7 @@ class DatasetParams:
     sensor_height: tuple[float, float] = (0.9, 1.1)
     source_voxel: tuple[float, float] = (0.1, 0.1)
     dropout: tuple[float, float] = (0.0, 0.0)
+    glass: tuple[float, float] = (0.0, 0.0)  # share of wall panes that are windows (occdiff.sim.variants.glass_panes)
     occupied_only: float = 0.0  # fraction of cubes whose observation loses its free space
     # cut every cube as if the sensor stood this many metres above the floor (the cube's centre at the floor's
     # surface plus this), whatever its real height; None: around the sensor (or the frontier at its height)
@@ -102,7 +105,7 @@ class DatasetParams:
             raise DataError(f"need 0 < fc_min_dist <= fc_max_dist, got {self.fc_min_dist}, {self.fc_max_dist}")
         for name, lo, hi in (("yaw_deg", -360.0, 360.0), ("shear_deg", -MAX_SHEAR_DEG, MAX_SHEAR_DEG),
                              ("sensor_height", 0.1, 2.5), ("source_voxel", 0.025, 0.4),
-                             ("dropout", 0.0, 0.95)):
+                             ("dropout", 0.0, 0.95), ("glass", 0.0, 1.0)):
             a, b = getattr(self, name)
             if not (lo <= a <= b <= hi):
                 raise DataError(f"{name} must be a range (low, high) with {lo:g} <= low <= high <= {hi:g}, "
@@ -163,6 +166,9 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     world = shear_world(world, shear) if shear else world
     world = rotate_world(world, yaw) if yaw else world
     world = resample_world(world, source_voxel) if abs(source_voxel - world.voxel_size) > 1e-9 else world
+    grng = np.random.default_rng([int(seed), int(world_id), 17])  # (its own stream: older datasets reproduce)
+    glass = float(grng.uniform(*params.glass))
+    panes = glass_panes(world, glass, grng) if glass else None
     poses = trajectory(world, seed=wseed)[: params.max_poses]
     lidar = Lidar(columns=params.lidar_columns, mount_height=float(rng.uniform(*params.sensor_height)),
                   max_range=params.max_range, range_noise=params.range_noise, seed=wseed)
@@ -191,6 +197,7 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     for p, pose in enumerate(poses):
         scan = lidar.cast(world, pose, rng=rng)
         scan = drop_returns(scan, dropout, vrng) if dropout else scan
+        scan = glass_returns(scan, world, panes) if panes is not None else scan
         obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
         for _ in range(int(np.sum(rc_at == p))):
             c = _anchored(scan.origin, world.floor_z, params.cube_anchor_height)

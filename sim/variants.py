@@ -15,6 +15,9 @@ on purpose, so that a model trained on them does not learn the procedural genera
 - :func:`resample_world`: the world as a map of another resolution (``source_voxel`` metres) would give it
   after being read back into the 0.1 m lattice.
 - :func:`drop_returns`: a fraction of a scan's rays return nothing: no endpoint, nothing carved.
+- :func:`glass_panes` and :func:`glass_returns`: windows. A share of the walls' 1 m panes, in the band
+  0.9-2.0 m above the floor, are glass; a ray that strikes glass returns nothing (it passes through or is
+  mirrored away), so the map has a hole where the truth has a wall, and nothing is carved behind it.
 - :func:`occupied_only`: an observation without its free space.
 
 Sensor height is a :class:`~occdiff.sim.lidar.Lidar` parameter, drawn per world by the dataset.
@@ -23,6 +26,7 @@ Sensor height is a :class:`~occdiff.sim.lidar.Lidar` parameter, drawn per world 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -34,7 +38,8 @@ from occdiff.shared.errors import DataError
 from occdiff.sim.lidar import Scan
 from occdiff.sim.world import ChunkedGrid, World
 
-__all__ = ["MAX_SHEAR_DEG", "drop_returns", "occupied_only", "resample_world", "rotate_world", "shear_world"]
+__all__ = ["MAX_SHEAR_DEG", "GlassPanes", "drop_returns", "glass_panes", "glass_returns", "occupied_only",
+           "resample_world", "rotate_world", "shear_world"]
 
 MAX_SHEAR_DEG = 35.0
 
@@ -160,6 +165,71 @@ def drop_returns(scan: Scan, fraction: float, rng: np.random.Generator) -> Scan:
     if fraction == 0.0:
         return scan
     keep = rng.random(len(scan.hit)) >= fraction
+    return Scan(endpoints=scan.endpoints[keep], hit=scan.hit[keep], origin=scan.origin)
+
+
+@dataclass(frozen=True)
+class GlassPanes:
+    """Where a world's walls are glass: the x-y columns ``columns`` (a bool plan over the world's x-y lattice
+    box) between lattice layers ``k0`` (inclusive) and ``k1`` (exclusive)."""
+
+    columns: npt.NDArray[np.bool_]
+    k0: int
+    k1: int
+
+    @property
+    def share(self) -> float:
+        """Glass columns among all columns (0 when there is none)."""
+        return float(self.columns.mean()) if self.columns.size else 0.0
+
+
+def glass_panes(world: World, fraction: float, rng: np.random.Generator, *, pane: float = 1.0,
+                band: tuple[float, float] = (0.9, 2.0)) -> GlassPanes:
+    """Each ``pane``-metre square of the x-y plan holding wall columns is glass with probability ``fraction``.
+
+    A wall column is occupied in every layer of ``band`` (metres above :attr:`World.floor_z`), which a desk,
+    a lintel or an open door is not. Glass is those columns' voxels inside the band, in the squares drawn."""
+    if not 0.0 <= fraction <= 1.0:
+        raise DataError(f"glass fraction must lie in [0, 1], got {fraction!r}")
+    if not 0.0 <= band[0] < band[1]:
+        raise DataError(f"glass band must be (low, high) metres above the floor with 0 <= low < high, got {band!r}")
+    vs = world.voxel_size
+    k0 = int(round((world.floor_z + band[0]) / vs))
+    k1 = max(k0 + 1, int(round((world.floor_z + band[1]) / vs)))
+    nx, ny = world.hi[0] - world.lo[0], world.hi[1] - world.lo[1]
+    if fraction == 0.0:
+        return GlassPanes(np.zeros((nx, ny), dtype=bool), k0, k1)
+    block = world.occupied_block((world.lo[0], world.lo[1], k0), (nx, ny, k1 - k0))
+    walls = block.all(axis=2)
+    step = max(1, int(round(pane / vs)))
+    cells = rng.random((-(-nx // step), -(-ny // step))) < fraction
+    chosen = np.repeat(np.repeat(cells, step, axis=0), step, axis=1)[:nx, :ny]
+    return GlassPanes(walls & chosen, k0, k1)
+
+
+def glass_returns(scan: Scan, world: World, panes: GlassPanes) -> Scan:
+    """``scan`` without the returns that struck glass (no endpoint, so nothing carved along them).
+
+    A return struck glass when its endpoint's voxel, or a voxel up to half a voxel before or beyond it along the
+    ray, is a glass voxel of ``panes``: range noise puts endpoints a little before, inside or (through a wall
+    one voxel thin) behind the surface."""
+    if not panes.columns.any() or not scan.hit.any():
+        return scan
+    vs = world.voxel_size
+    ends = scan.endpoints.astype(np.float64)
+    d = ends - np.asarray(scan.origin, dtype=np.float64)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    glass = np.zeros(len(ends), dtype=bool)
+    for push in (0.0, 0.25, 0.5, -0.25, -0.5):
+        ijk = np.floor((ends + d * (push * vs)) / vs).astype(np.int64)
+        ij = ijk[:, :2] - np.asarray(world.lo[:2])
+        inside = (np.all((ij >= 0) & (ij < panes.columns.shape), axis=1) & (ijk[:, 2] >= panes.k0)
+                  & (ijk[:, 2] < panes.k1))
+        glass[inside] |= panes.columns[ij[inside, 0], ij[inside, 1]]
+    lost = glass & scan.hit
+    if not lost.any():
+        return scan
+    keep = ~lost
     return Scan(endpoints=scan.endpoints[keep], hit=scan.hit[keep], origin=scan.origin)
 
 

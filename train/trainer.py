@@ -398,9 +398,10 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
 # What datasets made before a parameter existed were generated with (occdiff.sim.dataset.DatasetParams's
 # defaults; the server may not import the simulator).
 _DATASET_DEFAULTS: dict[str, tuple[float, float]] = {
-    "sensor_height": (0.9, 1.1), "yaw_deg": (0.0, 0.0), "source_voxel": (0.1, 0.1), "dropout": (0.0, 0.0)}
+    "sensor_height": (0.9, 1.1), "yaw_deg": (0.0, 0.0), "source_voxel": (0.1, 0.1), "dropout": (0.0, 0.0),
+    "glass": (0.0, 0.0)}
 _RANGE_NAMES = {"sensor_height": "sensor_height_m", "yaw_deg": "yaw_deg", "source_voxel": "source_voxel_m",
-                "dropout": "dropout"}
+                "dropout": "dropout", "glass": "glass"}
 
 
 def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:

@@ -15,7 +15,15 @@ from occdiff.sim.dataset import DatasetParams, world_cubes
 from occdiff.sim.lidar import Lidar, Scan
 from occdiff.sim.raycast import cast
 from occdiff.sim.trajectory import is_collision_free, trajectory
-from occdiff.sim.variants import drop_returns, occupied_only, resample_world, rotate_world, shear_world
+from occdiff.sim.variants import (
+    drop_returns,
+    glass_panes,
+    glass_returns,
+    occupied_only,
+    resample_world,
+    rotate_world,
+    shear_world,
+)
 from occdiff.sim.world import World
 
 
@@ -122,6 +130,28 @@ def test_dropped_returns_and_occupied_only():
     assert occupied_only(cube).tolist() == [[[UNKNOWN, UNKNOWN, OCCUPIED]]] and cube[0, 0, 1] == FREE
 
 
+def test_glass_loses_the_returns_of_window_panes_only():
+    w = wall_world()  # the wall at x = 0-0.1 m, 4 m long, 2 m high; floor_z 0
+    desk = World.from_voxels("desk", np.array([(5, j, k) for j in range(-20, 20) for k in range(0, 12)]), margin=30)
+    assert glass_panes(desk, 1.0, np.random.default_rng(0)).share == 0.0  # 1.2 m high: not through the band
+    none, every = (glass_panes(w, f, np.random.default_rng(0)) for f in (0.0, 1.0))
+    assert not none.columns.any() and np.count_nonzero(every.columns) == 40 and (every.k0, every.k1) == (9, 20)
+    half = glass_panes(w, 0.5, np.random.default_rng(3))
+    assert 0 < np.count_nonzero(half.columns) < 40 and np.count_nonzero(half.columns) % 10 == 0  # 1 m panes
+    scan = Lidar(columns=256, mount_height=1.0, max_range=5.0).cast(w, (1.0, 0.0, 0.0, math.pi),
+                                                                     rng=np.random.default_rng(1))
+    assert glass_returns(scan, w, none) is scan
+    kept = glass_returns(scan, w, every)
+    z_all, z_kept = scan.points[:, 2], kept.points[:, 2]
+    assert np.count_nonzero((z_all > 0.95) & (z_all < 1.95)) > 1000
+    # every window return is lost (but a few grazing the wall's ends, where noise carries them past it)
+    assert not np.any((z_kept > 0.95) & (z_kept < 1.95) & (np.abs(kept.points[:, 1]) < 1.9))
+    assert np.count_nonzero(z_kept < 0.85) == np.count_nonzero(z_all < 0.85)  # the wall below the sill stays
+    assert len(kept.hit) < len(scan.hit) and kept.origin is scan.origin
+    with pytest.raises(DataError, match="glass fraction"):
+        glass_panes(w, 1.5, np.random.default_rng(0))
+
+
 @pytest.mark.slow
 def test_dataset_variants_are_drawn_per_world():
     small = {"cubes_per_world": 4, "max_poses": 5, "lidar_columns": 256, "fc_candidates": 8}
@@ -136,6 +166,14 @@ def test_dataset_variants_are_drawn_per_world():
     sheared = world_cubes(0, 5, DatasetParams(**small, shear_deg=(25.0, 25.0)))
     assert not np.array_equal(base["truth"], sheared["truth"])
     assert np.array_equal(base["truth"], world_cubes(0, 5, DatasetParams(**small, shear_deg=(0.0, 0.0)))["truth"])
+    glassy = world_cubes(0, 5, DatasetParams(**small, glass=(1.0, 1.0)))  # every window lost: same truth, less seen
+    assert np.array_equal(base["truth"][base["kind"] == 0], glassy["truth"][glassy["kind"] == 0])  # same RC cubes
+    same = np.all(base["origin"] == glassy["origin"], axis=1)  # frontier cubes follow what was seen
+
+    def hidden_walls(cubes):  # occupied truth the observations do not hold
+        return np.count_nonzero((cubes["truth"][same] == OCCUPIED) & (cubes["observed"][same] != OCCUPIED))
+
+    assert same.sum() >= 2 and hidden_walls(glassy) > hidden_walls(base)
     with pytest.raises(DataError, match="sensor_height"):
         DatasetParams(sensor_height=(1.5, 1.0))
     with pytest.raises(DataError, match="occupied_only"):

@@ -234,6 +234,7 @@ def test_the_card_records_the_training_data_ranges() -> None:
     r = training_ranges([mixed, old])
     assert r["sensor_height_m"] == [0.3, 1.6] and r["yaw_deg"] == [0.0, 90.0]
     assert r["source_voxel_m"] == [0.05, 0.2] and r["occupied_only_share"] == [0.0, 0.2]
+    assert r["glass"] == [0.0, 0.0] and training_ranges([{"params": {"glass": [0.1, 0.4]}}])["glass"] == [0.1, 0.4]
     assert training_ranges([old])["sensor_height_m"] == [0.9, 1.1]
     from occdiff.sim.dataset import DatasetParams
     from occdiff.train.trainer import _DATASET_DEFAULTS
