@@ -16,8 +16,9 @@ on purpose, so that a model trained on them does not learn the procedural genera
   after being read back into the 0.1 m lattice.
 - :func:`drop_returns`: a fraction of a scan's rays return nothing: no endpoint, nothing carved.
 - :func:`glass_panes` and :func:`glass_returns`: windows. A share of the walls' 1 m panes, in the band
-  0.9-2.0 m above the floor, are glass; a ray that strikes glass returns nothing (it passes through or is
-  mirrored away), so the map has a hole where the truth has a wall, and nothing is carved behind it.
+  0.9-2.0 m above the floor, are glass; a ray that strikes glass returns nothing (mirrored away), so the map
+  has a hole where the truth has a wall. Rays stay stopped by the pane: a window seen through, with the room
+  beyond carved free, is not simulated.
 - :func:`occupied_only`: an observation without its free space.
 
 Sensor height is a :class:`~occdiff.sim.lidar.Lidar` parameter, drawn per world by the dataset.
