@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from occdiff.client.explore import ExploreConfig
     from occdiff.eval.explore.report import _plot_trajectories
-    from occdiff.eval.explore.runs import RunSettings, run_one
+    from occdiff.eval.explore.runs import run_one, settings_from_args
     from occdiff.eval.explore.serving import predictor
     from occdiff.eval.explore.world import explore_world
     from occdiff.shared.errors import ConfigError
@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     ew = explore_world(args.world, columns=args.columns, seed=args.seed)
     cfg = ExploreConfig(variant=variant, path_budget_m=args.budget, coverage_target=args.coverage_target,
                         seed=args.seed)
-    settings = RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
+    settings = settings_from_args(args)
     with predictor(args.server if variant != "sensor" else "none", model=args.model, threads=args.threads) as (client, desc):
         res, _ = run_one(ew, cfg, settings, client)
     res["server"] = desc

@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[str, Any]:
     from occdiff.client.explore import ExploreConfig
-    from occdiff.eval.explore.runs import RunSettings, run_one
+    from occdiff.eval.explore.runs import run_one, settings_from_args
     from occdiff.eval.explore.serving import predictor
     from occdiff.eval.explore.world import explore_world, world_names
     from occdiff.shared.errors import ConfigError
@@ -49,7 +49,7 @@ def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[s
     out: Path = args.out
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
-    settings = RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
+    settings = settings_from_args(args)
     todo = [(w, v) for w in worlds for v in variants
             if args.fresh or not (runs_dir / f"{w}-{v}.json").is_file()]
     need_server = any(v != "sensor" for _, v in todo) and not args.report_only

@@ -267,9 +267,8 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               "`bench/explore.py` (`bench/results/explore-planner-cpu.json`)."]
     if same:
         lines.append("- Runs that drove exactly the path of `blocked`: " + ", ".join(
-            f"`{v}` {n} of {len(worlds)}" for v, n in same.items()) + " (with the model card's one step the "
-            "samples of a cube rarely disagree, and most unknown voxels are predicted free alike, so the "
-            "weighting seldom changes which frontier ranks first).")
+            f"`{v}` {n} of {len(worlds)}" for v, n in same.items()) + " (its weighting never changed which "
+            "frontier ranked first there).")
     lines += ["- Settings of the planner and what the variants do are in [docs/explore.md](../../docs/explore.md), "
               "with how they were chosen."]
     lines += ["", "## Pictures", "", "- `coverage_vs_path.png`, `coverage_vs_time.png`: coverage curves, mean "

@@ -14,7 +14,7 @@ from occdiff.client.explore import ExploreConfig, Explorer
 from occdiff.client.robot import RobotConfig
 from occdiff.eval.explore.world import ExploreWorld
 
-__all__ = ["COVERAGE_LEVELS", "RunSettings", "dead_end_entries", "path_to", "run_one"]
+__all__ = ["COVERAGE_LEVELS", "RunSettings", "dead_end_entries", "path_to", "run_one", "settings_from_args"]
 
 COVERAGE_LEVELS = (0.5, 0.8, 0.9)
 TURNAROUND_DEG = 135.0  # a heading change this sharp between two moves: the robot turned back
@@ -26,19 +26,28 @@ class RunSettings:
 
     Attributes:
         predict_every: poses between prediction rounds.
-        rc_samples, fc_samples: samples per robot-centric / frontier-centric cube.
+        rc_samples, fc_samples: samples per robot-centric / frontier-centric cube (default: the robot's,
+            :class:`~occdiff.client.robot.RobotConfig`).
         n_frontiers: frontier-centric cubes per round at most.
         steps, sampler: asked of the server (None: its defaults, the model card's).
         deadline_s: a round's budget, seconds.
     """
 
     predict_every: int = 8
-    rc_samples: int = 3
-    fc_samples: int = 3
+    rc_samples: int = RobotConfig.rc_samples
+    fc_samples: int = RobotConfig.fc_samples
     n_frontiers: int = 2
     steps: int | None = None
     sampler: str | None = None
     deadline_s: float = 300.0
+
+
+def settings_from_args(args: Any) -> RunSettings:
+    """The :class:`RunSettings` of the shared run flags (``--predict-every``, ``--samples``; see
+    :func:`occdiff.eval.explore.serving.add_run_arguments`)."""
+    if args.samples is None:
+        return RunSettings(predict_every=args.predict_every)
+    return RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
 
 
 def robot_config(settings: RunSettings, *, client: bool, seed: int) -> RobotConfig:

@@ -29,7 +29,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--coverage-target", type=float, default=0.9, help="stop a run at this coverage")
     parser.add_argument("--columns", type=int, default=256, help="LiDAR columns per revolution (64 beams)")
     parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
-    parser.add_argument("--samples", type=int, default=3, help="samples per RC / FC cube")
+    parser.add_argument("--samples", type=int, default=None,
+                        help="samples per RC / FC cube (default: the robot's, as occdiff robot)")
 
 
 @contextmanager

@@ -77,3 +77,19 @@ def test_occdiff_explore_and_eval_explore_sensor_only(tmp_path, capsys):
     assert (tmp_path / "cmp" / "coverage_vs_path.png").is_file()
     assert (tmp_path / "cmp" / "trajectories" / f"{seed}.png").is_file()
     assert main(["explore", "--world", seed, "--variant", "blocked", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_runs_ask_for_the_robots_samples_unless_told():
+    import argparse
+
+    from occdiff.client.robot import RobotConfig
+    from occdiff.eval.explore.runs import settings_from_args
+    from occdiff.eval.explore.serving import add_run_arguments
+
+    parser = argparse.ArgumentParser()
+    add_run_arguments(parser)
+    default = settings_from_args(parser.parse_args([]))
+    robot = RobotConfig()
+    assert (default.rc_samples, default.fc_samples) == (robot.rc_samples, robot.fc_samples)
+    told = settings_from_args(parser.parse_args(["--samples", "2", "--predict-every", "4"]))
+    assert (told.rc_samples, told.fc_samples, told.predict_every) == (2, 2, 4)
