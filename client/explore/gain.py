@@ -3,9 +3,11 @@
 Variants (:data:`GainVariant`), all on the same GBPlanner-style ranking (:func:`occdiff.client.frontiers.find_frontiers`):
 
 - ``"sensor"``: the sensor's view alone (unknown voxels weigh ``unknown_weight``): the baseline.
-- ``"blocked"``: unknown voxels the merged map calls occupied (PMM beliefs above the threshold) stop gain
-  rays and block graph vertices, so frontiers that look into a predicted wall or a predicted dead end
-  lose their gain and drop out.
+- ``"blocked"``: unknown voxels predicted occupied stop gain rays and block graph vertices, so frontiers
+  that look into a predicted wall or a predicted dead end lose their gain and drop out. Predicted
+  occupied means the merged map's PMM belief above its threshold, or, with an ``agreement`` level, that
+  at least that share of the newest cube's samples call the voxel occupied (a wall only some samples
+  draw does not block).
 - ``"expected"``: ``"blocked"``, and each unknown voxel weighs its predicted probability of being free
   (expected new free space; voxels no prediction covers weigh ``prior_free``).
 - ``"information"``: ``"expected"`` plus the samples' disagreement ``4 f (1 - f)`` (``f`` the samples'
@@ -30,7 +32,7 @@ import numpy.typing as npt
 from occdiff.client.in_order import InOrderClient
 from occdiff.shared.cube import OCCUPIED, UNKNOWN
 
-__all__ = ["GAIN_VARIANTS", "GainVariant", "PredictionLayer", "PredictionTap", "gain_inputs"]
+__all__ = ["GAIN_VARIANTS", "GainVariant", "PredictionLayer", "PredictionTap", "gain_inputs", "predicted_walls"]
 
 GainVariant = Literal["sensor", "blocked", "expected", "information"]
 GAIN_VARIANTS: tuple[GainVariant, ...] = ("sensor", "blocked", "expected", "information")
@@ -82,20 +84,35 @@ class PredictionLayer:
         return freq, covered
 
 
+def predicted_walls(unknown: B, merged: U8 | None, frequency: F32 | None, covered: B | None,
+                    agreement: float | None) -> B:
+    """Which ``unknown`` voxels count as predicted occupied: the merged map's ``OCCUPIED`` (``agreement``
+    None), or a samples' occupied fraction of at least ``agreement`` where a cube covers the voxel."""
+    if agreement is None:
+        if merged is None:
+            raise ValueError("predicted walls by the merged map need the merged block")
+        return unknown & (np.asarray(merged) == OCCUPIED)
+    if frequency is None or covered is None:
+        raise ValueError("predicted walls by sample agreement need the prediction layer's frequency")
+    # the layer keeps fractions as float16 (k / S): compare with a margin below its rounding
+    return unknown & np.asarray(covered, dtype=bool) & (np.asarray(frequency, dtype=np.float32) >= agreement - 1e-3)
+
+
 def gain_inputs(variant: GainVariant, sensor_block: U8, merged_block: U8 | None, frequency: F32 | None,
-                covered: B | None, *, prior_free: float, disagreement_weight: float) -> tuple[U8, F32 | None]:
+                covered: B | None, *, prior_free: float, disagreement_weight: float,
+                agreement: float | None = None) -> tuple[U8, F32 | None]:
     """The block and per-voxel unknown weights the frontier search of ``variant`` runs on.
 
     ``sensor_block`` / ``merged_block``: the same ``[z, x, y]`` box cut from the map's sensor and merged
     views; ``frequency`` / ``covered``: :meth:`PredictionLayer.paste` of the box. Returns the ternary
-    block (predicted-occupied unknown voxels marked occupied for every variant but ``"sensor"``; predicted
-    free stays unknown) and the weights (None for ``"sensor"`` and ``"blocked"``).
+    block (predicted-occupied unknown voxels, :func:`predicted_walls` with ``agreement``, marked occupied
+    for every variant but ``"sensor"``; predicted free stays unknown) and the weights (None for
+    ``"sensor"`` and ``"blocked"``).
     """
-    if variant == "sensor" or merged_block is None:
+    if variant == "sensor" or (merged_block is None and agreement is None):
         return sensor_block, None
     block = sensor_block.copy()
-    predicted_wall = (sensor_block == UNKNOWN) & (merged_block == OCCUPIED)
-    block[predicted_wall] = OCCUPIED
+    block[predicted_walls(sensor_block == UNKNOWN, merged_block, frequency, covered, agreement)] = OCCUPIED
     if variant == "blocked" or frequency is None or covered is None:
         return block, None
     if variant not in ("expected", "information"):

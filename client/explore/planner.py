@@ -29,11 +29,16 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from occdiff.client.checks import check_fields, instance_of, integer, number_in, one_of, positive
-from occdiff.client.explore.gain import GAIN_VARIANTS, GainVariant, PredictionLayer, gain_inputs
+from occdiff.client.explore.gain import (
+    GAIN_VARIANTS,
+    GainVariant,
+    PredictionLayer,
+    gain_inputs,
+    predicted_walls,
+)
 from occdiff.client.explore.navigation import NavGrid, frontier_cells, grid_distances, nav_grid, trace_path
 from occdiff.client.frontiers import FrontierConfig, FrontierResult, find_frontiers
 from occdiff.client.mapping import OccupancyMap
-from occdiff.shared.cube import OCCUPIED
 from occdiff.shared.errors import ConfigError
 
 __all__ = ["ExploreConfig", "PlanStep", "Planner"]
@@ -65,6 +70,10 @@ class ExploreConfig:
         prior_free: the probability of being free of an unknown voxel no prediction covers
             (``"expected"``, ``"information"``).
         disagreement_weight: weight of the samples' disagreement (``"information"``).
+        block_agreement: what counts as a predicted wall for the prediction-aware variants: None, the
+            merged map's PMM belief above its threshold; a number in (0, 1], at least that share of the
+            newest cube's samples calling the voxel occupied
+            (:func:`~occdiff.client.explore.gain.predicted_walls`).
         coverage_target: stop when the caller's coverage reaches this fraction (None: never).
         path_budget_m: stop after this many metres driven.
         max_poses: stop after this many poses.
@@ -87,6 +96,7 @@ class ExploreConfig:
     max_extent: float = positive(60.0)
     prior_free: float = number_in(0.9, 0, 1)
     disagreement_weight: float = positive(1.0, allow_zero=True)
+    block_agreement: float | None = number_in(None, 0, 1, low_open=True, optional=True)
     coverage_target: float | None = number_in(0.9, 0, 1, low_open=True, optional=True)
     path_budget_m: float = positive(200.0)
     max_poses: int = positive(2000, integer=True)
@@ -267,12 +277,16 @@ class Planner:
         shape = (2 * vert + 1, 2 * horiz + 1, 2 * horiz + 1)
         sensor_block = occupancy_map.cut_box(lo, shape, "sensor")
         merged_block = freq = covered = None
+        by_samples = cfg.block_agreement is not None
         if cfg.uses_predictions:
             merged_block = occupancy_map.cut_box(lo, shape, "merged")
-            if layer is not None and cfg.variant in ("expected", "information"):
+            if layer is not None and (by_samples or cfg.variant in ("expected", "information")):
                 freq, covered = layer.paste(lo, shape)
+            elif by_samples:  # nothing predicted yet: no predicted wall
+                freq, covered = np.zeros(shape, dtype=np.float32), np.zeros(shape, dtype=bool)
         block, weights = gain_inputs(cfg.variant, sensor_block, merged_block, freq, covered,
-                                     prior_free=cfg.prior_free, disagreement_weight=cfg.disagreement_weight)
+                                     prior_free=cfg.prior_free, disagreement_weight=cfg.disagreement_weight,
+                                     agreement=cfg.block_agreement)
         frontiers = find_frontiers(block, lo, res, sensor_pos, fcfg, exploration_direction=float(p[3]),
                                    unknown_weights=weights)
         t3 = time.perf_counter()
@@ -301,9 +315,14 @@ class Planner:
         blocked_options: list[npt.NDArray[np.bool_] | None] = [None]
         if goal is None and cfg.uses_predictions:
             _, sensor_layer, _ = self.layers(occupancy_map, p)
-            ring = occupancy_map.cut_box((grid.lo[0], grid.lo[1], sensor_layer), (1, *grid.passable.shape),
-                                         "merged")[0]
-            blocked_options.insert(0, (ring == OCCUPIED) & grid.unknown_at_sensor)
+            ring_lo, ring_shape = (grid.lo[0], grid.lo[1], sensor_layer), (1, *grid.passable.shape)
+            ring = occupancy_map.cut_box(ring_lo, ring_shape, "merged")
+            ring_freq = ring_cov = None
+            if by_samples:
+                ring_freq, ring_cov = (layer.paste(ring_lo, ring_shape) if layer is not None else
+                                       (np.zeros(ring_shape, dtype=np.float32), np.zeros(ring_shape, dtype=bool)))
+            walls = predicted_walls(np.ones(ring_shape, dtype=bool), ring, ring_freq, ring_cov, cfg.block_agreement)
+            blocked_options.insert(0, walls[0] & grid.unknown_at_sensor)
         for blocked in blocked_options:
             if goal is not None:
                 break

@@ -24,9 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from occdiff.client.explore import ExploreConfig
     from occdiff.eval.explore.report import _plot_trajectories
-    from occdiff.eval.explore.runs import run_one, settings_from_args
+    from occdiff.eval.explore.runs import config_from_args, run_one, settings_from_args
     from occdiff.eval.explore.serving import predictor
     from occdiff.eval.explore.world import explore_world
     from occdiff.shared.errors import ConfigError
@@ -35,8 +34,7 @@ def run(args: argparse.Namespace) -> int:
     if variant != "sensor" and args.server == "none":
         raise ConfigError(f"variant {variant!r} needs predictions: give --server", field="server")
     ew = explore_world(args.world, columns=args.columns, seed=args.seed)
-    cfg = ExploreConfig(variant=variant, path_budget_m=args.budget, coverage_target=args.coverage_target,
-                        seed=args.seed)
+    cfg = config_from_args(args, variant)
     settings = settings_from_args(args)
     with predictor(args.server if variant != "sensor" else "none", model=args.model, threads=args.threads) as (client, desc):
         res, _ = run_one(ew, cfg, settings, client)

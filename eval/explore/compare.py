@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--out", type=Path, default=Path("reports/explore"), help="report folder")
     parser.add_argument("--worlds", default=DEFAULT_WORLDS,
-                        help=f"comma-separated: env1, env2, procedural seeds, heldoutN (default {DEFAULT_WORLDS})")
+                        help=f"comma-separated: env1, env2, procedural seeds, heldoutN (the held-out buildings), valN (validation "
+                             f"buildings, to choose settings on) (default {DEFAULT_WORLDS})")
     parser.add_argument("--variants", default=DEFAULT_VARIANTS,
                         help=f"gain variants (default {DEFAULT_VARIANTS}); sensor runs without predictions")
     parser.add_argument("--server", default="inprocess", help=f"predictor of the prediction-aware variants: {SERVER_HELP}")
@@ -38,8 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[str, Any]:
-    from occdiff.client.explore import ExploreConfig
-    from occdiff.eval.explore.runs import run_one, settings_from_args
+    from occdiff.eval.explore.runs import config_from_args, run_one, settings_from_args
     from occdiff.eval.explore.serving import predictor
     from occdiff.eval.explore.world import explore_world, world_names
     from occdiff.shared.errors import ConfigError
@@ -50,6 +50,7 @@ def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[s
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     settings = settings_from_args(args)
+    configs = {v: config_from_args(args, v) for v in variants}  # bad settings fail here, before any run
     todo = [(w, v) for w in worlds for v in variants
             if args.fresh or not (runs_dir / f"{w}-{v}.json").is_file()]
     need_server = any(v != "sensor" for _, v in todo) and not args.report_only
@@ -63,9 +64,7 @@ def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[s
             server_desc = desc
             for w, v in todo:
                 ew = explore_world(w, columns=args.columns, seed=args.seed)
-                cfg = ExploreConfig(variant=v, path_budget_m=args.budget, coverage_target=args.coverage_target,  # type: ignore[arg-type]
-                                    seed=args.seed)
-                res, _ = run_one(ew, cfg, settings, client if v != "sensor" else None)
+                res, _ = run_one(ew, configs[v], settings, client if v != "sensor" else None)
                 res["server"] = desc if v != "sensor" else {"server": "none"}
                 (runs_dir / f"{w}-{v}.json").write_text(json.dumps(res))
                 if progress:
@@ -77,6 +76,7 @@ def run_comparison(args: argparse.Namespace, *, progress: bool = True) -> dict[s
     command = "occdiff " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     keep = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
             if not k.startswith("_") and isinstance(v, str | int | float | bool | Path | None)}
+    keep["samples"] = settings.rc_samples  # resolved (None on the command line: the robot's default)
     return write_report(out, worlds, variants, settings=keep,
                         server=server_desc, command=command, wall_s=time.monotonic() - t0)
 

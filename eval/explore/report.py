@@ -284,8 +284,10 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               "- Variants (`occdiff.client.explore.gain`): `sensor` (GBPlanner-style gain on the sensor's map), "
               "`blocked` (predicted-occupied voxels stop gain rays and block frontier-graph vertices), `expected` "
               "(also: unknown voxels weighted by their predicted probability of being free), `information` (also: "
-              "plus the samples' disagreement, MapEx-style). Paths are planned on observed free space only, never "
-              "through voxels that are only predicted free.",
+              "plus the samples' disagreement, MapEx-style). A predicted wall is "
+              + ("an unknown voxel the merged map's PMM belief calls occupied" if s.get("block_agreement") is None
+                 else f"an unknown voxel at least {s.get('block_agreement')} of the newest cube's samples call occupied")
+              + ". Paths are planned on observed free space only, never through voxels that are only predicted free.",
               "- Coverage: observed share of the free truth voxels 0.1-2.0 m above the floor over the part of the "
               "building the robot can reach (`occdiff.eval.explore.world`); truth is used for coverage and "
               "collisions only.",

@@ -14,7 +14,8 @@ from occdiff.client.explore import ExploreConfig, Explorer
 from occdiff.client.robot import RobotConfig
 from occdiff.eval.explore.world import ExploreWorld
 
-__all__ = ["COVERAGE_LEVELS", "RunSettings", "dead_end_entries", "path_to", "run_one", "settings_from_args"]
+__all__ = ["COVERAGE_LEVELS", "RunSettings", "config_from_args", "dead_end_entries", "path_to", "run_one",
+           "settings_from_args"]
 
 COVERAGE_LEVELS = (0.5, 0.8, 0.9)
 TURNAROUND_DEG = 135.0  # a heading change this sharp between two moves: the robot turned back
@@ -48,6 +49,13 @@ def settings_from_args(args: Any) -> RunSettings:
     if args.samples is None:
         return RunSettings(predict_every=args.predict_every)
     return RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
+
+
+def config_from_args(args: Any, variant: str) -> ExploreConfig:
+    """The :class:`ExploreConfig` of ``variant`` under the shared run flags (``--budget``,
+    ``--coverage-target``, ``--block-agreement``, ``--seed``)."""
+    return ExploreConfig(variant=variant, path_budget_m=args.budget, coverage_target=args.coverage_target,  # type: ignore[arg-type]
+                         block_agreement=args.block_agreement, seed=args.seed)
 
 
 def robot_config(settings: RunSettings, *, client: bool, seed: int) -> RobotConfig:

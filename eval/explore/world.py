@@ -22,27 +22,35 @@ from scipy import ndimage
 
 from occdiff.client.mapping import OccupancyMap
 from occdiff.shared.cube import UNKNOWN
+from occdiff.shared.errors import ConfigError
 from occdiff.sim.lidar import Lidar
 from occdiff.sim.world import World
 
-__all__ = ["HELDOUT_SEEDS", "ExploreWorld", "explore_world", "world_names"]
+__all__ = ["HELDOUT_SEEDS", "VALIDATION_SEEDS", "ExploreWorld", "explore_world", "world_names"]
 
 F64 = npt.NDArray[np.float64]
 
 # procedural buildings of this evaluation: seeds no dataset of the project trains on (data sets use
 # world_seed(0 | 1, w); the paper's held-out buildings 990_000_000 + 0..99)
 HELDOUT_SEEDS = tuple(990_001_000 + i for i in range(8))
+# buildings to choose exploration settings on, so that the held-out ones are run only to report
+VALIDATION_SEEDS = tuple(990_002_000 + i for i in range(16))
 
 
 def world_names(spec: str) -> list[str]:
-    """``"heldout8,env1,env2"`` style lists: ``heldoutN`` expands to the first N :data:`HELDOUT_SEEDS`."""
+    """``"heldout8,env1,env2"`` style lists: ``heldoutN`` expands to the first N :data:`HELDOUT_SEEDS`,
+    ``valN`` to the first N :data:`VALIDATION_SEEDS`."""
     out: list[str] = []
     for part in (p.strip() for p in spec.split(",")):
         if not part:
             continue
-        if part.startswith("heldout"):
-            n = int(part[len("heldout"):] or len(HELDOUT_SEEDS))
-            out += [str(s) for s in HELDOUT_SEEDS[:n]]
+        for prefix, seeds in (("heldout", HELDOUT_SEEDS), ("val", VALIDATION_SEEDS)):
+            if part.startswith(prefix):
+                count = part[len(prefix):] or str(len(seeds))
+                if not count.isdigit() or not 1 <= int(count) <= len(seeds):
+                    raise ConfigError(f"{part!r}: {prefix}N takes N from 1 to {len(seeds)}", field="worlds")
+                out += [str(s) for s in seeds[:int(count)]]
+                break
         else:
             out.append(part)
     return out

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from occdiff.client.explore import ExploreConfig, Explorer, PredictionLayer, PredictionTap
-from occdiff.client.explore.gain import gain_inputs
+from occdiff.client.explore.gain import gain_inputs, predicted_walls
 from occdiff.client.explore.navigation import frontier_cells, grid_distances, nav_grid, trace_path
 from occdiff.client.frontiers import FrontierConfig, find_frontiers
 from occdiff.client.robot import RobotConfig
@@ -162,6 +162,24 @@ def test_gain_inputs_per_variant():
     assert w.ravel() == pytest.approx([0.1 + 0.36, 0.5 + 1.0, 1.0, 0.8])
 
 
+def test_predicted_walls_by_sample_agreement():
+    sensor = np.full((1, 1, 5), UNKNOWN, dtype=np.uint8)
+    sensor[0, 0, 4] = FREE
+    merged = np.array([[[OCCUPIED, FREE, OCCUPIED, OCCUPIED, OCCUPIED]]], dtype=np.uint8)
+    freq = np.array([[[0.8, 0.8, 0.6, 1.0, 1.0]]], dtype=np.float16).astype(np.float32)  # as the layer keeps them
+    covered = np.array([[[True, True, True, False, True]]])
+    kw = dict(prior_free=0.8, disagreement_weight=1.0)
+    b, _ = gain_inputs("blocked", sensor, merged, freq, covered, agreement=0.8, **kw)
+    # 4 of 5 samples block even where PMM says free; 3 of 5 do not; uncovered and observed voxels never do
+    assert b.tolist() == [[[OCCUPIED, OCCUPIED, UNKNOWN, UNKNOWN, FREE]]]
+    b, _ = gain_inputs("blocked", sensor, None, freq, covered, agreement=0.6, **kw)
+    assert b.tolist() == [[[OCCUPIED, OCCUPIED, OCCUPIED, UNKNOWN, FREE]]]
+    b, w = gain_inputs("information", sensor, merged, freq, covered, agreement=1.0, **kw)
+    assert b.tolist() == [[[UNKNOWN] * 4 + [FREE]]] and w is not None  # no voxel has every sample's vote
+    with pytest.raises(ValueError, match="frequency"):
+        predicted_walls(sensor == UNKNOWN, merged, None, None, 0.8)
+
+
 def test_unit_weights_give_the_unweighted_gain():
     rng = np.random.default_rng(0)
     block = rng.choice(np.array([UNKNOWN, FREE, OCCUPIED], dtype=np.uint8), size=(20, 60, 60), p=[0.3, 0.68, 0.02])
@@ -207,15 +225,19 @@ def test_explore_config_is_validated():
     assert e.value.field == "variant"
     with pytest.raises(ConfigError):
         ExploreConfig(clearance=0)
+    for bad in (0, 1.5, "all"):
+        with pytest.raises(ConfigError) as e:
+            ExploreConfig(block_agreement=bad)
+        assert e.value.field == "block_agreement"
     with pytest.raises(ConfigError) as e:
         Explorer("x", [0, 0, 0, 0], lambda p: (np.zeros((0, 3), np.float32), p[:3]), ExploreConfig(variant="blocked"))
     assert e.value.field == "variant"
 
 
-def _run(tiny, variant="sensor", client=None, budget=40.0):
+def _run(tiny, variant="sensor", client=None, budget=40.0, **config):
     from occdiff.eval.explore.runs import RunSettings, run_one
 
-    cfg = ExploreConfig(variant=variant, path_budget_m=budget, coverage_target=0.9, seed=1)
+    cfg = ExploreConfig(variant=variant, path_budget_m=budget, coverage_target=0.9, seed=1, **config)
     return run_one(tiny, cfg, RunSettings(predict_every=4, rc_samples=3, fc_samples=3), client)
 
 
@@ -242,6 +264,37 @@ def test_prediction_aware_exploration_asks_merges_and_plans_on_observed_space_on
         grid = ex.planner.grid(ex.map, ex.pose)
         cells = [grid.cell(xy) for xy in step.path[1:]]
         assert all(grid.passable[c] for c in cells)
+
+
+def test_the_planner_blocks_only_walls_enough_samples_agree_on(tiny):
+    from occdiff.client.explore import Planner
+
+    ex = Explorer("tiny", tiny.start, tiny.sense, ExploreConfig(), RobotConfig(predict_every=0))
+    ex.scan()
+    rv = ex.map.voxel_index(np.array([ex.pose[0], ex.pose[1], ex.pose[2] + 1.0]))[0]
+    origin = (int(rv[0]) - 40, int(rv[1]) - 40, int(rv[2]) - 20)
+
+    def gains(agreement, votes):
+        layer = PredictionLayer()
+        samples = np.zeros((5, 41, 81, 81), dtype=bool)
+        samples[:votes] = True  # every voxel around the robot predicted occupied by ``votes`` of 5 samples
+        layer.add(origin, samples)
+        cfg = ExploreConfig(variant="blocked", block_agreement=agreement)
+        return sum(f.exploration_gain for f in Planner(cfg).plan(ex.map, ex.pose, layer).frontiers.frontiers)
+
+    sensor = sum(f.exploration_gain for f in Planner(ExploreConfig()).plan(ex.map, ex.pose).frontiers.frontiers)
+    assert sensor > 0
+    assert gains(1.0, 4) == pytest.approx(sensor)  # 4 of 5 is not every sample: nothing blocks
+    assert gains(0.8, 4) < 0.5 * sensor and gains(1.0, 5) < 0.5 * sensor
+    assert gains(None, 5) == pytest.approx(sensor)  # by PMM: the merged map holds no prediction here
+
+
+@pytest.mark.slow
+def test_exploration_with_walls_by_sample_agreement_runs_on_real_predictions(tiny):
+    client = OracleClient(tiny.world)
+    res, ex = _run(tiny, "information", client, budget=10.0, block_agreement=0.8)
+    assert res["predictions_merged"] == res["prediction_requests"] > 0 and res["collisions"] == 0
+    assert len(ex.layer) == res["predictions_merged"] and res["path_m"] > 0
 
 
 def test_planner_step_times_are_reported(tiny):

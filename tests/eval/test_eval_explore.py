@@ -8,7 +8,8 @@ import pytest
 
 from occdiff.eval.explore.report import paired, write_report
 from occdiff.eval.explore.runs import dead_end_entries, path_to
-from occdiff.eval.explore.world import HELDOUT_SEEDS, world_names
+from occdiff.eval.explore.world import HELDOUT_SEEDS, VALIDATION_SEEDS, world_names
+from occdiff.shared.errors import ConfigError
 
 
 def _run(world, variant, p80, *, cov=(0.2, 0.6, 0.85, 0.9)):
@@ -31,8 +32,13 @@ def test_path_to_and_turnarounds():
     assert dead_end_entries(poses) == 1
 
 
-def test_world_names_expand_heldout():
+def test_world_names_expand_heldout_and_validation():
     assert world_names("heldout3,env1") == [str(s) for s in HELDOUT_SEEDS[:3]] + ["env1"]
+    assert world_names("val2") == [str(s) for s in VALIDATION_SEEDS[:2]]
+    assert not set(VALIDATION_SEEDS) & set(HELDOUT_SEEDS)
+    for bad in ("val0", "valx", f"heldout{len(HELDOUT_SEEDS) + 1}"):
+        with pytest.raises(ConfigError, match="N from 1"):
+            world_names(bad)
 
 
 def test_paired_saving_and_its_interval():
@@ -59,6 +65,10 @@ def test_report_states_the_result_first(tmp_path):
     first = (tmp_path / "README.md").read_text().splitlines()[2]
     assert first.startswith("**Result: the best prediction-aware variant, `blocked`") and "25.0 % shorter" in first
     assert "does not meet" in first  # two worlds are not the ten
+    assert "PMM belief calls occupied" in (tmp_path / "README.md").read_text()
+    write_report(tmp_path, ["a", "b"], ["sensor", "blocked"], settings={"block_agreement": 0.8}, server={},
+                 command=None, wall_s=1.0, pictures=False)
+    assert "at least 0.8 of the newest cube's samples call occupied" in (tmp_path / "README.md").read_text()
     assert json.loads((tmp_path / "results.json").read_text())["aggregate"]["sensor"]["collisions"] == 0
 
 
@@ -77,6 +87,10 @@ def test_occdiff_explore_and_eval_explore_sensor_only(tmp_path, capsys):
     assert (tmp_path / "cmp" / "coverage_vs_path.png").is_file()
     assert (tmp_path / "cmp" / "trajectories" / f"{seed}.png").is_file()
     assert main(["explore", "--world", seed, "--variant", "blocked", "--out", str(tmp_path / "x")]) == 2
+    # a bad setting is refused before any run
+    assert main(["eval", "explore", "--worlds", seed, "--variants", "sensor", "--server", "none", "--block-agreement",
+                 "0", "--out", str(tmp_path / "bad")]) == 2
+    assert not (tmp_path / "bad" / "runs" / f"{seed}-sensor.json").exists()
 
 
 def test_runs_ask_for_the_robots_samples_unless_told():
