@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     (args.out / f"{name}.json").write_text(json.dumps(res))
     if not args.no_pictures:
         _plot_trajectories(args.world, [res], args.out / f"{name}.png")
-    p = res["path_to"]
+    p = {k: "-" if v is None else f"{v:.1f}" for k, v in res["path_to"].items()}
     print(f"occdiff explore {ew.world.name} {variant}: {res['stop_reason']} after {res['path_m']:.1f} m, coverage "
           f"{res['coverage_final']:.3f}; path to 50 / 80 / 90 %: {p['50']} / {p['80']} / {p['90']} m; collisions "
           f"{res['collisions']}, dead-end entries {res['dead_end_entries']}, replans {res['replans']}, prediction "

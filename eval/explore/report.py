@@ -13,7 +13,7 @@ import numpy as np
 
 from occdiff.shared.machine import describe_machine
 
-__all__ = ["paired", "write_report"]
+__all__ = ["building_of", "case_name", "paired", "write_report"]
 
 LEVEL = "80"  # the coverage level the comparison is made at (percent)
 
@@ -30,32 +30,51 @@ def _ci(values: list[float]) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
+def case_name(world: str, seed: int) -> str:
+    """A run's case: its world, with ``-seedN`` for seeds other than 0 (run files ``<case>-<variant>.json``)."""
+    return world if seed == 0 else f"{world}-seed{seed}"
+
+
+def building_of(case: str) -> str:
+    """The world of a :func:`case_name`."""
+    head, sep, tail = case.rpartition("-seed")
+    return head if sep and tail.isdigit() else case
+
+
 def paired(runs: dict[tuple[str, str], dict[str, Any]], worlds: list[str], variant: str,
            level: str = LEVEL) -> dict[str, Any]:
-    """Path to ``level`` % coverage of ``variant`` against sensor-only, paired by world: the per-world
-    saving ``1 - variant / sensor`` (positive: shorter), its mean with a 95 % interval, the worst world.
-    A world counts only where both runs reached the level."""
+    """Path to ``level`` % coverage of ``variant`` against sensor-only, paired by case (world and seed,
+    :func:`case_name`): each case's saving ``1 - variant / sensor`` (positive: shorter). A building's saving
+    is its cases' mean; the mean over buildings has a 95 % t interval over buildings, and the worst
+    building and the worst single case are named. A case counts only where both runs reached the level;
+    a case where only sensor-only did fails the comparison."""
     per: dict[str, Any] = {}
-    savings = []
-    failed = []  # worlds where sensor-only reached the level and the variant did not
+    failed = []  # cases where sensor-only reached the level and the variant did not
     for w in worlds:
         a, b = runs.get((w, "sensor")), runs.get((w, variant))
         if a is None or b is None:
             continue
         pa, pb = a["path_to"][level], b["path_to"][level]
         per[w] = {"sensor_m": pa, "variant_m": pb, "saving": None if pa is None or pb is None else 1 - pb / pa}
-        if pa is not None and pb is not None:
-            savings.append(1 - pb / pa)
-        elif pa is not None:
+        if pa is not None and pb is None:
             failed.append(w)
-    out: dict[str, Any] = {"variant": variant, "level_percent": int(level), "per_world": per, "n": len(savings),
-                           "worlds_compared": len(per), "failed_worlds": failed}
-    if savings:
-        m, lo, hi = _ci(savings)
-        worst = min((w for w in per if per[w]["saving"] is not None), key=lambda w: per[w]["saving"])
-        out.update(mean_saving=m, ci95=[lo, hi], worst_world=worst, worst_saving=per[worst]["saving"],
+    by_building: dict[str, list[float]] = {}
+    for w, c in per.items():
+        if c["saving"] is not None:
+            by_building.setdefault(building_of(w), []).append(c["saving"])
+    buildings = {b: float(np.mean(v)) for b, v in by_building.items()}
+    out: dict[str, Any] = {"variant": variant, "level_percent": int(level), "per_world": per,
+                           "per_building": buildings, "n": len(buildings),
+                           "cases": sum(len(v) for v in by_building.values()), "worlds_compared": len(per),
+                           "failed_worlds": failed}
+    if buildings:
+        m, lo, hi = _ci(list(buildings.values()))
+        worst = min(buildings, key=lambda b: buildings[b])
+        worst_case = min((w for w in per if per[w]["saving"] is not None), key=lambda w: per[w]["saving"])
+        out.update(mean_saving=m, ci95=[lo, hi], worst_world=worst, worst_saving=buildings[worst],
+                   worst_case=worst_case, worst_case_saving=per[worst_case]["saving"],
                    meets_10_percent=bool(m >= 0.10 and not failed),
-                   never_worse_than_5_percent=bool(min(savings) >= -0.05 and not failed))
+                   never_worse_than_5_percent=bool(min(buildings.values()) >= -0.05 and not failed))
     return out
 
 
@@ -100,7 +119,7 @@ def _plot_curves(by_variant: dict[str, list[dict[str, Any]]], axis: str, label: 
     plt.close(fig)
 
 
-def _plot_trajectories(world: str, runs: list[dict[str, Any]], path: Path) -> None:
+def _plot_trajectories(world: str, runs: list[dict[str, Any]], path: Path, title: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -130,7 +149,7 @@ def _plot_trajectories(world: str, runs: list[dict[str, Any]], path: Path) -> No
                      f"{'-' if p80 is None else f'{p80:.0f} m'}", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle(f"{world}: trajectories (start green, end blue)", fontsize=9)
+    fig.suptitle(f"{title or world}: trajectories (start green, end blue)", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -146,8 +165,11 @@ def _fmt(v: Any, unit: str = "", pct: bool = False) -> str:
 
 def write_report(out: Path, worlds: list[str], variants: list[str], *, settings: dict[str, Any],
                  server: dict[str, Any], command: str | None, wall_s: float,
-                 pictures: bool = True) -> dict[str, Any]:
-    """Read ``out/runs/*.json`` for ``worlds`` x ``variants`` and write the report; returns results.json's content."""
+                 pictures: bool = True, seeds: tuple[int, ...] = (0,)) -> dict[str, Any]:
+    """Read ``out/runs/*.json`` for ``worlds`` x ``seeds`` x ``variants`` and write the report; returns
+    results.json's content (its ``worlds`` are the cases, :func:`case_name`; ``buildings`` the worlds)."""
+    buildings = list(worlds)
+    worlds = [case_name(w, sd) for w in buildings for sd in seeds]
     runs: dict[tuple[str, str], dict[str, Any]] = {}
     for w in worlds:
         for v in variants:
@@ -187,7 +209,9 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
     best = max((c for c in comparisons.values() if "mean_saving" in c),
                key=lambda c: (not c["failed_worlds"], c["mean_saving"]), default=None)
     complete = [w for w in worlds if all((w, v) in runs for v in variants)]
-    results = {"worlds": worlds, "worlds_complete": complete, "variants": variants, "settings": settings,
+    complete_buildings = [b for b in buildings if all(case_name(b, sd) in complete for sd in seeds)]
+    results = {"worlds": worlds, "worlds_complete": complete, "buildings": buildings, "seeds": list(seeds),
+               "buildings_complete": complete_buildings, "variants": variants, "settings": settings,
                "server": server, "command": command, "machine": describe_machine(),
                "aggregate": aggregate, "comparisons": comparisons, "best": best, "runs": per_run,
                "report_wall_s": round(wall_s, 1)}
@@ -200,7 +224,7 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
         for w in worlds:
             rs = [runs[(w, v)] for v in variants if (w, v) in runs]
             if rs:
-                _plot_trajectories(w, rs, out / "trajectories" / f"{w}.png")
+                _plot_trajectories(building_of(w), rs, out / "trajectories" / f"{w}.png", title=w)
     (out / "README.md").write_text(_readme(results, runs))
     return results
 
@@ -208,6 +232,9 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
 def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) -> str:
     worlds, variants, best = res["worlds"], res["variants"], res["best"]
     complete = res["worlds_complete"]
+    buildings, seeds = res.get("buildings", worlds), res.get("seeds", [0])
+    complete_buildings = res.get("buildings_complete", complete)
+    per = "building" if len(seeds) > 1 else "world"
     collisions = sum(r["collisions"] for r in runs.values())
     lines = ["# Does prediction make the robot explore faster?", ""]
     if best is None:
@@ -215,30 +242,36 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
                      f"{LEVEL} % coverage.")
     else:
         verdict = ("meets" if best.get("meets_10_percent") and best.get("never_worse_than_5_percent")
-                   and collisions == 0 and len(complete) >= 10 else "does not meet")
+                   and collisions == 0 and len(complete_buildings) >= 10 else "does not meet")
+        over = (f"{best['n']} building(s), each the mean of its {len(seeds)} seeds" if len(seeds) > 1
+                else f"{best['n']} world(s)")
+        worst_run = (f" (worst single run {best['worst_case']} at {_fmt(best['worst_case_saving'], pct=True)})"
+                     if len(seeds) > 1 and "worst_case" in best else "")
         lines.append(
             f"**Result: the best prediction-aware variant, `{best['variant']}`, reaches {LEVEL} % coverage with a "
             f"path {abs(100 * best['mean_saving']):.1f} % {'shorter' if best['mean_saving'] >= 0 else 'longer'} "
             f"than sensor-only on average (saving {_fmt(best['mean_saving'], pct=True)}, 95 % CI "
-            f"{_fmt(best['ci95'][0], pct=True)} to {_fmt(best['ci95'][1], pct=True)}, paired over {best['n']} "
-            f"world(s)); worst world {best['worst_world']} at {_fmt(best['worst_saving'], pct=True)}"
+            f"{_fmt(best['ci95'][0], pct=True)} to {_fmt(best['ci95'][1], pct=True)}, paired over {over}); "
+            f"worst {per} {best['worst_world']} at {_fmt(best['worst_saving'], pct=True)}{worst_run}"
             + (f"; it never reached {LEVEL} % on {', '.join(best['failed_worlds'])}, where sensor-only did"
                if best["failed_worlds"] else "") + ". "
             f"Collisions: {collisions}. This {verdict} the target (at least 10 % shorter on average, never "
             f"more than 5 % longer on any building, 0 collisions, 8 held-out buildings + env1 + env2).**")
-    lines += ["", f"Worlds run with every variant: {len(complete)} of {len(worlds)} "
-              f"({', '.join(complete) or 'none'})."
-              + ("" if len(complete) == len(worlds) else " The rest did not fit the time this comparison had: "
+    lines += ["", f"Worlds run with every variant{' and seed (' + ', '.join(map(str, seeds)) + ')' if len(seeds) > 1 else ''}: "
+              f"{len(complete_buildings)} of {len(buildings)} ({', '.join(complete_buildings) or 'none'})."
+              + ("" if len(complete_buildings) == len(buildings) else " The rest did not fit the time this comparison had: "
                  "the numbers above are partial."), ""]
     lines += ["## Paired comparison (path to 80 % coverage, saving = 1 - variant / sensor)", "",
-              "| variant | worlds paired | mean saving | 95 % CI | worst world | did not reach 80 % (sensor did) |",
-              "|---|---|---|---|---|---|"]
+              f"| variant | {per}s paired | mean saving | 95 % CI | worst {per} |"
+              + (" worst single run |" if len(seeds) > 1 else "") + " did not reach 80 % (sensor did) |",
+              "|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "") + "---|"]
     for v, c in res["comparisons"].items():
         lines.append(f"| {v} | {c['n']} | {_fmt(c.get('mean_saving'), pct=True)} | "
                      f"{_fmt((c.get('ci95') or [None])[0], pct=True)} .. {_fmt((c.get('ci95') or [None, None])[1], pct=True)} | "
                      f"{c.get('worst_world', '-')} {_fmt(c.get('worst_saving'), pct=True)} | "
-                     f"{', '.join(c['failed_worlds']) or 'none'} |")
-    lines += ["", "## Per variant (means over worlds)", "",
+                     + (f"{c.get('worst_case', '-')} {_fmt(c.get('worst_case_saving'), pct=True)} | " if len(seeds) > 1 else "")
+                     + f"{', '.join(c['failed_worlds']) or 'none'} |")
+    lines += ["", "## Per variant (means over runs)", "",
               "| variant | runs | path to 50 / 80 / 90 % (m; runs reaching) | final coverage | dead-end entries | "
               "replans | prediction requests | collisions | planner step median / max (ms) |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -260,7 +293,10 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
                    and runs[(w, v)]["trajectory"] == runs[(w, "blocked")]["trajectory"])
             for v in variants if v not in ("sensor", "blocked")}
     lines += ["", "## Caveats", "",
-              f"- One seed per world ({len(worlds)} worlds): the interval is over worlds, not over seeds.",
+              (f"- One seed per world ({len(worlds)} worlds): the interval is over worlds, not over seeds; one route "
+               "choice can change a world's saving by tens of percent (`--seeds` runs more)." if len(seeds) == 1 else
+               f"- {len(seeds)} seeds (LiDAR noise, frontier sampling, diffusion) per building: a building's saving is "
+               "the mean of its seeds'; the interval is over buildings."),
               "- The planner step's time inside these runs (table above) includes buildings larger than a "
               "40 m x 15 m floor, the in-process server's engine thread competing for the same CPU and, when no "
               "goal was left, a second try at a smaller clearance; the 200 ms target is measured on its own by "
@@ -273,14 +309,15 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               "with how they were chosen."]
     lines += ["", "## Pictures", "", "- `coverage_vs_path.png`, `coverage_vs_time.png`: coverage curves, mean "
               "over worlds with a 95 % band (a run that stopped keeps its last coverage).",
-              "- `trajectories/<world>.png`: each run's path, top down, over the truth's walls (for the picture only).",
+              "- `trajectories/<world>.png` (`<world>-seedN.png` for seed N): each run's path, top down, over the "
+              "truth's walls (for the picture only).",
               "", "## How it was run", "",
               f"- Command: `{res['command'] or 'occdiff eval explore'}` (runs are kept in `runs/`; the same command "
               "goes on where it stopped, `--report-only` rewrites this report).",
               f"- Server: {res['server']}.",
               f"- Budgets: path {s.get('budget')} m, stop at {s.get('coverage_target')} coverage; LiDAR 64 x "
               f"{s.get('columns')}; a prediction round every {s.get('predict_every')} poses (0.5 m apart): RC + up to 2 "
-              f"FC cubes, {s.get('samples')} samples each, the model card's default steps; seed {s.get('seed')}.",
+              f"FC cubes, {s.get('samples')} samples each, the model card's default steps; seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}.",
               "- Variants (`occdiff.client.explore.gain`): `sensor` (GBPlanner-style gain on the sensor's map), "
               "`blocked` (predicted-occupied voxels stop gain rays and block frontier-graph vertices), `expected` "
               "(also: unknown voxels weighted by their predicted probability of being free), `information` (also: "

@@ -51,11 +51,11 @@ def settings_from_args(args: Any) -> RunSettings:
     return RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
 
 
-def config_from_args(args: Any, variant: str) -> ExploreConfig:
+def config_from_args(args: Any, variant: str, *, seed: int | None = None) -> ExploreConfig:
     """The :class:`ExploreConfig` of ``variant`` under the shared run flags (``--budget``,
-    ``--coverage-target``, ``--block-agreement``, ``--seed``)."""
+    ``--coverage-target``, ``--block-agreement``, and ``--seed`` unless ``seed`` is given)."""
     return ExploreConfig(variant=variant, path_budget_m=args.budget, coverage_target=args.coverage_target,  # type: ignore[arg-type]
-                         block_agreement=args.block_agreement, seed=args.seed)
+                         block_agreement=args.block_agreement, seed=args.seed if seed is None else seed)
 
 
 def robot_config(settings: RunSettings, *, client: bool, seed: int) -> RobotConfig:

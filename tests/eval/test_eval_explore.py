@@ -55,6 +55,44 @@ def test_paired_saving_and_its_interval():
     assert c["n"] == 2 and c["failed_worlds"] == ["c"] and not c["never_worse_than_5_percent"]
 
 
+def test_several_seeds_pair_by_run_and_judge_each_building_by_its_mean():
+    from occdiff.eval.explore.compare import parse_seeds
+    from occdiff.eval.explore.report import building_of, case_name
+
+    assert [case_name("990001000", s) for s in (0, 2)] == ["990001000", "990001000-seed2"]
+    assert building_of("990001000-seed2") == "990001000" == building_of("990001000") and building_of("a-seedx") == "a-seedx"
+    assert parse_seeds(None, 3) == (3,) and parse_seeds("0, 1,2", 0) == (0, 1, 2)
+    for bad in ("", "0,0", "1,x", "-1"):
+        with pytest.raises(ConfigError):
+            parse_seeds(bad, 0)
+    paths = {("a", 0): (100, 80), ("a", 1): (100, 110), ("b", 0): (100, 90), ("b", 1): (100, 90)}
+    runs = {}
+    for (w, sd), (ps, pv) in paths.items():
+        c = case_name(w, sd)
+        runs[(c, "sensor")], runs[(c, "blocked")] = _run(c, "sensor", ps), _run(c, "blocked", pv)
+    c = paired(runs, [case_name(w, sd) for w in "ab" for sd in (0, 1)], "blocked")
+    # a: +20 % and -10 % (mean +5 %), b: +10 % twice: two buildings, the interval over them
+    assert c["n"] == 2 and c["cases"] == 4 and c["per_building"] == pytest.approx({"a": 0.05, "b": 0.10})
+    assert c["mean_saving"] == pytest.approx(0.075) and c["worst_world"] == "a"
+    assert c["worst_case"] == "a-seed1" and c["worst_case_saving"] == pytest.approx(-0.1)
+    assert c["never_worse_than_5_percent"]  # judged on the building's mean, the worst run is named
+
+
+def test_report_of_several_seeds(tmp_path):
+    from occdiff.eval.explore.report import case_name
+
+    (tmp_path / "runs").mkdir()
+    for w, sd, v, p in (("a", 0, "sensor", 100), ("a", 0, "blocked", 70), ("a", 1, "sensor", 100),
+                        ("a", 1, "blocked", 120), ("b", 0, "sensor", 100), ("b", 0, "blocked", 80)):
+        (tmp_path / "runs" / f"{case_name(w, sd)}-{v}.json").write_text(json.dumps(_run(case_name(w, sd), v, p)))
+    res = write_report(tmp_path, ["a", "b"], ["sensor", "blocked"], settings={}, server={}, command=None,
+                       wall_s=1.0, pictures=False, seeds=(0, 1))
+    assert res["buildings_complete"] == ["a"] and res["worlds_complete"] == ["a", "a-seed1", "b"]
+    text = (tmp_path / "README.md").read_text()
+    assert "each the mean of its 2 seeds" in text and "worst single run a-seed1 at -20.0 %" in text
+    assert "| b-seed1 | not run | not run |" in text and "seeds 0, 1." in text
+
+
 def test_report_states_the_result_first(tmp_path):
     (tmp_path / "runs").mkdir()
     for w, v, p in (("a", "sensor", 100), ("a", "blocked", 70), ("b", "sensor", 100), ("b", "blocked", 80)):
@@ -86,6 +124,12 @@ def test_occdiff_explore_and_eval_explore_sensor_only(tmp_path, capsys):
     assert (tmp_path / "cmp" / "runs" / f"{seed}-sensor.json").is_file()
     assert (tmp_path / "cmp" / "coverage_vs_path.png").is_file()
     assert (tmp_path / "cmp" / "trajectories" / f"{seed}.png").is_file()
+    assert main(["eval", "explore", "--worlds", seed, "--variants", "sensor", "--budget", "6", "--server", "none",
+                 "--seeds", "0,1", "--out", str(tmp_path / "cmp")]) == 0  # seed 0 is kept, seed 1 is run
+    one = json.loads((tmp_path / "cmp" / "runs" / f"{seed}-seed1-sensor.json").read_text())
+    zero = json.loads((tmp_path / "cmp" / "runs" / f"{seed}-sensor.json").read_text())
+    assert (one["seed"], zero["seed"]) == (1, 0) and one["trajectory"] != zero["trajectory"]
+    assert json.loads((tmp_path / "cmp" / "results.json").read_text())["seeds"] == [0, 1]
     assert main(["explore", "--world", seed, "--variant", "blocked", "--out", str(tmp_path / "x")]) == 2
     # a bad setting is refused before any run
     assert main(["eval", "explore", "--worlds", seed, "--variants", "sensor", "--server", "none", "--block-agreement",
