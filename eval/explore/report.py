@@ -280,6 +280,13 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
         lines.append(f"| {v} | {a['runs']} | {pt} | {a['coverage_final']:.3f} | {a['dead_end_entries']:.1f} | "
                      f"{a['replans']:.1f} | {a['prediction_requests']:.0f} | {a['collisions']} | "
                      f"{a['plan_ms_median']:.0f} / {a['plan_ms_max']:.0f} |")
+    if len(seeds) > 1:
+        shown = [v for v in variants if v in res["comparisons"]]
+        lines += ["", "## Per building: saving, mean over its seeds", "", "| building | " + " | ".join(shown) + " |",
+                  "|---" * (len(shown) + 1) + "|"]
+        for b in buildings:
+            lines.append(f"| {b} | " + " | ".join(
+                _fmt(res["comparisons"][v]["per_building"].get(b), pct=True) for v in shown) + " |")
     lines += ["", "## Per world: path to 80 % coverage (m)", "", "| world | " + " | ".join(variants) + " |",
               "|---" * (len(variants) + 1) + "|"]
     for w in worlds:

@@ -91,6 +91,7 @@ def test_report_of_several_seeds(tmp_path):
     text = (tmp_path / "README.md").read_text()
     assert "each the mean of its 2 seeds" in text and "worst single run a-seed1 at -20.0 %" in text
     assert "| b-seed1 | not run | not run |" in text and "seeds 0, 1." in text
+    assert "| a | +5.0 % |" in text and "| b | +20.0 % |" in text  # per building, the mean over its seeds
 
 
 def test_report_states_the_result_first(tmp_path):
