@@ -50,6 +50,7 @@ def paired(runs: dict[tuple[str, str], dict[str, Any]], worlds: list[str], varia
     a case where only sensor-only did fails the comparison."""
     per: dict[str, Any] = {}
     failed = []  # cases where sensor-only reached the level and the variant did not
+    sensor_failed = []  # and the other way round (not in the savings either)
     for w in worlds:
         a, b = runs.get((w, "sensor")), runs.get((w, variant))
         if a is None or b is None:
@@ -58,6 +59,8 @@ def paired(runs: dict[tuple[str, str], dict[str, Any]], worlds: list[str], varia
         per[w] = {"sensor_m": pa, "variant_m": pb, "saving": None if pa is None or pb is None else 1 - pb / pa}
         if pa is not None and pb is None:
             failed.append(w)
+        elif pa is None and pb is not None:
+            sensor_failed.append(w)
     by_building: dict[str, list[float]] = {}
     for w, c in per.items():
         if c["saving"] is not None:
@@ -66,7 +69,7 @@ def paired(runs: dict[tuple[str, str], dict[str, Any]], worlds: list[str], varia
     out: dict[str, Any] = {"variant": variant, "level_percent": int(level), "per_world": per,
                            "per_building": buildings, "n": len(buildings),
                            "cases": sum(len(v) for v in by_building.values()), "worlds_compared": len(per),
-                           "failed_worlds": failed}
+                           "failed_worlds": failed, "sensor_failed_worlds": sensor_failed}
     if buildings:
         m, lo, hi = _ci(list(buildings.values()))
         worst = min(buildings, key=lambda b: buildings[b])
@@ -312,6 +315,10 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
         lines.append("- Runs that drove exactly the path of `blocked`: " + ", ".join(
             f"`{v}` {n} of {len(worlds)}" for v, n in same.items()) + " (its weighting never changed which "
             "frontier ranked first there).")
+    beaten = {v: c.get("sensor_failed_worlds") for v, c in res["comparisons"].items() if c.get("sensor_failed_worlds")}
+    if beaten:
+        lines.append(f"- Not in the savings: runs where sensor-only did not reach {LEVEL} % within the path budget and "
+                     "the variant did (" + "; ".join(f"`{v}`: {', '.join(ws)}" for v, ws in beaten.items()) + ").")
     lines += ["- Settings of the planner and what the variants do are in [docs/explore.md](../../docs/explore.md), "
               "with how they were chosen."]
     lines += ["", "## Pictures", "", "- `coverage_vs_path.png`, `coverage_vs_time.png`: coverage curves, mean "
@@ -337,6 +344,8 @@ def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) ->
               "collisions only.",
               "- Dead-end entries: turnarounds (a move whose heading differs from the previous move's by more than "
               "135 degrees).",
-              f"- Machine: {res['machine']['platform']}, Python {res['machine']['python']}; wall time of this "
-              f"invocation {res['report_wall_s']} s.", ""]
+              f"- Machine: {res['machine'].get('cpu', '?')} ({res['machine'].get('cpu_count', '?')} cores), "
+              f"{res['machine']['platform']}, Python {res['machine']['python']}; wall time of this "
+              f"invocation {res['report_wall_s']} s; the {len(runs)} runs took {sum(r['wall_s'] for r in runs.values()):.0f} s "
+              "in all (each run's own wall time, summed).", ""]
     return "\n".join(lines)

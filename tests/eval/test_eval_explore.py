@@ -53,6 +53,9 @@ def test_paired_saving_and_its_interval():
     failed[("c", "blocked")] = dict(runs[("c", "blocked")], path_to={"50": 10.0, "80": None, "90": None})
     c = paired(failed, ["a", "b", "c"], "blocked")
     assert c["n"] == 2 and c["failed_worlds"] == ["c"] and not c["never_worse_than_5_percent"]
+    failed[("b", "sensor")] = dict(runs[("b", "sensor")], path_to={"50": 10.0, "80": None, "90": None})
+    c = paired(failed, ["a", "b", "c"], "blocked")
+    assert c["n"] == 1 and c["failed_worlds"] == ["c"] and c["sensor_failed_worlds"] == ["b"]
 
 
 def test_several_seeds_pair_by_run_and_judge_each_building_by_its_mean():
