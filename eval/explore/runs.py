@@ -32,6 +32,7 @@ class RunSettings:
         n_frontiers: frontier-centric cubes per round at most.
         steps, sampler: asked of the server (None: its defaults, the model card's).
         deadline_s: a round's budget, seconds.
+        pmm_probability: ``P(m | d)`` of the robot's PMM merge (:class:`~occdiff.client.robot.RobotConfig`).
     """
 
     predict_every: int = 8
@@ -41,14 +42,14 @@ class RunSettings:
     steps: int | None = None
     sampler: str | None = None
     deadline_s: float = 300.0
+    pmm_probability: str = RobotConfig.pmm_probability
 
 
 def settings_from_args(args: Any) -> RunSettings:
     """The :class:`RunSettings` of the shared run flags (``--predict-every``, ``--samples``; see
     :func:`occdiff.eval.explore.serving.add_run_arguments`)."""
-    if args.samples is None:
-        return RunSettings(predict_every=args.predict_every)
-    return RunSettings(predict_every=args.predict_every, rc_samples=args.samples, fc_samples=args.samples)
+    kw = {} if args.samples is None else {"rc_samples": args.samples, "fc_samples": args.samples}
+    return RunSettings(predict_every=args.predict_every, pmm_probability=args.pmm_probability, **kw)
 
 
 def config_from_args(args: Any, variant: str, *, seed: int | None = None) -> ExploreConfig:
@@ -61,7 +62,8 @@ def config_from_args(args: Any, variant: str, *, seed: int | None = None) -> Exp
 def robot_config(settings: RunSettings, *, client: bool, seed: int) -> RobotConfig:
     from occdiff.client.frontiers import FrontierConfig
 
-    return RobotConfig(merge=("pmm",), predict_every=settings.predict_every if client else 0,
+    return RobotConfig(merge=("pmm",), pmm_probability=settings.pmm_probability,  # type: ignore[arg-type]
+                       predict_every=settings.predict_every if client else 0,
                        rc_samples=settings.rc_samples, fc_samples=settings.fc_samples,
                        frontier=FrontierConfig(n_max=settings.n_frontiers, seed=seed), steps=settings.steps,
                        sampler=settings.sampler, deadline_s=settings.deadline_s, metrics_every=0, drain_s=0.0,

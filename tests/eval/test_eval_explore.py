@@ -155,3 +155,8 @@ def test_runs_ask_for_the_robots_samples_unless_told():
     assert (default.rc_samples, default.fc_samples) == (robot.rc_samples, robot.fc_samples)
     told = settings_from_args(parser.parse_args(["--samples", "2", "--predict-every", "4"]))
     assert (told.rc_samples, told.fc_samples, told.predict_every) == (2, 2, 4)
+    from occdiff.eval.explore.runs import robot_config
+
+    assert robot_config(default, client=True, seed=0).pmm_probability == robot.pmm_probability
+    model = settings_from_args(parser.parse_args(["--pmm-probability", "model"]))
+    assert robot_config(model, client=True, seed=0).pmm_probability == "model"
