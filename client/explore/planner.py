@@ -278,12 +278,13 @@ class Planner:
         sensor_block = occupancy_map.cut_box(lo, shape, "sensor")
         merged_block = freq = covered = None
         by_samples = cfg.block_agreement is not None
+        if by_samples and layer is None:
+            layer = PredictionLayer()  # nothing predicted yet: no predicted wall
         if cfg.uses_predictions:
-            merged_block = occupancy_map.cut_box(lo, shape, "merged")
+            if not by_samples:
+                merged_block = occupancy_map.cut_box(lo, shape, "merged")
             if layer is not None and (by_samples or cfg.variant in ("expected", "information")):
                 freq, covered = layer.paste(lo, shape)
-            elif by_samples:  # nothing predicted yet: no predicted wall
-                freq, covered = np.zeros(shape, dtype=np.float32), np.zeros(shape, dtype=bool)
         block, weights = gain_inputs(cfg.variant, sensor_block, merged_block, freq, covered,
                                      prior_free=cfg.prior_free, disagreement_weight=cfg.disagreement_weight,
                                      agreement=cfg.block_agreement)
@@ -316,11 +317,11 @@ class Planner:
         if goal is None and cfg.uses_predictions:
             _, sensor_layer, _ = self.layers(occupancy_map, p)
             ring_lo, ring_shape = (grid.lo[0], grid.lo[1], sensor_layer), (1, *grid.passable.shape)
-            ring = occupancy_map.cut_box(ring_lo, ring_shape, "merged")
-            ring_freq = ring_cov = None
-            if by_samples:
-                ring_freq, ring_cov = (layer.paste(ring_lo, ring_shape) if layer is not None else
-                                       (np.zeros(ring_shape, dtype=np.float32), np.zeros(ring_shape, dtype=bool)))
+            ring = ring_freq = ring_cov = None
+            if by_samples and layer is not None:
+                ring_freq, ring_cov = layer.paste(ring_lo, ring_shape)
+            else:
+                ring = occupancy_map.cut_box(ring_lo, ring_shape, "merged")
             walls = predicted_walls(np.ones(ring_shape, dtype=bool), ring, ring_freq, ring_cov, cfg.block_agreement)
             blocked_options.insert(0, walls[0] & grid.unknown_at_sensor)
         for blocked in blocked_options:

@@ -234,9 +234,7 @@ def write_report(out: Path, worlds: list[str], variants: list[str], *, settings:
 
 def _readme(res: dict[str, Any], runs: dict[tuple[str, str], dict[str, Any]]) -> str:
     worlds, variants, best = res["worlds"], res["variants"], res["best"]
-    complete = res["worlds_complete"]
-    buildings, seeds = res.get("buildings", worlds), res.get("seeds", [0])
-    complete_buildings = res.get("buildings_complete", complete)
+    buildings, seeds, complete_buildings = res["buildings"], res["seeds"], res["buildings_complete"]
     per = "building" if len(seeds) > 1 else "world"
     collisions = sum(r["collisions"] for r in runs.values())
     lines = ["# Does prediction make the robot explore faster?", ""]
