@@ -54,8 +54,8 @@ from occdiff.client.render import MapSnapshot, take_snapshot
 from occdiff.client.scans import Frame, LidarSettings, ScanSource, SimulatedSource
 from occdiff.client.scoring import RegionTracker, TruthScorer
 from occdiff.client.summary import PoseRecord, PredictionRecord, run_summary
-from occdiff.shared.calibration import CalibrationMap
-from occdiff.shared.cube import DEFAULT_GEOMETRY, OCCUPIED, UNKNOWN, CubeGeometry
+from occdiff.shared.calibration import OCCUPIED_ONLY, CalibrationMap, is_occupied_only
+from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConfigError, GeometryError, OccdiffError, Overloaded
 from occdiff.shared.protocol import SAMPLERS, PredictRequest
 
@@ -274,6 +274,7 @@ class RobotLoop:
         # the card's map from the samples' occupied fraction to a calibrated probability (pmm_probability
         # "frequency"), from the server's model description; None: the fraction as it is
         self.frequency_calibration: CalibrationMap | None = None
+        self.frequency_calibration_occupied_only: CalibrationMap | None = None  # cubes with no free voxel
         self.sensor_height: dict[str, Any] | None = None  # the latest estimate and whether it warned
         self._pace_origin: tuple[float, float] | None = None  # (monotonic time, stamp) of the first frame
         self._pace_lag_s = 0.0
@@ -348,23 +349,21 @@ class RobotLoop:
         h = ranges.get("sensor_height_m") if isinstance(ranges, dict) else None
         if isinstance(h, list | tuple) and len(h) == 2 and all(isinstance(v, int | float) for v in h):
             self.trained_sensor_height = (float(h[0]), float(h[1]))
-        cal = got.raw.get("calibration")
-        self.frequency_calibration = None
-        if isinstance(cal, dict) and cal.get("frequency") is not None:
-            try:
-                self.frequency_calibration = CalibrationMap.from_dict(cal["frequency"])
-            except ConfigError as exc:
-                log.warning("the server's frequency calibration is unusable, merging raw frequencies: %s",
-                            exc.message)
+        self.frequency_calibration, self.frequency_calibration_occupied_only = _frequency_maps(
+            got.raw.get("calibration"))
         queue = got.raw.get("max_queue_samples")
         self.max_in_flight_samples = queue if type(queue) is int and queue >= 1 else None
         self._set_status("waiting", f"model {got.model_id}, cube {geo.shape}, at most {got.max_samples} "
                          f"sample(s) per request, queue {self.max_in_flight_samples or 'unstated'}")
 
-    def _frequency(self, occupied: Any) -> npt.NDArray[np.float32]:
-        """The samples' occupied fraction, through the model's frequency calibration when it has one."""
+    def _frequency(self, occupied: Any, *, occupied_only: bool = False) -> npt.NDArray[np.float32]:
+        """The samples' occupied fraction, through the model's frequency calibration when it has one (its
+        occupied-only map for a cube sent with no free voxel, when it has that)."""
         freq: npt.NDArray[np.float32] = sample_frequency(occupied)
-        return freq if self.frequency_calibration is None else self.frequency_calibration(freq)
+        cmap = self.frequency_calibration
+        if occupied_only and self.frequency_calibration_occupied_only is not None:
+            cmap = self.frequency_calibration_occupied_only
+        return freq if cmap is None else cmap(freq)
 
     # ------------------------------------------------------------------ one pose
     def process(self, frame: Frame) -> PoseRecord:
@@ -435,6 +434,7 @@ class RobotLoop:
                 centre = np.array([centre[0], centre[1], floor_top + cfg.cube_anchor_m], dtype=np.float64)
             cube, origin = self.primary.extract_cube(centre, geo, view="sensor")
             unknown = float(np.count_nonzero(cube == UNKNOWN)) / cube.size
+            occupied_only = is_occupied_only(cube == FREE)
             # a cube's samples in requests the server accepts (its max_samples), merged one by one as they come
             for part in split_samples(n, self.max_samples):
                 seed = (cfg.seed * 1_000_003 + self._request_seq) % (1 << 31)
@@ -450,7 +450,7 @@ class RobotLoop:
                     self._set_status("unavailable", f"request rejected before sending: {exc.message}")
                     continue
                 rec = PredictionRecord(req.request_id, rnd.id, kind, tuple(int(v) for v in origin), part,  # type: ignore[arg-type]
-                                       self._pose, unknown)
+                                       self._pose, unknown, occupied_only=occupied_only)
                 self.predictions[req.request_id] = rec
                 rnd.pending.add(req.request_id)
                 with self._send_lock:
@@ -565,7 +565,8 @@ class RobotLoop:
         try:
             occupied = resp.occupied()
             prob = (resp.probability_cube() if self.config.pmm_probability == "model"
-                    else self._frequency(occupied) if self.config.pmm_probability == "frequency" else None)
+                    else self._frequency(occupied, occupied_only=rec.occupied_only)
+                    if self.config.pmm_probability == "frequency" else None)
             for name, m in self.maps.items():
                 rec.merged_voxels[name] = m.merge(resp.origin, resp.geometry, occupied, method=name,
                                                   probability=prob if name == "pmm" else None)
@@ -796,3 +797,23 @@ class RobotLoop:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _frequency_maps(cal: Any) -> tuple[CalibrationMap | None, CalibrationMap | None]:
+    """The frequency maps in a server's ``calibration`` info (general, occupied-only); a map that does not
+    parse is left out with a warning (the robot then merges raw frequencies there)."""
+    if not isinstance(cal, dict):
+        return None, None
+    regime = cal.get(OCCUPIED_ONLY)
+    found: list[CalibrationMap | None] = []
+    for where, d in (("", cal.get("frequency")),
+                     (f" ({OCCUPIED_ONLY})", regime.get("frequency") if isinstance(regime, dict) else None)):
+        m = None
+        if d is not None:
+            try:
+                m = CalibrationMap.from_dict(d)
+            except ConfigError as exc:
+                log.warning("the server's frequency calibration%s is unusable, merging raw frequencies: %s",
+                            where, exc.message)
+        found.append(m)
+    return found[0], found[1]

@@ -41,6 +41,7 @@ class PredictionRecord:
     merged_pose: int | None = None
     merged_voxels: dict[str, int] = field(default_factory=dict)
     merge_ms: float | None = None
+    occupied_only: bool = False  # the cube sent had no free voxel (its frequency takes that regime's map)
 
 
 @dataclass

@@ -10,6 +10,10 @@ RC and FC cubes pooled, since a server does not know which kind it is sent) and 
 - ``PATH`` (JSON): both maps, the expected calibration error (10 bins) and Brier score of each before and after
   on the fit data itself (in-sample: judge the maps on other data, e.g. with ``occdiff eval robustness``,
   which scores a card's maps beside the raw values), per cube kind, the machine;
+- where the data holds at least ``--min-occupied-only`` cubes with no observed free voxel (a dataset made
+  with ``--occupied-only``), a second pair of maps fitted on those cubes alone
+  (:data:`~occdiff.shared.calibration.OCCUPIED_ONLY`; the general maps are still fitted on every cube),
+  scored in-sample on them beside the general maps;
 - ``PATH`` with ``-reliability.png``: reliability diagrams before / after;
 - with ``--write``: the card's ``calibration`` (``probability``, ``frequency`` and a ``fit`` record of the
   data, split, cubes, voxels, samples, steps and sampler), so the server calibrates its probability cube
@@ -30,8 +34,8 @@ from typing import Any
 import numpy as np
 
 from occdiff.eval.robustness import Calibration
-from occdiff.shared.calibration import CalibrationMap
-from occdiff.shared.cube import OCCUPIED, UNKNOWN
+from occdiff.shared.calibration import OCCUPIED_ONLY, CalibrationMap, is_occupied_only
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 from occdiff.shared.errors import ConfigError
 
 __all__ = ["add_arguments", "run"]
@@ -53,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--threads", type=int, default=None, help="torch threads")
     a("--seed", type=int, default=0)
     a("--json", type=Path, required=True, help="results JSON; the reliability PNG goes beside it")
+    a("--min-occupied-only", type=int, default=40, metavar="N",
+      help="fit maps for cubes with no observed free voxel when the data has at least N of them (default 40; "
+           "0: never)")
     a("--write", action="store_true", help="store the fitted maps on the model's card")
 
 
@@ -76,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     for kind in ("rc", "fc"):
         cubes = load_cubes(args.data, args.split, kinds=(kind,), limit=args.limit)
-        raw[kind] = {"probability": [], "frequency": [], "outcome": []}
+        raw[kind] = {"probability": [], "frequency": [], "outcome": [], "occupied_only": []}
         with progress_bar(total=len(cubes["truth"]), desc=f"calibrate {kind}", unit="cube") as bar:
             for i, masks, prob in predict_cubes(engine, cubes["observed"], samples=args.samples, steps=steps,
                                                 sampler=sampler, seed=args.seed):
@@ -87,11 +94,20 @@ def run(args: argparse.Namespace) -> int:
                 for k in KINDS:
                     raw[kind][k].append(values[k].astype(np.float32))
                 raw[kind]["outcome"].append(y)
+                raw[kind]["occupied_only"].append(is_occupied_only(observed == FREE))
                 n_cubes += 1
                 bar.update(1)
     outcome = np.concatenate([y for parts in raw.values() for y in parts["outcome"]])
     maps = {k: CalibrationMap.fit(np.concatenate([p for parts in raw.values() for p in parts[k]]), outcome,
                                   bins=args.bins, min_voxels=args.min_voxels) for k in KINDS}
+    regime = {k: [p for parts in raw.values() for p, o in zip(parts[k], parts["occupied_only"], strict=True) if o]
+              for k in (*KINDS, "outcome")}
+    n_regime = len(regime["outcome"])
+    regime_maps: dict[str, CalibrationMap] = {}
+    if args.min_occupied_only and n_regime >= args.min_occupied_only:
+        y_regime = np.concatenate(regime["outcome"])
+        regime_maps = {k: CalibrationMap.fit(np.concatenate(regime[k]), y_regime, bins=args.bins,
+                                             min_voxels=args.min_voxels) for k in KINDS}
     scores: dict[str, Any] = {}
     for kind, parts in raw.items():
         y = np.concatenate(parts["outcome"])
@@ -102,12 +118,25 @@ def run(args: argparse.Namespace) -> int:
             before.add(p, y)
             after.add(maps[k](p), y)
             scores[kind][k] = {"before": before.result(), "after": after.result()}
+    if regime_maps:
+        y = np.concatenate(regime["outcome"])
+        scores[OCCUPIED_ONLY] = {}
+        for k in KINDS:
+            p = np.concatenate(regime[k])
+            cals = {"before": Calibration(), "general_map": Calibration(), "after": Calibration()}
+            cals["before"].add(p, y)
+            cals["general_map"].add(maps[k](p), y)
+            cals["after"].add(regime_maps[k](p), y)
+            scores[OCCUPIED_ONLY][k] = {when: c.result() for when, c in cals.items()}
     voxels = int(outcome.size)
     fit = {"data": str(args.data), "split": args.split, "cubes": n_cubes, "voxels": voxels,
            "samples": args.samples, "steps": steps, "sampler": sampler, "bins": args.bins,
-           "min_voxels": args.min_voxels, "seed": args.seed}
-    report = {"model": str(args.model), "model_id": engine.model_id, "fit": fit,
-              "maps": {k: m.to_dict() for k, m in maps.items()}, "in_sample": scores,
+           "min_voxels": args.min_voxels, "seed": args.seed, "occupied_only_cubes": n_regime,
+           "occupied_only_maps": bool(regime_maps)}
+    out_maps: dict[str, Any] = {k: m.to_dict() for k, m in maps.items()}
+    if regime_maps:
+        out_maps[OCCUPIED_ONLY] = {k: m.to_dict() for k, m in regime_maps.items()}
+    report = {"model": str(args.model), "model_id": engine.model_id, "fit": fit, "maps": out_maps, "in_sample": scores,
               "seconds": round(time.monotonic() - t0, 1), "machine": describe_machine()}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(report, indent=1))
@@ -116,16 +145,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"{kind}: " + ", ".join(f"{k} ECE {v['before']['ece']:.3f} -> {v['after']['ece']:.3f}, Brier "
                                       f"{v['before']['brier']:.4f} -> {v['after']['brier']:.4f}"
                                       for k, v in per.items()) + " (in-sample)")
+    if not regime_maps:
+        print(f"no occupied-only maps: {n_regime} cube(s) with no observed free voxel"
+              + (f" (fewer than --min-occupied-only {args.min_occupied_only})" if args.min_occupied_only else ""))
     if args.write:
         card = read_card(args.model)
-        card.calibration = {**{k: m.to_dict() for k, m in maps.items()}, "fit": fit}
+        card.calibration = {**out_maps, "fit": fit}
         path = write_card(args.model, type(card).from_dict(card.to_dict()))
         print(f"wrote the calibration maps to {path}")
     return 0
 
 
 def _figure(scores: dict[str, Any], stem: Path) -> None:
-    """``STEM-reliability.png``: occupied frequency against predicted probability, before and after."""
+    """``STEM-reliability.png``: occupied frequency against predicted probability, before and after (RC,
+    FC, and the occupied-only cubes under their own maps when there are some)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,11 +166,14 @@ def _figure(scores: dict[str, Any], stem: Path) -> None:
 
     fig, axes = plt.subplots(1, len(KINDS), figsize=(4.5 * len(KINDS), 4), squeeze=False)
     for ax, k in zip(axes[0], KINDS, strict=True):
-        for kind, colour in (("rc", "tab:blue"), ("fc", "tab:red")):
+        for kind, colour in (("rc", "tab:blue"), ("fc", "tab:red"), (OCCUPIED_ONLY, "tab:green")):
+            if kind not in scores:
+                continue
             for when, style in (("before", "o:"), ("after", "s-")):
                 bins = [b for b in scores[kind][k][when]["bins"] if b["voxels"]]
+                name = "occupied-only, own map" if kind == OCCUPIED_ONLY else kind.upper()
                 ax.plot([b["mean_p"] for b in bins], [b["freq"] for b in bins], style, color=colour,
-                        label=f"{kind.upper()} {when} (ECE {scores[kind][k][when]['ece']:.3f})")
+                        label=f"{name} {when} (ECE {scores[kind][k][when]['ece']:.3f})")
         ax.plot([0, 1], [0, 1], "k:", lw=1)
         ax.set_xlabel(f"predicted probability ({k})")
         ax.set_ylabel("observed frequency of occupied")

@@ -13,7 +13,9 @@ occupied-only observations, coarser source maps, see :mod:`occdiff.sim.variants`
 - diversity where nothing was observed: the share of unobserved in-world voxels on which the ``K``
   samples disagree, and the IoU between every pair of samples there (the paper's Fig. 7);
 - calibration on unobserved in-world voxels of the per-voxel sample frequency read as a probability, and
-  of the model's probability cube (its first-step clean estimate, what the server returns on request):
+  of the model's probability cube (its first-step clean estimate, what the server returns on request),
+  raw and through the card's calibration maps (a cube with no observed free voxel through the card's
+  occupied-only maps where it has them, as the server and the robot apply them):
   expected calibration error over 10 equal-width bins and the Brier score, beside the geometric
   completion's Brier score (its 0/1 guess read as a probability); and a reliability diagram. With the
   probability cube, PMM of one prediction (``pmm_probability``: one update by the voxel's probability)
@@ -37,7 +39,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.shared.calibration import CalibrationMap, bin_counts
+from occdiff.shared.calibration import CalibrationMap, CardCalibration, bin_counts
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
 __all__ = ["Calibration", "add_arguments", "interval", "pmm_vote", "predict_cubes", "run", "score_calibrated",
@@ -284,7 +286,8 @@ def run(args: argparse.Namespace) -> int:
     for model_dir in args.model:
         # the network's own probability cube; the card's calibration maps are applied here, beside it
         engine = Engine.from_dir(model_dir, device="cpu", threads=args.threads, max_batch_samples=20, calibrate=False)
-        maps = {k: CalibrationMap.from_dict(v) for k, v in engine.card.calibration.items() if k != "fit"}
+        card_maps = CardCalibration.from_dict(engine.card.calibration)
+        maps = card_maps.maps  # the kinds scored; a cube with no observed free voxel takes its regime's map
         steps = args.steps or engine.default_steps
         sampler = args.sampler or ("ddpm" if "ddpm" in engine.samplers else engine.samplers[0])
         entry: dict[str, Any] = {"model_id": engine.model_id, "steps": steps, "sampler": sampler, "variants": {},
@@ -303,8 +306,9 @@ def run(args: argparse.Namespace) -> int:
                     yaws.append(round(yaw, 2))
                     scores.append(score_cube(cubes["truth"][i], cubes["observed"][i], masks, geo[i], freq_cal,
                                              geo_cal, prob, prob_cal))
-                    scores[-1].update(score_calibrated(cubes["truth"][i], cubes["observed"][i], masks, prob, maps,
-                                                       cals))
+                    obs = cubes["observed"][i]
+                    cube_maps = {k: card_maps.for_cube(k, obs == FREE) or m for k, m in maps.items()}
+                    scores[-1].update(score_calibrated(cubes["truth"][i], obs, masks, prob, cube_maps, cals))
                 per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal, cals)
                 if args.align:
                     per_kind[kind]["align_yaw_deg"] = yaws

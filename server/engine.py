@@ -21,7 +21,7 @@ from occdiff.model.devices import DeviceSettings, Precision, configure_threads, 
 from occdiff.model.sampler import row_generators, sample_inpainting
 from occdiff.model.unet import ModelCard, load_model
 from occdiff.server.jobs import Job
-from occdiff.shared.calibration import CalibrationMap
+from occdiff.shared.calibration import CalibrationMap, CardCalibration, is_occupied_only
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import ConflictingVoxels, FieldValueError, GeometryError, ShapeMismatch
 
@@ -48,7 +48,9 @@ class Engine:
             casts a copy of the weights, see :meth:`DeviceSettings.for_device`).
         channels_last: NHWC tensors (``None``: on for CUDA and CPU bf16, off for CPU float32).
         calibrate: pass the probability cube through the card's ``calibration.probability`` map, when
-            the card has one (False: the network's own estimate, what a calibration is fitted on).
+            the card has one, and a cube with no observed free voxel through the card's occupied-only
+            map when it has that (:class:`~occdiff.shared.calibration.CardCalibration`; False: the
+            network's own estimate, what a calibration is fitted on).
     """
 
     def __init__(self, unet: Any, card: ModelCard, *, device: str | torch.device = "auto", threads: int | None = None,
@@ -69,8 +71,9 @@ class Engine:
         self.max_batch_samples: int = max_batch_samples
         self.compiled = compile
         self.unet = prepare_unet(unet, self.settings, compile=compile)
-        cal = card.calibration.get("probability") if calibrate else None
-        self.calibration: CalibrationMap | None = CalibrationMap.from_dict(cal) if cal is not None else None
+        maps = CardCalibration.from_dict(card.calibration) if calibrate else CardCalibration()
+        self.calibration: CalibrationMap | None = maps.get("probability")
+        self.calibration_occupied_only: CalibrationMap | None = maps.get("probability", occupied_only=True)
 
     @classmethod
     def from_dir(cls, path: str | Path, **kwargs: Any) -> Engine:
@@ -117,7 +120,8 @@ class Engine:
         noise level: its mean occupancy given the observations) read in the card's value encoding as
         ``(x0 - free) / (occupied - free)``, clipped to [0, 1] and averaged over the job's samples (for a
         model with a ``"noise"`` block, whose first estimates are draws, that average is their mean), then
-        passed through the card's calibration map (:attr:`calibration`) when it has one; observed voxels
+        passed through the card's calibration map (:attr:`calibration`, or :attr:`calibration_occupied_only`
+        for a job with no observed free voxel) when it has one; observed voxels
         are exactly 0 (free) or 1 (occupied).
         """
         masks, probability = self._run(jobs, on_step, probability=True)
@@ -156,7 +160,6 @@ class Engine:
             at += job.n_samples
         probs: list[FloatArray | None] = [None] * len(jobs)
         if want:
-            calibrate = self.calibration
             enc = self.card.value_encoding
             lo, hi = float(enc["free"]), float(enc["occupied"])
             x0 = torch.cat(first_x0)
@@ -165,6 +168,8 @@ class Engine:
                 if job.probability:
                     p = ((x0[at:at + job.n_samples].mean(dim=0) - lo) / (hi - lo)).clamp(0.0, 1.0)
                     p_np = p.cpu().numpy().astype(np.float32, copy=False)
+                    calibrate = (self.calibration_occupied_only if is_occupied_only(job.free)
+                                 else self.calibration)
                     if calibrate is not None:
                         p_np = calibrate(p_np)
                     p_np = np.where(occ_jobs[j].cpu().numpy(), np.float32(1.0),

@@ -9,13 +9,17 @@ and holding the end values beyond them.
 
 The model card stores the maps (``calibration``: ``{"probability": {...}, "frequency": {...}}`` as
 :meth:`CalibrationMap.to_dict`); the server applies ``probability`` to the probability cube it returns,
-and a robot that merges by the samples' frequency applies ``frequency`` to it. numpy only.
+and a robot that merges by the samples' frequency applies ``frequency`` to it. A card may also hold maps
+for one input regime, ``"occupied_only": {"probability": {...}, "frequency": {...}}``: cubes whose
+observation has no free voxel (running maps kept without free space, as many map exports are), on which a
+model's probabilities are off in another way than on cubes with free space. :class:`CardCalibration` picks
+the map for a cube. numpy only.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -23,9 +27,11 @@ import numpy.typing as npt
 
 from occdiff.shared.errors import ConfigError
 
-__all__ = ["CALIBRATION_KINDS", "CalibrationMap", "bin_counts", "check_calibration"]
+__all__ = ["CALIBRATION_KINDS", "OCCUPIED_ONLY", "CalibrationMap", "CardCalibration", "bin_counts",
+           "check_calibration", "is_occupied_only"]
 
 CALIBRATION_KINDS = ("probability", "frequency")  # what a card's ``calibration`` may hold maps for
+OCCUPIED_ONLY = "occupied_only"  # the regime of cubes whose observation holds no free voxel
 
 
 @dataclass(frozen=True)
@@ -160,16 +166,59 @@ def _pool_adjacent_violators(values: npt.NDArray[np.float64], weights: npt.NDArr
 
 
 def check_calibration(d: Any) -> dict[str, Any]:
-    """Validate a card's ``calibration`` object: optional maps under :data:`CALIBRATION_KINDS` and an
-    optional ``fit`` record (how and on what they were fitted). Returns it unchanged; raises
-    :class:`ConfigError`."""
+    """Validate a card's ``calibration`` object: optional maps under :data:`CALIBRATION_KINDS`, optional
+    maps for occupied-only cubes under :data:`OCCUPIED_ONLY` (an object with the same keys) and an optional
+    ``fit`` record (how and on what they were fitted). Returns it unchanged; raises :class:`ConfigError`."""
     if not isinstance(d, dict):
         raise ConfigError(f"calibration must be an object, got {type(d).__name__}", field="calibration")
-    unknown = sorted(set(d) - set(CALIBRATION_KINDS) - {"fit"})
+    unknown = sorted(set(d) - set(CALIBRATION_KINDS) - {"fit", OCCUPIED_ONLY})
     if unknown:
-        raise ConfigError(f"calibration: unknown field(s) {unknown} (maps: {list(CALIBRATION_KINDS)}, and 'fit')",
-                          field="calibration")
+        raise ConfigError(f"calibration: unknown field(s) {unknown} (maps: {list(CALIBRATION_KINDS)}, "
+                          f"{OCCUPIED_ONLY!r} and 'fit')", field="calibration")
     for kind in CALIBRATION_KINDS:
         if kind in d:
             CalibrationMap.from_dict(d[kind])
+    if OCCUPIED_ONLY in d:
+        regime = d[OCCUPIED_ONLY]
+        if not isinstance(regime, dict):
+            raise ConfigError(f"calibration.{OCCUPIED_ONLY} must be an object of maps, got "
+                              f"{type(regime).__name__}", field="calibration")
+        unknown = sorted(set(regime) - set(CALIBRATION_KINDS))
+        if unknown:
+            raise ConfigError(f"calibration.{OCCUPIED_ONLY}: unknown field(s) {unknown} (maps: "
+                              f"{list(CALIBRATION_KINDS)})", field="calibration")
+        for m in regime.values():
+            CalibrationMap.from_dict(m)
     return d
+
+
+def is_occupied_only(free: npt.ArrayLike) -> bool:
+    """Whether a cube is in the occupied-only regime: its observed-free mask (bool, any shape) is empty."""
+    return not bool(np.any(free))
+
+
+@dataclass(frozen=True)
+class CardCalibration:
+    """A card's calibration maps: ``maps[kind]`` for every cube, ``occupied_only[kind]`` for cubes with no
+    observed free voxel (:func:`is_occupied_only`). :meth:`get` falls back to the general map where the
+    regime has none."""
+
+    maps: dict[str, CalibrationMap] = field(default_factory=dict)
+    occupied_only: dict[str, CalibrationMap] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> CardCalibration:
+        """From a card's ``calibration`` object (``{}`` gives no maps); raises :class:`ConfigError`."""
+        check_calibration(d)
+        return cls({k: CalibrationMap.from_dict(d[k]) for k in CALIBRATION_KINDS if k in d},
+                   {k: CalibrationMap.from_dict(v) for k, v in d.get(OCCUPIED_ONLY, {}).items()})
+
+    def get(self, kind: str, *, occupied_only: bool = False) -> CalibrationMap | None:
+        """The map of ``kind`` for a cube of the regime (None: leave the probability as it is)."""
+        if occupied_only and kind in self.occupied_only:
+            return self.occupied_only[kind]
+        return self.maps.get(kind)
+
+    def for_cube(self, kind: str, free: npt.ArrayLike) -> CalibrationMap | None:
+        """:meth:`get` for the cube whose observed-free mask is ``free``."""
+        return self.get(kind, occupied_only=is_occupied_only(free))

@@ -695,33 +695,42 @@ def test_pmm_with_the_servers_probability_cube(world, server):
 def test_a_calibrated_card_reaches_the_robot_through_a_real_server(tmp_path, world):
     """A card with calibration maps behind a real ``occdiff serve``: ``GET /v1/model`` carries the maps (not
     the fit record), the probability cube it serves is calibrated (a constant map gives a constant cube on
-    unobserved voxels), and a robot merging by frequency passes the samples' fraction through its map."""
+    unobserved voxels; a cube with no free voxel takes the occupied-only map), and a robot merging by
+    frequency passes the samples' fraction through its map (its cubes have free voxels: the general one)."""
     import httpx
 
     from occdiff.client.mapping.merge import sample_frequency
     from occdiff.client.transports import ClientConfig, PredictionClient
-    from occdiff.shared.cube import CubeGeometry
+    from occdiff.shared.calibration import CalibrationMap
+    from occdiff.shared.cube import FREE, UNKNOWN, CubeGeometry
     from occdiff.shared.protocol import PredictRequest, PredictResponse, decode, encode
     from occdiff.testing import free_port, save_untrained_model, start_test_server
 
     flat = {"x": [0.0, 1.0], "y": [0.3, 0.3]}  # every probability -> 0.3
     freq = {"x": [0.0, 0.5, 1.0], "y": [0.1, 0.2, 0.9]}
+    regime = {"probability": {"x": [0.0, 1.0], "y": [0.6, 0.6]}, "frequency": {"x": [0.0, 1.0], "y": [0.0, 0.5]}}
     model = save_untrained_model(tmp_path / "cal", model_id="tiny-cal", default_steps=2,
-                                 calibration={"probability": flat, "frequency": freq, "fit": {"cubes": 1}})
+                                 calibration={"probability": flat, "frequency": freq, "occupied_only": regime,
+                                              "fit": {"cubes": 1}})
     srv = start_test_server(model, http_port=free_port(), zenoh_endpoint=f"tcp/127.0.0.1:{free_port()}",
                             server_id="cal-it", log_dir=tmp_path / "serve")
     try:
         info = httpx.get(f"{srv.url}/v1/model", timeout=10).json()
-        assert info["calibration"] == {"probability": flat, "frequency": freq} and info["probability"] is True
+        assert info["calibration"] == {"probability": flat, "frequency": freq, "occupied_only": regime}
+        assert info["probability"] is True
         geo = CubeGeometry.from_dict(info["geometry"])
-        cube = np.zeros(geo.shape, np.uint8)  # all unknown
-        req = PredictRequest.from_cube(cube, request_id="r1", robot_id="cal", geometry=geo, origin=(0, 0, 0),
-                                       n_samples=2, probability=True)
-        reply = httpx.post(f"{srv.url}/v1/predict", content=encode(req), timeout=30,
-                           headers={"content-type": "application/x-msgpack"})
-        resp = decode(reply.content)
-        assert isinstance(resp, PredictResponse)
-        assert np.allclose(resp.probability_cube(), 0.3, atol=1 / 255)
+        cube = np.zeros(geo.shape, np.uint8)  # all unknown: no free voxel, the occupied-only regime
+        with_free = cube.copy()
+        with_free[0, 0, 0] = FREE
+        for rid, sent, want in (("r1", cube, 0.6), ("r2", with_free, 0.3)):
+            req = PredictRequest.from_cube(sent, request_id=rid, robot_id="cal", geometry=geo, origin=(0, 0, 0),
+                                           n_samples=2, probability=True)
+            reply = httpx.post(f"{srv.url}/v1/predict", content=encode(req), timeout=30,
+                               headers={"content-type": "application/x-msgpack"})
+            resp = decode(reply.content)
+            assert isinstance(resp, PredictResponse)
+            got = resp.probability_cube()
+            assert np.allclose(got[sent == UNKNOWN], want, atol=1 / 255), rid
 
         lidar = LidarSettings(columns=256)
         frames = cycle(list(SimulatedSource(world, lidar, max_frames=6)))
@@ -738,7 +747,24 @@ def test_a_calibrated_card_reaches_the_robot_through_a_real_server(tmp_path, wor
             m.merge = spy
             _drive(loop, frames, lambda: bool(seen), 60)
         assert loop.frequency_calibration is not None and loop.frequency_calibration.y == (0.1, 0.2, 0.9)
+        assert loop.frequency_calibration_occupied_only == CalibrationMap.from_dict(regime["frequency"])
+        assert not any(r.occupied_only for r in loop.predictions.values())
         samples, prob = seen[0]
         assert np.allclose(prob, np.interp(sample_frequency(samples), freq["x"], freq["y"]), atol=1e-6)
     finally:
         srv.kill()
+
+
+def test_the_robot_reads_the_servers_frequency_maps_and_drops_one_that_does_not_parse(caplog):
+    from occdiff.client.robot import _frequency_maps
+    from occdiff.shared.calibration import CalibrationMap
+
+    good = {"x": [0.0, 1.0], "y": [0.1, 0.9]}
+    assert _frequency_maps(None) == (None, None) and _frequency_maps({}) == (None, None)
+    general, regime = _frequency_maps({"frequency": good, "occupied_only": {"frequency": {"x": [0.0, 1.0],
+                                                                                          "y": [0.0, 0.5]}}})
+    assert general == CalibrationMap.from_dict(good) and regime is not None and regime.y == (0.0, 0.5)
+    general, regime = _frequency_maps({"frequency": good, "occupied_only": {"frequency": {"x": [1.0, 0.0],
+                                                                                          "y": [0.0, 0.5]}}})
+    assert general is not None and regime is None
+    assert "frequency calibration (occupied_only) is unusable" in caplog.text

@@ -83,3 +83,49 @@ def test_cli_refuses_what_cannot_be_fitted(tmp_path, capsys):
     assert main(base + ["--bins", "1"]) == 2
     assert "--bins must be in [2, 1000]" in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()
+
+
+@pytest.mark.slow
+def test_cli_fits_occupied_only_maps_that_the_server_and_the_robustness_run_use(tmp_path, capsys):
+    """Cubes with no observed free voxel get maps of their own (fitted on them alone) when there are at
+    least ``--min-occupied-only`` of them; the card keeps them, the engine applies them to such cubes and
+    ``occdiff eval robustness`` scores a card that has them."""
+    pytest.importorskip("torch")
+    from occdiff.model.unet import read_card
+    from occdiff.server.engine import Engine
+    from occdiff.shared.cube import FREE
+    from occdiff.testing import save_untrained_model
+
+    model = save_untrained_model(tmp_path / "tiny", model_id="tiny-cal", default_steps=2)
+    data = _write_dataset(tmp_path / "data", split="val")
+    truth = corridor_truth()
+    occ_only = corridor_observed(truth)
+    occ_only[occ_only == FREE] = UNKNOWN
+    np.savez_compressed(data / "val" / "shard-00002.npz", origin=np.zeros((3, 3), np.int64),
+                        world=np.zeros(3, np.int32), truth=np.stack([truth] * 3), observed=np.stack([occ_only] * 3),
+                        kind=np.array([0, 1, 1], np.uint8))
+    out = tmp_path / "cal.json"
+    args = ["eval", "calibrate", "--model", str(model), "--data", str(data), "--samples", "2", "--threads", "1",
+            "--min-voxels", "1", "--json", str(out)]
+    assert main(args + ["--min-occupied-only", "4"]) == 0  # 3 such cubes: too few
+    res = json.loads(out.read_text())
+    assert "occupied_only" not in res["maps"] and res["fit"]["occupied_only_cubes"] == 3
+    assert "no occupied-only maps: 3 cube(s)" in capsys.readouterr().out
+
+    assert main(args + ["--min-occupied-only", "3", "--write"]) == 0
+    res = json.loads(out.read_text())
+    assert res["fit"]["occupied_only_maps"] is True and res["fit"]["cubes"] == 8
+    regime = res["in_sample"]["occupied_only"]["probability"]
+    assert regime["after"]["voxels"] == regime["before"]["voxels"] > 0
+    assert regime["after"]["ece"] <= regime["general_map"]["ece"] + 1e-9  # fitted on them: no worse in-sample
+    card = read_card(model)
+    assert card.calibration["occupied_only"] == res["maps"]["occupied_only"]
+    engine = Engine.from_dir(model, device="cpu", threads=1)
+    assert engine.calibration_occupied_only == CalibrationMap.from_dict(res["maps"]["occupied_only"]["probability"])
+
+    _write_dataset(data, split="test")
+    rob = tmp_path / "r.json"
+    assert main(["eval", "robustness", "--data", f"base={data}", "--model", str(model), "--samples", "2",
+                 "--limit", "2", "--threads", "1", "--json", str(rob)]) == 0
+    rc = json.loads(rob.read_text())["models"][str(model)]["variants"]["base"]["rc"]
+    assert rc["iou_pmm_probability_calibrated"]["n"] == 2

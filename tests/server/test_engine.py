@@ -265,6 +265,32 @@ def test_the_cards_calibration_map_shapes_the_probability_cube(model_dir: Path, 
     assert np.all(p_cal[asking.occupied] == 1.0) and np.all(p_cal[asking.free] == 0.0)
 
 
+def test_a_cube_with_no_free_voxel_takes_the_cards_occupied_only_map(model_dir: Path) -> None:
+    """The card's occupied-only probability map applies to a job whose observation has no free voxel, the
+    general map to the others, in one batch; without a regime map both take the general one."""
+    from dataclasses import replace
+
+    from occdiff.model.unet import load_model
+    from occdiff.shared.calibration import CalibrationMap
+
+    unet, card = load_model(model_dir)
+    general, regime = CalibrationMap((0.0, 1.0), (0.2, 0.2)), CalibrationMap((0.0, 1.0), (0.7, 0.7))
+    card.calibration = {"probability": general.to_dict(), "occupied_only": {"probability": regime.to_dict()}}
+    engine = Engine(unet, card, device="cpu", threads=1, max_batch_samples=3)
+    assert engine.calibration == general and engine.calibration_occupied_only == regime
+    with_free = replace(job(5, 2), probability=True)
+    occupied_only = replace(with_free, free=np.zeros_like(with_free.free), seed=6)
+    (_, p_free), (m_occ, p_occ) = engine.run_with_probability([with_free, occupied_only])
+    assert np.allclose(p_free[~(with_free.occupied | with_free.free)], 0.2, atol=1e-6)
+    assert np.allclose(p_occ[~occupied_only.occupied], 0.7, atol=1e-6)
+    assert np.all(m_occ[:, occupied_only.occupied])
+    card.calibration = {"probability": general.to_dict()}
+    plain = Engine(unet, card, device="cpu", threads=1, max_batch_samples=3)
+    assert plain.calibration_occupied_only == general
+    (_, p_plain), = plain.run_with_probability([occupied_only])
+    assert np.allclose(p_plain[~occupied_only.occupied], 0.2, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_bench_engine_times_compiled_beside_eager(tmp_path: Path) -> None:
     """``--compile off,on``: the eager and the torch.compile'd engine in one run, with the speed-up."""

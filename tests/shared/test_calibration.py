@@ -83,3 +83,29 @@ def test_the_card_carries_and_checks_its_calibration():
     with pytest.raises(ModelError, match="calibration") as exc:
         make_card("t", "tiny", calibration={"probability": {"x": [0.9, 0.1], "y": [0.1, 0.2]}})
     assert exc.value.field == "calibration"
+
+
+def test_occupied_only_maps_are_checked_and_chosen_by_the_cubes_free_voxels():
+    from occdiff.shared.calibration import OCCUPIED_ONLY, CardCalibration, is_occupied_only
+
+    general = CalibrationMap((0.0, 1.0), (0.1, 0.9))
+    regime = CalibrationMap((0.0, 1.0), (0.0, 0.5))
+    d = {"probability": general.to_dict(), "frequency": general.to_dict(),
+         OCCUPIED_ONLY: {"probability": regime.to_dict()}, "fit": {"cubes": 2}}
+    assert check_calibration(d) is d
+    cc = CardCalibration.from_dict(d)
+    free = np.zeros((2, 3, 3), bool)
+    assert is_occupied_only(free) and not is_occupied_only(free | (np.arange(18).reshape(free.shape) == 5))
+    assert cc.for_cube("probability", free) == regime  # no free voxel: the regime's map
+    free[0, 0, 0] = True
+    assert cc.for_cube("probability", free) == general
+    assert cc.get("frequency", occupied_only=True) == general  # the regime has no frequency map: fall back
+    assert CardCalibration.from_dict({}).get("probability", occupied_only=True) is None
+    for bad, text in [({OCCUPIED_ONLY: [1]}, "must be an object of maps"),
+                      ({OCCUPIED_ONLY: {"probabilty": regime.to_dict()}}, "unknown field"),
+                      ({OCCUPIED_ONLY: {"frequency": {"x": [0.5, 0.1], "y": [0.1, 0.2]}}}, "strictly increasing"),
+                      ({"occupied": {}}, "unknown field")]:
+        with pytest.raises(ConfigError, match=text):
+            check_calibration(bad)
+        with pytest.raises(ConfigError):
+            CardCalibration.from_dict(bad)
