@@ -57,8 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--threads", type=int, default=None, help="torch threads")
     a("--seed", type=int, default=0)
     a("--json", type=Path, required=True, help="results JSON; the reliability PNG goes beside it")
-    a("--min-occupied-only", type=int, default=40, metavar="N",
-      help="fit maps for cubes with no observed free voxel when the data has at least N of them (default 40; "
+    a("--min-occupied-only", type=int, default=20, metavar="N",
+      help="fit maps for cubes with no observed free voxel when the data has at least N of them (default 20; "
            "0: never)")
     a("--write", action="store_true", help="store the fitted maps on the model's card")
 
