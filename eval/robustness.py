@@ -15,7 +15,8 @@ occupied-only observations, coarser source maps, see :mod:`occdiff.sim.variants`
 - calibration on unobserved in-world voxels of the per-voxel sample frequency read as a probability, and
   of the model's probability cube (its first-step clean estimate, what the server returns on request),
   raw and through the card's calibration maps (a cube with no observed free voxel through the card's
-  occupied-only maps where it has them, as the server and the robot apply them):
+  occupied-only maps where it has them, as the server and the robot apply them; ``occupied_only`` per kind
+  scores those cubes alone):
   expected calibration error over 10 equal-width bins and the Brier score, beside the geometric
   completion's Brier score (its 0/1 guess read as a probability); and a reliability diagram. With the
   probability cube, PMM of one prediction (``pmm_probability``: one update by the voxel's probability)
@@ -39,10 +40,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from occdiff.shared.calibration import CalibrationMap, CardCalibration, bin_counts
+from occdiff.shared.calibration import CalibrationMap, CardCalibration, bin_counts, is_occupied_only
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
-__all__ = ["Calibration", "add_arguments", "interval", "pmm_vote", "predict_cubes", "run", "score_calibrated",
+__all__ = ["Calibration", "add_arguments", "add_unobserved", "interval", "pmm_vote", "predict_cubes", "run", "score_calibrated",
            "score_cube"]
 
 BoolArray = npt.NDArray[np.bool_]
@@ -154,6 +155,22 @@ def score_calibrated(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint
         if kind in cals and unobserved.any():
             cals[kind].add(p[unobserved], occ[unobserved])
     return out
+
+
+def add_unobserved(cals: dict[str, Calibration], truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8],
+                   samples: BoolArray, probability: npt.NDArray[np.floating[Any]],
+                   maps: dict[str, CalibrationMap]) -> None:
+    """Add one cube's unobserved in-world voxels to ``cals``: ``frequency`` (the samples' occupied fraction)
+    and ``probability`` (the probability cube) as they are, and ``<kind>_calibrated`` through ``maps``."""
+    unobserved = (truth != UNKNOWN) & (observed == UNKNOWN)
+    if not unobserved.any():
+        return
+    y = truth[unobserved] == OCCUPIED
+    raw = {"frequency": samples[:, unobserved].mean(axis=0), "probability": np.asarray(probability)[unobserved]}
+    for kind, values in raw.items():
+        cals[kind].add(values, y)
+        if kind in maps:
+            cals[f"{kind}_calibrated"].add(maps[kind](values), y)
 
 
 def predict_cubes(engine: Any, observed: npt.NDArray[np.uint8], *, samples: int, steps: int, sampler: str,
@@ -298,6 +315,8 @@ def run(args: argparse.Namespace) -> int:
                 cubes = load_cubes(path, args.split, kinds=(kind,), limit=args.limit)
                 freq_cal, geo_cal, prob_cal = Calibration(), Calibration(), Calibration()
                 cals = {k: Calibration() for k in maps}
+                oo_cals = {n: Calibration() for n in ("frequency", "probability", *(f"{k}_calibrated" for k in maps))}
+                n_oo = 0
                 scores = []
                 t0 = time.monotonic()
                 geo = geometric_completion(cubes["observed"])
@@ -309,7 +328,14 @@ def run(args: argparse.Namespace) -> int:
                     obs = cubes["observed"][i]
                     cube_maps = {k: card_maps.for_cube(k, obs == FREE) or m for k, m in maps.items()}
                     scores[-1].update(score_calibrated(cubes["truth"][i], obs, masks, prob, cube_maps, cals))
+                    if is_occupied_only(obs == FREE):
+                        n_oo += 1
+                        add_unobserved(oo_cals, cubes["truth"][i], obs, masks, prob, cube_maps)
                 per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal, cals)
+                if n_oo:
+                    per_kind[kind]["occupied_only"] = {
+                        "cubes": n_oo, **{f"calibration_{n}": {k: v for k, v in c.result().items() if k != "bins"}
+                                          for n, c in oo_cals.items()}}
                 if args.align:
                     per_kind[kind]["align_yaw_deg"] = yaws
                 per_kind[kind]["seconds"] = round(time.monotonic() - t0, 1)

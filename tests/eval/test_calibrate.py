@@ -128,4 +128,11 @@ def test_cli_fits_occupied_only_maps_that_the_server_and_the_robustness_run_use(
     assert main(["eval", "robustness", "--data", f"base={data}", "--model", str(model), "--samples", "2",
                  "--limit", "2", "--threads", "1", "--json", str(rob)]) == 0
     rc = json.loads(rob.read_text())["models"][str(model)]["variants"]["base"]["rc"]
-    assert rc["iou_pmm_probability_calibrated"]["n"] == 2
+    assert rc["iou_pmm_probability_calibrated"]["n"] == 2 and "occupied_only" not in rc  # the test split has none
+
+    assert main(["eval", "robustness", "--data", f"val={data}", "--split", "val", "--model", str(model), "--samples",
+                 "2", "--threads", "1", "--json", str(rob)]) == 0
+    fc = json.loads(rob.read_text())["models"][str(model)]["variants"]["val"]["fc"]
+    oo = fc["occupied_only"]
+    assert oo["cubes"] == 2 and oo["calibration_probability_calibrated"]["voxels"] == oo["calibration_frequency"]["voxels"]
+    assert 0 < oo["calibration_probability"]["voxels"] < fc["calibration_probability"]["voxels"]
