@@ -24,6 +24,9 @@ TARGETS: dict[str, tuple[str, str]] = {
     "calibrate": ("occdiff.eval.calibrate",
                   "fit a model's calibration maps (probability cube, sample frequency) on held-out cubes and "
                   "store them on its card"),
+    "threshold": ("occdiff.eval.threshold",
+                  "choose a model card's threshold for K samples merged by PMM on validation cubes and store it "
+                  "on its card"),
     "slab": ("occdiff.eval.slab",
              "sensor-only and geometric IoU of held-out buildings scored with and without the voxel under the "
              "floor's surface, which no sensor sees"),

@@ -43,8 +43,8 @@ import numpy.typing as npt
 from occdiff.shared.calibration import CalibrationMap, CardCalibration, bin_counts, is_occupied_only
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
-__all__ = ["Calibration", "add_arguments", "add_unobserved", "interval", "pmm_vote", "predict_cubes", "run", "score_calibrated",
-           "score_cube"]
+__all__ = ["Calibration", "add_arguments", "add_unobserved", "interval", "masked_iou", "parse_data", "pmm_vote",
+           "predict_cubes", "run", "score_calibrated", "score_cube"]
 
 BoolArray = npt.NDArray[np.bool_]
 N_BINS = 10
@@ -60,7 +60,8 @@ def pmm_vote(observed: npt.NDArray[np.uint8], samples: BoolArray, p_occupied: fl
     return np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, log_odds > 0))
 
 
-def _iou(pred: BoolArray, truth: BoolArray, mask: BoolArray) -> float:
+def masked_iou(pred: BoolArray, truth: BoolArray, mask: BoolArray) -> float:
+    """IoU of ``pred`` and ``truth`` over the voxels of ``mask`` (1 where both are empty there)."""
     p, t = pred[mask], truth[mask]
     union = np.count_nonzero(p | t)
     return float(np.count_nonzero(p & t) / union) if union else 1.0
@@ -110,21 +111,21 @@ def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], sa
     unobserved = inside & (observed == UNKNOWN)
     k = len(samples)
     out: dict[str, Any] = {
-        "iou_sensor": _iou(observed == OCCUPIED, occ, inside),
-        "iou_geometric": _iou(geometric, occ, inside),
-        "iou_sample": _iou(samples[0], occ, inside),
-        "iou_pmm": _iou(pmm_vote(observed, samples), occ, inside),
+        "iou_sensor": masked_iou(observed == OCCUPIED, occ, inside),
+        "iou_geometric": masked_iou(geometric, occ, inside),
+        "iou_sample": masked_iou(samples[0], occ, inside),
+        "iou_pmm": masked_iou(pmm_vote(observed, samples), occ, inside),
         "unobserved_share": float(np.count_nonzero(unobserved) / max(1, np.count_nonzero(inside))),
     }
     if probability is not None:
         prob_occ = np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, probability > 0.5))
-        out["iou_pmm_probability"] = _iou(prob_occ, occ, inside)
+        out["iou_pmm_probability"] = masked_iou(prob_occ, occ, inside)
     n_un = int(np.count_nonzero(unobserved))
     if k >= 2 and n_un:
         s = samples[:, unobserved]
         votes = s.sum(axis=0)
         out["disagree"] = float(np.count_nonzero((votes > 0) & (votes < k)) / n_un)
-        out["pairwise_iou"] = [_iou(s[a], s[b], np.ones(n_un, bool)) for a in range(k) for b in range(a + 1, k)]
+        out["pairwise_iou"] = [masked_iou(s[a], s[b], np.ones(n_un, bool)) for a in range(k) for b in range(a + 1, k)]
     if n_un:
         freq = samples[:, unobserved].mean(axis=0)
         if frequency_cal is not None:
@@ -151,7 +152,7 @@ def score_calibrated(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint
     for kind, cmap in maps.items():
         p = cmap(raw[kind])
         merged = np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, p > 0.5))
-        out[f"iou_pmm_{kind}_calibrated"] = _iou(merged, occ, inside)
+        out[f"iou_pmm_{kind}_calibrated"] = masked_iou(merged, occ, inside)
         if kind in cals and unobserved.any():
             cals[kind].add(p[unobserved], occ[unobserved])
     return out
@@ -272,7 +273,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--json", type=Path, required=True, help="results JSON; the PNGs go beside it")
 
 
-def _parse_data(items: list[str]) -> list[tuple[str, Path]]:
+def parse_data(items: list[str]) -> list[tuple[str, Path]]:
+    """``--data NAME=DIR`` values as ``(name, path)``; raises :class:`ConfigError` for a bad one."""
     from occdiff.shared.errors import ConfigError
 
     out = []
@@ -292,7 +294,7 @@ def run(args: argparse.Namespace) -> int:
     from occdiff.model.devices import describe_machine
     from occdiff.server.engine import Engine
 
-    datasets = _parse_data(args.data)
+    datasets = parse_data(args.data)
     if args.samples < 1:
         from occdiff.shared.errors import ConfigError
 

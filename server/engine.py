@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from occdiff.model.devices import DeviceSettings, Precision, configure_threads, prepare_unet, select_device
-from occdiff.model.sampler import row_generators, sample_inpainting
+from occdiff.model.sampler import inpaint_values, row_generators, sample_inpainting
 from occdiff.model.unet import ModelCard, load_model
 from occdiff.server.jobs import Job
 from occdiff.shared.calibration import CalibrationMap, CardCalibration, is_occupied_only
@@ -111,6 +111,13 @@ class Engine:
         observed voxel kept exactly. ``on_step(step_index)`` is called after every diffusion step."""
         return self._run(jobs, on_step, probability=False)[0]
 
+    def run_values(self, jobs: Sequence[Job]) -> list[FloatArray]:
+        """As :meth:`run` before the card's threshold: per job ``(n_samples, nz, nx, ny)`` float32, each
+        sample's final clean cube in the card's value encoding, observed voxels at exactly their
+        observations' values. ``values > card.threshold`` is what :meth:`run` returns (what
+        ``occdiff eval threshold`` chooses the threshold on)."""
+        return self._run(jobs, None, probability=False, values=True)[0]
+
     def run_with_probability(self, jobs: Sequence[Job], *,
                              on_step: Any = None) -> list[tuple[BoolArray, FloatArray | None]]:
         """As :meth:`run`, and for each job whose ``probability`` is set its per-voxel probability of
@@ -127,8 +134,8 @@ class Engine:
         masks, probability = self._run(jobs, on_step, probability=True)
         return list(zip(masks, probability, strict=True))
 
-    def _run(self, jobs: Sequence[Job], on_step: Any, *,
-             probability: bool) -> tuple[list[BoolArray], list[FloatArray | None]]:
+    def _run(self, jobs: Sequence[Job], on_step: Any, *, probability: bool,
+             values: bool = False) -> tuple[list[Any], list[FloatArray | None]]:
         import torch
 
         steps, sampler = self._check(jobs)
@@ -148,7 +155,7 @@ class Engine:
         for start in range(0, len(rows), self.max_batch_samples):
             chunk = rows[start:start + self.max_batch_samples]
             index = torch.tensor([j for j, _ in chunk], device=self.device)
-            pred = sample_inpainting(
+            pred = (inpaint_values if values else sample_inpainting)(
                 self.unet, self.card, occ_jobs[index], free_jobs[index], [gens[j][k] for j, k in chunk],
                 steps=steps, sampler=sampler, settings=self.settings, on_step=on_step,
                 on_x0=keep_first if want else None)

@@ -265,6 +265,19 @@ def test_the_cards_calibration_map_shapes_the_probability_cube(model_dir: Path, 
     assert np.all(p_cal[asking.occupied] == 1.0) and np.all(p_cal[asking.free] == 0.0)
 
 
+def test_run_values_are_what_run_thresholds(engine: Engine) -> None:
+    """The raw final values, cut at the card's threshold, are exactly the samples ``run`` returns; observed
+    voxels hold their observations' values."""
+    jobs = [job(11, 2, steps=2), job(12, 1, steps=2)]
+    values = engine.run_values(jobs)
+    masks = engine.run(jobs)
+    enc = engine.card.value_encoding
+    for j, v, m in zip(jobs, values, masks, strict=True):
+        assert v.dtype == np.float32 and v.shape == m.shape
+        assert np.array_equal(v > engine.card.threshold, m)
+        assert np.all(v[:, j.occupied] == enc["occupied"]) and np.all(v[:, j.free] == enc["free"])
+
+
 def test_a_cube_with_no_free_voxel_takes_the_cards_occupied_only_map(model_dir: Path) -> None:
     """The card's occupied-only probability map applies to a job whose observation has no free voxel, the
     general map to the others, in one batch; without a regime map both take the general one."""
