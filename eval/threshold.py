@@ -151,9 +151,10 @@ def _figure(report: dict[str, Any], path: Path) -> None:
 
     grid = report["grid"]
     fig, ax = plt.subplots(figsize=(6, 4))
-    for name, per in report["rows"].items():
-        for kind, row in per.items():
-            ax.plot(grid, row["pmm"], "o-" if kind == "rc" else "s--", label=f"{name} {kind.upper()}")
+    for n, (name, per) in enumerate(report["rows"].items()):
+        for kind, row in per.items():  # one colour per dataset: RC solid, FC dashed
+            ax.plot(grid, row["pmm"], "o-" if kind == "rc" else "s--", color=f"C{n % 10}",
+                    label=f"{name} {kind.upper()}")
     ax.plot(grid, list(report["mean_pmm"].values()), "k-", lw=2.5, label="mean")
     ax.axvline(report["chosen"], color="k", ls=":", lw=1)
     ax.set_xlabel("threshold on the final clean value")
