@@ -73,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.samples < 2:
         raise ConfigError(f"--samples must be >= 2 to have a frequency, got {args.samples}", field="samples")
+    if args.min_occupied_only < 0:
+        raise ConfigError(f"--min-occupied-only must be >= 0, got {args.min_occupied_only}",
+                          field="min_occupied_only")
     if not (isinstance(args.bins, int) and 2 <= args.bins <= 1000):
         raise ConfigError(f"--bins must be in [2, 1000], got {args.bins}", field="bins")
     engine = Engine.from_dir(args.model, device="cpu", threads=args.threads, max_batch_samples=20, calibrate=False)
@@ -104,10 +107,16 @@ def run(args: argparse.Namespace) -> int:
               for k in (*KINDS, "outcome")}
     n_regime = len(regime["outcome"])
     regime_maps: dict[str, CalibrationMap] = {}
+    regime_note = ""
     if args.min_occupied_only and n_regime >= args.min_occupied_only:
         y_regime = np.concatenate(regime["outcome"])
-        regime_maps = {k: CalibrationMap.fit(np.concatenate(regime[k]), y_regime, bins=args.bins,
-                                             min_voxels=args.min_voxels) for k in KINDS}
+        try:
+            regime_maps = {k: CalibrationMap.fit(np.concatenate(regime[k]), y_regime, bins=args.bins,
+                                                 min_voxels=args.min_voxels) for k in KINDS}
+        except ConfigError as exc:  # too few voxels in them: keep the general maps, say why
+            regime_note = f" ({exc.message})"
+    elif args.min_occupied_only:
+        regime_note = f" (fewer than --min-occupied-only {args.min_occupied_only})"
     scores: dict[str, Any] = {}
     for kind, parts in raw.items():
         y = np.concatenate(parts["outcome"])
@@ -146,8 +155,7 @@ def run(args: argparse.Namespace) -> int:
                                       f"{v['before']['brier']:.4f} -> {v['after']['brier']:.4f}"
                                       for k, v in per.items()) + " (in-sample)")
     if not regime_maps:
-        print(f"no occupied-only maps: {n_regime} cube(s) with no observed free voxel"
-              + (f" (fewer than --min-occupied-only {args.min_occupied_only})" if args.min_occupied_only else ""))
+        print(f"no occupied-only maps: {n_regime} cube(s) with no observed free voxel{regime_note}")
     if args.write:
         card = read_card(args.model)
         card.calibration = {**out_maps, "fit": fit}

@@ -82,6 +82,8 @@ def test_cli_refuses_what_cannot_be_fitted(tmp_path, capsys):
     assert "--samples must be >= 2" in capsys.readouterr().err
     assert main(base + ["--bins", "1"]) == 2
     assert "--bins must be in [2, 1000]" in capsys.readouterr().err
+    assert main(base + ["--min-occupied-only", "-1"]) == 2
+    assert "--min-occupied-only must be >= 0" in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()
 
 
