@@ -5,6 +5,10 @@
 Inpaints every val RC and FC cube (DDIM, the card's schedule) for each step count, scores whole-cube IoU of
 occupied voxels at thresholds -0.95 ... 0.95 on the final clean sample, keeps the best mean of RC and FC, and
 writes ``threshold`` and ``default_steps`` (and the table, under ``metrics.val_tuning``) into the card.
+
+This scores one sample per cube (what v1's card was tuned with). For a generator whose samples are merged
+by PMM, choose the threshold for the K-sample vote with ``occdiff eval threshold`` instead
+(:mod:`occdiff.eval.threshold`: the engine's own sampler and steps, several validation datasets).
 """
 
 from __future__ import annotations

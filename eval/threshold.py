@@ -9,6 +9,9 @@ at every threshold of ``--grid``, merges them by PMM and scores whole-cube IoU (
 per dataset and cube kind. The chosen threshold has the highest mean over the dataset x kind rows; with
 ``--write`` the card takes it.
 
+``occdiff bench card-threshold`` (:mod:`occdiff.bench.card_threshold`) tunes threshold and steps for one
+DDIM sample per cube on one dataset; this command keeps the card's steps and sampler and scores the vote.
+
 Choose on validation buildings (``--split val``, the default); the test split is refused, so that a
 threshold is never chosen on the data it is judged on. Writes ``PATH`` (JSON: every row at every
 threshold, the mean, the choice, the machine) and ``PATH`` with ``.png`` (IoU against threshold per row).
