@@ -73,13 +73,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--steps", type=int, default=None, help="diffusion steps (default: the card's)")
     a("--sampler", default=None, help="ddpm, ddim or dpmsolver (default: ddpm when the card allows it)")
     a("--limit", type=int, default=40, help="at most this many cubes per kind and dataset (default 40)")
-    a("--grid", type=parse_grid, default=DEFAULT_GRID, metavar="T,T,...",
+    a("--grid", type=_grid_argument, default=DEFAULT_GRID, metavar="T,T,...",
       help=f"thresholds to try (default {','.join(str(t) for t in DEFAULT_GRID)}; write --grid=-0.2,0,0.2 when "
            "the first is negative)")
     a("--threads", type=int, default=None, help="torch threads")
     a("--seed", type=int, default=0)
     a("--json", type=Path, required=True, help="results JSON; the PNG goes beside it")
     a("--write", action="store_true", help="store the chosen threshold on the model's card")
+
+
+def _grid_argument(text: str) -> tuple[float, ...]:
+    """:func:`parse_grid` for argparse, so that its message reaches the user."""
+    try:
+        return parse_grid(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(exc.message) from None
 
 
 def run(args: argparse.Namespace) -> int:

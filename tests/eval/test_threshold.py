@@ -57,6 +57,9 @@ def test_cli_chooses_on_validation_and_writes_the_card(tmp_path, capsys):
     assert read_card(model).threshold == before  # no --write: the card is untouched
     assert main(args + ["--write"]) == 0
     assert read_card(model).threshold == json.loads(out.read_text())["chosen"]
+    with pytest.raises(SystemExit) as exc:  # a bad grid: the parser's precise message
+        main(args[:-3] + ["--grid=0.1,0.1", "--json", str(out)])
+    assert exc.value.code == 2 and "--grid repeats a threshold" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # never the test split
         main(args[:-2] + ["--split", "test", "--json", str(out)])
     assert exc.value.code == 2 and "invalid choice: 'test'" in capsys.readouterr().err
