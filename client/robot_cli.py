@@ -73,11 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pred = parser.add_argument_group("predictions")
     pred.add_argument("--merge", choices=("pmm", "osmm", "both"), default="pmm",
                       help="merge method; both: PMM primary and OSMM in a second map (default pmm)")
-    pred.add_argument("--pmm-probability", choices=("fixed", "model", "frequency"), default="fixed",
-                      help="P(m|d) of a PMM update: fixed (0.55 / 0.45 per sample), model (the server's "
-                           "probability cube, one update per prediction; fixed where the server has none) "
-                           "or frequency (the samples' occupied fraction, one update per prediction) "
-                           "(default fixed)")
+    add_pmm_probability_argument(pred)
     add_cube_anchor_argument(pred)
     pred.add_argument("--predict-every", type=int, default=4, help="poses between prediction rounds (0: never)")
     pred.add_argument("--rc-samples", type=int, default=5, help="samples per robot-centric cube (default %(default)s)")
@@ -139,6 +135,20 @@ def add_cube_anchor_argument(group: Any) -> None:
     group.add_argument("--cube-anchor", type=_anchor, default=1.0, metavar="M|sensor",
                        help="cut cubes as if the sensor stood M metres above the floor under the robot (estimated "
                             "from the map), whatever its mounting height; sensor: around the sensor (default 1.0)")
+
+
+def add_pmm_probability_argument(group: Any) -> None:
+    """``--pmm-probability`` (:attr:`RobotConfig.pmm_probability`), shared by ``occdiff robot`` and
+    ``occdiff eval explore``."""
+    from typing import get_args
+
+    from occdiff.client.robot import PmmProbability, RobotConfig
+
+    group.add_argument("--pmm-probability", choices=get_args(PmmProbability), default=RobotConfig.pmm_probability,
+                       help="P(m|d) of a PMM update: fixed (0.55 / 0.45 per sample), model (the server's "
+                            "calibrated probability cube, one update per prediction; fixed where the server has "
+                            "none) or frequency (the samples' calibrated occupied fraction, one update per "
+                            "prediction) (default %(default)s)")
 
 
 def _anchor(text: str) -> float | None:

@@ -328,9 +328,10 @@ def run(args: argparse.Namespace) -> int:
                     scores.append(score_cube(cubes["truth"][i], cubes["observed"][i], masks, geo[i], freq_cal,
                                              geo_cal, prob, prob_cal))
                     obs = cubes["observed"][i]
-                    cube_maps = {k: card_maps.for_cube(k, obs == FREE) or m for k, m in maps.items()}
+                    occupied_only = is_occupied_only(obs == FREE)
+                    cube_maps = {k: card_maps.get(k, occupied_only=occupied_only) or m for k, m in maps.items()}
                     scores[-1].update(score_calibrated(cubes["truth"][i], obs, masks, prob, cube_maps, cals))
-                    if is_occupied_only(obs == FREE):
+                    if occupied_only:
                         n_oo += 1
                         add_unobserved(oo_cals, cubes["truth"][i], obs, masks, prob, cube_maps)
                 per_kind[kind] = summarise(scores, freq_cal, geo_cal, prob_cal, cals)

@@ -219,6 +219,3 @@ class CardCalibration:
             return self.occupied_only[kind]
         return self.maps.get(kind)
 
-    def for_cube(self, kind: str, free: npt.ArrayLike) -> CalibrationMap | None:
-        """:meth:`get` for the cube whose observed-free mask is ``free``."""
-        return self.get(kind, occupied_only=is_occupied_only(free))

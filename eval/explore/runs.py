@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from occdiff.client.explore import ExploreConfig, Explorer
-from occdiff.client.robot import RobotConfig
+from occdiff.client.robot import PmmProbability, RobotConfig
 from occdiff.eval.explore.world import ExploreWorld
 
 __all__ = ["COVERAGE_LEVELS", "RunSettings", "config_from_args", "dead_end_entries", "path_to", "run_one",
@@ -42,7 +42,7 @@ class RunSettings:
     steps: int | None = None
     sampler: str | None = None
     deadline_s: float = 300.0
-    pmm_probability: str = RobotConfig.pmm_probability
+    pmm_probability: PmmProbability = RobotConfig.pmm_probability
 
 
 def settings_from_args(args: Any) -> RunSettings:
@@ -62,7 +62,7 @@ def config_from_args(args: Any, variant: str, *, seed: int | None = None) -> Exp
 def robot_config(settings: RunSettings, *, client: bool, seed: int) -> RobotConfig:
     from occdiff.client.frontiers import FrontierConfig
 
-    return RobotConfig(merge=("pmm",), pmm_probability=settings.pmm_probability,  # type: ignore[arg-type]
+    return RobotConfig(merge=("pmm",), pmm_probability=settings.pmm_probability,
                        predict_every=settings.predict_every if client else 0,
                        rc_samples=settings.rc_samples, fc_samples=settings.fc_samples,
                        frontier=FrontierConfig(n_max=settings.n_frontiers, seed=seed), steps=settings.steps,

@@ -11,6 +11,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from occdiff.client.robot_cli import add_pmm_probability_argument
 from occdiff.shared.errors import ConfigError
 
 __all__ = ["SERVER_HELP", "add_run_arguments", "predictor"]
@@ -31,10 +32,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--predict-every", type=int, default=8, help="poses between prediction rounds")
     parser.add_argument("--samples", type=int, default=None,
                         help="samples per RC / FC cube (default: the robot's, as occdiff robot)")
-    parser.add_argument("--pmm-probability", choices=("fixed", "model", "frequency"), default="fixed",
-                        help="P(m|d) of the robot's PMM merge: fixed (the model's pair, per sample), model (the "
-                             "server's calibrated probability cube) or frequency (the samples' calibrated "
-                             "occupied fraction); default fixed, as occdiff robot")
+    add_pmm_probability_argument(parser)  # as occdiff robot
     parser.add_argument("--block-agreement", type=float, default=None, metavar="SHARE",
                         help="a predicted wall blocks gain rays and frontiers where at least this share of a "
                              "cube's samples call a voxel occupied (default: where the merged map's PMM "

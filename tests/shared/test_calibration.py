@@ -96,9 +96,9 @@ def test_occupied_only_maps_are_checked_and_chosen_by_the_cubes_free_voxels():
     cc = CardCalibration.from_dict(d)
     free = np.zeros((2, 3, 3), bool)
     assert is_occupied_only(free) and not is_occupied_only(free | (np.arange(18).reshape(free.shape) == 5))
-    assert cc.for_cube("probability", free) == regime  # no free voxel: the regime's map
+    assert cc.get("probability", occupied_only=is_occupied_only(free)) == regime  # no free voxel: the regime's
     free[0, 0, 0] = True
-    assert cc.for_cube("probability", free) == general
+    assert cc.get("probability", occupied_only=is_occupied_only(free)) == general
     assert cc.get("frequency", occupied_only=True) == general  # the regime has no frequency map: fall back
     assert CardCalibration.from_dict({}).get("probability", occupied_only=True) is None
     for bad, text in [({OCCUPIED_ONLY: [1]}, "must be an object of maps"),
