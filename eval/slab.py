@@ -11,7 +11,8 @@ robot-centric cube every ``--every`` poses, and scores the sensor-only cube and 
 
 Both are pooled IoU of occupied voxels over the cubes of a building. Each row also counts the geometric
 completion's false occupied voxels (known truth) in columns without a floor voxel, i.e. outside the building,
-and inside it. The JSON has one row per building with its slab thickness, and the machine it ran on::
+and inside it, and of the outside ones those in the columns that touch the building (``*_behind_outer_wall``:
+an outer wall drawn one voxel too thick). The JSON has one row per building with its slab thickness, and the machine it ran on::
 
     occdiff eval slab --seed 990000000 --seed 990000001 --json reports/floor-slab.json
 
@@ -41,6 +42,8 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
     """One row per building seed: its slab, cubes, and BL / GEO (and with ``engine``, an
     :class:`~occdiff.server.engine.Engine`, the model's PMM of ``samples`` samples) IoU under both scorings
     and inside the building."""
+    from scipy import ndimage
+
     from occdiff.eval.baselines import geometric_completion, sensor_only
     from occdiff.eval.robustness import pmm_vote, predict_cubes
     from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, OCCUPIED, UNKNOWN
@@ -58,7 +61,7 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
         obs, rng = Observer(world), np.random.default_rng(int(seed))
         methods = ("sensor_only", "geometric") + (("model",) if engine is not None else ())
         counts = {f"{m}_{s}": Counter() for m in methods for s in ("all_voxels", "known", "inside")}
-        false_split = {m: [0, 0] for m in methods[1:]}  # outside, inside
+        false_split = {m: [0, 0, 0] for m in methods[1:]}  # outside, inside, outside next to the building
         n, outside_share = 0, 0.0
         for i, pose in enumerate(trajectory(world, seed=int(seed))[:poses]):
             scan = lidar.cast(world, pose, rng=rng)
@@ -73,6 +76,8 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
             # columns with no floor voxel: outside the building (beyond its outer walls, or a stairwell)
             outside = ~world.occupied_block((origin[0], origin[1], world.floor_k), (geo.nx, geo.ny, 1))[None, :, :, 0]
             outside_share += float(outside.mean())
+            # outside columns that touch the building (8-neighbours): the voxel right behind an outer wall
+            behind = outside & ndimage.binary_dilation(~outside[0], structure=np.ones((3, 3), dtype=bool))[None]
             preds = {"sensor_only": sensor_only(observed), "geometric": geometric_completion(observed)}
             if engine is not None:
                 (_, masks, _), = predict_cubes(engine, observed[None], samples=samples, steps=engine.default_steps,
@@ -88,9 +93,10 @@ def slab_rows(seeds: list[int], *, poses: int = 220, every: int = 4, sensor_heig
                     false = pred & (truth == FREE)
                     false_split[m][0] += int(np.count_nonzero(false & outside))
                     false_split[m][1] += int(np.count_nonzero(false & ~outside))
+                    false_split[m][2] += int(np.count_nonzero(false & behind))
         ious = {k: round(counts_to_metrics(c["tp"], c["fp"], c["fn"])["iou"], 4) for k, c in counts.items()}
-        split = {f"{m}_false_{where}": v[j] for m, v in false_split.items() for j, where in enumerate(("outside",
-                                                                                                      "inside"))}
+        split = {f"{m}_false_{where}": v[j] for m, v in false_split.items()
+                 for j, where in enumerate(("outside", "inside", "behind_outer_wall"))}
         rows.append({"seed": int(seed), "slab_voxels": int(world.meta.get("slab", 0)), "cubes": n,
                      "outside_column_share": round(outside_share / max(n, 1), 3), **split, **ious})
     return rows
@@ -135,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
               + (f" | model known {r['model_known']:.3f}, inside the building: sensor-only "
                  f"{r['sensor_only_inside']:.3f} geometric {r['geometric_inside']:.3f} model {r['model_inside']:.3f}; "
                  f"model's false voxels outside {r['model_false_outside']:,} of "
-                 f"{r['model_false_outside'] + r['model_false_inside']:,}" if engine is not None else ""))
+                 f"{r['model_false_outside'] + r['model_false_inside']:,}, "
+                 f"{r['model_false_behind_outer_wall']:,} of them right behind an outer wall" if engine is not None else ""))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         doc: dict[str, Any] = {"rows": rows, "poses": args.poses, "every": args.every,

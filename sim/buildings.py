@@ -16,9 +16,12 @@ railing); furniture (desks with legs, cabinets and boxes as hollow shells).
 Frames: plan cell ``(a, b)`` is lattice column ``(i, j) = (a, b)``; the floor surface is z = 0 (floor voxels
 ``k in [-t, 0)``), so a robot standing anywhere has its base at z = 0. The world's bounds reach 3.6 m
 beyond the outer walls in x, y (a cube cut at any navigable point lies inside them) and from -2.0 m to
-1.0 m above the highest ceiling in z. Truth cubes hold UNKNOWN only under the floor's surface layer
+1.0 m above the highest ceiling in z. Truth cubes hold UNKNOWN under the floor's surface layer
 (:attr:`~occdiff.sim.world.World.hide_under_floor`): whether a slab is one voxel or two is beyond what a
-sensor can see, and scoring it made whole-cube IoU depend on the coin the generator tossed for it.
+sensor can see, and scoring it made whole-cube IoU depend on the coin the generator tossed for it. They also
+hold UNKNOWN at the occupied voxels no sensor inside the building can see
+(:attr:`~occdiff.sim.world.World.hide_unobservable`: the far face of a two-voxel outer wall, the core of a
+thick wall), so that the truth is the map a LiDAR would make of the whole building from inside it.
 
 ``world.meta`` holds what trajectories need: ``"waypoints"`` (ordered ``[x, y]`` metres, a tour of the
 corridors with detours through open doors), ``"loop"`` (whether the tour is closed), ``"doors"`` and
@@ -37,9 +40,13 @@ from scipy import ndimage
 from occdiff.shared.errors import DataError
 from occdiff.sim.world import ChunkedGrid, World
 
-__all__ = ["GENERATOR_VERSION", "Plan", "env1", "env2", "make_world", "procedural"]
+__all__ = ["GENERATOR_VERSION", "TRUTH_VERSION", "Plan", "env1", "env2", "make_world", "procedural"]
 
 GENERATOR_VERSION = 2
+# what a truth cube holds: 1, every occupied voxel of the building (solid walls and slabs, the voxel under the
+# floor's surface unknown); 2, the surfaces a sensor inside can see (World.hide_unobservable). The buildings
+# themselves (GENERATOR_VERSION, which seeds them) are the same in both.
+TRUTH_VERSION = 2
 VS = 0.1  # metres per voxel; the generator works in voxel units
 MARGIN = 36  # cells of free space kept around the plan: a 6.4 m cube at any navigable point stays inside
 K_LO = -20  # lowest lattice layer in bounds (-2.0 m)
@@ -199,7 +206,7 @@ class Plan:
             {k: v for k, v in r.items() if k in ("id", "kind", "rect", "ceil_h")} for r in self.regions],
             "wall": self.wall, "slab": self.slab, "stairwells": self.stairwells}
         return World.from_grid(name, grid, voxel_size=VS, free_2d=free_2d, floor_z=0.0, meta=meta,
-                               hide_under_floor=True)
+                               hide_under_floor=True, hide_unobservable=True)
 
 
 # ---- shared building blocks ---------------------------------------------------------------------------

@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _summary(m: dict, where: str) -> None:  # type: ignore[type-arg]
-    print(f"{where}: {m['format']}, generator v{m['generator_version']}, seed {m['seed']}, {m['n_worlds']} worlds")
+    print(f"{where}: {m['format']}, generator v{m['generator_version']}, truth v{m.get('truth_version', 1)}, seed {m['seed']}, {m['n_worlds']} worlds")
     for s, d in m["splits"].items():
         unk = ", ".join(f"{k} {v:.2f}" for k, v in d["unknown_fraction_mean"].items() if v is not None)
         print(f"  {s:5s}: {len(d['world_ids'])} worlds, {d['n']} cubes {d['counts']}, unknown fraction {unk}")

@@ -36,7 +36,7 @@ import numpy.typing as npt
 
 from occdiff.shared.cube import DEFAULT_GEOMETRY, FREE, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError
-from occdiff.sim.buildings import GENERATOR_VERSION, make_world
+from occdiff.sim.buildings import GENERATOR_VERSION, TRUTH_VERSION, make_world
 from occdiff.sim.lidar import Lidar
 from occdiff.sim.observe import Observer
 from occdiff.sim.shards import ARRAYS, FORMAT, KIND_CODES, SPLITS, iter_shards, kind_codes
@@ -391,6 +391,7 @@ def generate(out_dir: str | os.PathLike[str], n_worlds: int, *, seed: int = 0, p
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "generator_version": GENERATOR_VERSION,
+        "truth_version": TRUTH_VERSION,
         "seed": int(seed),
         "n_worlds": int(n_worlds),
         "params": {**asdict(params), "val_fraction": val_fraction, "test_fraction": test_fraction,

@@ -80,7 +80,8 @@ def _affine_world(world: World, m: npt.NDArray[np.float64], m_inv: npt.NDArray[n
         w[:, :2] = (np.stack(_apply(m, xy[:, 0], xy[:, 1]), axis=1) + centre) * vs
         meta["waypoints"] = w.tolist()
     out = World.from_voxels(world.name, ijk, voxel_size=vs, margin=2, floor_z=world.floor_z, meta=meta,
-                            hide_under_floor=world.hide_under_floor)
+                            hide_under_floor=world.hide_under_floor,
+                            hide_unobservable=world.hide_unobservable)
     if world.free_2d is None:
         return out
     shape = (out.hi[0] - out.lo[0], out.hi[1] - out.lo[1])
@@ -94,7 +95,8 @@ def _affine_world(world: World, m: npt.NDArray[np.float64], m_inv: npt.NDArray[n
     plan[ok] = world.free_2d[src_i[ok], src_j[ok]]
     plan = ndimage.binary_erosion(plan, structure=np.ones((3, 3), dtype=bool))
     return World(name=out.name, lo=out.lo, hi=out.hi, index=out.index, pool=out.pool, voxel_size=vs,
-                 free_2d=plan, floor_z=out.floor_z, meta=out.meta, hide_under_floor=out.hide_under_floor)
+                 free_2d=plan, floor_z=out.floor_z, meta=out.meta, hide_under_floor=out.hide_under_floor,
+                 hide_unobservable=out.hide_unobservable)
 
 
 def rotate_world(world: World, yaw_deg: float) -> World:
@@ -156,7 +158,8 @@ def resample_world(world: World, source_voxel: float) -> World:
     grid = ChunkedGrid(world.lo, tuple(int(h - lo) for h, lo in zip(world.hi, world.lo, strict=True)))
     grid.paint_voxels(ijk)
     return World.from_grid(world.name, grid, voxel_size=vs, free_2d=world.free_2d, floor_z=world.floor_z,
-                           meta=meta, hide_under_floor=world.hide_under_floor)
+                           meta=meta, hide_under_floor=world.hide_under_floor,
+                           hide_unobservable=world.hide_unobservable)
 
 
 def drop_returns(scan: Scan, fraction: float, rng: np.random.Generator) -> Scan:

@@ -160,6 +160,13 @@ class World:
         hide_under_floor: the voxel directly under each voxel of the floor's surface layer (the layer
             just below ``floor_z``) is unknown truth (:meth:`hidden_block`). No LiDAR map can tell a
             one-voxel floor slab from a two-voxel one, so neither "free" nor "occupied" may be scored there.
+        hide_unobservable: occupied voxels that no sensor inside the building can see are unknown truth
+            (:meth:`hidden_block`): those with no enclosed free voxel (free, with occupied voxels both below
+            and above it in its column: the space of rooms, corridors and doorways) among their 26
+            neighbours. That is the far face of a two-voxel outer wall, the core of a thick wall, the upper
+            voxel of a two-voxel ceiling: a LiDAR map of the whole building, made from inside it, holds
+            surfaces, and a model trained on solid walls learns to thicken every wall by the voxel behind
+            the one it sees. Set for procedural buildings only; a loaded map is already what a sensor saw.
     """
 
     name: str
@@ -173,6 +180,7 @@ class World:
     meta: dict[str, Any] = field(default_factory=dict)
     free: World | None = None
     hide_under_floor: bool = False
+    hide_unobservable: bool = False
 
     def __post_init__(self) -> None:
         if self.index.ndim != 3 or self.pool.ndim != 4 or self.pool.shape[1:] != (CHUNK, CHUNK, CHUNK):
@@ -281,14 +289,32 @@ class World:
 
     def hidden_block(self, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
         """Dense bool ``[i, j, k]`` block: truth no sensor map holds. With :attr:`hide_under_floor`, the
-        voxel under every occupied voxel of the floor's surface layer (:attr:`floor_k`); else nothing."""
-        out = np.zeros(shape, dtype=bool)
+        voxel under every occupied voxel of the floor's surface layer (:attr:`floor_k`); with
+        :attr:`hide_unobservable`, the occupied voxels no sensor inside the building can see
+        (:meth:`unobservable_block`); else nothing."""
+        out = self.unobservable_block(lo, shape) if self.hide_unobservable else np.zeros(shape, dtype=bool)
         under = self.floor_k - 1
         if not self.hide_under_floor or not lo[2] <= under < lo[2] + shape[2]:
             return out
         surface = self.occupied_block((lo[0], lo[1], self.floor_k), (shape[0], shape[1], 1))[:, :, 0]
-        out[:, :, under - lo[2]] = surface
+        out[:, :, under - lo[2]] |= surface
         return out
+
+    def unobservable_block(self, lo: tuple[int, int, int], shape: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
+        """Dense bool ``[i, j, k]`` block: the occupied voxels without an enclosed free voxel (free, with an
+        occupied voxel somewhere below and somewhere above it in its column) among their 26 neighbours.
+        Columns are read over the world's whole height, so a ceiling above the block counts."""
+        from scipy import ndimage
+
+        k0, k1 = min(int(lo[2]), self.lo[2]), max(int(lo[2]) + int(shape[2]), self.hi[2])
+        a = (int(lo[0]) - 1, int(lo[1]) - 1, k0)
+        occ = self.occupied_block(a, (int(shape[0]) + 2, int(shape[1]) + 2, k1 - k0))
+        below = np.logical_or.accumulate(occ, axis=2)
+        above = np.logical_or.accumulate(occ[:, :, ::-1], axis=2)[:, :, ::-1]
+        enclosed = ~occ & below & above
+        seen = ndimage.binary_dilation(enclosed, structure=np.ones((3, 3, 3), dtype=bool))
+        z = int(lo[2]) - k0
+        return (occ & ~seen)[1:-1, 1:-1, z:z + int(shape[2])]
 
     def cube(self, origin: tuple[int, int, int], geometry: CubeGeometry = DEFAULT_GEOMETRY) -> npt.NDArray[np.uint8]:
         """Ground-truth ternary cube ``[z, x, y]`` uint8 whose min corner is lattice index ``origin``.
@@ -314,6 +340,17 @@ class World:
             local = np.argwhere(self.pool[r] > 0)
             out.append(local + c * CHUNK + np.asarray(self.lo))
         return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+    def map_voxels(self) -> npt.NDArray[np.int64]:
+        """The occupied lattice voxels ``(N, 3)`` a LiDAR map of the whole world holds: all of
+        :meth:`occupied_voxels`, less the unobservable ones where :attr:`hide_unobservable` is set."""
+        vox = self.occupied_voxels()
+        if not self.hide_unobservable or len(vox) == 0:
+            return vox
+        shape = tuple(int(h - lo) for h, lo in zip(self.hi, self.lo, strict=True))
+        hidden = self.unobservable_block(self.lo, shape)  # type: ignore[arg-type]
+        local = vox - np.asarray(self.lo)
+        return vox[~hidden[local[:, 0], local[:, 1], local[:, 2]]]
 
     def plan_free(self, xy: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """Whether map-frame points ``(..., 2)`` metres lie in the navigable plan (False without a plan)."""

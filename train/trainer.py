@@ -357,6 +357,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
         "data": [str(cfg.data), *map(str, cfg.extra_data)],
         "train_cubes": state.get("train_cubes"),
         "data_manifest": state.get("manifest_summary", {}),
+        "truth_version": state.get("truth_version", 1),
         "steps": state["step"],
         "batch_size": cfg.batch_size,
         "samples_seen": state["step"] * cfg.batch_size,
@@ -465,7 +466,14 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
 
         resolve_precision(device, "bf16")  # refuses a CPU without bfloat16 convolutions (ConfigError)
     manifest = read_manifest(cfg.data)
-    ranges = training_ranges([manifest] + [read_manifest(extra) for extra in cfg.extra_data])
+    manifests = [manifest] + [read_manifest(extra) for extra in cfg.extra_data]
+    truths = {str(d): int(m.get("truth_version", 1)) for d, m in zip((cfg.data, *cfg.extra_data), manifests, strict=True)}
+    if len(set(truths.values())) > 1:
+        from occdiff.shared.errors import DataError
+
+        raise DataError(f"the datasets' truth differs (truth_version per dataset: {truths}); regenerate the older "
+                        "ones with this version's `occdiff data generate` before pooling them", field="data")
+    ranges = training_ranges(manifests)
     data = load_cubes(cfg.data, "train", kinds=cfg.kinds, limit=cfg.limit)
     for extra in cfg.extra_data:
         data = data.concat(load_cubes(extra, "train", kinds=cfg.kinds, limit=cfg.limit))
@@ -490,7 +498,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
     state: dict[str, Any] = {"train_cubes": len(data), "step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
                              "manifest_summary": {k: manifest[k] for k in ("generator", "version", "counts")
-                                                  if k in manifest}, "training_ranges": ranges}
+                                                  if k in manifest},
+                             "truth_version": next(iter(truths.values())), "training_ranges": ranges}
     ema: Any
     ckpt = cfg.checkpoint_path
     if cfg.resume and ckpt.exists():
@@ -544,6 +553,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     hardware = _hardware(device)
     state["train_cubes"] = len(data)
     state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
+    state["truth_version"] = next(iter(truths.values()))
     state["training_ranges"] = ranges  # this segment's data (a resumed or continued run keeps training on it)
 
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"

@@ -122,11 +122,12 @@ class WorldRun:
 # ------------------------------------------------------------------------------------------ worlds
 
 def write_world_octomap(world: Any, path: str | Path) -> Path:
-    """Write the occupied voxels of ``world`` as an OctoMap binary ``.bt`` file (pyoctomap)."""
+    """Write the occupied voxels of ``world`` that a LiDAR map of it holds (:meth:`World.map_voxels`) as an
+    OctoMap binary ``.bt`` file (pyoctomap)."""
     import pyoctomap
 
     p = Path(path)
-    centres = (world.occupied_voxels().astype(np.float64) + 0.5) * world.voxel_size
+    centres = (world.map_voxels().astype(np.float64) + 0.5) * world.voxel_size
     tree = pyoctomap.OcTree(world.voxel_size)
     tree.updateNodes(centres, 2.0, True)  # log-odds +2 (p = 0.88): occupied after one update
     tree.updateInnerOccupancy()

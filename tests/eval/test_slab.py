@@ -19,6 +19,8 @@ def test_known_truth_scoring_does_not_score_the_slab_layer():
     assert row["sensor_only_known"] == pytest.approx(row["sensor_only_all_voxels"], abs=1e-3)
     assert row["geometric_known"] > row["geometric_all_voxels"] + 0.05
     assert row["geometric_false_outside"] + row["geometric_false_inside"] > 0 and 0 < row["outside_column_share"] < 1
+    # the outside false voxels next to the building are a part of them
+    assert 0 <= row["geometric_false_behind_outer_wall"] <= row["geometric_false_outside"]
 
 
 def test_cli_writes_rows_and_machine_and_refuses_bad_counts(tmp_path, capsys):
@@ -55,3 +57,4 @@ def test_a_models_pmm_is_scored_beside_the_baselines_and_split_by_the_outer_wall
     assert row["model_false_outside"] + row["model_false_inside"] >= 0
     assert row["geometric_false_outside"] > 0  # the rule fills floor beyond the outer walls here ...
     assert row["geometric_inside"] > row["geometric_known"]  # ... which the inside-only scoring leaves out
+    assert 0 <= row["model_false_behind_outer_wall"] <= row["model_false_outside"]

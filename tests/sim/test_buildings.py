@@ -118,11 +118,48 @@ def test_truth_is_the_same_for_one_and_two_voxel_floor_slabs():
     thin, thick = _building(1), _building(2)
     assert thin.n_occupied < thick.n_occupied
     origin = DEFAULT_GEOMETRY.origin_for_center((3.0, 2.0, 1.0))
+    thin.hide_unobservable = thick.hide_unobservable = False  # the floor's rule alone
     a, b = thin.cube(origin), thick.cube(origin)
     assert np.array_equal(a, b)
     assert np.count_nonzero(a == UNKNOWN) == np.count_nonzero(a[thin.floor_k - origin[2]] == OCCUPIED) > 0
     thin.hide_under_floor = thick.hide_under_floor = False
     assert not np.array_equal(thin.cube(origin), thick.cube(origin))
+
+
+def _walled(wall: int) -> World:
+    plan = Plan(60, 40, wall=wall, slab=1)
+    plan.add("room", (10, 50, 10, 30), 2.6)
+    return plan.to_world("walls", {"waypoints": []})
+
+
+@pytest.mark.parametrize("wall", [1, 2])
+def test_truth_holds_the_surfaces_a_sensor_inside_can_see(wall):
+    """The inner face of an outer wall is occupied truth; what lies behind it is free (one-voxel wall) or
+    unknown (the far face of a two-voxel wall): never occupied, as in a map made from inside."""
+    w = _walled(wall)
+    origin = DEFAULT_GEOMETRY.origin_for_center((1.5, 2.0, 1.0))  # around the wall at plan x = 10 - wall .. 9
+    cube = w.cube(origin)
+    k = int(round(1.2 / w.voxel_size)) - origin[2]  # a layer between floor and ceiling
+    row = cube[k, :, 20 - origin[1]]  # along x through the wall at plan y = 20 (inside the room's span)
+    xs = np.arange(len(row)) + origin[0]
+    assert row[xs == 9][0] == OCCUPIED  # the face the room sees
+    assert row[xs == 10][0] == FREE  # inside the room
+    behind = row[xs == 8][0]
+    assert behind == (FREE if wall == 1 else UNKNOWN)
+    assert not np.any(row[xs < 9] == OCCUPIED)  # nothing occupied behind the face
+    w.hide_unobservable = False
+    assert (w.cube(origin)[k, :, 20 - origin[1]][xs == 8][0] == OCCUPIED) == (wall == 2)
+
+
+def test_map_voxels_leave_out_what_no_sensor_sees():
+    thin, thick = _walled(1), _walled(2)
+    assert len(thin.map_voxels()) == thin.n_occupied  # one-voxel walls and slabs: every voxel is seen
+    got = thick.map_voxels()
+    assert 0 < len(got) < thick.n_occupied
+    hidden = thick.unobservable_block(thick.lo, tuple(int(h - lo) for h, lo in zip(thick.hi, thick.lo, strict=True)))
+    assert len(got) + int(hidden.sum()) == thick.n_occupied
+    thick.hide_unobservable = False
+    assert len(thick.map_voxels()) == thick.n_occupied
 
 
 def test_fifty_metre_building_memory():

@@ -212,4 +212,5 @@ def test_a_two_voxel_floor_loads_with_its_top_as_the_floor_and_the_same_truth(tm
     loaded = load_world(tmp_path / "slab2.ply")
     assert loaded.floor_z == pytest.approx(0.0) and loaded.hide_under_floor
     origin = DEFAULT_GEOMETRY.origin_for_center((3.0, 2.0, 1.0))
+    w.hide_unobservable = False  # the file holds every voxel, the far faces of the walls too: the floor's rule alone
     assert np.array_equal(loaded.cube(origin), w.cube(origin))

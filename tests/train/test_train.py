@@ -367,3 +367,24 @@ def test_an_energy_run_widens_a_model_into_a_generator(dataset: Path, tmp_path: 
     engine = Engine.from_dir(gen, device="cpu", threads=1)
     pred = engine.predict_cube(observed, n_samples=4, steps=2)
     assert pred[:, observed == OCCUPIED].all() and not pred[:, observed == FREE].any()
+
+
+def test_training_refuses_to_pool_datasets_of_different_truth(dataset: Path, tmp_path: Path) -> None:
+    """A dataset written before the truth held surfaces only (no truth_version: 1) and one written after (2)
+    teach different walls: pooling them is refused before any step, with both versions named."""
+    import shutil
+
+    newer = tmp_path / "newer"
+    shutil.copytree(dataset, newer)
+    manifest = json.loads((newer / "manifest.json").read_text())
+    (newer / "manifest.json").write_text(json.dumps({**manifest, "truth_version": 2}))
+    cfg = TrainConfig(data=dataset, extra_data=(newer,), out=tmp_path / "m", preset="tiny", steps=1, batch_size=2,
+                      checkpoint=tmp_path / "ck.pt", eval_every=0)
+    with pytest.raises(DataError, match=r"truth_version per dataset: .*: 1, .*: 2"):
+        train(cfg, progress=False)
+    assert not (tmp_path / "m").exists()
+    out = tmp_path / "same"
+    train(TrainConfig(data=newer, extra_data=(newer,), out=out, preset="tiny", steps=1, batch_size=2,
+                      checkpoint=tmp_path / "ck2.pt", eval_every=0), progress=False)
+    _, card = load_model(out)
+    assert card.training["truth_version"] == 2
