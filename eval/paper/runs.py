@@ -154,10 +154,12 @@ def build_world(kind: str, seed: int, workdir: Path) -> tuple[Any, dict[str, Any
     workdir.mkdir(parents=True, exist_ok=True)
     path = write_world_octomap(w, workdir / f"heldout-{wseed}.bt")
     loaded = load_world(path)
-    same = loaded.n_occupied == w.n_occupied
+    written = len(w.map_voxels())
+    same = loaded.n_occupied == written
     info = {"source": f"make_world({wseed}) written to {path.name} (OctoMap .bt, {path.stat().st_size} bytes) "
                       "and loaded back with occdiff.sim.loaders.load_world",
-            "n_occupied": loaded.n_occupied, "n_occupied_before_file": w.n_occupied, "roundtrip_exact": same,
+            "n_occupied": loaded.n_occupied, "n_occupied_before_file": w.n_occupied,
+            "n_map_voxels_written": int(written), "roundtrip_exact": same,
             "plan": loaded.meta.get("plan", "")}
     return loaded, info
 

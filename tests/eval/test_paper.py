@@ -288,7 +288,7 @@ def test_quick_report_end_to_end_and_rerun_gives_the_same_tables(tiny_model, tmp
     for w in res["worlds"]:
         assert w["cubes"]["rc"] >= 1 and w["cubes"]["fc"] >= 1 and w["failed"] == {}
         assert w["osmm_layer_checks"] >= 1 and w["osmm_layer_mismatches"] == 0
-    assert res["worlds"][1]["info"]["roundtrip_exact"] is True  # the OctoMap file held the whole building
+    assert res["worlds"][1]["info"]["roundtrip_exact"] is True  # the OctoMap file held the whole map
     fc = res["table_ii"]["all"]["fc"]
     assert set(fc) == set(METHODS) and 0.0 <= fc["pmm"]["iou"] <= 1.0
     assert res["pmm_vs_osmm"]["all"]["fc"]["iou"]["gain"] is not None
