@@ -400,9 +400,9 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
 # defaults; the server may not import the simulator).
 _DATASET_DEFAULTS: dict[str, tuple[float, float]] = {
     "sensor_height": (0.9, 1.1), "yaw_deg": (0.0, 0.0), "source_voxel": (0.1, 0.1), "dropout": (0.0, 0.0),
-    "glass": (0.0, 0.0)}
+    "glass": (0.0, 0.0), "shear_deg": (0.0, 0.0)}
 _RANGE_NAMES = {"sensor_height": "sensor_height_m", "yaw_deg": "yaw_deg", "source_voxel": "source_voxel_m",
-                "dropout": "dropout", "glass": "glass"}
+                "dropout": "dropout", "glass": "glass", "shear_deg": "shear_deg"}
 
 
 def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:
@@ -415,6 +415,9 @@ def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:
         out[name] = [float(min(a for a, _ in spans)), float(max(b for _, b in spans))]
     share = [float(m.get("params", {}).get("occupied_only", 0.0)) for m in manifests]
     out["occupied_only_share"] = [min(share), max(share)]
+    # how far into its tour (poses, 0.5 m apart) a dataset's robot drove: how much map a cube's observation had
+    tour = [float(m.get("params", {}).get("max_poses", 100)) for m in manifests]
+    out["tour_poses"] = [min(tour), max(tour)]
     return out
 
 

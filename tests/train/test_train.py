@@ -236,6 +236,9 @@ def test_the_card_records_the_training_data_ranges() -> None:
     assert r["source_voxel_m"] == [0.05, 0.2] and r["occupied_only_share"] == [0.0, 0.2]
     assert r["glass"] == [0.0, 0.0] and training_ranges([{"params": {"glass": [0.1, 0.4]}}])["glass"] == [0.1, 0.4]
     assert training_ranges([old])["sensor_height_m"] == [0.9, 1.1]
+    assert r["shear_deg"] == [0.0, 0.0] and training_ranges([{"params": {"shear_deg": [0, 30]}}])["shear_deg"] == [0, 30]
+    assert r["tour_poses"] == [100.0, 100.0]
+    assert training_ranges([{"params": {"max_poses": 60}}, {"params": {"max_poses": 400}}])["tour_poses"] == [60, 400]
     from occdiff.sim.dataset import DatasetParams
     from occdiff.train.trainer import _DATASET_DEFAULTS
 
