@@ -401,6 +401,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
 _DATASET_DEFAULTS: dict[str, tuple[float, float]] = {
     "sensor_height": (0.9, 1.1), "yaw_deg": (0.0, 0.0), "source_voxel": (0.1, 0.1), "dropout": (0.0, 0.0),
     "glass": (0.0, 0.0), "shear_deg": (0.0, 0.0)}
+_DEFAULT_TOUR_POSES = 100  # DatasetParams.max_poses
 _RANGE_NAMES = {"sensor_height": "sensor_height_m", "yaw_deg": "yaw_deg", "source_voxel": "source_voxel_m",
                 "dropout": "dropout", "glass": "glass", "shear_deg": "shear_deg"}
 
@@ -416,7 +417,7 @@ def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:
     share = [float(m.get("params", {}).get("occupied_only", 0.0)) for m in manifests]
     out["occupied_only_share"] = [min(share), max(share)]
     # how far into its tour (poses, 0.5 m apart) a dataset's robot drove: how much map a cube's observation had
-    tour = [float(m.get("params", {}).get("max_poses", 100)) for m in manifests]
+    tour = [float(m.get("params", {}).get("max_poses", _DEFAULT_TOUR_POSES)) for m in manifests]
     out["tour_poses"] = [min(tour), max(tour)]
     return out
 
@@ -476,6 +477,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
 
         raise DataError(f"the datasets' truth differs (truth_version per dataset: {truths}); regenerate the older "
                         "ones with this version's `occdiff data generate` before pooling them", field="data")
+    truth_version = next(iter(truths.values()))
     ranges = training_ranges(manifests)
     data = load_cubes(cfg.data, "train", kinds=cfg.kinds, limit=cfg.limit)
     for extra in cfg.extra_data:
@@ -502,7 +504,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     state: dict[str, Any] = {"train_cubes": len(data), "step": 0, "wall_s": 0.0, "losses": [], "evals": [], "segments": [],
                              "manifest_summary": {k: manifest[k] for k in ("generator", "version", "counts")
                                                   if k in manifest},
-                             "truth_version": next(iter(truths.values())), "training_ranges": ranges}
+                             "truth_version": truth_version, "training_ranges": ranges}
     ema: Any
     ckpt = cfg.checkpoint_path
     if cfg.resume and ckpt.exists():
@@ -556,7 +558,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
     hardware = _hardware(device)
     state["train_cubes"] = len(data)
     state["segments"].append({"start_step": state["step"], "command": cfg.command, "hardware": hardware})
-    state["truth_version"] = next(iter(truths.values()))
+    state["truth_version"] = truth_version
     state["training_ranges"] = ranges  # this segment's data (a resumed or continued run keeps training on it)
 
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"

@@ -121,13 +121,14 @@ class WorldRun:
 
 # ------------------------------------------------------------------------------------------ worlds
 
-def write_world_octomap(world: Any, path: str | Path) -> Path:
-    """Write the occupied voxels of ``world`` that a LiDAR map of it holds (:meth:`World.map_voxels`) as an
-    OctoMap binary ``.bt`` file (pyoctomap)."""
+def write_world_octomap(world: Any, path: str | Path, voxels: Any = None) -> Path:
+    """Write the occupied voxels of ``world`` that a LiDAR map of it holds (:meth:`World.map_voxels`, or
+    ``voxels`` when the caller has them already) as an OctoMap binary ``.bt`` file (pyoctomap)."""
     import pyoctomap
 
     p = Path(path)
-    centres = (world.map_voxels().astype(np.float64) + 0.5) * world.voxel_size
+    vox = world.map_voxels() if voxels is None else np.asarray(voxels)
+    centres = (vox.astype(np.float64) + 0.5) * world.voxel_size
     tree = pyoctomap.OcTree(world.voxel_size)
     tree.updateNodes(centres, 2.0, True)  # log-odds +2 (p = 0.88): occupied after one update
     tree.updateInnerOccupancy()
@@ -152,9 +153,10 @@ def build_world(kind: str, seed: int, workdir: Path) -> tuple[Any, dict[str, Any
     if kind == "heldout":
         return w, {"source": f"make_world({wseed}) (procedural, held-out seed)", "n_occupied": w.n_occupied}
     workdir.mkdir(parents=True, exist_ok=True)
-    path = write_world_octomap(w, workdir / f"heldout-{wseed}.bt")
+    voxels = w.map_voxels()
+    path = write_world_octomap(w, workdir / f"heldout-{wseed}.bt", voxels)
     loaded = load_world(path)
-    written = len(w.map_voxels())
+    written = len(voxels)
     same = loaded.n_occupied == written
     info = {"source": f"make_world({wseed}) written to {path.name} (OctoMap .bt, {path.stat().st_size} bytes) "
                       "and loaded back with occdiff.sim.loaders.load_world",

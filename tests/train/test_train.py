@@ -240,10 +240,11 @@ def test_the_card_records_the_training_data_ranges() -> None:
     assert r["tour_poses"] == [100.0, 100.0]
     assert training_ranges([{"params": {"max_poses": 60}}, {"params": {"max_poses": 400}}])["tour_poses"] == [60, 400]
     from occdiff.sim.dataset import DatasetParams
-    from occdiff.train.trainer import _DATASET_DEFAULTS
+    from occdiff.train.trainer import _DATASET_DEFAULTS, _DEFAULT_TOUR_POSES
 
     # what the trainer assumes for old datasets is what the simulator generated them with
     assert {k: tuple(getattr(DatasetParams(), k)) for k in _DATASET_DEFAULTS} == _DATASET_DEFAULTS
+    assert DatasetParams().max_poses == _DEFAULT_TOUR_POSES
 
 
 def test_ema_follows_the_warm_up_schedule_and_resumes_on_it() -> None:
