@@ -20,7 +20,10 @@ occupied-only observations, coarser source maps, see :mod:`occdiff.sim.variants`
   expected calibration error over 10 equal-width bins and the Brier score, beside the geometric
   completion's Brier score (its 0/1 guess read as a probability); and a reliability diagram. With the
   probability cube, PMM of one prediction (``pmm_probability``: one update by the voxel's probability)
-  leaves a voxel occupied where that probability exceeds 0.5.
+  leaves a voxel occupied where that probability exceeds 0.5;
+- the spread a calibrated sampler would show: ``K`` independent draws whose per-voxel probability is the
+  calibrated one, ``p``, disagree on a voxel with probability ``1 - p^K - (1 - p)^K``; its mean over the
+  unobserved voxels (``disagree_expected_<kind>``) is the disagreement to set beside the samples' own.
 
 Pure scoring functions (:func:`score_cube`, :class:`Calibration`) take arrays; :func:`run` loads data,
 runs the engine (torch, imported there) and writes JSON + PNGs.
@@ -43,8 +46,8 @@ import numpy.typing as npt
 from occdiff.shared.calibration import CalibrationMap, CardCalibration, bin_counts, is_occupied_only
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
-__all__ = ["Calibration", "add_arguments", "add_unobserved", "interval", "masked_iou", "parse_data", "pmm_vote",
-           "predict_cubes", "run", "score_calibrated", "score_cube"]
+__all__ = ["Calibration", "add_arguments", "add_unobserved", "expected_disagreement", "interval", "masked_iou",
+           "parse_data", "pmm_vote", "predict_cubes", "run", "score_calibrated", "score_cube"]
 
 BoolArray = npt.NDArray[np.bool_]
 N_BINS = 10
@@ -99,6 +102,15 @@ class Calibration:
                 "bins": bins}
 
 
+def expected_disagreement(prob: npt.ArrayLike, k: int) -> float:
+    """Mean over voxels of the chance that ``k`` independent draws with per-voxel probability ``prob`` of
+    occupied are not unanimous: ``1 - p^k - (1 - p)^k``. 0.0 for no voxels or ``k < 2``."""
+    p = np.clip(np.asarray(prob, dtype=np.float64).ravel(), 0.0, 1.0)
+    if k < 2 or p.size == 0:
+        return 0.0
+    return float(np.mean(1.0 - p ** k - (1.0 - p) ** k))
+
+
 def score_cube(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint8], samples: BoolArray,
                geometric: BoolArray, frequency_cal: Calibration | None = None,
                geometric_cal: Calibration | None = None, probability: npt.NDArray[np.floating[Any]] | None = None,
@@ -142,8 +154,10 @@ def score_calibrated(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint
                      cals: dict[str, Calibration]) -> dict[str, Any]:
     """Scores of one cube after the card's calibration ``maps`` (``frequency`` and / or ``probability``,
     :mod:`occdiff.shared.calibration`): PMM of one update by the calibrated probability (occupied where it
-    exceeds 0.5, as :func:`score_cube` reads the probability cube), ``iou_pmm_<kind>_calibrated``; and the
-    unobserved voxels' calibrated probabilities into ``cals[kind]``."""
+    exceeds 0.5, as :func:`score_cube` reads the probability cube), ``iou_pmm_<kind>_calibrated``; the
+    disagreement ``K = len(samples)`` draws at the calibrated probabilities would show on the unobserved
+    voxels, ``disagree_expected_<kind>`` (:func:`expected_disagreement`); and the unobserved voxels'
+    calibrated probabilities into ``cals[kind]``."""
     inside = truth != UNKNOWN
     occ = truth == OCCUPIED
     unobserved = inside & (observed == UNKNOWN)
@@ -153,6 +167,8 @@ def score_calibrated(truth: npt.NDArray[np.uint8], observed: npt.NDArray[np.uint
         p = cmap(raw[kind])
         merged = np.where(observed == OCCUPIED, True, np.where(observed == FREE, False, p > 0.5))
         out[f"iou_pmm_{kind}_calibrated"] = masked_iou(merged, occ, inside)
+        if len(samples) >= 2 and unobserved.any():
+            out[f"disagree_expected_{kind}"] = expected_disagreement(p[unobserved], len(samples))
         if kind in cals and unobserved.any():
             cals[kind].add(p[unobserved], occ[unobserved])
     return out
@@ -237,7 +253,8 @@ def summarise(cubes: list[dict[str, Any]], freq_cal: Calibration, geo_cal: Calib
     """Per-kind summary of :func:`score_cube` (and :func:`score_calibrated`) results."""
     out: dict[str, Any] = {"cubes": len(cubes)}
     for key in ("iou_sensor", "iou_geometric", "iou_sample", "iou_pmm", "iou_pmm_probability", "disagree",
-                "unobserved_share") + tuple(f"iou_pmm_{k}_calibrated" for k in (calibrated or {})):
+                "unobserved_share") + tuple(f"iou_pmm_{k}_calibrated" for k in (calibrated or {})) \
+            + tuple(f"disagree_expected_{k}" for k in (calibrated or {})):
         out[key] = interval([c.get(key) for c in cubes])
     out["pmm_minus_geometric"] = interval([c["iou_pmm"] - c["iou_geometric"] for c in cubes])
     out["pmm_minus_sensor"] = interval([c["iou_pmm"] - c["iou_sensor"] for c in cubes])
@@ -350,7 +367,8 @@ def run(args: argparse.Namespace) -> int:
                       f"ECE {s['calibration_frequency']['ece'] or 0:.3f} / p-cube ECE "
                       f"{s['calibration_probability']['ece'] or 0:.3f} pmm-p {s['iou_pmm_probability']['mean']:.3f}"
                       + "".join(f" | calibrated {k}: ECE {s[f'calibration_{k}_calibrated']['ece'] or 0:.3f} pmm "
-                                f"{s[f'iou_pmm_{k}_calibrated']['mean']:.3f}" for k in maps),
+                                f"{s[f'iou_pmm_{k}_calibrated']['mean']:.3f} disagree at it "
+                                f"{s[f'disagree_expected_{k}']['mean'] or 0:.3f}" for k in maps),
                       flush=True)
             entry["variants"][name] = per_kind
         report["models"][str(model_dir)] = entry

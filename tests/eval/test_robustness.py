@@ -11,7 +11,15 @@ from eval_cubes import corridor_observed, corridor_truth
 from test_heldout import _write_dataset
 
 from occdiff.cli import main
-from occdiff.eval.robustness import Calibration, interval, pmm_vote, score_cube
+from occdiff.eval.robustness import (
+    Calibration,
+    expected_disagreement,
+    interval,
+    pmm_vote,
+    score_calibrated,
+    score_cube,
+)
+from occdiff.shared.calibration import CalibrationMap
 from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
 
 
@@ -54,6 +62,28 @@ def test_score_cube_diversity_and_iou():
     cal = Calibration()
     s3 = score_cube(truth, observed, same, occ, probability=occ.astype(np.float32), probability_cal=cal)
     assert s3["iou_pmm_probability"] == 1.0 and cal.result()["brier"] == 0.0
+
+
+def test_expected_disagreement_of_calibrated_draws():
+    assert expected_disagreement([0.0, 1.0], 5) == 0.0  # sure voxels: draws agree
+    assert expected_disagreement([0.5], 5) == pytest.approx(1 - 2 / 32)
+    assert expected_disagreement([0.5], 1) == 0.0 and expected_disagreement([], 5) == 0.0
+    rng = np.random.default_rng(1)  # against draws: the share of voxels on which 5 draws are not unanimous
+    p = rng.random(20_000)
+    draws = rng.random((5, p.size)) < p
+    votes = draws.sum(axis=0)
+    assert expected_disagreement(p, 5) == pytest.approx(np.mean((votes > 0) & (votes < 5)), abs=0.01)
+
+
+def test_score_calibrated_reports_the_spread_of_calibrated_draws():
+    truth = corridor_truth()
+    observed = corridor_observed(truth)
+    unobserved = (truth != UNKNOWN) & (observed == UNKNOWN)
+    samples = np.stack([truth == OCCUPIED] * 5)
+    half = np.full(truth.shape, 0.5, dtype=np.float32)
+    identity = CalibrationMap(x=[0.0, 1.0], y=[0.0, 1.0])
+    out = score_calibrated(truth, observed, samples, half, {"probability": identity}, {})
+    assert unobserved.any() and out["disagree_expected_probability"] == pytest.approx(1 - 2 / 32)
 
 
 @pytest.mark.slow
