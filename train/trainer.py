@@ -29,11 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["LOSSES", "PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "energy_score", "lr_at",
+__all__ = ["ENERGY_DISTANCES", "LOSSES", "PREDICTION_TYPES", "TrainConfig", "add_arguments", "config_from_args", "energy_score", "lr_at",
            "prior_identity_init", "run", "train", "training_ranges", "widen_for_noise"]
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 LOSSES = ("mse", "clipped", "hinge", "energy")
+ENERGY_DISTANCES = ("rms", "voxel")
 NUM_TRAIN_TIMESTEPS = 1000
 
 
@@ -73,6 +74,7 @@ class TrainConfig:
     init: str = "default"
     loss: str = "mse"  # mse | clipped (squared hinge) | hinge | energy
     repulsion: float = 1.0  # energy loss: weight of the draws' distance to each other (1: the energy score)
+    energy_distance: str = "rms"  # energy loss: rms (one score per cube) | voxel (one score per voxel, averaged)
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -153,6 +155,10 @@ class TrainConfig:
             raise bad("repulsion", f"must lie in [0, 1], got {self.repulsion}")
         if self.repulsion != 1.0 and self.loss != "energy":
             raise bad("repulsion", "weighs a term of --loss energy; other losses have none")
+        if self.energy_distance not in ENERGY_DISTANCES:
+            raise bad("energy_distance", f"must be one of {', '.join(ENERGY_DISTANCES)}, got {self.energy_distance!r}")
+        if self.energy_distance != "rms" and self.loss != "energy":
+            raise bad("energy_distance", "is the distance of --loss energy; other losses have none")
         if self.init not in ("default", "prior-identity"):
             raise bad("init", f"must be default or prior-identity, got {self.init!r}")
         if self.resume and self.init_from is not None:
@@ -163,17 +169,26 @@ class TrainConfig:
         return self.checkpoint or Path("runs") / self.out.name / "checkpoint.pt"
 
 
-def energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: float = 1.0) -> Any:
+def energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: float = 1.0,
+                 distance: str = "rms") -> Any:
     """The energy score of two draws ``first``, ``second`` of each cube against ``target`` (all ``(B, ...)``),
     with the weighted root-mean-square distance over each cube's voxels: ``(d(first, target) + d(second,
     target)) / 2 - repulsion * d(first, second) / 2``, averaged over the batch. With ``repulsion`` 1 it is a
     strictly proper scoring rule: its expected value is least when the draws come from the target's own
     distribution, so the generator learns to spread where the observation leaves the scene open rather than to
     return the mean. Below 1 the least value lies at a narrower spread, between that and the (weighted spatial)
-    median at 0: fewer wild draws, less diversity."""
+    median at 0: fewer wild draws, less diversity.
+
+    ``distance="voxel"`` scores every voxel on its own with ``|a - b|`` and takes the weighted mean over the
+    cube: the mean of the voxels' continuous ranked probability scores (CRPS, the one-dimensional energy
+    score). The cube-wide RMS score is proper for the whole cube but lets single voxels' spread go; the
+    per-voxel score is proper for each voxel's own distribution, so it asks every voxel's draws to spread as
+    often as that voxel's truth varies."""
     total = weight.flatten(1).sum(1).clamp_min(1.0)
 
     def dist(a: Any, b: Any) -> Any:
+        if distance == "voxel":
+            return (weight * (a - b).abs()).flatten(1).sum(1) / total
         return ((weight * (a - b) ** 2).flatten(1).sum(1) / total + 1e-8).sqrt()
 
     return (0.5 * (dist(first, target) + dist(second, target)) - 0.5 * repulsion * dist(first, second)).mean()
@@ -374,9 +389,12 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
         "loss": {"kind": {"mse": "weighted MSE on the prediction target",
                           "clipped": "weighted squared hinge relu(1 - x0 * out)^2 (x0 = +-1)",
                           "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)",
-                          "energy": "energy score of two generator draws per cube (weighted RMS distance)"}[cfg.loss],
+                          "energy": "energy score of two generator draws per cube (weighted RMS distance)"
+                          if cfg.energy_distance == "rms" else
+                          "energy score of two generator draws per voxel (the CRPS), weighted mean over the cube"
+                          }[cfg.loss],
                  "observed_weight": cfg.observed_weight, "t_min": cfg.t_min,
-                 **({"repulsion": cfg.repulsion} if cfg.loss == "energy" else {})},
+                 **({"repulsion": cfg.repulsion, "distance": cfg.energy_distance} if cfg.loss == "energy" else {})},
         "precision": "bf16 autocast" if cfg.precision == "bf16" or "CUDA" in hardware else "fp32",
         "augmentation": {"rot90_xy": True, "flip": True, "hide_prob": cfg.hide_prob},
         "seed": cfg.seed,
@@ -629,7 +647,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                 out = denoise(unet, model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond, noise=z), t, skip)
             if energy:
                 first, second = out.float().chunk(2)
-                loss = energy_score(first, second, target, weight, cfg.repulsion)
+                loss = energy_score(first, second, target, weight, cfg.repulsion, cfg.energy_distance)
             else:
                 if cfg.loss == "mse":
                     err = (out.float() - target) ** 2
@@ -700,6 +718,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--repulsion", type=float, default=d.repulsion,
       help="--loss energy: weight in [0, 1] of the two draws' distance to each other; 1 is the energy score, "
            "lower trades spread for single-draw accuracy (default %(default)s)")
+    a("--energy-distance", default=d.energy_distance, choices=ENERGY_DISTANCES,
+      help="--loss energy: rms scores each cube as one vector (weighted RMS distance); voxel scores every voxel "
+           "on its own (|a - b|, the CRPS) and averages, proper for each voxel's spread (default %(default)s)")
     a("--crop", type=int, default=None, help="train on random CROP x CROP x-y windows (multiple of 8)")
     a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
     a("--batch-size", type=int, default=d.batch_size)
@@ -749,7 +770,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         prediction_type=args.prediction_type, layers_per_block=args.layers_per_block,
         condition=tuple(c.strip() for c in args.condition.split(",") if c.strip()) if args.condition else None,
         beta_schedule=args.beta_schedule, timestep_spacing=args.timestep_spacing, crop=args.crop,
-        init=args.init, loss=args.loss, repulsion=args.repulsion, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        init=args.init, loss=args.loss, repulsion=args.repulsion,
+        energy_distance=args.energy_distance, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
         t_min=args.t_min, prior_skip=args.prior_skip, precision=args.precision, hide_prob=args.hide_prob, kinds=kinds, limit=args.limit,

@@ -313,6 +313,44 @@ def test_repulsion_below_one_prefers_a_narrower_spread() -> None:
     assert half[0.4] < half[1.0] - 0.05
 
 
+def test_per_voxel_energy_score_asks_each_voxel_to_spread_as_its_truth_varies() -> None:
+    """Voxels occupied (+1) with their own probability p, else -1: draws at each voxel's own rate score lower
+    per voxel (the CRPS) than the voxel's majority returned twice, than draws at one rate for all voxels, and
+    than draws at half the right spread; voxels of weight 0 do not count."""
+    from occdiff.train.trainer import energy_score
+
+    g = torch.Generator().manual_seed(2)
+    p = torch.rand((64, 400), generator=g)
+
+    def draw(q: torch.Tensor) -> torch.Tensor:
+        return torch.where(torch.rand(q.shape, generator=g) < q, 1.0, -1.0)
+
+    target = draw(p)
+    weight = torch.ones_like(target)
+    right = float(energy_score(draw(p), draw(p), target, weight, distance="voxel"))
+    majority = torch.where(p > 0.5, 1.0, -1.0)
+    assert right < float(energy_score(majority, majority, target, weight, distance="voxel")) - 0.05
+    flat = torch.full_like(p, float(p.mean()))
+    assert right < float(energy_score(draw(flat), draw(flat), target, weight, distance="voxel")) - 0.05
+    narrow = torch.where(p > 0.5, (1 + p) / 2, p / 2)  # halfway between the right rate and the majority
+    assert right < float(energy_score(draw(narrow), draw(narrow), target, weight, distance="voxel")) - 0.01
+    off = weight.clone()
+    off[:, 200:] = 0
+    wild = target.clone()
+    wild[:, 200:] += 50
+    assert float(energy_score(target, target, wild, off, distance="voxel")) < 1e-6
+
+
+def test_energy_distance_is_checked() -> None:
+    base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
+    gen = {"loss": "energy", "condition": ("observed_occupied", "observed_free", "noise")}
+    assert TrainConfig(**base, **gen, energy_distance="voxel").energy_distance == "voxel"
+    with pytest.raises(FieldValueError, match="energy_distance"):
+        TrainConfig(**base, **gen, energy_distance="l2")
+    with pytest.raises(FieldValueError, match="energy_distance"):
+        TrainConfig(**base, loss="clipped", energy_distance="voxel")
+
+
 def test_repulsion_is_checked() -> None:
     base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
     gen = {"loss": "energy", "condition": ("observed_occupied", "observed_free", "noise")}
@@ -371,6 +409,15 @@ def test_an_energy_run_widens_a_model_into_a_generator(dataset: Path, tmp_path: 
     engine = Engine.from_dir(gen, device="cpu", threads=1)
     pred = engine.predict_cube(observed, n_samples=4, steps=2)
     assert pred[:, observed == OCCUPIED].all() and not pred[:, observed == FREE].any()
+    # a further segment scored per voxel (the CRPS), from the generator's own weights
+    crps = tmp_path / "crps"
+    summary = train(TrainConfig(**{**base, "steps": 6}, out=crps, condition=cond + ("noise",), loss="energy",
+                                energy_distance="voxel", init_from=gen, checkpoint=tmp_path / "c.pt", lr=1e-3),
+                    progress=False)
+    assert summary["step"] == 6 and np.isfinite(summary["last_loss"])
+    _, card = load_model(crps)
+    assert card.training["loss"]["distance"] == "voxel" and "per voxel" in card.training["loss"]["kind"]
+    assert Engine.from_dir(crps, device="cpu", threads=1).predict_cube(observed, n_samples=2, steps=2).shape[0] == 2
 
 
 def test_training_refuses_to_pool_datasets_of_different_truth(dataset: Path, tmp_path: Path) -> None:
