@@ -30,7 +30,10 @@ def test_score_calibrated_merges_and_scores_the_mapped_probability():
     assert s["iou_pmm_frequency_calibrated"] == 1.0 and s["iou_pmm_probability_calibrated"] < 1.0
     assert cals["frequency"].result()["voxels"] == np.count_nonzero(unobserved)
     s2 = score_calibrated(truth, observed, samples, prob, {"frequency": strict}, {})
-    assert s2["iou_pmm_frequency_calibrated"] < 1.0 and set(s2) == {"iou_pmm_frequency_calibrated"}
+    assert s2["iou_pmm_frequency_calibrated"] < 1.0
+    assert set(s2) == {"iou_pmm_frequency_calibrated", "disagree_expected_frequency"}
+    # 3 draws at the identity-mapped 0.4: not unanimous with probability 1 - 0.4^3 - 0.6^3
+    assert s["disagree_expected_probability"] == pytest.approx(1 - 0.4 ** 3 - 0.6 ** 3)
 
 
 @pytest.mark.slow
