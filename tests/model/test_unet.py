@@ -237,3 +237,28 @@ def test_the_default_model_is_a_generator_whose_samples_differ():
     assert pred[:, cube == OCCUPIED].all() and not pred[:, cube == FREE].any()
     unseen = cube == UNKNOWN
     assert (pred[0][unseen] != pred[1][unseen]).mean() > 0.001
+
+
+@pytest.mark.slow
+def test_the_shipped_per_voxel_probe_is_served_and_its_samples_differ():
+    """models/occdiff-cpu-crps, trained with the per-voxel energy score, loads in the real engine with its
+    card's loss and calibration, keeps observations and spreads where nothing was observed."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from occdiff.server.engine import Engine
+    from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+
+    path = Path(__file__).resolve().parents[2] / "models" / "occdiff-cpu-crps"
+    engine = Engine.from_dir(path, device="cpu", threads=1)
+    assert engine.card.training["loss"]["distance"] == "voxel" and engine.card.calibration["probability"]
+    nz, nx, ny = engine.geometry.shape
+    cube = np.full((nz, nx, ny), UNKNOWN, dtype=np.uint8)
+    cube[:, : nx // 2] = FREE
+    cube[:, : nx // 2, 0] = OCCUPIED  # a wall along one side of the seen half
+    samples = engine.predict_cube(cube, n_samples=5, steps=2, seed=3)
+    assert samples[:, cube == OCCUPIED].all() and not samples[:, cube == FREE].any()
+    unseen = samples[:, cube == UNKNOWN]
+    votes = unseen.sum(axis=0)
+    assert np.count_nonzero((votes > 0) & (votes < 5)) > 0.01 * unseen.shape[1]
