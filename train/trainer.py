@@ -35,6 +35,8 @@ __all__ = ["ENERGY_DISTANCES", "LOSSES", "PREDICTION_TYPES", "TrainConfig", "add
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 LOSSES = ("mse", "clipped", "hinge", "energy")
 ENERGY_DISTANCES = ("rms", "voxel")
+_ENERGY_KINDS = {"rms": "energy score of two generator draws per cube (weighted RMS distance)",
+                 "voxel": "energy score of two generator draws per voxel (the CRPS), weighted mean over the cube"}
 NUM_TRAIN_TIMESTEPS = 1000
 
 
@@ -389,10 +391,7 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
         "loss": {"kind": {"mse": "weighted MSE on the prediction target",
                           "clipped": "weighted squared hinge relu(1 - x0 * out)^2 (x0 = +-1)",
                           "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)",
-                          "energy": "energy score of two generator draws per cube (weighted RMS distance)"
-                          if cfg.energy_distance == "rms" else
-                          "energy score of two generator draws per voxel (the CRPS), weighted mean over the cube"
-                          }[cfg.loss],
+                          "energy": _ENERGY_KINDS[cfg.energy_distance]}[cfg.loss],
                  "observed_weight": cfg.observed_weight, "t_min": cfg.t_min,
                  **({"repulsion": cfg.repulsion, "distance": cfg.energy_distance} if cfg.loss == "energy" else {})},
         "precision": "bf16 autocast" if cfg.precision == "bf16" or "CUDA" in hardware else "fp32",
