@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="replay frames at the pace of their own timestamps (simulated worlds: one pose per "
                            "second); late frames are processed at once and counted")
     mode.add_argument("--unpaced", dest="pacing", action="store_const", const="unpaced",
-                      help="as fast as frames can be mapped; rounds due while one is in flight are skipped "
+                      help="as fast as frames can be mapped; rounds due while one is in flight are deferred "
                            "(default for simulated worlds)")
     pace.add_argument("--rate", type=float, default=None,
                       help="with --realtime (implied): play this many times faster than the timestamps")

@@ -76,8 +76,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     OCCDIFF_MODEL=/opt/occdiff/models/${MODEL} \
     OCCDIFF_DEVICE=auto \
     OCCDIFF_HTTP=0.0.0.0:8000 \
-    OCCDIFF_ZENOH=tcp/router:7447 \
-    OCCDIFF_ZENOH_MODE=client
+    OCCDIFF_ZENOH=tcp/0.0.0.0:7447 \
+    OCCDIFF_ZENOH_MODE=router
 USER 10001:10001
 WORKDIR /data
 EXPOSE 8000 7447

@@ -83,7 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help=f"a short run ({QUICK.max_poses} poses): for tests and a first look")
     parser.add_argument("--max-poses", type=int, default=None, help="drive at most this many poses")
-    parser.add_argument("--steps", type=int, default=None, help="DDIM steps per sample (default: the model card's steps and sampler)")
+    parser.add_argument("--steps", type=int, default=None, help="diffusion steps per sample (default: the model card's steps and sampler)")
     parser.add_argument("--merge", choices=("pmm", "osmm", "both"), default="both",
                         help="merge method(s); both: PMM is the primary map, OSMM beside it (default)")
     parser.add_argument("--threads", type=int, default=1, help="server CPU threads (default 1: the robot needs one)")
