@@ -34,9 +34,11 @@ __all__ = ["ENERGY_DISTANCES", "LOSSES", "PREDICTION_TYPES", "TrainConfig", "add
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 LOSSES = ("mse", "clipped", "hinge", "energy")
-ENERGY_DISTANCES = ("rms", "voxel")
+ENERGY_DISTANCES = ("rms", "voxel", "patch")
 _ENERGY_KINDS = {"rms": "energy score of two generator draws per cube (weighted RMS distance)",
-                 "voxel": "energy score of two generator draws per voxel (the CRPS), weighted mean over the cube"}
+                 "voxel": "energy score of two generator draws per voxel (the CRPS), weighted mean over the cube",
+                 "patch": "energy score of two generator draws per cubic patch (weighted RMS distance), patches "
+                          "weighted by their share of the cube's weight"}
 NUM_TRAIN_TIMESTEPS = 1000
 
 
@@ -76,7 +78,8 @@ class TrainConfig:
     init: str = "default"
     loss: str = "mse"  # mse | clipped (squared hinge) | hinge | energy
     repulsion: float = 1.0  # energy loss: weight of the draws' distance to each other (1: the energy score)
-    energy_distance: str = "rms"  # energy loss: rms (one score per cube) | voxel (one score per voxel, averaged)
+    energy_distance: str = "rms"  # energy loss: rms (one score per cube) | voxel (per voxel) | patch (per patch)
+    energy_patch: int = 8  # energy_distance "patch": the patches' side in voxels
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -161,6 +164,10 @@ class TrainConfig:
             raise bad("energy_distance", f"must be one of {', '.join(ENERGY_DISTANCES)}, got {self.energy_distance!r}")
         if self.energy_distance != "rms" and self.loss != "energy":
             raise bad("energy_distance", "is the distance of --loss energy; other losses have none")
+        if isinstance(self.energy_patch, bool) or not isinstance(self.energy_patch, int) or self.energy_patch < 1:
+            raise bad("energy_patch", f"must be a whole number of voxels >= 1, got {self.energy_patch!r}")
+        if self.energy_patch != 8 and self.energy_distance != "patch":
+            raise bad("energy_patch", "is the patch side of --energy-distance patch; other distances have none")
         if self.init not in ("default", "prior-identity"):
             raise bad("init", f"must be default or prior-identity, got {self.init!r}")
         if self.resume and self.init_from is not None:
@@ -172,7 +179,7 @@ class TrainConfig:
 
 
 def energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: float = 1.0,
-                 distance: str = "rms") -> Any:
+                 distance: str = "rms", patch: int = 8) -> Any:
     """The energy score of two draws ``first``, ``second`` of each cube against ``target`` (all ``(B, ...)``),
     with the weighted root-mean-square distance over each cube's voxels: ``(d(first, target) + d(second,
     target)) / 2 - repulsion * d(first, second) / 2``, averaged over the batch. With ``repulsion`` 1 it is a
@@ -185,8 +192,16 @@ def energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: f
     cube: the mean of the voxels' continuous ranked probability scores (CRPS, the one-dimensional energy
     score). The cube-wide RMS score is proper for the whole cube but lets single voxels' spread go; the
     per-voxel score is proper for each voxel's own distribution, so it asks every voxel's draws to spread as
-    often as that voxel's truth varies."""
+    often as that voxel's truth varies.
+
+    ``distance="patch"`` lies between the two: the last three axes are cut into ``patch``-voxel cubes (the
+    ends padded with weight 0), each patch gets the RMS score of its own voxels, and the patches' scores are
+    summed weighted by their share of the cube's weight. It is proper for each patch's joint distribution, so
+    a patch's draws must spread as its truth varies while its voxels still vary together. ``patch=1`` is the
+    per-voxel score and a patch as large as the cube the RMS score."""
     total = weight.flatten(1).sum(1).clamp_min(1.0)
+    if distance == "patch":
+        return _patch_energy_score(first, second, target, weight, repulsion, patch, total)
 
     def dist(a: Any, b: Any) -> Any:
         if distance == "voxel":
@@ -194,6 +209,30 @@ def energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: f
         return ((weight * (a - b) ** 2).flatten(1).sum(1) / total + 1e-8).sqrt()
 
     return (0.5 * (dist(first, target) + dist(second, target)) - 0.5 * repulsion * dist(first, second)).mean()
+
+
+def _patches(x: Any, side: int) -> Any:
+    """``x`` ``(B, ..., Z, X, Y)`` as ``(B, patches, voxels per patch)``: cubes of ``side`` voxels along the
+    last three axes, zero-padded at the far ends (the padding must carry weight 0)."""
+    import torch.nn.functional as F
+
+    z, h, w = x.shape[-3:]
+    x = F.pad(x, (0, -w % side, 0, -h % side, 0, -z % side))
+    b = x.shape[0]
+    x = x.reshape(b, -1, x.shape[-3] // side, side, x.shape[-2] // side, side, x.shape[-1] // side, side)
+    return x.permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(b, -1, x.shape[1] * side ** 3)
+
+
+def _patch_energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: float, side: int,
+                        total: Any) -> Any:
+    w = _patches(weight, side)
+    mass = w.sum(-1)  # (B, P)
+
+    def dist(a: Any, b: Any) -> Any:
+        return ((w * _patches(a - b, side) ** 2).sum(-1) / mass.clamp_min(1e-12) + 1e-8).sqrt()
+
+    score = 0.5 * (dist(first, target) + dist(second, target)) - 0.5 * repulsion * dist(first, second)
+    return ((mass / total[:, None]) * score).sum(1).mean()
 
 
 def widen_for_noise(state: dict[str, Any], unet: Any, *, scale: float = 0.1, generator: Any = None) -> dict[str, Any]:
@@ -393,7 +432,9 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
                           "hinge": "weighted hinge relu(1 - x0 * out) (x0 = +-1)",
                           "energy": _ENERGY_KINDS[cfg.energy_distance]}[cfg.loss],
                  "observed_weight": cfg.observed_weight, "t_min": cfg.t_min,
-                 **({"repulsion": cfg.repulsion, "distance": cfg.energy_distance} if cfg.loss == "energy" else {})},
+                 **({"repulsion": cfg.repulsion, "distance": cfg.energy_distance} if cfg.loss == "energy" else {}),
+                 **({"patch_voxels": cfg.energy_patch} if cfg.loss == "energy" and cfg.energy_distance == "patch"
+                    else {})},
         "precision": "bf16 autocast" if cfg.precision == "bf16" or "CUDA" in hardware else "fp32",
         "augmentation": {"rot90_xy": True, "flip": True, "hide_prob": cfg.hide_prob},
         "seed": cfg.seed,
@@ -646,7 +687,8 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> dict[str, Any]:
                 out = denoise(unet, model_input(x_t, occ_t, free_t, cfg.model_type, cond=cond, noise=z), t, skip)
             if energy:
                 first, second = out.float().chunk(2)
-                loss = energy_score(first, second, target, weight, cfg.repulsion, cfg.energy_distance)
+                loss = energy_score(first, second, target, weight, cfg.repulsion, cfg.energy_distance,
+                                    cfg.energy_patch)
             else:
                 if cfg.loss == "mse":
                     err = (out.float() - target) ** 2
@@ -719,7 +761,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "lower trades spread for single-draw accuracy (default %(default)s)")
     a("--energy-distance", default=d.energy_distance, choices=ENERGY_DISTANCES,
       help="--loss energy: rms scores each cube as one vector (weighted RMS distance); voxel scores every voxel "
-           "on its own (|a - b|, the CRPS) and averages, proper for each voxel's spread (default %(default)s)")
+           "on its own (|a - b|, the CRPS) and averages, proper for each voxel's spread; patch scores each "
+           "--energy-patch cube of voxels by its RMS distance and sums them by weight (default %(default)s)")
+    a("--energy-patch", type=int, default=d.energy_patch,
+      help="--energy-distance patch: the patches' side in voxels (default %(default)s)")
     a("--crop", type=int, default=None, help="train on random CROP x CROP x-y windows (multiple of 8)")
     a("--steps", type=int, default=d.steps, help="optimizer steps in total, also the cosine's length")
     a("--batch-size", type=int, default=d.batch_size)
@@ -770,7 +815,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         condition=tuple(c.strip() for c in args.condition.split(",") if c.strip()) if args.condition else None,
         beta_schedule=args.beta_schedule, timestep_spacing=args.timestep_spacing, crop=args.crop,
         init=args.init, loss=args.loss, repulsion=args.repulsion,
-        energy_distance=args.energy_distance, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        energy_distance=args.energy_distance, energy_patch=args.energy_patch, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         lr_start=args.lr_start, lr_min=args.lr_min, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, ema_decay=args.ema_decay, observed_weight=args.observed_weight,
         t_min=args.t_min, prior_skip=args.prior_skip, precision=args.precision, hide_prob=args.hide_prob, kinds=kinds, limit=args.limit,

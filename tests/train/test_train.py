@@ -341,6 +341,35 @@ def test_per_voxel_energy_score_asks_each_voxel_to_spread_as_its_truth_varies() 
     assert float(energy_score(target, target, wild, off, distance="voxel")) < 1e-6
 
 
+def test_patch_energy_score_is_the_per_voxel_score_at_one_voxel_and_the_rms_score_at_the_whole_cube() -> None:
+    """The patch score's two ends are the other two distances, padding at the cube's far ends carries no
+    weight, and in between it still prefers draws at each voxel's own rate to the majority returned twice."""
+    from occdiff.train.trainer import energy_score
+
+    g = torch.Generator().manual_seed(3)
+    shape = (4, 1, 11, 20, 20)  # not a multiple of the patch side: the ends are padded
+    first, second, target = (torch.randn(shape, generator=g) for _ in range(3))
+    weight = torch.rand(shape, generator=g)
+    weight[0, 0, :, :4] = 0.0
+
+    def score(distance: str, patch: int = 8) -> float:
+        return float(energy_score(first, second, target, weight, 0.8, distance, patch))
+
+    assert score("patch", 1) == pytest.approx(score("voxel"), abs=1e-4)
+    assert score("patch", 20) == pytest.approx(score("rms"), rel=1e-5)
+    assert score("patch", 4) != pytest.approx(score("rms"), rel=1e-3)
+
+    p = torch.rand((16, 1, 8, 16, 16), generator=g)
+
+    def draw(q: torch.Tensor) -> torch.Tensor:
+        return torch.where(torch.rand(q.shape, generator=g) < q, 1.0, -1.0)
+
+    truth, ones = draw(p), torch.ones_like(p)
+    right = float(energy_score(draw(p), draw(p), truth, ones, distance="patch", patch=4))
+    majority = torch.where(p > 0.5, 1.0, -1.0)
+    assert right < float(energy_score(majority, majority, truth, ones, distance="patch", patch=4)) - 0.05
+
+
 def test_energy_distance_is_checked() -> None:
     base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
     gen = {"loss": "energy", "condition": ("observed_occupied", "observed_free", "noise")}
@@ -349,6 +378,12 @@ def test_energy_distance_is_checked() -> None:
         TrainConfig(**base, **gen, energy_distance="l2")
     with pytest.raises(FieldValueError, match="energy_distance"):
         TrainConfig(**base, loss="clipped", energy_distance="voxel")
+    assert TrainConfig(**base, **gen, energy_distance="patch", energy_patch=4).energy_patch == 4
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(FieldValueError, match="energy_patch"):
+            TrainConfig(**base, **gen, energy_distance="patch", energy_patch=bad)
+    with pytest.raises(FieldValueError, match="energy_patch"):
+        TrainConfig(**base, **gen, energy_distance="voxel", energy_patch=4)
 
 
 def test_repulsion_is_checked() -> None:
@@ -418,6 +453,15 @@ def test_an_energy_run_widens_a_model_into_a_generator(dataset: Path, tmp_path: 
     _, card = load_model(crps)
     assert card.training["loss"]["distance"] == "voxel" and "per voxel" in card.training["loss"]["kind"]
     assert Engine.from_dir(crps, device="cpu", threads=1).predict_cube(observed, n_samples=2, steps=2).shape[0] == 2
+    # and one scored per 4-voxel patch
+    patch = tmp_path / "patch"
+    summary = train(TrainConfig(**{**base, "steps": 8}, out=patch, condition=cond + ("noise",), loss="energy",
+                                energy_distance="patch", energy_patch=4, init_from=crps,
+                                checkpoint=tmp_path / "p.pt", lr=1e-3), progress=False)
+    assert summary["step"] == 8 and np.isfinite(summary["last_loss"])
+    _, card = load_model(patch)
+    assert card.training["loss"]["distance"] == "patch" and card.training["loss"]["patch_voxels"] == 4
+    assert "per cubic patch" in card.training["loss"]["kind"]
 
 
 def test_training_refuses_to_pool_datasets_of_different_truth(dataset: Path, tmp_path: Path) -> None:
