@@ -40,6 +40,7 @@ _ENERGY_KINDS = {"rms": "energy score of two generator draws per cube (weighted 
                  "patch": "energy score of two generator draws per cubic patch (weighted RMS distance), patches "
                           "weighted by their share of the cube's weight"}
 NUM_TRAIN_TIMESTEPS = 1000
+ENERGY_PATCH = 8  # the default side, in voxels, of --energy-distance patch
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ class TrainConfig:
     loss: str = "mse"  # mse | clipped (squared hinge) | hinge | energy
     repulsion: float = 1.0  # energy loss: weight of the draws' distance to each other (1: the energy score)
     energy_distance: str = "rms"  # energy loss: rms (one score per cube) | voxel (per voxel) | patch (per patch)
-    energy_patch: int = 8  # energy_distance "patch": the patches' side in voxels
+    energy_patch: int = ENERGY_PATCH  # energy_distance "patch": the patches' side in voxels
     steps: int = 2000
     batch_size: int = 32
     lr: float = 1e-4
@@ -166,7 +167,7 @@ class TrainConfig:
             raise bad("energy_distance", "is the distance of --loss energy; other losses have none")
         if isinstance(self.energy_patch, bool) or not isinstance(self.energy_patch, int) or self.energy_patch < 1:
             raise bad("energy_patch", f"must be a whole number of voxels >= 1, got {self.energy_patch!r}")
-        if self.energy_patch != 8 and self.energy_distance != "patch":
+        if self.energy_patch != ENERGY_PATCH and self.energy_distance != "patch":
             raise bad("energy_patch", "is the patch side of --energy-distance patch; other distances have none")
         if self.init not in ("default", "prior-identity"):
             raise bad("init", f"must be default or prior-identity, got {self.init!r}")
@@ -179,7 +180,7 @@ class TrainConfig:
 
 
 def energy_score(first: Any, second: Any, target: Any, weight: Any, repulsion: float = 1.0,
-                 distance: str = "rms", patch: int = 8) -> Any:
+                 distance: str = "rms", patch: int = ENERGY_PATCH) -> Any:
     """The energy score of two draws ``first``, ``second`` of each cube against ``target`` (all ``(B, ...)``),
     with the weighted root-mean-square distance over each cube's voxels: ``(d(first, target) + d(second,
     target)) / 2 - repulsion * d(first, second) / 2``, averaged over the batch. With ``repulsion`` 1 it is a
