@@ -287,6 +287,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--seed", type=int, default=0)
     a("--align", action="store_true",
       help="turn each cube to its walls' direction before predicting and the prediction back (occdiff.eval.aligned)")
+    a("--symmetry", choices=("card", "on", "off"), default="card",
+      help="predict each sample under its own turn or mirror of the cube and turn it back: as the model card "
+           "says (default), or on / off for every model")
     a("--json", type=Path, required=True, help="results JSON; the PNGs go beside it")
 
 
@@ -317,16 +320,19 @@ def run(args: argparse.Namespace) -> int:
 
         raise ConfigError(f"--samples must be >= 1, got {args.samples}", field="samples")
     report: dict[str, Any] = {"samples": args.samples, "models": {}, "datasets": {n: str(p) for n, p in datasets},
-                              "split": args.split, "align": bool(args.align)}
+                              "split": args.split, "align": bool(args.align),
+                              "symmetry": args.symmetry}
     t_start = time.monotonic()
     for model_dir in args.model:
         # the network's own probability cube; the card's calibration maps are applied here, beside it
-        engine = Engine.from_dir(model_dir, device="cpu", threads=args.threads, max_batch_samples=20, calibrate=False)
+        engine = Engine.from_dir(model_dir, device="cpu", threads=args.threads, max_batch_samples=20, calibrate=False,
+                                 symmetry=None if args.symmetry == "card" else args.symmetry == "on")
         card_maps = CardCalibration.from_dict(engine.card.calibration)
         maps = card_maps.maps  # the kinds scored; a cube with no observed free voxel takes its regime's map
         steps = args.steps or engine.default_steps
         sampler = args.sampler or ("ddpm" if "ddpm" in engine.samplers else engine.samplers[0])
         entry: dict[str, Any] = {"model_id": engine.model_id, "steps": steps, "sampler": sampler, "variants": {},
+                                 "symmetry": engine.symmetry,
                                  "calibration": engine.card.calibration.get("fit")}
         for name, path in datasets:
             per_kind: dict[str, Any] = {}

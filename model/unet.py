@@ -298,6 +298,10 @@ class ModelCard:
             seen on held-out data (:mod:`occdiff.shared.calibration`): ``probability`` for the probability
             cube (the server applies it), ``frequency`` for the fraction of samples that predict occupied,
             and ``fit``: on what they were fitted. Empty: uncalibrated.
+        symmetry: predict sample ``k`` of a request on the cube turned by the ``k``-th symmetry of its x-y
+            square and turn the prediction back (:class:`~occdiff.server.engine.Engine`'s ``symmetry``), so
+            a request's samples are an ensemble over views as well as over noise. False: every sample sees
+            the cube as it is.
     """
 
     model_id: str
@@ -317,6 +321,7 @@ class ModelCard:
     prior_skip: float = 0.0
     training_ranges: dict[str, list[float]] = field(default_factory=dict)
     calibration: dict[str, Any] = field(default_factory=dict)
+    symmetry: bool = False
     card_version: int = CARD_VERSION
 
     def __post_init__(self) -> None:
@@ -369,6 +374,8 @@ class ModelCard:
             check_calibration(self.calibration)
         except ConfigError as exc:
             raise ModelError(f"model card: {exc}", field="calibration") from None
+        if not isinstance(self.symmetry, bool):
+            raise ModelError(f"model card: symmetry must be true or false, got {self.symmetry!r}", field="symmetry")
         unknown = [s for s in self.samplers if s not in SAMPLERS]
         if unknown or not self.samplers:
             raise ModelError(f"model card: samplers must be a non-empty subset of {list(SAMPLERS)}, got "

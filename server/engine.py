@@ -28,7 +28,7 @@ from occdiff.shared.errors import ConflictingVoxels, FieldValueError, GeometryEr
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["Engine"]
+__all__ = ["Engine", "row_symmetry"]
 
 BoolArray = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float32]
@@ -51,11 +51,17 @@ class Engine:
             the card has one, and a cube with no observed free voxel through the card's occupied-only
             map when it has that (:class:`~occdiff.shared.calibration.CardCalibration`; False: the
             network's own estimate, what a calibration is fitted on).
+        symmetry: predict sample ``k`` of a job on the observation turned by the ``k``-th symmetry of the
+            cube's x-y square (:func:`row_symmetry`: quarter turns about z, then the same mirrored; mirrors
+            only when ``nx != ny``) and turn its prediction back. The network was trained on cubes turned and
+            mirrored at random, so each turn is an equally valid view and the samples of a job become an
+            ensemble over views as well as over noise. A row's result still depends only on its masks, its
+            seed and its sample index. ``None``: the card's ``symmetry``.
     """
 
     def __init__(self, unet: Any, card: ModelCard, *, device: str | torch.device = "auto", threads: int | None = None,
                  compile: bool = False, max_batch_samples: int = 16, precision: Precision | None = None,
-                 channels_last: bool | None = None, calibrate: bool = True) -> None:
+                 channels_last: bool | None = None, calibrate: bool = True, symmetry: bool | None = None) -> None:
         if not isinstance(max_batch_samples, int) or max_batch_samples < 1:
             raise FieldValueError(f"max_batch_samples must be a positive int, got {max_batch_samples!r}",
                                   field="max_batch_samples")
@@ -70,6 +76,7 @@ class Engine:
         self.samplers: tuple[str, ...] = tuple(card.samplers)
         self.max_batch_samples: int = max_batch_samples
         self.compiled = compile
+        self.symmetry: bool = card.symmetry if symmetry is None else bool(symmetry)
         self.unet = prepare_unet(unet, self.settings, compile=compile)
         maps = CardCalibration.from_dict(card.calibration) if calibrate else CardCalibration()
         self.calibration: CalibrationMap | None = maps.get("probability")
@@ -155,10 +162,18 @@ class Engine:
         for start in range(0, len(rows), self.max_batch_samples):
             chunk = rows[start:start + self.max_batch_samples]
             index = torch.tensor([j for j, _ in chunk], device=self.device)
+            occ, free = occ_jobs[index], free_jobs[index]
+            turns = [row_symmetry(k, self.geometry) if self.symmetry else (0, False) for _, k in chunk]
+            if self.symmetry:
+                occ, free = _turn_rows(occ, turns), _turn_rows(free, turns)
+            n_first = len(first_x0)
             pred = (inpaint_values if values else sample_inpainting)(
-                self.unet, self.card, occ_jobs[index], free_jobs[index], [gens[j][k] for j, k in chunk],
+                self.unet, self.card, occ, free, [gens[j][k] for j, k in chunk],
                 steps=steps, sampler=sampler, settings=self.settings, on_step=on_step,
                 on_x0=keep_first if want else None)
+            if self.symmetry:
+                pred = _turn_rows(pred, turns, inverse=True)
+                first_x0[n_first:] = [_turn_rows(x0, turns, inverse=True) for x0 in first_x0[n_first:]]
             outs.append(pred)
         flat = torch.cat(outs).cpu().numpy()
         result, at = [], 0
@@ -234,3 +249,28 @@ class Engine:
             batch_sizes = sorted({1, 2, self.max_batch_samples} if self.compiled else {1, self.max_batch_samples})
         for n in batch_sizes:
             self.run([self._blank_job(n, steps)])
+
+
+def row_symmetry(index: int, geometry: CubeGeometry) -> tuple[int, bool]:
+    """The x-y symmetry that sample ``index`` of a job is predicted under: ``(quarter turns about z, mirror
+    in y)``. A square cube (``nx == ny``) has 8: the 4 turns, then the 4 turns mirrored; otherwise the 4
+    made of half turns and mirrors. Indices past the group wrap round."""
+    _, nx, ny = geometry.shape
+    if nx == ny:
+        return index % 4, bool(index // 4 % 2)
+    return 2 * (index % 2), bool(index // 2 % 2)
+
+
+def _turn_rows(x: torch.Tensor, turns: Sequence[tuple[int, bool]], *, inverse: bool = False) -> torch.Tensor:
+    """Row ``i`` of ``x`` (``(B, nz, nx, ny)``) turned by ``turns[i]`` (``inverse``: turned back)."""
+    import torch
+
+    rows = []
+    for row, (quarter, mirror) in zip(x, turns, strict=True):
+        if inverse:
+            row = torch.rot90(row, -quarter, dims=(1, 2))
+            rows.append(torch.flip(row, dims=(2,)) if mirror else row)
+        else:
+            row = torch.flip(row, dims=(2,)) if mirror else row
+            rows.append(torch.rot90(row, quarter, dims=(1, 2)))
+    return torch.stack(rows)

@@ -319,3 +319,76 @@ def test_bench_engine_times_compiled_beside_eager(tmp_path: Path) -> None:
     assert set(entry["engine"]) == {"fp32", "fp32+compile"} and res["compile"] == [False, True]
     assert entry["engine"]["fp32+compile"]["2"]["step_ms"] > 0 and entry["engine"]["fp32"]["2"]["warmup_s"] > 0
     assert entry["ratios"]["fp32+compile_speedup_b2"] > 0
+
+
+def test_row_symmetry_walks_the_square_then_wraps() -> None:
+    from occdiff.server.engine import row_symmetry
+
+    square = [row_symmetry(k, GEO) for k in range(9)]
+    assert square[:8] == [(0, False), (1, False), (2, False), (3, False), (0, True), (1, True), (2, True), (3, True)]
+    assert square[8] == square[0]
+    oblong = CubeGeometry(shape=(5, 16, 8), voxel_size=0.1, z_below=0.3)
+    assert [row_symmetry(k, oblong) for k in range(4)] == [(0, False), (2, False), (0, True), (2, True)]
+
+
+def test_turned_rows_turn_back_exactly() -> None:
+    from occdiff.server.engine import _turn_rows, row_symmetry
+
+    x = torch.arange(8 * 5 * 16 * 16, dtype=torch.float32).reshape(8, 5, 16, 16)
+    turns = [row_symmetry(k, GEO) for k in range(8)]
+    turned = _turn_rows(x, turns)
+    assert torch.equal(_turn_rows(turned, turns, inverse=True), x)
+    # the 8 views of one row are 8 different arrangements (a square has no repeated symmetry)
+    views = _turn_rows(x[:1].repeat(8, 1, 1, 1), turns)
+    assert len({v.numpy().tobytes() for v in views}) == 8
+    assert torch.equal(views[1], torch.rot90(x[0], 1, dims=(1, 2))) and torch.equal(views[4], torch.flip(x[0], (2,)))
+
+
+def test_symmetry_predicts_each_sample_on_its_own_view(model_dir: Path, engine: Engine) -> None:
+    """With symmetry, sample 0 is the plain prediction, sample k the plain prediction of the cube turned by the
+    k-th symmetry, turned back; observations are kept and grouping still changes nothing."""
+    from occdiff.server.engine import _turn_rows, row_symmetry
+
+    sym = Engine.from_dir(model_dir, device="cpu", threads=1, max_batch_samples=3, symmetry=True)
+    assert sym.symmetry and not engine.symmetry  # the tiny card says no; the argument overrides it
+    target = job(7, 5)
+    out = sym.run([target])[0]
+    plain = engine.run([target])[0]
+    assert np.array_equal(out[0], plain[0]) and not np.array_equal(out[1:], plain[1:])
+    assert out[:, target.occupied].all() and not out[:, target.free].any()
+    k = 3
+    quarter, mirror = row_symmetry(k, GEO)
+    turned = Job(occupied=_turn_rows(torch.from_numpy(target.occupied)[None], [(quarter, mirror)])[0].numpy(),
+                 free=_turn_rows(torch.from_numpy(target.free)[None], [(quarter, mirror)])[0].numpy(),
+                 n_samples=5, steps=3, sampler="ddpm", seed=7)
+    ref = engine.run([turned])[0][k]
+    back = _turn_rows(torch.from_numpy(ref)[None], [(quarter, mirror)], inverse=True)[0].numpy()
+    assert np.array_equal(out[k], back)
+    grouped = sym.run([job(3, 2), target, job(4, 3)])[1]
+    assert np.array_equal(grouped, out)
+    (masks, prob), = sym.run_with_probability([replace_probability(target)])
+    assert np.array_equal(masks, out) and prob is not None
+    assert np.all(prob[target.occupied] == 1.0) and np.all(prob[target.free] == 0.0)
+
+
+def replace_probability(j: Job) -> Job:
+    from dataclasses import replace
+
+    return replace(j, probability=True)
+
+
+def test_the_card_sets_symmetry(model_dir: Path, tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    from occdiff.model.unet import ModelCard
+
+    d = tmp_path / "sym"
+    shutil.copytree(model_dir, d)
+    card_path = d / "occdiff_model.json"
+    card = json.loads(card_path.read_text())
+    card_path.write_text(json.dumps(dict(card, symmetry=True)))
+    assert Engine.from_dir(d, device="cpu", threads=1).symmetry
+    assert not Engine.from_dir(d, device="cpu", threads=1, symmetry=False).symmetry
+    with pytest.raises(ModelError, match="symmetry must be true or false"):
+        ModelCard.from_dict(dict(card, symmetry="yes"))
