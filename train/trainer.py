@@ -41,6 +41,8 @@ _ENERGY_KINDS = {"rms": "energy score of two generator draws per cube (weighted 
                           "weighted by their share of the cube's weight"}
 NUM_TRAIN_TIMESTEPS = 1000
 ENERGY_PATCH = 8  # the default side, in voxels, of --energy-distance patch
+# --repulsion must stay below sqrt(2): for Gaussian draws the best spread is L / sqrt(2 - L^2) times the truth's
+REPULSION_MAX = math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
@@ -157,8 +159,9 @@ class TrainConfig:
         if (self.loss == "energy") != ("noise" in (self.condition or ())):
             raise bad("loss", "--loss energy trains a generator: it needs a last 'noise' --condition block, and "
                               "a 'noise' block needs --loss energy")
-        if not (math.isfinite(self.repulsion) and 0.0 <= self.repulsion <= 1.0):
-            raise bad("repulsion", f"must lie in [0, 1], got {self.repulsion}")
+        if not (math.isfinite(self.repulsion) and 0.0 <= self.repulsion < REPULSION_MAX):
+            raise bad("repulsion", f"must lie in [0, sqrt(2)) (at sqrt(2) and above the score has no least spread), "
+                                   f"got {self.repulsion}")
         if self.repulsion != 1.0 and self.loss != "energy":
             raise bad("repulsion", "weighs a term of --loss energy; other losses have none")
         if self.energy_distance not in ENERGY_DISTANCES:
@@ -758,8 +761,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="clipped / hinge: (squared) hinge on the +-1 target, for --prediction-type sample; energy: the energy "
            "score of two draws of a generator that takes a last 'noise' --condition block (default %(default)s)")
     a("--repulsion", type=float, default=d.repulsion,
-      help="--loss energy: weight in [0, 1] of the two draws' distance to each other; 1 is the energy score, "
-           "lower trades spread for single-draw accuracy (default %(default)s)")
+      help="--loss energy: weight in [0, sqrt(2)) of the two draws' distance to each other; 1 is the energy "
+           "score, lower trades spread for single-draw accuracy, higher asks for more spread than the truth's "
+           "(default %(default)s)")
     a("--energy-distance", default=d.energy_distance, choices=ENERGY_DISTANCES,
       help="--loss energy: rms scores each cube as one vector (weighted RMS distance); voxel scores every voxel "
            "on its own (|a - b|, the CRPS) and averages, proper for each voxel's spread; patch scores each "

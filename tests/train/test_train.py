@@ -313,6 +313,22 @@ def test_repulsion_below_one_prefers_a_narrower_spread() -> None:
     assert half[0.4] < half[1.0] - 0.05
 
 
+def test_repulsion_above_one_prefers_a_wider_spread() -> None:
+    """Weighed by 1.2, a spread of 1.6 times the truth's (near the least value's 1.2 / sqrt(2 - 1.44) = 1.60
+    for Gaussian draws) beats the truth's own spread, which wins at 1."""
+    from occdiff.train.trainer import energy_score
+
+    g = torch.Generator().manual_seed(2)
+    target = torch.randn((64, 400), generator=g)
+    weight = torch.ones_like(target)
+    draws = {s: (s * torch.randn((64, 400), generator=g), s * torch.randn((64, 400), generator=g))
+             for s in (1.0, 1.6)}
+    full = {s: float(energy_score(*d, target, weight)) for s, d in draws.items()}
+    wide = {s: float(energy_score(*d, target, weight, repulsion=1.2)) for s, d in draws.items()}
+    assert full[1.0] < full[1.6] - 0.03
+    assert wide[1.6] < wide[1.0] - 0.02
+
+
 def test_per_voxel_energy_score_asks_each_voxel_to_spread_as_its_truth_varies() -> None:
     """Voxels occupied (+1) with their own probability p, else -1: draws at each voxel's own rate score lower
     per voxel (the CRPS) than the voxel's majority returned twice, than draws at one rate for all voxels, and
@@ -390,7 +406,8 @@ def test_repulsion_is_checked() -> None:
     base = {"data": Path("."), "out": Path("."), "model_type": "conditioned", "prediction_type": "sample"}
     gen = {"loss": "energy", "condition": ("observed_occupied", "observed_free", "noise")}
     assert TrainConfig(**base, **gen, repulsion=0.5).repulsion == 0.5
-    for bad in (-0.1, 1.5, float("nan")):
+    assert TrainConfig(**base, **gen, repulsion=1.2).repulsion == 1.2
+    for bad in (-0.1, 1.5, 2 ** 0.5, float("nan"), float("inf")):
         with pytest.raises(FieldValueError, match="repulsion"):
             TrainConfig(**base, **gen, repulsion=bad)
     with pytest.raises(FieldValueError, match="repulsion"):
