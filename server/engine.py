@@ -52,8 +52,8 @@ class Engine:
             map when it has that (:class:`~occdiff.shared.calibration.CardCalibration`; False: the
             network's own estimate, what a calibration is fitted on).
         symmetry: predict sample ``k`` of a job on the observation turned by the ``k``-th symmetry of the
-            cube's x-y square (:func:`row_symmetry`: quarter turns about z, then the same mirrored; mirrors
-            only when ``nx != ny``) and turn its prediction back. The network was trained on cubes turned and
+            cube's x-y square (:func:`row_symmetry`: quarter turns about z, then the same mirrored; half
+            turns and mirrors when ``nx != ny``) and turn its prediction back. The network was trained on cubes turned and
             mirrored at random, so each turn is an equally valid view and the samples of a job become an
             ensemble over views as well as over noise. A row's result still depends only on its masks, its
             seed and its sample index. ``None``: the card's ``symmetry``.
@@ -163,15 +163,15 @@ class Engine:
             chunk = rows[start:start + self.max_batch_samples]
             index = torch.tensor([j for j, _ in chunk], device=self.device)
             occ, free = occ_jobs[index], free_jobs[index]
-            turns = [row_symmetry(k, self.geometry) if self.symmetry else (0, False) for _, k in chunk]
-            if self.symmetry:
+            turns = [row_symmetry(k, self.geometry) for _, k in chunk] if self.symmetry else []
+            if turns:
                 occ, free = _turn_rows(occ, turns), _turn_rows(free, turns)
             n_first = len(first_x0)
             pred = (inpaint_values if values else sample_inpainting)(
                 self.unet, self.card, occ, free, [gens[j][k] for j, k in chunk],
                 steps=steps, sampler=sampler, settings=self.settings, on_step=on_step,
                 on_x0=keep_first if want else None)
-            if self.symmetry:
+            if turns:
                 pred = _turn_rows(pred, turns, inverse=True)
                 first_x0[n_first:] = [_turn_rows(x0, turns, inverse=True) for x0 in first_x0[n_first:]]
             outs.append(pred)
