@@ -346,7 +346,11 @@ def test_turned_rows_turn_back_exactly() -> None:
 
 def test_symmetry_predicts_each_sample_on_its_own_view(model_dir: Path, engine: Engine) -> None:
     """With symmetry, sample 0 is the plain prediction, sample k the plain prediction of the cube turned by the
-    k-th symmetry, turned back; observations are kept and grouping still changes nothing."""
+    k-th symmetry, turned back; observations are kept, grouping still changes nothing, and the probability
+    cube is the mean of the views' first estimates turned back."""
+    from dataclasses import replace
+
+    from occdiff.model.sampler import row_generators, sample_inpainting
     from occdiff.server.engine import _turn_rows, row_symmetry
 
     sym = Engine.from_dir(model_dir, device="cpu", threads=1, max_batch_samples=3, symmetry=True)
@@ -366,15 +370,20 @@ def test_symmetry_predicts_each_sample_on_its_own_view(model_dir: Path, engine: 
     assert np.array_equal(out[k], back)
     grouped = sym.run([job(3, 2), target, job(4, 3)])[1]
     assert np.array_equal(grouped, out)
-    (masks, prob), = sym.run_with_probability([replace_probability(target)])
+    (masks, prob), = sym.run_with_probability([replace(target, probability=True)])
     assert np.array_equal(masks, out) and prob is not None
     assert np.all(prob[target.occupied] == 1.0) and np.all(prob[target.free] == 0.0)
-
-
-def replace_probability(j: Job) -> Job:
-    from dataclasses import replace
-
-    return replace(j, probability=True)
+    # the probability cube averages each view's first clean estimate after turning it back
+    turns = [row_symmetry(i, GEO) for i in range(5)]
+    first: list = []
+    sample_inpainting(engine.unet, engine.card, _turn_rows(torch.from_numpy(target.occupied)[None].repeat(5, 1, 1, 1),
+                                                           turns),
+                      _turn_rows(torch.from_numpy(target.free)[None].repeat(5, 1, 1, 1), turns),
+                      row_generators(7, 5, engine.device), steps=3, settings=engine.settings,
+                      on_x0=lambda i, x0: first.append(x0) if i == 0 else None)
+    expected = ((_turn_rows(first[0], turns, inverse=True).mean(dim=0) + 1.0) / 2.0).clamp(0, 1).numpy()
+    unknown = ~(target.occupied | target.free)
+    assert np.allclose(prob[unknown], expected[unknown], atol=1e-5)
 
 
 def test_the_card_sets_symmetry(model_dir: Path, tmp_path: Path) -> None:

@@ -297,36 +297,25 @@ def test_energy_score_prefers_the_right_spread_to_the_mean() -> None:
     assert float(energy_score(target, target, wild, off)) < 1e-3
 
 
-def test_repulsion_below_one_prefers_a_narrower_spread() -> None:
-    """With the draws' mutual distance weighed by 1 the right spread wins; weighed by 0.5, a spread of 0.4
-    (near the least value's sqrt(0.25 / 1.75) = 0.38 for Gaussian draws) beats it."""
+@pytest.mark.parametrize(("repulsion", "spread", "seed", "margin_full", "margin_moved"),
+                         [(0.5, 0.4, 1, 0.05, 0.05), (1.2, 1.6, 2, 0.03, 0.02)],
+                         ids=["below-one-narrower", "above-one-wider"])
+def test_repulsion_moves_the_least_spread(repulsion: float, spread: float, seed: int, margin_full: float,
+                                          margin_moved: float) -> None:
+    """Gaussian draws: with the draws' mutual distance weighed by 1 the truth's own spread beats ``spread``;
+    weighed by ``repulsion``, ``spread`` beats it, near the least value's ``L / sqrt(2 - L^2)`` times the
+    truth's (0.38 at 0.5, 1.60 at 1.2)."""
     from occdiff.train.trainer import energy_score
 
-    g = torch.Generator().manual_seed(1)
+    g = torch.Generator().manual_seed(seed)
     target = torch.randn((64, 400), generator=g)
     weight = torch.ones_like(target)
     draws = {s: (s * torch.randn((64, 400), generator=g), s * torch.randn((64, 400), generator=g))
-             for s in (0.4, 1.0)}
+             for s in sorted((spread, 1.0))}
     full = {s: float(energy_score(*d, target, weight)) for s, d in draws.items()}
-    half = {s: float(energy_score(*d, target, weight, repulsion=0.5)) for s, d in draws.items()}
-    assert full[1.0] < full[0.4] - 0.05
-    assert half[0.4] < half[1.0] - 0.05
-
-
-def test_repulsion_above_one_prefers_a_wider_spread() -> None:
-    """Weighed by 1.2, a spread of 1.6 times the truth's (near the least value's 1.2 / sqrt(2 - 1.44) = 1.60
-    for Gaussian draws) beats the truth's own spread, which wins at 1."""
-    from occdiff.train.trainer import energy_score
-
-    g = torch.Generator().manual_seed(2)
-    target = torch.randn((64, 400), generator=g)
-    weight = torch.ones_like(target)
-    draws = {s: (s * torch.randn((64, 400), generator=g), s * torch.randn((64, 400), generator=g))
-             for s in (1.0, 1.6)}
-    full = {s: float(energy_score(*d, target, weight)) for s, d in draws.items()}
-    wide = {s: float(energy_score(*d, target, weight, repulsion=1.2)) for s, d in draws.items()}
-    assert full[1.0] < full[1.6] - 0.03
-    assert wide[1.6] < wide[1.0] - 0.02
+    moved = {s: float(energy_score(*d, target, weight, repulsion=repulsion)) for s, d in draws.items()}
+    assert full[1.0] < full[spread] - margin_full
+    assert moved[spread] < moved[1.0] - margin_moved
 
 
 def test_per_voxel_energy_score_asks_each_voxel_to_spread_as_its_truth_varies() -> None:
