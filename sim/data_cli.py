@@ -41,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--glass", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
                    help="share of the walls' 1 m panes, 0.9-2.0 m above the floor, that are windows whose returns "
                         "are lost, per world (default 0)")
+    g.add_argument("--pose-noise", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
+                   help="localisation error per scan: std of its shift on each axis, metres, drawn per world from "
+                        "[LO, HI] (at most 0.5; default 0)")
+    g.add_argument("--angle-noise", type=_range, default=(0.0, 0.0), metavar="LO[,HI]",
+                   help="localisation error per scan: std of its heading, degrees (half that on roll and pitch), "
+                        "drawn per world from [LO, HI] (at most 10; default 0)")
     g.add_argument("--occupied-only", type=float, default=0.0,
                    help="fraction of cubes whose observation has no free space (default 0)")
     g.add_argument("--cube-anchor-height", type=float, default=None, metavar="M",
@@ -74,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
                                        range_noise=args.range_noise, yaw_deg=args.yaw_deg, shear_deg=args.shear_deg,
                                        sensor_height=args.sensor_height, source_voxel=args.source_voxel,
                                        dropout=args.dropout, glass=args.glass, occupied_only=args.occupied_only,
+                                       pose_noise=args.pose_noise, angle_noise=args.angle_noise,
                                        cube_anchor_height=args.cube_anchor_height)
         m = dataset.generate(args.out, args.worlds, seed=args.seed, params=params, workers=args.workers,
                              val_fraction=args.val_fraction, test_fraction=args.test_fraction,

@@ -46,7 +46,9 @@ from occdiff.sim.variants import (
     drop_returns,
     glass_panes,
     glass_returns,
+    mislocalise,
     occupied_only,
+    pose_error,
     resample_world,
     rotate_world,
     shear_world,
@@ -88,6 +90,9 @@ class DatasetParams:
     dropout: tuple[float, float] = (0.0, 0.0)
     glass: tuple[float, float] = (0.0, 0.0)  # share of wall panes that are windows (occdiff.sim.variants.glass_panes)
     occupied_only: float = 0.0  # fraction of cubes whose observation loses its free space
+    # localisation error per scan (occdiff.sim.variants.pose_error): shift std, metres, and heading std, degrees
+    pose_noise: tuple[float, float] = (0.0, 0.0)
+    angle_noise: tuple[float, float] = (0.0, 0.0)
     # cut every cube as if the sensor stood this many metres above the floor (the cube's centre at the floor's
     # surface plus this), whatever its real height; None: around the sensor (or the frontier at its height)
     cube_anchor_height: float | None = None
@@ -105,7 +110,8 @@ class DatasetParams:
             raise DataError(f"need 0 < fc_min_dist <= fc_max_dist, got {self.fc_min_dist}, {self.fc_max_dist}")
         for name, lo, hi in (("yaw_deg", -360.0, 360.0), ("shear_deg", -MAX_SHEAR_DEG, MAX_SHEAR_DEG),
                              ("sensor_height", 0.1, 2.5), ("source_voxel", 0.025, 0.4),
-                             ("dropout", 0.0, 0.95), ("glass", 0.0, 1.0)):
+                             ("dropout", 0.0, 0.95), ("glass", 0.0, 1.0), ("pose_noise", 0.0, 0.5),
+                             ("angle_noise", 0.0, 10.0)):
             a, b = getattr(self, name)
             if not (lo <= a <= b <= hi):
                 raise DataError(f"{name} must be a range (low, high) with {lo:g} <= low <= high <= {hi:g}, "
@@ -169,6 +175,8 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
     grng = np.random.default_rng([int(seed), int(world_id), 17])  # (its own stream: older datasets reproduce)
     glass = float(grng.uniform(*params.glass))
     panes = glass_panes(world, glass, grng) if glass else None
+    prng = np.random.default_rng([int(seed), int(world_id), 19])  # (its own stream: older datasets reproduce)
+    pose_sigma, angle_sigma = float(prng.uniform(*params.pose_noise)), float(prng.uniform(*params.angle_noise))
     poses = trajectory(world, seed=wseed)[: params.max_poses]
     lidar = Lidar(columns=params.lidar_columns, mount_height=float(rng.uniform(*params.sensor_height)),
                   max_range=params.max_range, range_noise=params.range_noise, seed=wseed)
@@ -198,6 +206,8 @@ def world_cubes(world_id: int, seed: int, params: DatasetParams) -> dict[str, np
         scan = lidar.cast(world, pose, rng=rng)
         scan = drop_returns(scan, dropout, vrng) if dropout else scan
         scan = glass_returns(scan, world, panes) if panes is not None else scan
+        if pose_sigma or angle_sigma:
+            scan = mislocalise(scan, *pose_error(prng, pose_sigma, angle_sigma))
         obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
         for _ in range(int(np.sum(rc_at == p))):
             c = _anchored(scan.origin, world.floor_z, params.cube_anchor_height)

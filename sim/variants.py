@@ -19,6 +19,9 @@ on purpose, so that a model trained on them does not learn the procedural genera
   0.9-2.0 m above the floor, are glass; a ray that strikes glass returns nothing (mirrored away), so the map
   has a hole where the truth has a wall. Rays stay stopped by the pane: a window seen through, with the room
   beyond carved free, is not simulated.
+- :func:`pose_error` and :func:`mislocalise`: a scan integrated at a pose that is a little off (the localisation
+  error of the SLAM or odometry a real map was built with): the whole scan turned about the sensor and moved
+  with it, so overlapping scans no longer agree and walls smear to a few voxels thick, as in real maps.
 - :func:`occupied_only`: an observation without its free space.
 
 Sensor height is a :class:`~occdiff.sim.lidar.Lidar` parameter, drawn per world by the dataset.
@@ -39,8 +42,8 @@ from occdiff.shared.errors import DataError
 from occdiff.sim.lidar import Scan
 from occdiff.sim.world import ChunkedGrid, World
 
-__all__ = ["MAX_SHEAR_DEG", "GlassPanes", "drop_returns", "glass_panes", "glass_returns", "occupied_only",
-           "resample_world", "rotate_world", "shear_world"]
+__all__ = ["MAX_SHEAR_DEG", "GlassPanes", "drop_returns", "glass_panes", "glass_returns", "mislocalise",
+           "occupied_only", "pose_error", "resample_world", "rotate_world", "shear_world"]
 
 MAX_SHEAR_DEG = 35.0
 
@@ -235,6 +238,40 @@ def glass_returns(scan: Scan, world: World, panes: GlassPanes) -> Scan:
         return scan
     keep = ~lost
     return Scan(endpoints=scan.endpoints[keep], hit=scan.hit[keep], origin=scan.origin)
+
+
+def pose_error(rng: np.random.Generator, sigma_m: float, sigma_deg: float
+               ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """One scan's localisation error: ``(shift, angles)``, a shift (3,) in metres with std ``sigma_m`` on each
+    axis, and (roll, pitch, yaw) in radians with std ``sigma_deg`` degrees on the yaw and half that on roll and
+    pitch (gravity holds a robot's tilt estimate closer than its heading)."""
+    if not (0.0 <= sigma_m <= 0.5 and math.isfinite(sigma_m)):
+        raise DataError(f"pose noise must lie in [0, 0.5] m, got {sigma_m!r}")
+    if not (0.0 <= sigma_deg <= 10.0 and math.isfinite(sigma_deg)):
+        raise DataError(f"angle noise must lie in [0, 10] degrees, got {sigma_deg!r}")
+    shift = rng.normal(0.0, 1.0, 3) * sigma_m
+    angles = rng.normal(0.0, 1.0, 3) * np.radians(sigma_deg) * np.array([0.5, 0.5, 1.0])
+    return shift, angles
+
+
+def mislocalise(scan: Scan, shift: npt.ArrayLike, angles: npt.ArrayLike) -> Scan:
+    """``scan`` as a map built at a pose that is off by ``shift`` (3,) metres and ``angles`` (roll, pitch, yaw)
+    radians holds it: every ray turned about the sensor by the rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` and the
+    sensor, with its rays, moved by ``shift``. Ranges and hit flags are kept."""
+    t = np.asarray(shift, dtype=np.float64).reshape(-1)
+    a = np.asarray(angles, dtype=np.float64).reshape(-1)
+    if t.shape != (3,) or a.shape != (3,) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(a))):
+        raise DataError(f"a pose error is a finite shift (3,) and angles (3,), got {shift!r}, {angles!r}")
+    if not (t.any() or a.any()):
+        return scan
+    (cr, cp, cy), (sr, sp, sy) = np.cos(a), np.sin(a)
+    rot = (np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+           @ np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+           @ np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]]))
+    origin = np.asarray(scan.origin, dtype=np.float64)
+    rays = scan.endpoints.astype(np.float64) - origin
+    ends = (origin + t + rays @ rot.T).astype(np.float32)
+    return Scan(endpoints=ends, hit=scan.hit, origin=origin + t)
 
 
 def occupied_only(observed: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:

@@ -462,10 +462,11 @@ def _save_dir(cfg: TrainConfig, unet: Any, ema: Any, scheduler: Any, geometry: A
 # defaults; the server may not import the simulator).
 _DATASET_DEFAULTS: dict[str, tuple[float, float]] = {
     "sensor_height": (0.9, 1.1), "yaw_deg": (0.0, 0.0), "source_voxel": (0.1, 0.1), "dropout": (0.0, 0.0),
-    "glass": (0.0, 0.0), "shear_deg": (0.0, 0.0)}
+    "glass": (0.0, 0.0), "shear_deg": (0.0, 0.0), "pose_noise": (0.0, 0.0), "angle_noise": (0.0, 0.0)}
 _DEFAULT_TOUR_POSES = 100  # DatasetParams.max_poses
 _RANGE_NAMES = {"sensor_height": "sensor_height_m", "yaw_deg": "yaw_deg", "source_voxel": "source_voxel_m",
-                "dropout": "dropout", "glass": "glass", "shear_deg": "shear_deg"}
+                "dropout": "dropout", "glass": "glass", "shear_deg": "shear_deg", "pose_noise": "pose_noise_m",
+                "angle_noise": "angle_noise_deg"}
 
 
 def training_ranges(manifests: list[dict[str, Any]]) -> dict[str, list[float]]:

@@ -8,18 +8,21 @@ import math
 import numpy as np
 import pytest
 
-from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN
+from occdiff.shared.cube import FREE, OCCUPIED, UNKNOWN, CubeGeometry
 from occdiff.shared.errors import DataError
 from occdiff.sim.buildings import make_world
 from occdiff.sim.dataset import DatasetParams, world_cubes
 from occdiff.sim.lidar import Lidar, Scan
+from occdiff.sim.observe import Observer
 from occdiff.sim.raycast import cast
 from occdiff.sim.trajectory import is_collision_free, trajectory
 from occdiff.sim.variants import (
     drop_returns,
     glass_panes,
     glass_returns,
+    mislocalise,
     occupied_only,
+    pose_error,
     resample_world,
     rotate_world,
     shear_world,
@@ -152,6 +155,49 @@ def test_glass_loses_the_returns_of_window_panes_only():
         glass_panes(w, 1.5, np.random.default_rng(0))
 
 
+def test_a_mislocalised_scan_turns_about_the_sensor_and_moves_with_it():
+    ends = np.array([[3.0, 1.0, 1.0], [1.0, 3.0, 0.5]], np.float32)
+    scan = Scan(endpoints=ends, hit=np.array([True, False]), origin=np.array([1.0, 1.0, 1.0]))
+    assert mislocalise(scan, (0, 0, 0), (0, 0, 0)) is scan
+    turned = mislocalise(scan, (0.1, -0.2, 0.05), (0.0, 0.0, math.pi / 2))
+    assert turned.origin == pytest.approx([1.1, 0.8, 1.05])
+    # the ray along +x now runs along +y from the moved sensor, and the one along +y along -x; ranges kept
+    assert turned.endpoints[0] == pytest.approx([1.1, 2.8, 1.05], abs=1e-6)
+    assert turned.endpoints[1] == pytest.approx([-0.9, 0.8, 0.55], abs=1e-6)
+    assert turned.hit.tolist() == [True, False]
+    tilted = mislocalise(scan, (0, 0, 0), (0.0, math.radians(-10), 0.0))  # pitch: +x rays climb
+    assert tilted.endpoints[0, 2] == pytest.approx(1.0 + 2.0 * math.sin(math.radians(10)), abs=1e-6)
+    with pytest.raises(DataError, match="pose error"):
+        mislocalise(scan, (0, 0), (0, 0, 0))
+    shift, angles = pose_error(np.random.default_rng(0), 0.0, 0.0)
+    assert not shift.any() and not angles.any()
+    draws = [pose_error(np.random.default_rng(s), 0.05, 2.0) for s in range(400)]
+    assert np.std([d[0] for d in draws]) == pytest.approx(0.05, rel=0.15)
+    yaw, roll = np.degrees([d[1][2] for d in draws]), np.degrees([d[1][0] for d in draws])
+    assert np.std(yaw) == pytest.approx(2.0, rel=0.15) and np.std(roll) == pytest.approx(1.0, rel=0.15)
+    for bad in ((-0.01, 1.0), (0.6, 1.0), (0.05, 11.0), (float("nan"), 1.0)):
+        with pytest.raises(DataError, match="noise"):
+            pose_error(np.random.default_rng(0), *bad)
+
+
+def test_localisation_error_smears_the_wall_of_the_map():
+    """A wall scanned from 12 poses: with a perfect pose its map is one voxel thick; with localisation error per
+    scan, returns land in the voxels either side of it, and the map's wall thickens with the error."""
+    w = wall_world()
+    lidar = Lidar(columns=256, mount_height=1.0, max_range=5.0, range_noise=0.0)
+
+    def wall_columns(sigma_m: float, sigma_deg: float) -> int:
+        obs, rng = Observer(w), np.random.default_rng(4)
+        for x in np.linspace(0.8, 2.2, 12):
+            scan = mislocalise(lidar.cast(w, (float(x), 0.0, 0.0, math.pi), rng=rng),
+                               *pose_error(rng, sigma_m, sigma_deg))
+            obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
+        seen = obs.cube((-10, -10, 5), CubeGeometry(shape=(5, 20, 20), voxel_size=0.1, z_below=0.0))
+        return len(np.unique(np.nonzero(seen == OCCUPIED)[1]))  # x layers holding an occupied voxel
+
+    assert wall_columns(0.0, 0.0) == 1 and wall_columns(0.05, 1.0) >= 2 and wall_columns(0.1, 2.0) >= 3
+
+
 @pytest.mark.slow
 def test_dataset_variants_are_drawn_per_world():
     small = {"cubes_per_world": 4, "max_poses": 5, "lidar_columns": 256, "fc_candidates": 8}
@@ -163,6 +209,9 @@ def test_dataset_variants_are_drawn_per_world():
     lidar_z = float(low["center"][rc][0, 2])
     assert lidar_z == pytest.approx(0.4, abs=1e-6)  # the sensor 0.4 m above the floor (floor_z = 0)
     assert not np.array_equal(base["truth"], low["truth"])
+    blurred = world_cubes(0, 5, DatasetParams(**small, pose_noise=(0.05, 0.05), angle_noise=(1.0, 1.0)))
+    assert not np.array_equal(base["observed"], blurred["observed"])
+    assert np.array_equal(base["observed"], world_cubes(0, 5, DatasetParams(**small, pose_noise=(0.0, 0.0)))["observed"])
     sheared = world_cubes(0, 5, DatasetParams(**small, shear_deg=(25.0, 25.0)))
     assert not np.array_equal(base["truth"], sheared["truth"])
     assert np.array_equal(base["truth"], world_cubes(0, 5, DatasetParams(**small, shear_deg=(0.0, 0.0)))["truth"])
@@ -178,6 +227,10 @@ def test_dataset_variants_are_drawn_per_world():
         DatasetParams(sensor_height=(1.5, 1.0))
     with pytest.raises(DataError, match="occupied_only"):
         DatasetParams(occupied_only=2.0)
+    with pytest.raises(DataError, match="pose_noise"):
+        DatasetParams(pose_noise=(0.0, 0.8))
+    with pytest.raises(DataError, match="angle_noise"):
+        DatasetParams(angle_noise=(2.0, 1.0))
 
 
 def test_lidar_mount_height_is_what_the_dataset_draws():

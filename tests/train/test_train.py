@@ -238,6 +238,9 @@ def test_the_card_records_the_training_data_ranges() -> None:
     assert training_ranges([old])["sensor_height_m"] == [0.9, 1.1]
     assert r["shear_deg"] == [0.0, 0.0] and training_ranges([{"params": {"shear_deg": [0, 30]}}])["shear_deg"] == [0, 30]
     assert r["tour_poses"] == [100.0, 100.0]
+    assert r["pose_noise_m"] == [0.0, 0.0] and r["angle_noise_deg"] == [0.0, 0.0]
+    noisy = training_ranges([{"params": {"pose_noise": [0.0, 0.05], "angle_noise": [0.5, 1.0]}}, old])
+    assert noisy["pose_noise_m"] == [0.0, 0.05] and noisy["angle_noise_deg"] == [0.0, 1.0]
     assert training_ranges([{"params": {"max_poses": 60}}, {"params": {"max_poses": 400}}])["tour_poses"] == [60, 400]
     from occdiff.sim.dataset import DatasetParams
     from occdiff.train.trainer import _DATASET_DEFAULTS, _DEFAULT_TOUR_POSES
