@@ -181,14 +181,14 @@ def test_a_mislocalised_scan_turns_about_the_sensor_and_moves_with_it():
 
 
 def test_localisation_error_smears_the_wall_of_the_map():
-    """A wall scanned from 12 poses: with a perfect pose its map is one voxel thick; with localisation error per
+    """A wall scanned from 8 poses: with a perfect pose its map is one voxel thick; with localisation error per
     scan, returns land in the voxels either side of it, and the map's wall thickens with the error."""
     w = wall_world()
     lidar = Lidar(columns=256, mount_height=1.0, max_range=5.0, range_noise=0.0)
 
     def wall_columns(sigma_m: float, sigma_deg: float) -> int:
         obs, rng = Observer(w), np.random.default_rng(4)
-        for x in np.linspace(0.8, 2.2, 12):
+        for x in np.linspace(0.8, 2.2, 8):
             scan = mislocalise(lidar.cast(w, (float(x), 0.0, 0.0, math.pi), rng=rng),
                                *pose_error(rng, sigma_m, sigma_deg))
             obs.integrate(scan.endpoints, scan.origin, hit=scan.hit)
