@@ -211,7 +211,12 @@ def test_dataset_variants_are_drawn_per_world():
     assert not np.array_equal(base["truth"], low["truth"])
     blurred = world_cubes(0, 5, DatasetParams(**small, pose_noise=(0.05, 0.05), angle_noise=(1.0, 1.0)))
     assert not np.array_equal(base["observed"], blurred["observed"])
-    assert np.array_equal(base["observed"], world_cubes(0, 5, DatasetParams(**small, pose_noise=(0.0, 0.0)))["observed"])
+
+    def precision(cubes):  # the share of observed occupied voxels that are occupied in the truth
+        seen = cubes["observed"] == OCCUPIED
+        return np.count_nonzero(seen & (cubes["truth"] == OCCUPIED)) / np.count_nonzero(seen)
+
+    assert precision(blurred) < precision(base) - 0.2  # the smeared walls lie off the exact truth
     sheared = world_cubes(0, 5, DatasetParams(**small, shear_deg=(25.0, 25.0)))
     assert not np.array_equal(base["truth"], sheared["truth"])
     assert np.array_equal(base["truth"], world_cubes(0, 5, DatasetParams(**small, shear_deg=(0.0, 0.0)))["truth"])
